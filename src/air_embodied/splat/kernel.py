@@ -1,0 +1,227 @@
+"""Compiled per-pixel alpha compositing (forward and backward), numba, CPU.
+
+One thread per 16x16 tile (``prange``); each tile first gathers its Gaussians into
+contiguous local arrays. The backward pass writes each tile's gradient into its own rows
+of a per-intersection buffer, reduced afterwards in a fixed order, so results are
+bit-identical run to run whatever the thread count.
+
+Numerics (3DGS / gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.99,
+o exp(-sigma)), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
+Gaussian that would take its transmittance below 1e-4.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import prange
+
+ALPHA_MAX = 0.99
+ALPHA_MIN = 1.0 / 255.0
+T_MIN = 1e-4
+
+
+@numba.njit(cache=True, inline="always")
+def _sigma_cutoff(opacity):
+    # alpha = o exp(-sigma) < 1/255  <=>  sigma > log(255 o); a small margin keeps the exact
+    # alpha test below authoritative near the boundary.
+    if opacity <= 0.0:
+        return -1.0
+    return np.log(opacity / ALPHA_MIN) + 1e-3
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
+    """Alpha-composite features front to back.
+
+    Args:
+        means2d [N,2], conics [N,3], opacities [N], feats [N,K] (float32 or float64).
+        offsets [n_tiles+1], ids [n_isect] from ``binning.bin_gaussians``.
+
+    Returns:
+        out_feat [H,W,K] (sum of w_i f_i, no background), out_alpha [H,W] (1 - T_final),
+        n_used [H,W] int32 (number of the tile's list entries up to and including the last
+        contributor; 0 = none).
+    """
+    K = feats.shape[1]
+    dtype = feats.dtype
+    out_feat = np.zeros((height, width, K), dtype)
+    out_alpha = np.zeros((height, width), dtype)
+    n_used = np.zeros((height, width), np.int32)
+    n_tiles = offsets.shape[0] - 1
+    for t in prange(n_tiles):
+        start = offsets[t]
+        n = offsets[t + 1] - start
+        if n == 0:
+            continue
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        lx = np.empty(n, dtype)
+        ly = np.empty(n, dtype)
+        la = np.empty(n, dtype)
+        lb = np.empty(n, dtype)
+        lc = np.empty(n, dtype)
+        lo = np.empty(n, dtype)
+        ls = np.empty(n, dtype)
+        lf = np.empty((n, K), dtype)
+        for k in range(n):
+            g = ids[start + k]
+            ls[k] = _sigma_cutoff(opacities[g])
+            lx[k] = means2d[g, 0]
+            ly[k] = means2d[g, 1]
+            la[k] = conics[g, 0]
+            lb[k] = conics[g, 1]
+            lc[k] = conics[g, 2]
+            lo[k] = opacities[g]
+            for ch in range(K):
+                lf[k, ch] = feats[g, ch]
+        acc = np.zeros(K, dtype)
+        sig = np.empty(n, dtype)
+        for py in range(ty * tile, min((ty + 1) * tile, height)):
+            fy = py + 0.5
+            for px in range(tx * tile, min((tx + 1) * tile, width)):
+                fx = px + 0.5
+                # pass 1 (vectorisable): Mahalanobis term of every Gaussian of the tile
+                for k in range(n):
+                    dx = lx[k] - fx
+                    dy = ly[k] - fy
+                    sig[k] = 0.5 * (la[k] * dx * dx + lc[k] * dy * dy) + lb[k] * dx * dy
+                T = 1.0
+                last = 0
+                for ch in range(K):
+                    acc[ch] = 0.0
+                for k in range(n):
+                    sigma = sig[k]
+                    if sigma < 0.0 or sigma > ls[k]:
+                        continue
+                    alpha = min(ALPHA_MAX, lo[k] * np.exp(-sigma))
+                    if alpha < ALPHA_MIN:
+                        continue
+                    next_T = T * (1.0 - alpha)
+                    if next_T < T_MIN:
+                        break
+                    w = alpha * T
+                    for ch in range(K):
+                        acc[ch] += w * lf[k, ch]
+                    T = next_T
+                    last = k + 1
+                for ch in range(K):
+                    out_feat[py, px, ch] = acc[ch]
+                out_alpha[py, px] = 1.0 - T
+                n_used[py, px] = last
+    return out_feat, out_alpha, n_used
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf):
+    K = feats.shape[1]
+    dtype = feats.dtype
+    n_tiles = offsets.shape[0] - 1
+    for t in prange(n_tiles):
+        start = offsets[t]
+        n = offsets[t + 1] - start
+        if n == 0:
+            continue
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        lx = np.empty(n, dtype)
+        ly = np.empty(n, dtype)
+        la = np.empty(n, dtype)
+        lb = np.empty(n, dtype)
+        lc = np.empty(n, dtype)
+        lo = np.empty(n, dtype)
+        ls = np.empty(n, dtype)
+        lf = np.empty((n, K), dtype)
+        for k in range(n):
+            g = ids[start + k]
+            ls[k] = _sigma_cutoff(opacities[g])
+            lx[k] = means2d[g, 0]
+            ly[k] = means2d[g, 1]
+            la[k] = conics[g, 0]
+            lb[k] = conics[g, 1]
+            lc[k] = conics[g, 2]
+            lo[k] = opacities[g]
+            for ch in range(K):
+                lf[k, ch] = feats[g, ch]
+        rec = np.zeros(K, dtype)
+        gpix = np.zeros(K, dtype)
+        sig = np.empty(n, dtype)
+        for py in range(ty * tile, min((ty + 1) * tile, height)):
+            fy = py + 0.5
+            for px in range(tx * tile, min((tx + 1) * tile, width)):
+                last = n_used[py, px]
+                if last == 0:
+                    continue
+                fx = px + 0.5
+                T_final = 1.0 - out_alpha[py, px]
+                T = T_final
+                ga_out = g_alpha[py, px]
+                for ch in range(K):
+                    rec[ch] = 0.0
+                    gpix[ch] = g_feat[py, px, ch]
+                for k in range(last):
+                    dx = lx[k] - fx
+                    dy = ly[k] - fy
+                    sig[k] = 0.5 * (la[k] * dx * dx + lc[k] * dy * dy) + lb[k] * dx * dy
+                for k in range(last - 1, -1, -1):
+                    sigma = sig[k]
+                    if sigma < 0.0 or sigma > ls[k]:
+                        continue
+                    G = np.exp(-sigma)
+                    raw = lo[k] * G
+                    alpha = min(ALPHA_MAX, raw)
+                    if alpha < ALPHA_MIN:
+                        continue
+                    T = T / (1.0 - alpha)
+                    w = alpha * T
+                    dx = lx[k] - fx
+                    dy = ly[k] - fy
+                    ca = la[k]
+                    cb = lb[k]
+                    cc = lc[k]
+                    d_alpha = 0.0
+                    row = start + k
+                    # one pass: colour gradient, dC/dalpha (uses the Gaussians behind k) and
+                    # the update of rec = sum over Gaussians behind of f_j alpha_j prod(1 - alpha)
+                    for ch in range(K):
+                        gc = gpix[ch]
+                        f = lf[k, ch]
+                        buf[row, 6 + ch] += w * gc
+                        d_alpha += (f - rec[ch]) * gc
+                        rec[ch] = alpha * f + (1.0 - alpha) * rec[ch]
+                    d_alpha = d_alpha * T + ga_out * T_final / (1.0 - alpha)
+                    if raw > ALPHA_MAX:
+                        continue
+                    d_sigma = -raw * d_alpha
+                    buf[row, 5] += G * d_alpha
+                    buf[row, 0] += d_sigma * (ca * dx + cb * dy)
+                    buf[row, 1] += d_sigma * (cc * dy + cb * dx)
+                    buf[row, 2] += d_sigma * 0.5 * dx * dx
+                    buf[row, 3] += d_sigma * dx * dy
+                    buf[row, 4] += d_sigma * 0.5 * dy * dy
+
+
+@numba.njit(cache=True)
+def _reduce(ids, buf, n_gauss):
+    out = np.zeros((n_gauss, buf.shape[1]), buf.dtype)
+    for r in range(ids.shape[0]):
+        g = ids[r]
+        for j in range(buf.shape[1]):
+            out[g, j] += buf[r, j]
+    return out
+
+
+def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha):
+    """Gradients of ``composite_forward`` outputs.
+
+    Args: as ``composite_forward`` plus its outputs ``out_alpha, n_used`` and the incoming
+    gradients ``g_feat`` [H,W,K], ``g_alpha`` [H,W].
+
+    Returns:
+        (g_means2d [N,2], g_conics [N,3], g_opacities [N], g_feats [N,K]).
+    """
+    K = feats.shape[1]
+    buf = np.zeros((ids.shape[0], 6 + K), feats.dtype)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf)
+    red = _reduce(ids, buf, means2d.shape[0])
+    return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]

@@ -1,0 +1,254 @@
+"""``rasterization``: one function, several backends, the semantics of ``gsplat.rasterization``.
+
+Backends:
+    ``"cpu"``    differentiable torch projection + tile binning + the compiled numba
+                 compositing kernel (``kernel.py``). The default without CUDA.
+    ``"torch"``  the same projection and binning with pure-torch compositing
+                 (``reference.py``); the test reference.
+    ``"gsplat"`` gsplat's CUDA rasterizer (``gsplat_backend.py``); the default when the
+                 inputs live on a CUDA device and gsplat is installed.
+
+All backends render, in one pass, colours, expected depth, alpha, camera-frame normals of
+the flattened Gaussians and any extra per-Gaussian feature channels.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .binning import TileBins, bin_gaussians
+from .kernel import composite_backward, composite_forward
+from .projection import Projected, project, quat_to_rotmat
+from .reference import composite_reference
+from .sh import eval_sh, num_sh_bases
+
+Backend = Literal["auto", "cpu", "torch", "gsplat"]
+
+
+@dataclass
+class RenderOutput:
+    """Everything one rasterization pass produces for C cameras.
+
+    colors: [C,H,W,D] blended colours composited over ``backgrounds`` (if given).
+    alphas: [C,H,W,1] accumulated opacity, 1 - final transmittance.
+    depths: [C,H,W,1] expected camera-frame z in metres (sum w_i z_i / alpha); 0 where
+        alpha < 1e-6 (no hit). None unless requested.
+    normals: [C,H,W,3] alpha-weighted sum of camera-frame (OpenCV) Gaussian normals, not
+        renormalised. None unless requested.
+    features: [C,H,W,F] alpha-weighted sum of the extra feature channels, or None.
+    meta: per camera lists: ``means2d`` [N,2] pixel-space means (retain_grad'ed when they
+        require grad, for densification), ``radii`` [N,2] int, ``depths`` [N] camera z.
+    """
+
+    colors: Tensor
+    alphas: Tensor
+    depths: Tensor | None = None
+    normals: Tensor | None = None
+    features: Tensor | None = None
+    meta: dict = field(default_factory=dict)
+
+
+def gsplat_available() -> bool:
+    """True when gsplat is importable and a CUDA device is present."""
+    return torch.cuda.is_available() and importlib.util.find_spec("gsplat") is not None
+
+
+def _resolve_backend(backend: Backend, device: torch.device) -> str:
+    if backend == "auto":
+        return "gsplat" if device.type == "cuda" and gsplat_available() else "cpu"
+    if backend not in ("cpu", "torch", "gsplat"):
+        raise ValueError(f"unknown backend {backend!r}; choose 'auto', 'cpu', 'torch' or 'gsplat'")
+    if backend == "gsplat" and not gsplat_available():
+        raise RuntimeError(
+            "backend 'gsplat' needs an NVIDIA GPU and the gsplat package: "
+            "install with `pip install air-embodied[cuda]`, or use backend='cpu'"
+        )
+    if backend in ("cpu", "torch") and device.type != "cpu":
+        raise ValueError(f"backend {backend!r} runs on CPU tensors; got tensors on {device}. Move them with .cpu() or use backend='gsplat'")
+    return backend
+
+
+class _Composite(torch.autograd.Function):
+    """Autograd wrapper around the numba kernels (one camera)."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int):
+        arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (means2d, conics, opacities, feats)]
+        out_f, out_a, n_used = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size)
+        ctx.arrs = arrs
+        ctx.bins = bins
+        ctx.size = (width, height)
+        ctx.out = (out_a, n_used)
+        return torch.from_numpy(out_f), torch.from_numpy(out_a)
+
+    @staticmethod
+    def backward(ctx, g_feat, g_alpha):
+        bins: TileBins = ctx.bins
+        width, height = ctx.size
+        out_a, n_used = ctx.out
+        dt = ctx.arrs[3].dtype
+        gf = np.ascontiguousarray(g_feat.numpy(), dtype=dt) if g_feat is not None else np.zeros(out_a.shape + (ctx.arrs[3].shape[1],), dt)
+        ga = np.ascontiguousarray(g_alpha.numpy(), dtype=dt) if g_alpha is not None else np.zeros(out_a.shape, dt)
+        gm, gc, go, gff = composite_backward(*ctx.arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, out_a, n_used, gf, ga)
+        return torch.from_numpy(gm), torch.from_numpy(gc), torch.from_numpy(go), torch.from_numpy(gff), None, None, None
+
+
+def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, features):
+    N = means.shape[0] if means.ndim == 2 else -1
+    if means.ndim != 2 or means.shape[1] != 3:
+        raise ValueError(f"means must be [N,3], got {tuple(means.shape)}")
+    for name, t, shape in (("quats", quats, (N, 4)), ("scales", scales, (N, 3)), ("opacities", opacities, (N,))):
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must be {list(shape)} for N={N} Gaussians, got {tuple(t.shape)}")
+    if viewmats.ndim != 3 or viewmats.shape[1:] != (4, 4):
+        raise ValueError(f"viewmats must be [C,4,4], got {tuple(viewmats.shape)}")
+    C = viewmats.shape[0]
+    if tuple(Ks.shape) != (C, 3, 3):
+        raise ValueError(f"Ks must be [C,3,3] = [{C},3,3], got {tuple(Ks.shape)}")
+    if int(width) <= 0 or int(height) <= 0:
+        raise ValueError(f"image size must be positive, got width={width} height={height}")
+    if sh_degree is None:
+        if not (colors.ndim in (2, 3) and colors.shape[-2] == N and (colors.ndim == 2 or colors.shape[0] == C)):
+            raise ValueError(f"colors must be [N,D] or [C,N,D] (N={N}, C={C}) when sh_degree is None, got {tuple(colors.shape)}")
+    else:
+        if colors.ndim != 3 or colors.shape[0] != N or colors.shape[1] < num_sh_bases(sh_degree):
+            raise ValueError(f"SH colors must be [N,K,D] with K >= {num_sh_bases(sh_degree)} for sh_degree={sh_degree}, got {tuple(colors.shape)}")
+    if features is not None and not (features.ndim in (2, 3) and features.shape[-2] == N and (features.ndim == 2 or features.shape[0] == C)):
+        raise ValueError(f"features must be [N,F] or [C,N,F], got {tuple(features.shape)}")
+
+
+def rasterization(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    *,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    eps2d: float = 0.3,
+    sh_degree: int | None = None,
+    backgrounds: Tensor | None = None,
+    features: Tensor | None = None,
+    render_depth: bool = True,
+    render_normals: bool = True,
+    backend: Backend = "auto",
+    tile_size: int = 16,
+) -> RenderOutput:
+    """Rasterize N 3D Gaussians into C pinhole cameras.
+
+    Args:
+        means: [N,3] world-frame centres, metres.
+        quats: [N,4] rotations (w,x,y,z), need not be normalised.
+        scales: [N,3] standard deviations along the local axes, metres (already activated).
+        opacities: [N] in [0,1] (already activated).
+        colors: [N,D] or [C,N,D] per-Gaussian colours (any D) when ``sh_degree`` is None;
+            otherwise [N,K,D] SH coefficients, evaluated per camera and mapped to
+            ``max(sh + 0.5, 0)`` as 3DGS does.
+        viewmats: [C,4,4] world-to-camera (OpenCV: x right, y down, z forward).
+        Ks: [C,3,3] pinhole intrinsics, pixel centres at (u+0.5, v+0.5).
+        width, height: image size in pixels, > 0.
+        near_plane, far_plane: Gaussians with camera z outside (near, far) are culled.
+        eps2d: screen-space low-pass added to the 2D covariance, px^2.
+        backgrounds: [C,D] colour behind the Gaussians, or None for black.
+        features: [N,F] or [C,N,F] extra channels blended like colours (no background).
+        backend: "auto" | "cpu" | "torch" | "gsplat" (see module docstring).
+
+    Gaussians with any non-finite parameter, behind the camera or outside the image are
+    ignored; N = 0 renders the background.
+    """
+    _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, features)
+    width, height = int(width), int(height)
+    impl = _resolve_backend(backend, means.device)
+    if impl == "gsplat":
+        from .gsplat_backend import rasterize_gsplat
+
+        return rasterize_gsplat(
+            means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+            near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=sh_degree,
+            backgrounds=backgrounds, features=features, render_depth=render_depth,
+            render_normals=render_normals, tile_size=tile_size,
+        )
+
+    finite = (
+        torch.isfinite(means).all(-1) & torch.isfinite(quats).all(-1) & torch.isfinite(scales).all(-1)
+        & torch.isfinite(opacities) & (quats.detach().norm(dim=-1) > 0)
+    )
+    col_dims = tuple(range(1, colors.ndim)) if colors.shape[0] == means.shape[0] else (0, 2)
+    finite = finite & torch.isfinite(colors).all(dim=col_dims[-1]).all(dim=col_dims[0]) if colors.ndim == 3 else finite & torch.isfinite(colors).all(-1)
+    if features is not None:
+        finite = finite & (torch.isfinite(features).all(-1) if features.ndim == 2 else torch.isfinite(features).all(-1).all(0))
+    fin3 = finite[:, None]
+    means_s = torch.where(fin3, means, torch.zeros_like(means))
+    quats_s = torch.where(fin3, quats, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype))
+    scales_s = torch.where(fin3, scales, torch.full_like(scales, 1e-3))
+    opac_s = torch.where(finite, opacities, torch.zeros_like(opacities)).clamp(0.0, 1.0)
+    rotmats = quat_to_rotmat(quats_s)
+
+    C = viewmats.shape[0]
+    outs_c, outs_a, outs_d, outs_n, outs_f = [], [], [], [], []
+    meta: dict = {"means2d": [], "radii": [], "depths": []}
+    for ci in range(C):
+        proj: Projected = project(means_s, rotmats, scales_s, finite, viewmats[ci], Ks[ci], width, height, near_plane, far_plane, eps2d)
+        if sh_degree is None:
+            col = colors if colors.ndim == 2 else colors[ci]
+        else:
+            campos = torch.linalg.inv(viewmats[ci])[:3, 3]
+            col = torch.clamp_min(eval_sh(sh_degree, colors, means_s - campos) + 0.5, 0.0)
+        col = torch.where(fin3, col, torch.zeros_like(col))
+        parts = [col]
+        if render_depth:
+            parts.append(proj.depths[:, None])
+        if render_normals:
+            parts.append(proj.normals)
+        if features is not None:
+            f = features if features.ndim == 2 else features[ci]
+            parts.append(torch.where(fin3, f, torch.zeros_like(f)))
+        feats = torch.cat(parts, dim=-1)
+        with torch.no_grad():
+            bins = bin_gaussians(proj.means2d.detach().cpu().double().numpy(), proj.depths.detach().cpu().double().numpy(), proj.radii.cpu().numpy(), width, height, tile_size)
+        if means.requires_grad and torch.is_grad_enabled():
+            proj.means2d.retain_grad()
+        if impl == "cpu":
+            out_f, out_a = _Composite.apply(proj.means2d, proj.conics, opac_s, feats, bins, width, height)
+        else:
+            out_f, out_a = composite_reference(proj.means2d, proj.conics, opac_s, feats, bins, width, height)
+        D = col.shape[-1]
+        alpha = out_a[..., None]
+        rgb = out_f[..., :D]
+        if backgrounds is not None:
+            rgb = rgb + (1.0 - alpha) * backgrounds[ci]
+        outs_c.append(rgb)
+        outs_a.append(alpha)
+        j = D
+        if render_depth:
+            acc = out_f[..., j : j + 1]
+            outs_d.append(torch.where(alpha > 1e-6, acc / alpha.clamp_min(1e-6), torch.zeros_like(acc)))
+            j += 1
+        if render_normals:
+            outs_n.append(out_f[..., j : j + 3])
+            j += 3
+        if features is not None:
+            outs_f.append(out_f[..., j:])
+        meta["means2d"].append(proj.means2d)
+        meta["radii"].append(proj.radii)
+        meta["depths"].append(proj.depths)
+
+    return RenderOutput(
+        colors=torch.stack(outs_c),
+        alphas=torch.stack(outs_a),
+        depths=torch.stack(outs_d) if render_depth else None,
+        normals=torch.stack(outs_n) if render_normals else None,
+        features=torch.stack(outs_f) if features is not None else None,
+        meta=meta,
+    )

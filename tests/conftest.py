@@ -1,0 +1,10 @@
+import os
+
+# Two cores: keep thread pools small and explicit (see DESIGN §8).
+os.environ.setdefault("NUMBA_NUM_THREADS", "2")
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+torch.set_num_threads(2)

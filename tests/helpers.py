@@ -1,0 +1,85 @@
+"""Small scene builders shared by tests."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), dtype=torch.float64) -> torch.Tensor:
+    """OpenCV camera-to-world [4,4] looking from ``eye`` at ``target``."""
+    eye = torch.tensor(eye, dtype=dtype)
+    target = torch.tensor(target, dtype=dtype)
+    up = torch.tensor(up, dtype=dtype)
+    z = target - eye
+    z = z / z.norm()
+    x = torch.linalg.cross(z, up)
+    if x.norm() < 1e-8:
+        x = torch.linalg.cross(z, torch.tensor([0.0, 1.0, 0.0], dtype=dtype))
+    x = x / x.norm()
+    y = torch.linalg.cross(z, x)
+    c2w = torch.eye(4, dtype=dtype)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, y, z, eye
+    return c2w
+
+
+def intrinsics(width: int, height: int, fov_deg: float = 60.0, dtype=torch.float64) -> torch.Tensor:
+    f = 0.5 * width / math.tan(math.radians(fov_deg) / 2)
+    return torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=dtype)
+
+
+def random_gaussians(n: int, seed: int = 0, dtype=torch.float64, spread: float = 0.3, scale: float = 0.05):
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g, dtype=dtype) - 0.5) * 2 * spread
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    scales = torch.rand(n, 3, generator=g, dtype=dtype) * scale + scale * 0.2
+    opac = torch.rand(n, generator=g, dtype=dtype) * 0.8 + 0.1
+    colors = torch.rand(n, 3, generator=g, dtype=dtype)
+    return means, quats, scales, opac, colors
+
+
+def sphere_scene(n: int = 300, radius: float = 0.1, seed: int = 0):
+    """Ground-truth Gaussians on a sphere with a smooth colour pattern (SH degree 0)."""
+    from air_embodied.splat.gaussians import Gaussians
+    from air_embodied.splat.sh import rgb_to_sh0
+
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(n, 3, generator=g)
+    means = d / d.norm(dim=-1, keepdim=True) * radius
+    col = 0.5 + 0.5 * torch.sin(means * 40)
+    return Gaussians(
+        means=means,
+        quats=torch.randn(n, 4, generator=g),
+        scales=torch.log(torch.rand(n, 3, generator=g) * 0.02 + 0.01),
+        opacities=torch.full((n,), 2.0),
+        sh0=rgb_to_sh0(col)[:, None],
+        shN=torch.zeros(n, 0, 3),
+    )
+
+
+def ring_cameras(m: int, dist: float = 0.4):
+    """m OpenCV c2w poses around the origin at elevations between -10 and 30 degrees."""
+    out = []
+    for i in range(m):
+        phi = 2 * math.pi * i / m
+        th = math.radians(60 + 40 * ((i * 7) % 5) / 4)
+        eye = (dist * math.sin(th) * math.cos(phi), dist * math.sin(th) * math.sin(phi), dist * math.cos(th))
+        out.append(look_at(eye))
+    return out
+
+
+def render_views(gaussians, cams, width: int, height: int, fov_deg: float = 50.0):
+    """Render ``View``s (rgb over white, depth where alpha > 0.5, no mask) of a model."""
+    from air_embodied.splat import rasterization
+    from air_embodied.splat.trainer import View
+
+    K = intrinsics(width, height, fov_deg, dtype=torch.float32)
+    a = gaussians.activated()
+    views = []
+    with torch.no_grad():
+        for c2w in cams:
+            o = rasterization(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], torch.linalg.inv(c2w).float()[None], K[None], width, height, sh_degree=0, backgrounds=torch.ones(1, 3))
+            alpha = o.alphas[0, ..., 0]
+            views.append(View(rgb=o.colors[0], c2w=c2w, K=K, depth=o.depths[0, ..., 0] * (alpha > 0.5)))
+    return views

@@ -1,0 +1,184 @@
+"""Rasterizer: analytic values, kernel vs autograd reference, finite differences, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from air_embodied.splat import rasterization
+from helpers import intrinsics, look_at, random_gaussians
+
+W, H = 40, 32
+
+
+def _cams(n=2, dtype=torch.float64):
+    eyes = [(0.0, -1.2, 0.4), (1.0, 0.6, 0.5), (-0.8, 0.7, -0.3)][:n]
+    viewmats = torch.stack([torch.linalg.inv(look_at(e, dtype=dtype)) for e in eyes])
+    Ks = torch.stack([intrinsics(W, H, 60, dtype=dtype)] * n)
+    return viewmats, Ks
+
+
+def _render(backend, params, viewmats, Ks, features=None, bg=None):
+    means, quats, scales, opac, colors = params
+    return rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend=backend, features=features, backgrounds=bg)
+
+
+def _loss(out, weights):
+    parts = [out.colors, out.alphas, out.depths, out.normals] + ([out.features] if out.features is not None else [])
+    return sum((p * w).sum() for p, w in zip(parts, weights))
+
+
+def test_single_gaussian_matches_analytic_value():
+    f, z = 100.0, 2.0
+    means = torch.tensor([[0.03, -0.02, z]])
+    sx, sy = 0.1, 0.05
+    out = rasterization(
+        means, torch.tensor([[1.0, 0, 0, 0]]), torch.tensor([[sx, sy, 0.01]]), torch.tensor([0.8]),
+        torch.tensor([[1.0, 0.5, 0.2]]), torch.eye(4)[None], torch.tensor([[[f, 0, 32], [0, f, 32], [0, 0, 1]]]), 64, 64,
+        backend="cpu",
+    )
+    mu = (f * 0.03 / z + 32, f * -0.02 / z + 32)
+    # Jacobian at the centre also mixes the z axis: var_x = (f/z)^2 sx^2 + (f x/z^2)^2 sz^2.
+    var_x = (f / z) ** 2 * sx**2 + (f * 0.03 / z**2) ** 2 * 0.01**2 + 0.3
+    var_y = (f / z) ** 2 * sy**2 + (f * 0.02 / z**2) ** 2 * 0.01**2 + 0.3
+    cov_xy = (f / z) * 0 + (f * 0.03 / z**2) * (f * -0.02 / z**2) * 0.01**2
+    det = var_x * var_y - cov_xy**2
+    for u, v in [(36, 30), (40, 28), (33, 33), (20, 25)]:
+        dx, dy = u + 0.5 - mu[0], v + 0.5 - mu[1]
+        sigma = 0.5 * (var_y * dx * dx + var_x * dy * dy - 2 * cov_xy * dx * dy) / det
+        a = 0.8 * math.exp(-sigma)
+        a = a if a >= 1 / 255 else 0.0
+        assert out.alphas[0, v, u, 0].item() == pytest.approx(a, abs=2e-6)
+        assert out.colors[0, v, u].tolist() == pytest.approx([a, 0.5 * a, 0.2 * a], abs=2e-6)
+        if a > 0:
+            assert out.depths[0, v, u, 0].item() == pytest.approx(z, rel=1e-5)
+            # smallest scale is the local z axis -> normal (0,0,-1) toward the camera
+            assert out.normals[0, v, u].tolist() == pytest.approx([0, 0, -a], abs=2e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kernel_matches_reference_outputs_and_gradients(dtype):
+    params = [p.requires_grad_() for p in random_gaussians(60, seed=1, dtype=dtype)]
+    feats = torch.rand(60, 5, dtype=dtype, requires_grad=True)
+    viewmats, Ks = _cams(2, dtype)
+    bg = torch.tensor([[0.2, 0.3, 0.4], [1.0, 1.0, 1.0]], dtype=dtype)
+    g = torch.Generator().manual_seed(3)
+    weights = [torch.randn(2, H, W, k, generator=g, dtype=dtype) for k in (3, 1, 1, 3, 5)]
+    grads, outs = {}, {}
+    for backend in ("cpu", "torch"):
+        out = _render(backend, params, viewmats, Ks, features=feats, bg=bg)
+        outs[backend] = out
+        grads[backend] = torch.autograd.grad(_loss(out, weights), params + [feats])
+    tol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-10)
+    for name in ("colors", "alphas", "depths", "normals", "features"):
+        torch.testing.assert_close(getattr(outs["cpu"], name), getattr(outs["torch"], name), **tol)
+    assert outs["cpu"].alphas.max() > 0.5  # the scene is actually visible
+    gtol = dict(rtol=2e-3, atol=2e-4) if dtype == torch.float32 else dict(rtol=1e-8, atol=1e-9)
+    for a, b in zip(grads["cpu"], grads["torch"]):
+        assert a.abs().sum() > 0
+        torch.testing.assert_close(a, b, **gtol)
+
+
+def test_gradients_match_finite_differences_float64():
+    n = 12
+    means, quats, scales, opac, colors = random_gaussians(n, seed=5, spread=0.2, scale=0.08)
+    opac = opac.clamp(max=0.85)  # stay away from the 0.99 clamp, where alpha is not smooth
+    feats = torch.rand(n, 2, dtype=torch.float64)
+    viewmats, Ks = _cams(2)
+    g = torch.Generator().manual_seed(7)
+    weights = [torch.randn(2, H, W, k, generator=g, dtype=torch.float64) for k in (3, 1, 1, 3, 2)]
+    base = [means, quats, scales, opac, colors, feats]
+
+    def f(*args):
+        out = rasterization(*args[:5], viewmats, Ks, W, H, backend="cpu", features=args[5])
+        return _loss(out, weights)
+
+    args = [t.clone().requires_grad_() for t in base]
+    analytic = torch.autograd.grad(f(*args), args)
+    eps = 1e-6
+    g = torch.Generator().manual_seed(11)
+    for pi, (p, ga) in enumerate(zip(base, analytic)):
+        flat = p.reshape(-1)
+        idx = torch.randperm(flat.numel(), generator=g)[:8]
+        for i in idx.tolist():
+            plus = [t.clone() for t in base]
+            minus = [t.clone() for t in base]
+            plus[pi].view(-1)[i] += eps
+            minus[pi].view(-1)[i] -= eps
+            with torch.no_grad():
+                fd = (f(*plus) - f(*minus)).item() / (2 * eps)
+            assert ga.reshape(-1)[i].item() == pytest.approx(fd, rel=1e-4, abs=1e-6), (pi, i)
+
+
+def test_deterministic_bits():
+    params = random_gaussians(400, seed=2, dtype=torch.float32)
+    params = [p.requires_grad_() for p in params]
+    viewmats, Ks = _cams(1, torch.float32)
+    res = []
+    for _ in range(2):
+        out = _render("cpu", params, viewmats, Ks)
+        grads = torch.autograd.grad(out.colors.sum() + out.depths.sum(), params)
+        res.append((out.colors.detach(), out.depths.detach()) + tuple(grads))
+    for a, b in zip(*res):
+        assert torch.equal(a, b)
+
+
+def test_sh_degree3_matches_reference():
+    n = 30
+    means, quats, scales, opac, _ = [p for p in random_gaussians(n, seed=4)]
+    sh = torch.randn(n, 16, 3, dtype=torch.float64) * 0.3
+    params = [t.requires_grad_() for t in (means, quats, scales, opac, sh)]
+    viewmats, Ks = _cams(2)
+    outs = [rasterization(*params, viewmats, Ks, W, H, sh_degree=3, backend=b) for b in ("cpu", "torch")]
+    torch.testing.assert_close(outs[0].colors, outs[1].colors)
+    ga = torch.autograd.grad(outs[0].colors.sum(), params[4])[0]
+    gb = torch.autograd.grad(outs[1].colors.sum(), params[4])[0]
+    torch.testing.assert_close(ga, gb)
+    assert ga[:, 9:].abs().sum() > 0  # degree-3 bands receive gradient
+
+
+def test_bad_gaussians_are_ignored_not_crashing():
+    means, quats, scales, opac, colors = random_gaussians(20, seed=6)
+    viewmats, Ks = _cams(1)
+    clean = rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend="cpu")
+    bad_means = torch.cat([means, torch.tensor([[float("nan"), 0, 0], [0, 0, float("inf")]], dtype=torch.float64)])
+    extra = lambda t, fill: torch.cat([t, fill.expand(2, *t.shape[1:]).to(t.dtype)])
+    bad = rasterization(
+        bad_means, extra(quats, torch.tensor([1.0, 0, 0, 0])), extra(scales, torch.tensor([0.1, 0.1, 0.1])),
+        extra(opac, torch.tensor(0.9)), extra(colors, torch.tensor([1.0, 1.0, 1.0])), viewmats, Ks, W, H, backend="cpu",
+    )
+    assert torch.equal(clean.colors, bad.colors)
+    # Zero quaternion and NaN colour, too
+    q0 = quats.clone(); q0[0] = 0
+    c0 = colors.clone(); c0[1, 0] = float("nan")
+    out = rasterization(means, q0, scales, opac, c0, viewmats, Ks, W, H, backend="cpu")
+    assert torch.isfinite(out.colors).all()
+
+
+def test_behind_camera_and_empty_render_background():
+    viewmats, Ks = _cams(1)
+    bg = torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float64)
+    # all Gaussians behind the first camera: mirror the eye through the origin target
+    c2w = torch.linalg.inv(viewmats[0])
+    means = c2w[:3, 3] * 1.5 + torch.randn(10, 3, dtype=torch.float64) * 0.01  # behind the eye, looking away
+    out = rasterization(means, torch.randn(10, 4, dtype=torch.float64), torch.full((10, 3), 0.05, dtype=torch.float64), torch.full((10,), 0.9, dtype=torch.float64), torch.rand(10, 3, dtype=torch.float64), viewmats, Ks, W, H, backend="cpu", backgrounds=bg)
+    assert torch.allclose(out.colors, bg.view(1, 1, 1, 3).expand_as(out.colors))
+    assert (out.depths == 0).all() and (out.alphas == 0).all()
+    empty = torch.zeros(0, 3, dtype=torch.float64)
+    out = rasterization(empty, torch.zeros(0, 4, dtype=torch.float64), empty, torch.zeros(0, dtype=torch.float64), empty, viewmats, Ks, W, H, backend="cpu", backgrounds=bg)
+    assert torch.allclose(out.colors, bg.view(1, 1, 1, 3).expand_as(out.colors))
+
+
+def test_clear_errors_on_bad_shapes_and_sizes():
+    means, quats, scales, opac, colors = random_gaussians(5)
+    viewmats, Ks = _cams(1)
+    with pytest.raises(ValueError, match="image size must be positive"):
+        rasterization(means, quats, scales, opac, colors, viewmats, Ks, 0, 10, backend="cpu")
+    with pytest.raises(ValueError, match="quats must be"):
+        rasterization(means, quats[:3], scales, opac, colors, viewmats, Ks, W, H, backend="cpu")
+    with pytest.raises(ValueError, match="Ks must be"):
+        rasterization(means, quats, scales, opac, colors, viewmats, Ks[:, :2], W, H, backend="cpu")
+    with pytest.raises(ValueError, match="unknown backend"):
+        rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend="vulkan")

@@ -1,0 +1,14 @@
+"""The simulated tabletop world: MuJoCo UR5e with a wrist RGB-D camera, objects, physics.
+
+Knows nothing about Gaussians: it moves a camera, captures images and pushes objects.
+"""
+
+from .base import Failure, ManipulationResult, Observation, World
+from .camera import CameraConfig, look_at
+from .objects import PROCEDURAL_OBJECTS, ObjectError, TexturedMesh, get_object, load_mesh
+from .sim import SimWorld, WorldConfig
+
+__all__ = [
+    "CameraConfig", "Failure", "ManipulationResult", "Observation", "ObjectError", "PROCEDURAL_OBJECTS",
+    "SimWorld", "TexturedMesh", "World", "WorldConfig", "get_object", "load_mesh", "look_at",
+]

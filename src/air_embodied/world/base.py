@@ -1,0 +1,92 @@
+"""The ``World`` interface: what the reconstruction loop needs from a robot with a camera.
+
+``SimWorld`` (MuJoCo) implements it; a real-robot adapter implements the same methods.
+Ground-truth methods (``object_mesh_world``, ``render_object_only``) exist only in
+simulation and are used for evaluation, never by planners.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+
+class Failure(str, enum.Enum):
+    """Why a motion did not happen."""
+
+    UNREACHABLE = "unreachable"  # outside the arm's workspace
+    IK_FAILED = "ik_failed"  # no joint solution converged
+    COLLISION = "collision"  # every solution or path collides (table, object, itself)
+    INVALID = "invalid"  # the request itself is malformed (NaN, not a rigid transform)
+
+
+@dataclass
+class Observation:
+    """One RGB-D capture.
+
+    rgb [H,W,3] float32 in [0,1]; depth [H,W] float32 metric planar z (0 = no hit);
+    mask [H,W] bool (object pixels); K [3,3] float64; c2w [4,4] float64 achieved pose as
+    the robot reports it (forward kinematics of measured joints, OpenCV camera);
+    c2w_commanded [4,4] the requested pose; joints [6] rad.
+    On failure the images are None and the robot has not moved.
+    """
+
+    success: bool
+    c2w_commanded: np.ndarray
+    c2w: np.ndarray | None = None
+    K: np.ndarray | None = None
+    rgb: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    joints: np.ndarray | None = None
+    failure: Failure | None = None
+    detail: str = ""
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def pose_error(self) -> tuple[float, float]:
+        """(translation m, rotation rad) between commanded and achieved camera pose."""
+        from .camera import rotation_angle
+
+        if self.c2w is None:
+            return float("nan"), float("nan")
+        return float(np.linalg.norm(self.c2w[:3, 3] - self.c2w_commanded[:3, 3])), rotation_angle(self.c2w[:3, :3], self.c2w_commanded[:3, :3])
+
+
+@dataclass
+class ManipulationResult:
+    """Outcome of an end-effector trajectory: object pose before and after (4x4 world)."""
+
+    success: bool
+    object_before: np.ndarray
+    object_after: np.ndarray
+    failure: Failure | None = None
+    detail: str = ""
+    waypoints_done: int = 0
+
+    @property
+    def tilt_deg(self) -> float:
+        """Angle between the object's z axis before and after, degrees (> 45: toppled)."""
+        c = float(np.clip(self.object_before[:3, 2] @ self.object_after[:3, 2], -1, 1))
+        return float(np.degrees(np.arccos(c)))
+
+    @property
+    def displacement(self) -> float:
+        return float(np.linalg.norm(self.object_after[:3, 3] - self.object_before[:3, 3]))
+
+
+class World(Protocol):
+    def reset(self, obj, pose: np.ndarray | None = None, seed: int = 0) -> None: ...
+
+    def move_camera(self, c2w: np.ndarray) -> Observation: ...
+
+    def capture(self) -> Observation: ...
+
+    def reachable(self, poses: np.ndarray) -> np.ndarray: ...
+
+    def execute_trajectory(self, waypoints: np.ndarray, gripper_closed: bool = True) -> ManipulationResult: ...
+
+    def object_pose(self) -> np.ndarray: ...

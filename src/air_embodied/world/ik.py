@@ -1,0 +1,103 @@
+"""Inverse kinematics for a MuJoCo site: damped least squares with restarts.
+
+Works on a private ``MjData`` (kinematics only), so queries never disturb the simulation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    max_iters: int = 150
+    damping: float = 1e-3
+    tol_pos: float = 1e-5  # m
+    tol_rot: float = 1e-4  # rad
+    max_step: float = 0.3  # rad per iteration
+    restarts: int = 8
+
+
+def rotation_error(R_des: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Rotation vector (world frame) that turns R into R_des."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, (R_des @ R.T).ravel())
+    v = np.zeros(3)
+    mujoco.mju_quat2Vel(v, q, 1.0)
+    return v
+
+
+class SiteIK:
+    """IK of one site over a set of hinge joints.
+
+    Args:
+        model: compiled model. site: site name. joints: names of the joints to solve for.
+    """
+
+    def __init__(self, model: mujoco.MjModel, site: str, joints: tuple[str, ...], config: IKConfig | None = None) -> None:
+        self.m = model
+        self.d = mujoco.MjData(model)
+        self.site = model.site(site).id
+        self.qadr = np.array([model.joint(j).qposadr[0] for j in joints])
+        self.dadr = np.array([model.joint(j).dofadr[0] for j in joints])
+        self.lo = np.array([model.joint(j).range[0] for j in joints])
+        self.hi = np.array([model.joint(j).range[1] for j in joints])
+        self.cfg = config or IKConfig()
+
+    def fk(self, q: np.ndarray, base_qpos: np.ndarray | None = None) -> np.ndarray:
+        """4x4 world pose of the site for joint values q."""
+        if base_qpos is not None:
+            self.d.qpos[:] = base_qpos
+        self.d.qpos[self.qadr] = q
+        mujoco.mj_kinematics(self.m, self.d)
+        T = np.eye(4)
+        T[:3, :3] = self.d.site_xmat[self.site].reshape(3, 3)
+        T[:3, 3] = self.d.site_xpos[self.site]
+        return T
+
+    def _solve_from(self, T_des: np.ndarray, q0: np.ndarray) -> tuple[np.ndarray, float, float]:
+        c = self.cfg
+        q = q0.copy()
+        jp = np.zeros((3, self.m.nv))
+        jr = np.zeros((3, self.m.nv))
+        ep = er = np.inf
+        for _ in range(c.max_iters):
+            self.d.qpos[self.qadr] = q
+            mujoco.mj_kinematics(self.m, self.d)
+            mujoco.mj_comPos(self.m, self.d)
+            p = self.d.site_xpos[self.site]
+            R = self.d.site_xmat[self.site].reshape(3, 3)
+            e = np.concatenate([T_des[:3, 3] - p, rotation_error(T_des[:3, :3], R)])
+            ep, er = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+            if ep < c.tol_pos and er < c.tol_rot:
+                break
+            mujoco.mj_jacSite(self.m, self.d, jp, jr, self.site)
+            J = np.vstack([jp[:, self.dadr], jr[:, self.dadr]])
+            dq = J.T @ np.linalg.solve(J @ J.T + c.damping * np.eye(6), e)
+            n = np.abs(dq).max()
+            if n > c.max_step:
+                dq *= c.max_step / n
+            q = np.clip(q + dq, self.lo, self.hi)
+        return q, ep, er
+
+    def solve(self, T_des: np.ndarray, q_current: np.ndarray, base_qpos: np.ndarray, rng: np.random.Generator, extra_seeds: list[np.ndarray] | None = None, restarts: int | None = None) -> tuple[np.ndarray | None, float, float]:
+        """Solve for q reaching T_des; among converged solutions the one closest to
+        ``q_current``. Returns (q or None, best position error m, best rotation error rad)."""
+        c = self.cfg
+        self.d.qpos[:] = base_qpos
+        seeds = [q_current] + list(extra_seeds or [])
+        n_rand = c.restarts if restarts is None else restarts
+        seeds += [rng.uniform(np.maximum(self.lo, -np.pi), np.minimum(self.hi, np.pi)) for _ in range(n_rand)]
+        best, best_cost, best_err = None, np.inf, (np.inf, np.inf)
+        for s in seeds:
+            q, ep, er = self._solve_from(T_des, s)
+            if ep < 10 * c.tol_pos and er < 10 * c.tol_rot:
+                cost = float(np.abs(q - q_current).sum())
+                if cost < best_cost:
+                    best, best_cost, best_err = q, cost, (ep, er)
+            elif best is None and ep + er < sum(best_err):
+                best_err = (ep, er)
+        return best, best_err[0], best_err[1]

@@ -1,0 +1,383 @@
+"""``SimWorld``: the ``World`` interface on MuJoCo (UR5e, Robotiq 2F-85, wrist RGB-D camera).
+
+Pose error: by default the arm's position servos hold their targets against gravity
+without compensation, so the achieved camera pose sags by millimetres, as on a real arm;
+``pose_error="exact"`` turns gravity compensation on and snaps joints to their targets.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from .base import Failure, ManipulationResult, Observation
+from .camera import CameraConfig
+from .ik import IKConfig, SiteIK
+from .objects import TexturedMesh, get_object
+from .scene import ARM_JOINTS, GRIPPER_PREFIX, HOME_Q, SceneConfig, build_object_scene, build_scene, compile_spec
+
+TCP_OFFSET = 0.16  # m from the flange to between the closed fingertips, along tool z
+REACH = 0.95  # m from the shoulder: beyond it no pose is reachable
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    ik: IKConfig = field(default_factory=IKConfig)
+    pose_error: Literal["realistic", "exact"] = "realistic"
+    joint_speed: float = 1.5  # rad/s, fastest joint during a move
+    settle_time: float = 0.3  # s of simulation after a move before capturing
+    path_step: float = 0.05  # rad between collision-checked configurations along a path
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for object-only renders
+
+    def __post_init__(self) -> None:
+        if self.pose_error not in ("realistic", "exact"):
+            raise ValueError(f"pose_error must be 'realistic' or 'exact', got {self.pose_error!r}")
+
+
+def _pose(pos: np.ndarray, mat: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(mat).reshape(3, 3)
+    T[:3, 3] = pos
+    return T
+
+
+def _check_pose(T: np.ndarray, name: str = "pose") -> str | None:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return f"{name} must be a finite 4x4 matrix"
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
+        return f"{name} rotation is not a proper rotation matrix"
+    return None
+
+
+class SimWorld:
+    """A MuJoCo tabletop with a UR5e and a wrist RGB-D camera (see module docstring)."""
+
+    def __init__(self, config: WorldConfig | None = None) -> None:
+        self.cfg = config or WorldConfig()
+        self.m: mujoco.MjModel | None = None
+        self.obj: TexturedMesh | None = None
+
+    # ------------------------------------------------------------------ setup
+    def reset(self, obj: str | TexturedMesh = "tall_box", pose: np.ndarray | None = None, seed: int = 0) -> None:
+        """Build the scene around ``obj`` (a built-in name, a path or a mesh), put the arm
+        at home and the object at ``pose`` (4x4 world; default: on the table at
+        ``scene.object_xy``), and let it settle."""
+        c = self.cfg
+        self.obj = get_object(obj) if isinstance(obj, str) else obj
+        scene_cfg = c.scene
+        if c.pose_error == "exact" and not scene_cfg.gravity_compensation:
+            from dataclasses import replace
+
+            scene_cfg = replace(scene_cfg, gravity_compensation=True)
+        self.m = compile_spec(build_scene(self.obj, c.camera, scene_cfg))
+        self.d = mujoco.MjData(self.m)
+        self.dc = mujoco.MjData(self.m)  # scratch data for collision queries
+        self.rng = np.random.default_rng(seed)
+        m = self.m
+        self.arm_q = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
+        self.arm_act = np.array([m.actuator(j).id for j in ARM_JOINTS])
+        self.grip_act = m.actuator(GRIPPER_PREFIX + "fingers_actuator").id
+        self.obj_body = m.body("object").id
+        self.obj_geom = m.geom("object_geom").id
+        self.obj_qadr = m.joint("object_joint").qposadr[0]
+        self.cam_id = m.camera("wrist_cam").id
+        self.free_cam = m.camera("free_cam").id
+        self.free_mocap = m.body_mocapid[m.body("free_cam_body").id]
+        self.ik = SiteIK(m, "attachment_site", ARM_JOINTS, c.ik)
+        root = m.body("base").id
+        self.robot_bodies = {b for b in range(m.nbody) if m.body_rootid[b] == root}
+        self.gripper_bodies = {b for b in self.robot_bodies if m.body(b).name.startswith(GRIPPER_PREFIX)}
+        self.table_body = m.body("table").id
+        self.d.qpos[self.arm_q] = HOME_Q
+        self.d.ctrl[self.arm_act] = HOME_Q
+        if pose is None:
+            pose = np.eye(4)
+            pose[:2, 3] = scene_cfg.object_xy
+        err = _check_pose(pose, "object pose")
+        if err:
+            raise ValueError(err)
+        self._set_object_pose(pose, lift=0.002)
+        mujoco.mj_forward(m, self.d)
+        # the fixed wrist-camera offset relative to the flange site
+        self.T_site_cam = np.linalg.inv(self._site_pose(self.d)) @ self._cam_pose(self.d)
+        self._step(0.5)  # object settles on the table, arm holds home
+        self._renderer = mujoco.Renderer(m, c.camera.height, c.camera.width)
+        self._obj_scene = None
+
+    def _require(self) -> None:
+        if self.m is None:
+            raise RuntimeError("SimWorld: call reset(object) first")
+
+    def _set_object_pose(self, T: np.ndarray, lift: float = 0.0) -> None:
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.asarray(T[:3, :3], dtype=np.float64).ravel())
+        a = self.obj_qadr
+        self.d.qpos[a : a + 3] = T[:3, 3] + np.array([0, 0, lift])
+        self.d.qpos[a + 3 : a + 7] = q
+        self.d.qvel[self.m.joint("object_joint").dofadr[0] : self.m.joint("object_joint").dofadr[0] + 6] = 0
+
+    def _site_pose(self, d: mujoco.MjData) -> np.ndarray:
+        s = self.ik.site
+        return _pose(d.site_xpos[s], d.site_xmat[s])
+
+    def _cam_pose(self, d: mujoco.MjData) -> np.ndarray:
+        T = _pose(d.cam_xpos[self.cam_id], d.cam_xmat[self.cam_id])
+        T[:3, :3] = T[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo camera -> OpenCV
+        return T
+
+    def _step(self, seconds: float) -> None:
+        n = max(1, int(round(seconds / self.m.opt.timestep)))
+        mujoco.mj_step(self.m, self.d, nstep=n)
+
+    # ------------------------------------------------------------------ kinematics
+    def object_pose(self) -> np.ndarray:
+        """4x4 world pose of the object frame (bottom centre of its bounding box at rest)."""
+        self._require()
+        return _pose(self.d.xpos[self.obj_body], self.d.xmat[self.obj_body])
+
+    def joints(self) -> np.ndarray:
+        self._require()
+        return self.d.qpos[self.arm_q].copy()
+
+    def camera_pose(self) -> np.ndarray:
+        """Achieved camera pose: forward kinematics of the measured joints."""
+        self._require()
+        d = self.ik.d
+        d.qpos[:] = self.d.qpos
+        mujoco.mj_kinematics(self.m, d)
+        mujoco.mj_comPos(self.m, d)
+        mujoco.mj_camlight(self.m, d)  # camera poses are not part of mj_kinematics
+        return self._cam_pose(d)
+
+    def _collides(self, q: np.ndarray, ignore_object: bool = False) -> str | None:
+        """None if configuration q is free, else a description of the first contact."""
+        dc = self.dc
+        dc.qpos[:] = self.d.qpos
+        dc.qpos[self.arm_q] = q
+        mujoco.mj_fwdPosition(self.m, dc)
+        m = self.m
+        for i in range(dc.ncon):
+            con = dc.contact[i]
+            b1, b2 = m.geom_bodyid[con.geom1], m.geom_bodyid[con.geom2]
+            r1, r2 = b1 in self.robot_bodies, b2 in self.robot_bodies
+            if not (r1 or r2):
+                continue  # object on table
+            if r1 and r2:
+                if b1 in self.gripper_bodies and b2 in self.gripper_bodies:
+                    continue  # the gripper's own linkage
+                return f"self-collision {m.body(b1).name} / {m.body(b2).name}"
+            other = b2 if r1 else b1
+            if ignore_object and other == self.obj_body:
+                continue
+            return f"robot touches {m.body(other).name}"
+        return None
+
+    def _path_collision(self, q0: np.ndarray, q1: np.ndarray, ignore_object: bool = False) -> str | None:
+        n = max(1, int(np.ceil(np.abs(q1 - q0).max() / self.cfg.path_step)))
+        for t in np.linspace(0, 1, n + 1)[1:]:
+            hit = self._collides(q0 + t * (q1 - q0), ignore_object)
+            if hit:
+                return hit
+        return None
+
+    def _solve(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False) -> tuple[np.ndarray | None, Failure | None, str]:
+        shoulder = self.d.xpos[self.m.body("shoulder_link").id]
+        if np.linalg.norm(T_site[:3, 3] - shoulder) > REACH:
+            return None, Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
+        q, ep, er = self.ik.solve(T_site, q_from, self.d.qpos, self.rng, extra_seeds=[HOME_Q], restarts=restarts)
+        if q is None:
+            return None, Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
+        hit = self._collides(q, ignore_object)
+        if hit:
+            return None, Failure.COLLISION, f"target configuration collides: {hit}"
+        return q, None, ""
+
+    def reachable(self, poses: np.ndarray, restarts: int = 2) -> np.ndarray:
+        """[N] bool: is each camera pose [N,4,4] reachable without collision (no motion,
+        no rendering; cheaper IK than ``move_camera``)."""
+        self._require()
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        out = np.zeros(len(poses), bool)
+        inv = np.linalg.inv(self.T_site_cam)
+        q_now = self.joints()
+        for i, c2w in enumerate(poses):
+            if _check_pose(c2w) is None and c2w[2, 3] > 0.02:
+                q, fail, _ = self._solve(c2w @ inv, q_now, restarts=restarts)
+                out[i] = q is not None
+        return out
+
+    # ------------------------------------------------------------------ motion
+    def _drive(self, q_target: np.ndarray, grip: float | None = None) -> None:
+        """Servo the arm along a straight joint-space line to q_target, then settle."""
+        q0 = self.d.ctrl[self.arm_act].copy()
+        dur = max(float(np.abs(q_target - q0).max()) / self.cfg.joint_speed, 0.05)
+        n = max(1, int(dur / self.m.opt.timestep))
+        if grip is not None:
+            self.d.ctrl[self.grip_act] = grip
+        for k in range(1, n + 1):
+            self.d.ctrl[self.arm_act] = q0 + (k / n) * (q_target - q0)
+            mujoco.mj_step(self.m, self.d)
+        self._step(self.cfg.settle_time)
+        if self.cfg.pose_error == "exact":
+            self.d.qpos[self.arm_q] = q_target
+            self.d.qvel[:] = 0
+            mujoco.mj_forward(self.m, self.d)
+
+    def move_camera(self, c2w: np.ndarray) -> Observation:
+        """Move the wrist camera to ``c2w`` (OpenCV camera-to-world) and capture.
+
+        IK with restarts, a collision-checked joint-space path (via home if the direct
+        path collides), servoing, then an RGB-D capture. On failure nothing moves and the
+        observation says why.
+        """
+        self._require()
+        t0 = time.perf_counter()
+        c2w = np.asarray(c2w, dtype=np.float64)
+        err = _check_pose(c2w, "camera pose")
+        if err:
+            return Observation(success=False, c2w_commanded=c2w, failure=Failure.INVALID, detail=err)
+        if c2w[2, 3] < 0.02:
+            return Observation(success=False, c2w_commanded=c2w, failure=Failure.UNREACHABLE, detail=f"camera height {c2w[2, 3]:.3f} m is at or below the table")
+        q_now = self.joints()
+        q, fail, detail = self._solve(c2w @ np.linalg.inv(self.T_site_cam), q_now)
+        if q is None:
+            return Observation(success=False, c2w_commanded=c2w, failure=fail, detail=detail)
+        t_ik = time.perf_counter()
+        via = []
+        hit = self._path_collision(q_now, q)
+        if hit:
+            if self._path_collision(q_now, HOME_Q) or self._path_collision(HOME_Q, q):
+                return Observation(success=False, c2w_commanded=c2w, failure=Failure.COLLISION, detail=f"every path collides ({hit})")
+            via = [HOME_Q]
+        for w in via + [q]:
+            self._drive(w)
+        t_move = time.perf_counter()
+        obs = self.capture(commanded=c2w)
+        obs.timings.update(ik_s=t_ik - t0, motion_s=t_move - t_ik, total_s=time.perf_counter() - t0)
+        return obs
+
+    def execute_trajectory(self, waypoints: np.ndarray, gripper_closed: bool = True) -> ManipulationResult:
+        """Move the tool centre point (between the fingertips; tool z = approach axis)
+        through ``waypoints`` [M,4,4] world poses, contact with the object allowed."""
+        self._require()
+        before = self.object_pose()
+        wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 4, 4)
+        tcp = np.eye(4)
+        tcp[2, 3] = TCP_OFFSET
+        inv_tcp = np.linalg.inv(tcp)
+        grip = 255.0 if gripper_closed else 0.0
+        self.d.ctrl[self.grip_act] = grip
+        self._step(0.3)
+        q_prev = self.joints()
+        for i, T in enumerate(wps):
+            err = _check_pose(T, f"waypoint {i}")
+            if err:
+                return ManipulationResult(False, before, self.object_pose(), Failure.INVALID, err, i)
+            q, fail, detail = self._solve(T @ inv_tcp, q_prev, ignore_object=True)
+            if q is None:
+                return ManipulationResult(False, before, self.object_pose(), fail, f"waypoint {i}: {detail}", i)
+            hit = self._path_collision(q_prev, q, ignore_object=True)
+            if hit:
+                return ManipulationResult(False, before, self.object_pose(), Failure.COLLISION, f"waypoint {i}: {hit}", i)
+            self._drive(q, grip)
+            q_prev = q
+        self._step(1.0)  # let the object come to rest
+        return ManipulationResult(True, before, self.object_pose(), None, "", len(wps))
+
+    def step_physics(self, seconds: float) -> None:
+        """Advance the simulation (the arm holds its targets)."""
+        self._require()
+        self._step(seconds)
+
+    # ------------------------------------------------------------------ rendering
+    def _render(self, renderer: mujoco.Renderer, d: mujoco.MjData, cam: int, geom: int):
+        out = []
+        for mode in ("rgb", "depth", "seg"):
+            if mode == "depth":
+                renderer.enable_depth_rendering()
+            elif mode == "seg":
+                renderer.disable_depth_rendering()
+                renderer.enable_segmentation_rendering()
+            renderer.update_scene(d, camera=cam)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            out.append(renderer.render().copy())
+        renderer.disable_segmentation_rendering()
+        rgb = out[0].astype(np.float32) / 255.0
+        depth = out[1].astype(np.float32)
+        depth[depth >= self.cfg.camera.zfar * 0.999] = 0.0
+        seg = out[2]
+        mask = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] == geom)
+        return rgb, depth, mask
+
+    def capture(self, commanded: np.ndarray | None = None) -> Observation:
+        """RGB-D + mask from the wrist camera where it is now."""
+        self._require()
+        t0 = time.perf_counter()
+        mujoco.mj_forward(self.m, self.d)
+        rgb, depth, mask = self._render(self._renderer, self.d, self.cam_id, self.obj_geom)
+        c2w = self.camera_pose()
+        return Observation(
+            success=True, c2w_commanded=c2w if commanded is None else commanded, c2w=c2w, K=self.cfg.camera.K,
+            rgb=rgb, depth=depth, mask=mask, joints=self.joints(), timings={"render_s": time.perf_counter() - t0},
+        )
+
+    def _place_free_camera(self, d: mujoco.MjData, mocap: int, c2w: np.ndarray) -> None:
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(c2w[:3, :3]).ravel())
+        d.mocap_pos[mocap] = c2w[:3, 3]
+        d.mocap_quat[mocap] = q
+
+    def render_from(self, c2w: np.ndarray):
+        """(rgb, depth, mask) of the whole scene from any pose, without moving the robot."""
+        self._require()
+        self._place_free_camera(self.d, self.free_mocap, np.asarray(c2w, dtype=np.float64))
+        mujoco.mj_forward(self.m, self.d)
+        return self._render(self._renderer, self.d, self.free_cam, self.obj_geom)
+
+    # ------------------------------------------------------------------ ground truth
+    def object_mesh_world(self):
+        """Ground-truth mesh (trimesh) at the object's current pose, world frame, m."""
+        self._require()
+        mesh = self.obj.trimesh()
+        mesh.apply_transform(self.object_pose())
+        return mesh
+
+    def render_object_only(self, poses: np.ndarray, background: tuple[float, float, float] | None = None):
+        """Renders of the object alone (no table, no robot) at its current pose, against a
+        fixed background: a list of (rgb, depth, mask), one per camera pose [N,4,4]."""
+        self._require()
+        if self._obj_scene is None:
+            m = compile_spec(build_object_scene(self.obj, self.cfg.camera))
+            d = mujoco.MjData(m)
+            r = mujoco.Renderer(m, self.cfg.camera.height, self.cfg.camera.width)
+            self._obj_scene = (m, d, r, m.body_mocapid[m.body("object").id], m.body_mocapid[m.body("free_cam_body").id], m.camera("free_cam").id, m.geom("object_geom").id)
+        m, d, r, obj_mocap, cam_mocap, cam, geom = self._obj_scene
+        bg = np.asarray(background if background is not None else self.cfg.background, dtype=np.float32)
+        T = self.object_pose()
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, T[:3, :3].ravel())
+        d.mocap_pos[obj_mocap] = T[:3, 3]
+        d.mocap_quat[obj_mocap] = q
+        out = []
+        for c2w in np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4):
+            self._place_free_camera(d, cam_mocap, c2w)
+            mujoco.mj_forward(m, d)
+            rgb, depth, mask = self._render(r, d, cam, geom)
+            rgb = np.where(mask[..., None], rgb, bg)
+            depth = np.where(mask, depth, 0.0).astype(np.float32)
+            out.append((rgb.astype(np.float32), depth, mask))
+        return out
+
+    def close(self) -> None:
+        for r in (getattr(self, "_renderer", None), self._obj_scene[2] if getattr(self, "_obj_scene", None) else None):
+            if r is not None:
+                r.close()

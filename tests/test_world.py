@@ -1,0 +1,227 @@
+"""Simulated world: depth and masks against the mesh, IK, pose error, failures, physics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from air_embodied.world import CameraConfig, Failure, ObjectError, SimWorld, WorldConfig, get_object, load_mesh, look_at
+from air_embodied.world.camera import backproject
+from air_embodied.world.manipulation import knock_over_waypoints, push_waypoints
+from air_embodied.world.objects import PROCEDURAL_OBJECTS, procedural_object, save_obj
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "objects"
+REAL = SHARED / "glue_2"
+
+
+def _mesh_distance(mesh, points):
+    import trimesh
+
+    _, dist, _ = trimesh.proximity.closest_point(mesh, points)
+    return dist
+
+
+def _silhouette(mesh, K, c2w, W, H):
+    """Pixel-centre coverage of the projected triangles (the mesh's exact silhouette)."""
+    w2c = np.linalg.inv(c2w)
+    v = mesh.vertices @ w2c[:3, :3].T + w2c[:3, 3]
+    uv = v[:, :2] / v[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    out = np.zeros((H, W), bool)
+    for a, b, c in uv[mesh.faces]:
+        x0, x1 = int(max(np.floor(min(a[0], b[0], c[0])), 0)), int(min(np.ceil(max(a[0], b[0], c[0])), W))
+        y0, y1 = int(max(np.floor(min(a[1], b[1], c[1])), 0)), int(min(np.ceil(max(a[1], b[1], c[1])), H))
+        if x1 <= x0 or y1 <= y0:
+            continue
+        yy, xx = np.mgrid[y0:y1, x0:x1] + 0.5
+        d = (b[1] - c[1]) * (a[0] - c[0]) + (c[0] - b[0]) * (a[1] - c[1])
+        if abs(d) < 1e-12:
+            continue
+        l1 = ((b[1] - c[1]) * (xx - c[0]) + (c[0] - b[0]) * (yy - c[1])) / d
+        l2 = ((c[1] - a[1]) * (xx - c[0]) + (a[0] - c[0]) * (yy - c[1])) / d
+        inside = (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
+        out[y0:y1, x0:x1] |= inside
+    return out
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = SimWorld(WorldConfig(camera=CameraConfig(256, 256)))
+    w.reset("tall_box")
+    yield w
+    w.close()
+
+
+def _views(w, n=3):
+    c = w.object_pose()[:3, 3] + [0, 0, 0.07]
+    eyes = [c + [0.0, 0.32, 0.15], c + [0.15, -0.25, 0.22], c + [-0.05, 0.22, 0.3]][:n]
+    return c, [look_at(e, c) for e in eyes]
+
+
+@pytest.mark.parametrize("obj", ["tall_box", "cup", pytest.param("real", marks=pytest.mark.skipif(not REAL.exists(), reason="shared real objects not present"))])
+def test_backprojected_depth_lies_on_the_mesh(obj):
+    w = SimWorld(WorldConfig(camera=CameraConfig(256, 256), pose_error="exact"))
+    w.reset(str(REAL) if obj == "real" else obj)
+    _, poses = _views(w)
+    mesh = w.object_mesh_world()
+    n_ok = 0
+    for c2w in poses:
+        o = w.move_camera(c2w)
+        if not o.success:
+            continue
+        n_ok += 1
+        pts = backproject(o.depth, o.K, o.c2w, o.mask)
+        assert len(pts) > 500
+        d = _mesh_distance(mesh, pts[:: max(1, len(pts) // 3000)])
+        assert np.median(d) <= 1e-3, (obj, np.median(d))
+    assert n_ok >= 2
+
+
+def test_mask_is_the_projection_of_the_mesh(world):
+    mesh = world.object_mesh_world()
+    c, poses = _views(world)
+    K = world.cfg.camera.K
+    for c2w in poses:
+        rgb, depth, mask = world.render_from(c2w)
+        sil = _silhouette(mesh, K, c2w, 256, 256)
+        iou = (mask & sil).sum() / (mask | sil).sum()
+        assert iou >= 0.98, iou
+        # the free camera sees the whole object; the table never covers it
+        assert mask.sum() > 1000
+
+
+def test_object_only_renders_have_fixed_background(world):
+    _, poses = _views(world, 2)
+    for rgb, depth, mask in world.render_object_only(np.stack(poses), background=(0.2, 0.4, 0.6)):
+        assert mask.any() and (~mask).any()
+        assert np.allclose(rgb[~mask], [0.2, 0.4, 0.6])
+        assert (depth[~mask] == 0).all() and (depth[mask] > 0).all()
+
+
+def test_ik_fk_round_trip(world):
+    c, poses = _views(world, 1)
+    T_site = poses[0] @ np.linalg.inv(world.T_site_cam)
+    q, fail, detail = world._solve(T_site, world.joints())
+    assert q is not None, detail
+    T = world.ik.fk(q, world.d.qpos)
+    assert np.abs(T[:3, 3] - T_site[:3, 3]).max() < 1e-5
+    assert np.abs(T[:3, :3] - T_site[:3, :3]).max() < 1e-4
+
+
+@pytest.mark.parametrize("mode", ["realistic", "exact"])
+def test_achieved_pose_error_follows_the_configured_model(mode):
+    w = SimWorld(WorldConfig(camera=CameraConfig(64, 64), pose_error=mode))
+    w.reset("tall_box")
+    _, poses = _views(w)
+    errs = [w.move_camera(p).pose_error for p in poses]
+    t = np.array([e[0] for e in errs])
+    r = np.degrees([e[1] for e in errs])
+    assert np.isfinite(t).all()
+    if mode == "exact":
+        assert t.max() < 1e-4 and r.max() < 0.01
+    else:  # servos sag under gravity: millimetres, about a degree
+        assert 0.5e-3 < t.mean() < 30e-3 and r.max() < 4.0, (t, r)
+
+
+def test_unreachable_and_invalid_poses_fail_cleanly(world):
+    q0 = world.joints()
+    c = world.object_pose()[:3, 3]
+    far = world.move_camera(look_at(c + [2.0, 0, 0.5], c))
+    assert not far.success and far.failure == Failure.UNREACHABLE
+    under = world.move_camera(look_at(c + [0.1, 0, -0.2], c))
+    assert not under.success and under.failure == Failure.UNREACHABLE
+    inside = world.move_camera(look_at(c + [0.0, 0.0, 0.05], c + [0.1, 0, 0.05]))
+    assert not inside.success and inside.failure in (Failure.COLLISION, Failure.IK_FAILED)
+    bad = np.eye(4) * np.nan
+    assert world.move_camera(bad).failure == Failure.INVALID
+    assert np.array_equal(world.joints(), q0)  # nothing moved
+
+
+def test_reachability_query_agrees_with_motion(world):
+    c, poses = _views(world)
+    poses = np.stack(poses + [look_at(c + [2.0, 0, 0.5], c)])
+    ok = world.reachable(poses)
+    assert ok[:3].all() and not ok[3]
+
+
+def test_tall_object_topples_when_knocked():
+    w = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))
+    w.reset("tall_box")
+    for direction in [(0, -1, 0), (-1, 0, 0)]:
+        w.reset("tall_box")
+        res = w.execute_trajectory(knock_over_waypoints(w.object_pose(), w.obj.extents, direction))
+        assert res.success, res.detail
+        assert res.tilt_deg > 60, (direction, res.tilt_deg)
+
+
+def test_squat_object_slides_when_pushed_and_rests_otherwise():
+    w = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))
+    w.reset("block")
+    p0 = w.object_pose()
+    w.step_physics(2.0)
+    assert np.abs(w.object_pose() - p0).max() < 1e-3  # rests still
+    res = w.execute_trajectory(push_waypoints(w.object_pose(), w.obj.extents, (0, 1, 0), height=0.025))
+    assert res.success, res.detail
+    assert res.displacement > 0.02 and res.tilt_deg < 20, (res.displacement, res.tilt_deg)
+
+
+def test_simulation_is_deterministic():
+    outs = []
+    for _ in range(2):
+        w = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))
+        w.reset("tall_box", seed=3)
+        _, poses = _views(w, 1)
+        o = w.move_camera(poses[0])
+        outs.append((o.rgb, o.depth, o.c2w))
+    for a, b in zip(*outs):
+        assert np.array_equal(a, b)
+
+
+def test_procedural_objects_have_distinct_bottoms_and_a_cup():
+    for name in PROCEDURAL_OBJECTS:
+        o = procedural_object(name)
+        assert o.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+        assert o.texture.std() > 20  # textured, not flat
+    cup = procedural_object("cup")
+    # concave: the cup's volume is far below its convex hull's
+    assert cup.trimesh().convex_hull.volume > 2 * abs(_volume(cup))
+    tall = procedural_object("tall_box")
+    assert tall.extents[2] > 2 * tall.extents[:2].max()
+
+
+def _volume(m):
+    import trimesh
+
+    t = trimesh.Trimesh(m.vertices, m.faces)
+    t.merge_vertices()
+    return t.volume
+
+
+@pytest.mark.parametrize("layout", ["Scan/Scan.obj", "meshes/model.obj", "google_16k/textured.obj", "textured.obj"])
+def test_loader_finds_dataset_layouts(tmp_path, layout):
+    src = procedural_object("can")
+    target = tmp_path / "obj" / layout
+    path = save_obj(src, target.parent, stem=target.stem)
+    assert path == target
+    m = load_mesh(tmp_path / "obj")
+    assert m.faces.shape == src.faces.shape
+    assert np.allclose(m.extents, src.extents, atol=1e-6)
+    assert m.texture.shape == src.texture.shape
+
+
+def test_bad_meshes_give_clear_errors(tmp_path):
+    bad = tmp_path / "broken.obj"
+    bad.write_text("v 0 0 0\nv nonsense\nf 1 2 3\n")
+    with pytest.raises(ObjectError, match="broken.obj"):
+        load_mesh(bad)
+    src = procedural_object("can")
+    p = save_obj(src, tmp_path / "notex")
+    (tmp_path / "notex" / "mesh.png").unlink()
+    with pytest.raises(ObjectError, match="texture"):
+        load_mesh(p)
+    p = save_obj(src, tmp_path / "mm")
+    with pytest.raises(ObjectError, match="scale=0.001"):
+        load_mesh(p, scale=1000.0)
+    with pytest.raises(ObjectError, match="neither a built-in object"):
+        get_object("no_such_object")

@@ -50,18 +50,21 @@ def _time(fn, runs: int) -> float:
     return statistics.median(times)
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+def _status_mb(key: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key):
+                return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def _peak_mb(backend: str, width: int, height: int, n: int, device: str) -> float:
-    """Peak extra memory of one fwd+bwd, in MB.
+    """Extra peak memory of one steady-state fwd+bwd, in MB.
 
-    CUDA: the allocator's peak over what was allocated before. CPU: measured in a fresh
-    process (freed pages are reused, so an in-process high-water mark would hide the
-    cost): peak resident set (ru_maxrss) minus the resident set just before the call,
-    after inputs exist and the kernels are compiled (by a tiny render).
+    CUDA: the allocator's peak over what was allocated before. CPU: in a fresh process
+    with glibc's mmap threshold pinned at 64 KiB (freed buffers go back to the OS, so the
+    resident set tracks live memory), after two warm-up calls: reset the high-water mark
+    (/proc/self/clear_refs), run once, and report VmHWM minus the resident set before.
     """
     if device == "cuda":
         fn = _fwd_bwd(backend, width, height, n, device)
@@ -73,12 +76,13 @@ def _peak_mb(backend: str, width: int, height: int, n: int, device: str) -> floa
         torch.cuda.synchronize()
         return (torch.cuda.max_memory_allocated() - base) / 2**20
     code = (
-        "import resource, sys; sys.path.insert(0, %r); import raster;"
-        "raster._fwd_bwd(%r, 16, 16, 50, 'cpu')();"
-        "fn = raster._fwd_bwd(%r, %d, %d, %d, 'cpu'); base = raster._rss_mb(); fn();"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base)"
-    ) % (os.path.dirname(os.path.abspath(__file__)), backend, backend, width, height, n)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        "import gc, sys; sys.path.insert(0, %r); import raster, torch; torch.set_num_threads(%d);"
+        "fn = raster._fwd_bwd(%r, %d, %d, %d, 'cpu'); fn(); fn(); gc.collect();"
+        "open('/proc/self/clear_refs', 'w').write('5'); base = raster._status_mb('VmRSS'); fn();"
+        "print(raster._status_mb('VmHWM') - base)"
+    ) % (os.path.dirname(os.path.abspath(__file__)), torch.get_num_threads(), backend, width, height, n)
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     return float(out.stdout.strip().splitlines()[-1])
 
 

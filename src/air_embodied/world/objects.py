@@ -208,7 +208,7 @@ def load_mesh(path: str | Path, scale: float = 1.0, mass: float = 0.15, max_face
         path: a mesh file or a dataset folder (see ``resolve_mesh_path``).
         scale: multiply coordinates by this (e.g. 0.001 for millimetre files).
         mass: kg, for physics.
-        max_faces: meshes above this are simplified ... not here: they are rejected with advice.
+        max_faces: larger meshes are rejected with advice to decimate them.
 
     Raises ObjectError naming the file for: unreadable files, meshes without UVs or
     texture image, empty meshes, non-finite coordinates and sizes outside 1 cm - 1.5 m.
@@ -243,9 +243,10 @@ def load_mesh(path: str | Path, scale: float = 1.0, mass: float = 0.15, max_face
     if not 0.01 <= size <= 1.5:
         raise ObjectError(f"{f}: bounding-box diagonal is {size:.4g} m after scale {scale}; objects must be 1 cm to 1.5 m (is the file in millimetres? try scale=0.001)")
     lo, hi = v.min(0), v.max(0)
-    v = v - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    shift = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    v = v - shift
     uvs = np.asarray(uv, dtype=np.float64) % 1.0 if (np.asarray(uv) > 1).any() or (np.asarray(uv) < 0).any() else np.asarray(uv, dtype=np.float64)
-    return TexturedMesh(name=f.parent.name if f.stem in ("textured", "model", "Scan") else f.stem, vertices=v, faces=np.asarray(loaded.faces, dtype=np.int64), uv=uvs, texture=tex, mass=mass, source=str(f.resolve()), scale=scale)
+    return TexturedMesh(name=f.parent.name if f.stem in ("textured", "model", "Scan") else f.stem, vertices=v, faces=np.asarray(loaded.faces, dtype=np.int64), uv=uvs, texture=tex, mass=mass, source=str(f.resolve()), scale=scale, meta={"offset": (-shift).tolist()})
 
 
 def get_object(name_or_path: str, scale: float = 1.0) -> TexturedMesh:

@@ -1,0 +1,124 @@
+"""Command line: ``air-embodied <command>`` (``--help`` on each for options)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def _setup_env() -> None:
+    # Offscreen rendering on CPU unless the user chose a backend; a checkout next to the
+    # shared models works offline.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if "MENAGERIE_ROOT" not in os.environ:
+        for cand in (Path.cwd() / "../shared/menagerie", Path(__file__).resolve().parents[3] / "shared" / "menagerie"):
+            if (cand / "universal_robots_ur5e").is_dir():
+                os.environ["MENAGERIE_ROOT"] = str(cand.resolve())
+                break
+
+
+def _object_record(world, out: Path) -> dict:
+    """object.json: where the mesh is, its scale and world pose, so depth can be checked."""
+    from .world.objects import save_obj
+
+    obj = world.obj
+    if obj.source.startswith("procedural:"):
+        mesh_path = save_obj(obj, out / "object", stem=obj.name)
+        note = "procedural object, mesh written in its object frame"
+    else:
+        mesh_path = Path(obj.source)
+        note = "vertices of the file x scale, re-centred: bottom-centre of the bounding box at the origin (see 'offset')"
+    return {
+        "name": obj.name,
+        "mesh_path": str(mesh_path),
+        "scale": obj.scale,
+        "offset": obj.meta.get("offset", [0.0, 0.0, 0.0]),
+        "pose": world.object_pose().tolist(),
+        "units": "m",
+        "note": note,
+    }
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from .dataset import DatasetWriter
+    from .world import CameraConfig, SimWorld, WorldConfig
+    from .world.viewpoints import spread_views
+
+    out = Path(args.out)
+    world = SimWorld(WorldConfig(camera=CameraConfig(args.resolution, args.resolution), pose_error=args.pose_error))
+    world.reset(args.object, seed=args.seed)
+    poses = spread_views(world, args.views, seed=args.seed)
+    writer = DatasetWriter(out, world.cfg.camera.K, args.resolution, args.resolution, meta={"object": world.obj.name, "generator": "air-embodied capture"})
+    (out / "object.json").write_text(json.dumps(_object_record(world, out), indent=1))
+    failed = 0
+    errs = []
+    for c2w in tqdm(poses, desc="capture", unit="view"):
+        obs = world.move_camera(c2w)
+        if not obs.success:
+            failed += 1
+            tqdm.write(f"  view skipped: {obs.failure.value}: {obs.detail}")
+            continue
+        errs.append(obs.pose_error)
+        writer.add(obs.rgb, obs.depth, obs.mask, obs.c2w, obs.c2w_commanded, extra={"joints": obs.joints.tolist()})
+    e = np.array(errs) if errs else np.zeros((0, 2))
+    print(f"wrote {len(writer)} views to {out / 'transforms.json'} ({failed} failed)")
+    if len(e):
+        print(f"pose error commanded vs achieved: median {np.median(e[:, 0]) * 1000:.1f} mm, {np.degrees(np.median(e[:, 1])):.2f} deg")
+    return 0 if len(writer) else 1
+
+
+def cmd_objects(args: argparse.Namespace) -> int:
+    from .world.objects import PROCEDURAL_OBJECTS
+
+    for name, (kind, size, _, mass) in PROCEDURAL_OBJECTS.items():
+        print(f"{name:10s} {kind:10s} {size} m, {mass} kg")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="air-embodied", description="Active 3D Gaussian Splatting reconstruction with a simulated UR5e.")
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("capture", help="capture N reachable RGB-D views around an object into a nerfstudio-style dataset")
+    c.add_argument("--object", default="tall_box", help="built-in object name (see `air-embodied objects`) or path to a textured mesh / dataset folder")
+    c.add_argument("--views", type=int, default=12)
+    c.add_argument("--resolution", type=int, default=256, help="image side in pixels (64-640)")
+    c.add_argument("--out", required=True, help="output directory (an existing capture is continued)")
+    c.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
+    c.add_argument("--seed", type=int, default=0)
+    c.set_defaults(func=cmd_capture)
+    o = sub.add_parser("objects", help="list the built-in procedural objects")
+    o.set_defaults(func=cmd_objects)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    _setup_env()
+    args = build_parser().parse_args(argv)
+    from .dataset import DatasetError
+    from .world.objects import ObjectError
+    from .world.scene import MenagerieError
+
+    if getattr(args, "resolution", 64) is not None and not 64 <= getattr(args, "resolution", 64) <= 640:
+        print(f"error: --resolution must be 64..640, got {args.resolution}", file=sys.stderr)
+        return 2
+    if getattr(args, "views", 1) is not None and getattr(args, "views", 1) < 1:
+        print("error: --views must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (ObjectError, DatasetError, MenagerieError, RuntimeError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: everything written so far is kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""Captured RGB-D datasets on disk, in nerfstudio's ``transforms.json`` layout.
+
+Per frame: ``file_path`` (RGB PNG), ``depth_file_path`` (16-bit PNG, millimetres,
+``depth_unit_scale_factor`` 0.001), ``mask_path`` (8-bit PNG, 255 = object) and
+``transform_matrix`` (camera-to-world in nerfstudio's OpenGL convention). We add
+``commanded_transform_matrix`` (the requested pose, same convention) and free-form
+``extra``. Frames are written image-first and the JSON is replaced atomically, so a run
+killed mid-capture loses nothing that was listed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+_GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV <-> OpenGL camera axes
+
+
+@dataclass
+class Frame:
+    """One frame read back: rgb [H,W,3] float32, depth [H,W] float32 m, mask [H,W] bool,
+    c2w [4,4] OpenCV, c2w_commanded [4,4] OpenCV or None, extra dict."""
+
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    mask: np.ndarray | None
+    c2w: np.ndarray
+    c2w_commanded: np.ndarray | None
+    extra: dict
+
+
+class DatasetError(ValueError):
+    pass
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+class DatasetWriter:
+    """Append frames to ``root`` (created if needed; an existing dataset is continued).
+
+    Args:
+        K: [3,3] intrinsics, width/height: pixels, meta: extra top-level JSON keys.
+    """
+
+    def __init__(self, root: str | Path, K: np.ndarray, width: int, height: int, meta: dict | None = None) -> None:
+        self.root = Path(root)
+        for sub in ("images", "depth", "masks"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+        self.json_path = self.root / "transforms.json"
+        if self.json_path.exists():
+            self.data = read_transforms(self.root)
+            if (self.data["w"], self.data["h"]) != (width, height):
+                raise DatasetError(f"{self.json_path}: existing dataset is {self.data['w']}x{self.data['h']}, cannot append {width}x{height} frames")
+        else:
+            self.data = {
+                "camera_model": "OPENCV",
+                "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+                "w": int(width), "h": int(height),
+                "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+                "depth_unit_scale_factor": 0.001,
+                "frames": [],
+                **(meta or {}),
+            }
+            _write_json(self.json_path, self.data)
+
+    def __len__(self) -> int:
+        return len(self.data["frames"])
+
+    def add(self, rgb: np.ndarray, depth: np.ndarray | None, mask: np.ndarray | None, c2w: np.ndarray, c2w_commanded: np.ndarray | None = None, extra: dict | None = None) -> int:
+        """Write one frame; returns its index."""
+        i = len(self)
+        name = f"frame_{i:05d}.png"
+        Image.fromarray((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)).save(self.root / "images" / name)
+        fr = {"file_path": f"images/{name}", "transform_matrix": (np.asarray(c2w) @ _GL).tolist()}
+        if depth is not None:
+            mm = np.clip(np.round(np.asarray(depth) * 1000.0), 0, 65535).astype(np.uint16)
+            Image.fromarray(mm).save(self.root / "depth" / name)
+            fr["depth_file_path"] = f"depth/{name}"
+        if mask is not None:
+            Image.fromarray(np.asarray(mask, dtype=np.uint8) * 255).save(self.root / "masks" / name)
+            fr["mask_path"] = f"masks/{name}"
+        if c2w_commanded is not None:
+            fr["commanded_transform_matrix"] = (np.asarray(c2w_commanded) @ _GL).tolist()
+        if extra:
+            fr["extra"] = extra
+        self.data["frames"].append(fr)
+        _write_json(self.json_path, self.data)
+        return i
+
+
+def read_transforms(root: str | Path) -> dict:
+    path = Path(root) / "transforms.json"
+    if not path.is_file():
+        raise DatasetError(f"{path}: no transforms.json (is this a capture directory?)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from e
+    for k in ("fl_x", "fl_y", "cx", "cy", "w", "h", "frames"):
+        if k not in data:
+            raise DatasetError(f"{path}: missing key {k!r}")
+    return data
+
+
+def intrinsics(data: dict) -> np.ndarray:
+    return np.array([[data["fl_x"], 0, data["cx"]], [0, data["fl_y"], data["cy"]], [0, 0, 1.0]])
+
+
+def load_frames(root: str | Path) -> tuple[list[Frame], np.ndarray]:
+    """All frames of a dataset (OpenCV poses) and its K."""
+    root = Path(root)
+    data = read_transforms(root)
+    scale = float(data.get("depth_unit_scale_factor", 0.001))
+    frames = []
+    for i, fr in enumerate(data["frames"]):
+        try:
+            rgb = np.asarray(Image.open(root / fr["file_path"]).convert("RGB"), dtype=np.float32) / 255.0
+            depth = np.asarray(Image.open(root / fr["depth_file_path"]), dtype=np.float32) * scale if "depth_file_path" in fr else None
+            mask = np.asarray(Image.open(root / fr["mask_path"])) > 127 if "mask_path" in fr else None
+        except (OSError, KeyError) as e:
+            raise DatasetError(f"{root}: frame {i} cannot be read ({e})") from e
+        cmd = fr.get("commanded_transform_matrix")
+        frames.append(Frame(rgb, depth, mask, np.asarray(fr["transform_matrix"]) @ _GL, None if cmd is None else np.asarray(cmd) @ _GL, fr.get("extra", {})))
+    return frames, intrinsics(data)

@@ -1,0 +1,32 @@
+"""The gsplat (CUDA) backend agrees with our CPU backend. Skipped without CUDA + gsplat."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from air_embodied.splat import gsplat_available, rasterization
+from helpers import intrinsics, look_at, random_gaussians
+
+pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not gsplat_available(), reason="needs an NVIDIA GPU and gsplat")]
+
+W, H = 64, 48
+
+
+def test_gsplat_matches_cpu_backend_outputs_and_gradients():
+    params = random_gaussians(500, seed=0, dtype=torch.float32)
+    feats = torch.rand(500, 4)
+    vm = torch.stack([torch.linalg.inv(look_at(e, dtype=torch.float32)) for e in [(0, -1.2, 0.4), (1.0, 0.5, 0.3)]])
+    Ks = torch.stack([intrinsics(W, H, 60, dtype=torch.float32)] * 2)
+    bg = torch.tensor([[0.2, 0.3, 0.4], [1.0, 1.0, 1.0]])
+    res = {}
+    for backend, dev in (("cpu", "cpu"), ("gsplat", "cuda")):
+        leaves = [p.clone().to(dev).requires_grad_() for p in params] + [feats.clone().to(dev).requires_grad_()]
+        out = rasterization(*leaves[:5], vm.to(dev), Ks.to(dev), W, H, features=leaves[5], backgrounds=bg.to(dev), backend=backend)
+        loss = out.colors.square().sum() + out.depths.sum() + out.normals.sum() + out.features.sum() + out.alphas.sum()
+        grads = torch.autograd.grad(loss, leaves)
+        res[backend] = ([t.detach().cpu() for t in (out.colors, out.alphas, out.depths, out.normals, out.features)], [g.cpu() for g in grads])
+    for a, b in zip(res["cpu"][0], res["gsplat"][0]):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=2e-3)
+    for a, b in zip(res["cpu"][1], res["gsplat"][1]):
+        torch.testing.assert_close(a, b, rtol=1e-2, atol=1e-3)

@@ -225,3 +225,16 @@ def test_bad_meshes_give_clear_errors(tmp_path):
         load_mesh(p, scale=1000.0)
     with pytest.raises(ObjectError, match="neither a built-in object"):
         get_object("no_such_object")
+
+
+def test_loader_reads_glb(tmp_path):
+    import trimesh
+    from PIL import Image
+
+    src = procedural_object("can")
+    vis = trimesh.visual.TextureVisuals(uv=src.uv, image=Image.fromarray(src.texture))
+    trimesh.Trimesh(src.vertices, src.faces, visual=vis, process=False).export(tmp_path / "can.glb")
+    m = load_mesh(tmp_path / "can.glb")
+    assert m.faces.shape == src.faces.shape
+    assert np.abs(m.uv - src.uv).max() < 1e-6
+    assert np.array_equal(m.texture, src.texture)

@@ -73,6 +73,27 @@ def cmd_capture(args: argparse.Namespace) -> int:
     return 0 if len(writer) else 1
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from .episode import EpisodeConfig, run_episode
+
+    cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error)
+    m = run_episode(cfg, args.out, progress=not args.quiet)
+    lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
+    print(
+        f"{m['planner']} on {m['object']} ({m['n_views']} views, {m['wall_s']:.0f} s): PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, LPIPS {lp}, "
+        f"Chamfer {m['chamfer'] * 1000:.2f} mm, F-score@{m['fscore_tau'] * 1000:.0f}mm {m['fscore']:.3f}, ACR {m['acr']:.2f}%"
+    )
+    print(f"results in {args.out}: metrics.json, gaussians.ply, mesh.ply, curve.png, renders.png")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import BenchConfig, run_bench
+
+    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers), args.out)
+    return 0
+
+
 def cmd_objects(args: argparse.Namespace) -> int:
     from .world.objects import PROCEDURAL_OBJECTS
 
@@ -92,6 +113,25 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
     c.add_argument("--seed", type=int, default=0)
     c.set_defaults(func=cmd_capture)
+    r = sub.add_parser("run", help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation")
+    r.add_argument("--object", default="tall_box", help="built-in object name or path to a textured mesh / dataset folder")
+    r.add_argument("--planner", default="uncertainty", help="random | uniform | uncertainty | fisherrf")
+    r.add_argument("--views", type=int, default=12, help="total view budget including the 4 initial views")
+    r.add_argument("--out", default="runs/demo", help="run directory (an interrupted run here is resumed)")
+    r.add_argument("--profile", choices=["smoke", "default"], default="smoke")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_run)
+    b = sub.add_parser("bench", help="episodes over objects x planners x seeds; a results table and curves")
+    b.add_argument("--objects", nargs="+", default=["tall_box", "cup"])
+    b.add_argument("--planners", nargs="+", default=["random", "uniform", "uncertainty", "fisherrf"])
+    b.add_argument("--seeds", nargs="+", type=int, default=[0])
+    b.add_argument("--views", type=int, default=20)
+    b.add_argument("--profile", choices=["smoke", "default"], default="default")
+    b.add_argument("--workers", type=int, default=1, help="episodes in parallel processes")
+    b.add_argument("--out", required=True)
+    b.set_defaults(func=cmd_bench)
     o = sub.add_parser("objects", help="list the built-in procedural objects")
     o.set_defaults(func=cmd_objects)
     return p
@@ -110,6 +150,12 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "views", 1) is not None and getattr(args, "views", 1) < 1:
         print("error: --views must be at least 1", file=sys.stderr)
         return 2
+    if getattr(args, "planner", None) is not None:
+        from .planners import REGISTRY
+
+        if args.planner not in REGISTRY:
+            print(f"error: unknown planner {args.planner!r}; available: {', '.join(sorted(REGISTRY))}", file=sys.stderr)
+            return 2
     try:
         return int(args.func(args) or 0)
     except (ObjectError, DatasetError, MenagerieError, RuntimeError, ValueError) as e:

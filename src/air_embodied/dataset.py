@@ -38,6 +38,30 @@ class DatasetError(ValueError):
     pass
 
 
+def encode_rgb(rgb: np.ndarray) -> np.ndarray:
+    """[H,W,3] float in [0,1] -> uint8, as stored."""
+    return (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def encode_depth(depth: np.ndarray, scale: float = 0.001) -> np.ndarray:
+    """[H,W] metres -> uint16 in units of ``scale`` (mm), as stored; 0 = no data."""
+    return np.clip(np.round(np.asarray(depth) / scale), 0, 65535).astype(np.uint16)
+
+
+def decode_rgb(img: np.ndarray) -> np.ndarray:
+    return np.asarray(img, dtype=np.float32) / 255.0
+
+
+def decode_depth(img: np.ndarray, scale: float = 0.001) -> np.ndarray:
+    return np.asarray(img, dtype=np.float32) * scale
+
+
+def as_stored(rgb: np.ndarray, depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The values a frame has after a round trip through the dataset (8-bit RGB, mm depth):
+    train on these, and a resumed run sees exactly the same data."""
+    return decode_rgb(encode_rgb(rgb)), None if depth is None else decode_depth(encode_depth(depth))
+
+
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(obj, indent=1))
@@ -79,11 +103,10 @@ class DatasetWriter:
         """Write one frame; returns its index."""
         i = len(self)
         name = f"frame_{i:05d}.png"
-        Image.fromarray((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)).save(self.root / "images" / name)
+        Image.fromarray(encode_rgb(rgb)).save(self.root / "images" / name)
         fr = {"file_path": f"images/{name}", "transform_matrix": (np.asarray(c2w) @ _GL).tolist()}
         if depth is not None:
-            mm = np.clip(np.round(np.asarray(depth) * 1000.0), 0, 65535).astype(np.uint16)
-            Image.fromarray(mm).save(self.root / "depth" / name)
+            Image.fromarray(encode_depth(depth, self.data["depth_unit_scale_factor"])).save(self.root / "depth" / name)
             fr["depth_file_path"] = f"depth/{name}"
         if mask is not None:
             Image.fromarray(np.asarray(mask, dtype=np.uint8) * 255).save(self.root / "masks" / name)
@@ -123,8 +146,8 @@ def load_frames(root: str | Path) -> tuple[list[Frame], np.ndarray]:
     frames = []
     for i, fr in enumerate(data["frames"]):
         try:
-            rgb = np.asarray(Image.open(root / fr["file_path"]).convert("RGB"), dtype=np.float32) / 255.0
-            depth = np.asarray(Image.open(root / fr["depth_file_path"]), dtype=np.float32) * scale if "depth_file_path" in fr else None
+            rgb = decode_rgb(Image.open(root / fr["file_path"]).convert("RGB"))
+            depth = decode_depth(Image.open(root / fr["depth_file_path"]), scale) if "depth_file_path" in fr else None
             mask = np.asarray(Image.open(root / fr["mask_path"])) > 127 if "mask_path" in fr else None
         except (OSError, KeyError) as e:
             raise DatasetError(f"{root}: frame {i} cannot be read ({e})") from e

@@ -25,7 +25,8 @@ class View:
     """One posed capture, the trainer's unit of data.
 
     rgb [H,W,3] float32 in [0,1]; c2w [4,4] camera-to-world (OpenCV); K [3,3];
-    depth [H,W] metric planar z (0 = no data) or None; mask [H,W] bool (object pixels) or None.
+    depth [H,W] metric planar z (0 = no data) or None; mask [H,W] bool (object pixels) or None;
+    ignore [H,W] bool: pixels left out of every loss (e.g. the robot's own gripper in view).
     """
 
     rgb: Tensor
@@ -33,6 +34,7 @@ class View:
     K: Tensor
     depth: Tensor | None = None
     mask: Tensor | None = None
+    ignore: Tensor | None = None
 
     def __post_init__(self) -> None:
         H, W = self.rgb.shape[:2]
@@ -40,7 +42,7 @@ class View:
             raise ValueError(f"View.rgb must be [H,W,3], got {tuple(self.rgb.shape)}")
         if tuple(self.c2w.shape) != (4, 4) or tuple(self.K.shape) != (3, 3):
             raise ValueError(f"View.c2w must be [4,4] and K [3,3], got {tuple(self.c2w.shape)} and {tuple(self.K.shape)}")
-        for name in ("depth", "mask"):
+        for name in ("depth", "mask", "ignore"):
             t = getattr(self, name)
             if t is not None and tuple(t.shape) != (H, W):
                 raise ValueError(f"View.{name} must be [H,W]=[{H},{W}] like rgb, got {tuple(t.shape)}")
@@ -186,14 +188,21 @@ class Trainer:
             target = v.rgb.to(img.dtype)
             if v.mask is not None:
                 target = torch.where(v.mask[..., None], target, bg)
-            loss = photometric_loss(img, target, c.lambda_dssim)
             alpha = out.alphas[0, ..., 0]
-            if v.mask is not None and c.mask_weight > 0:
-                loss = loss + c.mask_weight * (alpha - v.mask.to(alpha.dtype)).abs().mean()
+            mask_t = v.mask.to(alpha.dtype) if v.mask is not None else None
+            if v.ignore is not None:  # the loss sees the model's own value there: zero error
+                target = torch.where(v.ignore[..., None], img.detach(), target)
+                if mask_t is not None:
+                    mask_t = torch.where(v.ignore, alpha.detach(), mask_t)
+            loss = photometric_loss(img, target, c.lambda_dssim)
+            if mask_t is not None and c.mask_weight > 0:
+                loss = loss + c.mask_weight * (alpha - mask_t).abs().mean()
             if use_depth:
                 valid = v.depth > 0
                 if v.mask is not None:
                     valid = valid & v.mask
+                if v.ignore is not None:
+                    valid = valid & ~v.ignore
                 if valid.any():
                     d = out.depths[0, ..., 0]
                     loss = loss + c.depth_weight * (d[valid] - v.depth[valid].to(d.dtype)).abs().mean() / self.scene_scale
@@ -292,6 +301,17 @@ class Trainer:
             group["params"][0] = p
             setattr(self.g, k, p)
         self._reset_stats()
+
+    @torch.no_grad()
+    def add_gaussians(self, new: Gaussians) -> None:
+        """Append Gaussians (e.g. seeded from a new view's depth); Adam starts them at zero."""
+        if new.shN.shape[1] != self.g.shN.shape[1]:
+            raise ValueError(f"new Gaussians have SH degree {new.sh_degree}, the model {self.g.sh_degree}")
+        keep = torch.ones(len(self.g), dtype=torch.bool)
+        accum, count = self.grad_accum, self.grad_count
+        self._rebuild(keep, {k: v.to(getattr(self.g, k).dtype) for k, v in new.params().items()})
+        self.grad_accum = torch.cat([accum, torch.zeros(len(new))])
+        self.grad_count = torch.cat([count, torch.zeros(len(new))])
 
     # ---------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:

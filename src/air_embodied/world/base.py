@@ -30,7 +30,8 @@ class Observation:
     rgb [H,W,3] float32 in [0,1]; depth [H,W] float32 metric planar z (0 = no hit);
     mask [H,W] bool (object pixels); K [3,3] float64; c2w [4,4] float64 achieved pose as
     the robot reports it (forward kinematics of measured joints, OpenCV camera);
-    c2w_commanded [4,4] the requested pose; joints [6] rad.
+    c2w_commanded [4,4] the requested pose; joints [6] rad; robot_mask [H,W] bool: pixels
+    showing the robot itself (known from its own model), which may hide the object.
     On failure the images are None and the robot has not moved.
     """
 
@@ -42,6 +43,8 @@ class Observation:
     depth: np.ndarray | None = None
     mask: np.ndarray | None = None
     joints: np.ndarray | None = None
+    robot_mask: np.ndarray | None = None
+    object_moved: float = 0.0  # m the object was displaced by this motion (should be 0)
     failure: Failure | None = None
     detail: str = ""
     timings: dict = field(default_factory=dict)

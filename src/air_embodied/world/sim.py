@@ -33,6 +33,8 @@ class WorldConfig:
     joint_speed: float = 1.5  # rad/s, fastest joint during a move
     settle_time: float = 0.3  # s of simulation after a move before capturing
     path_step: float = 0.05  # rad between collision-checked configurations along a path
+    object_clearance: float = 0.02  # m the robot keeps from the object when moving the camera
+    # (servos lag the planned joint path by millimetres to centimetres)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for object-only renders
 
     def __post_init__(self) -> None:
@@ -45,6 +47,18 @@ def _pose(pos: np.ndarray, mat: np.ndarray) -> np.ndarray:
     T[:3, :3] = np.asarray(mat).reshape(3, 3)
     T[:3, 3] = pos
     return T
+
+
+def _renderer(m: mujoco.MjModel, cam: CameraConfig) -> mujoco.Renderer:
+    try:
+        return mujoco.Renderer(m, cam.height, cam.width)
+    except Exception as e:  # MuJoCo raises FatalError / RuntimeError without a GL context
+        import os
+
+        raise RuntimeError(
+            f"offscreen rendering is unavailable with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({e}). "
+            "On Debian/Ubuntu install libegl1 libegl-mesa0 libgl1-mesa-dri (EGL), or libosmesa6 and set MUJOCO_GL=osmesa"
+        ) from e
 
 
 def _check_pose(T: np.ndarray, name: str = "pose") -> str | None:
@@ -96,6 +110,9 @@ class SimWorld:
         self.robot_bodies = {b for b in range(m.nbody) if m.body_rootid[b] == root}
         self.gripper_bodies = {b for b in self.robot_bodies if m.body(b).name.startswith(GRIPPER_PREFIX)}
         self.table_body = m.body("table").id
+        self._robot_geom = np.array([m.geom_bodyid[gi] in self.robot_bodies for gi in range(m.ngeom)], bool)
+        self._robot_colliders = [gi for gi in range(m.ngeom) if self._robot_geom[gi] and (m.geom_contype[gi] or m.geom_conaffinity[gi])]
+        self._fromto = np.zeros(6)
         self.d.qpos[self.arm_q] = HOME_Q
         self.d.ctrl[self.arm_act] = HOME_Q
         if pose is None:
@@ -109,8 +126,9 @@ class SimWorld:
         # the fixed wrist-camera offset relative to the flange site
         self.T_site_cam = np.linalg.inv(self._site_pose(self.d)) @ self._cam_pose(self.d)
         self._step(0.5)  # object settles on the table, arm holds home
-        self._renderer = mujoco.Renderer(m, c.camera.height, c.camera.width)
+        self._renderer = _renderer(m, c.camera)
         self._obj_scene = None
+        self._via = None
 
     def _require(self) -> None:
         if self.m is None:
@@ -178,6 +196,11 @@ class SimWorld:
             if ignore_object and other == self.obj_body:
                 continue
             return f"robot touches {m.body(other).name}"
+        if not ignore_object and self.cfg.object_clearance > 0:
+            c = self.cfg.object_clearance
+            for gi in self._robot_colliders:
+                if mujoco.mj_geomDistance(m, dc, gi, self.obj_geom, c, self._fromto) < c:
+                    return f"robot within {c * 100:.0f} cm of the object ({m.body(m.geom_bodyid[gi]).name})"
         return None
 
     def _path_collision(self, q0: np.ndarray, q1: np.ndarray, ignore_object: bool = False) -> str | None:
@@ -231,6 +254,17 @@ class SimWorld:
             self.d.qvel[:] = 0
             mujoco.mj_forward(self.m, self.d)
 
+    def _via_points(self) -> list[np.ndarray]:
+        """Intermediate configurations for detours: home, and the camera 0.4 m above the object."""
+        if getattr(self, "_via", None) is None:
+            from .camera import look_at
+
+            c = self.object_pose()[:3, 3]
+            above = look_at(c + [0.0, 0.0, 0.4], c, up=(1.0, 0.0, 0.0))
+            q, _, _ = self._solve(above @ np.linalg.inv(self.T_site_cam), HOME_Q)
+            self._via = [HOME_Q] + ([q] if q is not None else [])
+        return self._via
+
     def move_camera(self, c2w: np.ndarray) -> Observation:
         """Move the wrist camera to ``c2w`` (OpenCV camera-to-world) and capture.
 
@@ -251,16 +285,24 @@ class SimWorld:
         if q is None:
             return Observation(success=False, c2w_commanded=c2w, failure=fail, detail=detail)
         t_ik = time.perf_counter()
-        via = []
+        via: list[np.ndarray] = []
         hit = self._path_collision(q_now, q)
-        if hit:
-            if self._path_collision(q_now, HOME_Q) or self._path_collision(HOME_Q, q):
+        if hit:  # go round: through home, or through a pose high above the object
+            for w in self._via_points():
+                if not self._path_collision(q_now, w) and not self._path_collision(w, q):
+                    via = [w]
+                    break
+            else:
                 return Observation(success=False, c2w_commanded=c2w, failure=Failure.COLLISION, detail=f"every path collides ({hit})")
-            via = [HOME_Q]
+        obj_before = self.object_pose()
         for w in via + [q]:
             self._drive(w)
         t_move = time.perf_counter()
         obs = self.capture(commanded=c2w)
+        moved = float(np.linalg.norm(self.object_pose()[:3, 3] - obj_before[:3, 3]))
+        if moved > 0.005:
+            obs.object_moved = moved
+            obs.detail = f"the object moved {moved * 1000:.0f} mm during the motion"
         obs.timings.update(ik_s=t_ik - t0, motion_s=t_move - t_ik, total_s=time.perf_counter() - t0)
         return obs
 
@@ -290,7 +332,22 @@ class SimWorld:
             self._drive(q, grip)
             q_prev = q
         self._step(1.0)  # let the object come to rest
+        self._via = None  # the detour above the object follows the object
         return ManipulationResult(True, before, self.object_pose(), None, "", len(wps))
+
+    def get_state(self) -> dict:
+        """Everything needed to continue the simulation bit for bit (for resumable runs)."""
+        self._require()
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        st = np.zeros(mujoco.mj_stateSize(self.m, spec))
+        mujoco.mj_getState(self.m, self.d, st, spec)
+        return {"mj_state": st, "rng": self.rng.bit_generator.state}
+
+    def set_state(self, state: dict) -> None:
+        self._require()
+        mujoco.mj_setState(self.m, self.d, np.asarray(state["mj_state"], dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.m, self.d)
+        self.rng.bit_generator.state = state["rng"]
 
     def step_physics(self, seconds: float) -> None:
         """Advance the simulation (the arm holds its targets)."""
@@ -315,19 +372,22 @@ class SimWorld:
         depth = out[1].astype(np.float32)
         depth[depth >= self.cfg.camera.zfar * 0.999] = 0.0
         seg = out[2]
-        mask = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] == geom)
-        return rgb, depth, mask
+        is_geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+        mask = is_geom & (seg[..., 0] == geom)
+        return rgb, depth, mask, np.where(is_geom, seg[..., 0], -1)
 
     def capture(self, commanded: np.ndarray | None = None) -> Observation:
         """RGB-D + mask from the wrist camera where it is now."""
         self._require()
         t0 = time.perf_counter()
         mujoco.mj_forward(self.m, self.d)
-        rgb, depth, mask = self._render(self._renderer, self.d, self.cam_id, self.obj_geom)
+        rgb, depth, mask, geom_ids = self._render(self._renderer, self.d, self.cam_id, self.obj_geom)
+        robot_mask = (geom_ids >= 0) & self._robot_geom[np.clip(geom_ids, 0, None)]
         c2w = self.camera_pose()
         return Observation(
             success=True, c2w_commanded=c2w if commanded is None else commanded, c2w=c2w, K=self.cfg.camera.K,
-            rgb=rgb, depth=depth, mask=mask, joints=self.joints(), timings={"render_s": time.perf_counter() - t0},
+            rgb=rgb, depth=depth, mask=mask, joints=self.joints(), robot_mask=robot_mask,
+            timings={"render_s": time.perf_counter() - t0},
         )
 
     def _place_free_camera(self, d: mujoco.MjData, mocap: int, c2w: np.ndarray) -> None:
@@ -341,7 +401,7 @@ class SimWorld:
         self._require()
         self._place_free_camera(self.d, self.free_mocap, np.asarray(c2w, dtype=np.float64))
         mujoco.mj_forward(self.m, self.d)
-        return self._render(self._renderer, self.d, self.free_cam, self.obj_geom)
+        return self._render(self._renderer, self.d, self.free_cam, self.obj_geom)[:3]
 
     # ------------------------------------------------------------------ ground truth
     def object_mesh_world(self):
@@ -358,7 +418,7 @@ class SimWorld:
         if self._obj_scene is None:
             m = compile_spec(build_object_scene(self.obj, self.cfg.camera))
             d = mujoco.MjData(m)
-            r = mujoco.Renderer(m, self.cfg.camera.height, self.cfg.camera.width)
+            r = _renderer(m, self.cfg.camera)
             self._obj_scene = (m, d, r, m.body_mocapid[m.body("object").id], m.body_mocapid[m.body("free_cam_body").id], m.camera("free_cam").id, m.geom("object_geom").id)
         m, d, r, obj_mocap, cam_mocap, cam, geom = self._obj_scene
         bg = np.asarray(background if background is not None else self.cfg.background, dtype=np.float32)
@@ -371,7 +431,7 @@ class SimWorld:
         for c2w in np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4):
             self._place_free_camera(d, cam_mocap, c2w)
             mujoco.mj_forward(m, d)
-            rgb, depth, mask = self._render(r, d, cam, geom)
+            rgb, depth, mask, _ = self._render(r, d, cam, geom)
             rgb = np.where(mask[..., None], rgb, bg)
             depth = np.where(mask, depth, 0.0).astype(np.float32)
             out.append((rgb.astype(np.float32), depth, mask))

@@ -1,0 +1,123 @@
+"""Benchmark: many episodes (objects x planners x seeds), a Table-I-style summary.
+
+Writes ``results.md`` and ``results.csv`` (mean ± std over seeds per object and planner,
+plus an all-objects row per planner), ``curves.png`` (quality vs views per planner) and
+one run directory per episode (``<object>/<planner>/seed<k>``). Episodes already finished
+are read back, unfinished ones resume.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing as mp
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+METRICS = ("psnr", "ssim", "lpips", "accuracy", "completeness", "chamfer", "fscore", "acr", "wall_s", "select_s_mean")
+
+
+@dataclass
+class BenchConfig:
+    objects: list[str] = field(default_factory=lambda: ["tall_box"])
+    planners: list[str] = field(default_factory=lambda: ["random", "uniform", "uncertainty", "fisherrf"])
+    seeds: list[int] = field(default_factory=lambda: [0])
+    views: int = 20
+    profile: str = "default"
+    workers: int = 1
+
+
+def _slug(obj: str) -> str:
+    return Path(obj).name if os.sep in obj or "/" in obj else obj
+
+
+def _one(job: tuple) -> dict:
+    obj, planner, seed, views, profile, out = job
+    metrics_path = Path(out) / "metrics.json"
+    if metrics_path.exists():
+        return json.loads(metrics_path.read_text())
+    import torch
+
+    torch.set_num_threads(1 if int(os.environ.get("AIR_BENCH_WORKERS", "1")) > 1 else torch.get_num_threads())
+    from .episode import EpisodeConfig, run_episode
+
+    return run_episode(EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile), out, progress=False)
+
+
+def _fmt(vals: list, key: str) -> str:
+    v = [x for x in vals if x is not None]
+    if not v:
+        return "n/a"
+    scale, nd = (1000.0, 2) if key in ("accuracy", "completeness", "chamfer") else (1.0, 3 if key in ("ssim", "lpips", "fscore") else 2)
+    m, s = float(np.mean(v)) * scale, float(np.std(v)) * scale
+    return f"{m:.{nd}f} ± {s:.{nd}f}" if len(v) > 1 else f"{m:.{nd}f}"
+
+
+def summarise(results: list[dict], out: Path) -> str:
+    """Markdown table + CSV; distances in mm, ACR in %."""
+    rows = []
+    objects = sorted({r["object"] for r in results})
+    planners = list(dict.fromkeys(r["planner"] for r in results))
+    for obj in objects + ["all"]:
+        for pl in planners:
+            rs = [r for r in results if r["planner"] == pl and (obj == "all" or r["object"] == obj)]
+            if rs:
+                rows.append((obj, pl, rs))
+    head = "| object | planner | PSNR↑ | SSIM↑ | LPIPS↓ | Acc↓ (mm) | Comp↓ (mm) | Chamfer↓ (mm) | F-score↑ | ACR↑ (%) | wall (s) | select (s/step) |"
+    lines = [head, "|" + "---|" * 12]
+    with open(out / "results.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["object", "planner", "n"] + [f"{k}_mean" for k in METRICS] + [f"{k}_std" for k in METRICS])
+        for obj, pl, rs in rows:
+            cells = [_fmt([r[k] for r in rs], k) for k in METRICS]
+            lines.append(f"| {obj} | {pl} | " + " | ".join(cells) + " |")
+            vals = [[r[k] for r in rs if r[k] is not None] for k in METRICS]
+            w.writerow([obj, pl, len(rs)] + [float(np.mean(v)) if v else "" for v in vals] + [float(np.std(v)) if v else "" for v in vals])
+    table = "\n".join(lines)
+    (out / "results.md").write_text(f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; mean ± std over seeds.\n\n{table}\n")
+    return table
+
+
+def plot_curves(results: list[dict], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=110)
+    for pl in dict.fromkeys(r["planner"] for r in results):
+        curves = [r["curve"] for r in results if r["planner"] == pl]
+        n = min(len(c) for c in curves)
+        x = [e["n_views"] for e in curves[0][:n]]
+        y = np.mean([[e["psnr"] for e in c[:n]] for c in curves], axis=0)
+        ax.plot(x, y, marker=".", label=pl)
+    ax.set_xlabel("views")
+    ax.set_ylabel("PSNR (dB), mean over runs")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "curves.png")
+    plt.close(fig)
+
+
+def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(o, p, s, cfg.views, cfg.profile, str(out / _slug(o) / p / f"seed{s}")) for o in cfg.objects for p in cfg.planners for s in cfg.seeds]
+    from tqdm import tqdm
+
+    results = []
+    if cfg.workers > 1:
+        os.environ["AIR_BENCH_WORKERS"] = str(cfg.workers)
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            for r in tqdm(pool.imap(_one, jobs), total=len(jobs), desc="bench", unit="episode"):
+                results.append(r)
+    else:
+        for job in tqdm(jobs, desc="bench", unit="episode"):
+            results.append(_one(job))
+    print(summarise(results, out))
+    plot_curves(results, out)
+    print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'curves.png'}")
+    return results

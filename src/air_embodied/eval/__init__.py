@@ -1,0 +1,1 @@
+"""Evaluation of a finished reconstruction: image metrics, geometry metrics, ACR."""

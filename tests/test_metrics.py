@@ -1,0 +1,62 @@
+"""Geometry and image metrics on hand-computed cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from air_embodied.eval.geometry import point_metrics, sample_surface, tsdf_fusion, tsdf_mesh
+from air_embodied.eval.images import average_contribution_rate
+from air_embodied.world.camera import look_at
+
+
+def test_point_metrics_hand_computed():
+    gt = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    rec = np.array([[0.0, 0, 0.001], [1, 0, 0.003], [5, 5, 5]])
+    m = point_metrics(rec, gt, tau=0.002)
+    far = np.linalg.norm([5, 4, 5])  # (5,5,5) to (0,1,0)
+    assert m.accuracy == pytest.approx((0.001 + 0.003 + far) / 3)
+    assert m.completeness == pytest.approx((0.001 + 0.003 + np.sqrt(1 + 1e-6)) / 3)
+    assert m.chamfer == pytest.approx((m.accuracy + m.completeness) / 2)
+    assert m.precision == pytest.approx(1 / 3) and m.recall == pytest.approx(1 / 3)
+    assert m.fscore == pytest.approx(1 / 3)
+    empty = point_metrics(np.zeros((0, 3)), gt)
+    assert empty.fscore == 0 and np.isinf(empty.chamfer)
+
+
+def test_identical_surfaces_score_perfectly():
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    a, b = sample_surface(mesh, 20000, seed=1), sample_surface(mesh, 20000, seed=2)
+    m = point_metrics(a, b, tau=0.002)
+    assert m.chamfer < 1e-3 and m.fscore > 0.99
+
+
+def _sphere_depth(c2w, K, W, H, r):
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)  # camera rays, z = 1
+    o = np.linalg.inv(c2w)[:3, 3]  # sphere centre (origin) in camera frame
+    a = (d * d).sum(-1)
+    b = -2 * (d @ o)
+    c = o @ o - r * r
+    disc = b * b - 4 * a * c
+    t = (-b - np.sqrt(np.clip(disc, 0, None))) / (2 * a)
+    return np.where(disc > 0, t, 0.0)  # t is planar z because d has z = 1
+
+
+def test_tsdf_fusion_recovers_a_sphere():
+    K = np.array([[80.0, 0, 40], [0, 80, 40], [0, 0, 1]])
+    poses = [look_at(0.3 * np.array(p) / np.linalg.norm(p), [0, 0, 0]) for p in [(1, 0, 0.2), (-1, 0, 0.3), (0, 1, -0.2), (0, -1, 0.1), (0.1, 0.2, 1), (0.2, -0.1, -1), (1, 1, 0), (-1, -1, 0.5)]]
+    depths = [_sphere_depth(c, K, 80, 80, 0.05) for c in poses]
+    tsdf, w, origin = tsdf_fusion(depths, poses, K, np.zeros(3), 0.08, 0.002)
+    mesh = tsdf_mesh(tsdf, w, origin, 0.002)
+    r = np.linalg.norm(mesh.vertices, axis=1)
+    assert abs(np.median(r) - 0.05) < 0.002
+    gt = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    m = point_metrics(sample_surface(mesh, 20000, 1), sample_surface(gt, 20000, 2), tau=0.005)
+    assert m.fscore > 0.95
+
+
+def test_acr_on_a_synthetic_curve():
+    assert average_contribution_rate([20.0, 22.0, 22.0, 23.1]) == pytest.approx((10.0 + 0.0 + 5.0) / 3)
+    assert average_contribution_rate([20.0]) == 0.0

@@ -1,0 +1,112 @@
+"""Uncertainty and the NBV planners on situations built by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from air_embodied.planners import PlanContext, make_planner
+from air_embodied.splat.gaussians import Gaussians
+from air_embodied.splat.trainer import Trainer, View
+from air_embodied.uncertainty import entropy_map
+from air_embodied.world.camera import look_at
+
+K = np.array([[60.0, 0, 32], [0, 60, 32], [0, 0, 1]])
+
+
+def _gaussians(means, log_scales, logit_opacity, color=(0.5, 0.5, 0.5)):
+    n = len(means)
+    return Gaussians(
+        means=torch.as_tensor(means, dtype=torch.float32),
+        quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        scales=torch.as_tensor(log_scales, dtype=torch.float32).expand(n, 3).clone(),
+        opacities=torch.full((n,), float(logit_opacity)),
+        sh0=((torch.tensor(color) - 0.5) / 0.28209479177387814).expand(n, 1, 3).clone(),
+        shN=torch.zeros(n, 0, 3),
+    )
+
+
+def _fitted_wall(x=0.03, n=1500, seed=0):
+    """A thin opaque layer in the plane x = const, facing +x (the observed side)."""
+    g = torch.Generator().manual_seed(seed)
+    yz = (torch.rand(n, 2, generator=g) - 0.5) * 0.14
+    means = torch.cat([torch.full((n, 1), x), yz], 1)
+    return _gaussians(means, torch.log(torch.tensor([0.0005, 0.005, 0.005])), 5.0, color=(0.2, 0.3, 0.8))
+
+
+def _loose_cloud(center_x=-0.01, n=600, seed=1):
+    """Semi-transparent Gaussians spread in depth: never observed, never refined."""
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g) - 0.5) * 0.08
+    means[:, 0] = means[:, 0] * 0.5 + center_x
+    return _gaussians(means, torch.log(torch.tensor([0.004])), -2.0, color=(0.9, 0.3, 0.1))
+
+
+def _cat(a: Gaussians, b: Gaussians) -> Gaussians:
+    return Gaussians(**{k: torch.cat([getattr(a, k), getattr(b, k)]) for k in a.params()})
+
+
+def test_entropy_is_low_on_a_fitted_surface_and_high_where_unobserved():
+    seen = look_at([0.4, 0, 0], [0, 0, 0])
+    fitted = entropy_map(_fitted_wall(), seen, K, 64, 64, np.zeros(3), 0.06)
+    cloud = entropy_map(_loose_cloud(), seen, K, 64, 64, np.zeros(3), 0.06)
+    empty = entropy_map(_fitted_wall(x=5.0), seen, K, 64, 64, np.zeros(3), 0.06)  # nothing near the object
+    assert fitted.entropy[fitted.alpha > 0.5].mean() < 0.3
+    assert cloud.entropy[cloud.roi & (cloud.alpha > 0.1)].mean() > 1.0
+    assert fitted.omega < 0.005
+    assert cloud.omega > 10 * max(fitted.omega, 1e-3)
+    assert empty.omega == pytest.approx(empty.roi.mean())  # uncovered footprint counts fully
+
+
+def _context(trainer, candidates):
+    return PlanContext(
+        candidates=np.stack(candidates), available=np.ones(len(candidates), bool), trainer=trainer, K=K, width=64, height=64,
+        center=np.zeros(3), radius=0.06, budget_left=3, rng=np.random.default_rng(0), step=1,
+    )
+
+
+@pytest.mark.parametrize("planner", ["uncertainty", "fisherrf"])
+def test_planners_prefer_the_unseen_side_over_a_near_duplicate(planner):
+    model = _cat(_fitted_wall(), _loose_cloud())
+    tr = Trainer(model)
+    # the model was trained from three views of the +x side
+    for eye in ([0.4, 0.0, 0.0], [0.37, 0.15, 0.05], [0.37, -0.1, -0.12]):
+        tr.add_views([View(rgb=torch.zeros(64, 64, 3), c2w=torch.as_tensor(look_at(eye, [0, 0, 0])), K=torch.as_tensor(K, dtype=torch.float32))])
+    near_duplicate = look_at([0.39, 0.06, 0.03], [0, 0, 0])
+    unseen = look_at([-0.4, 0.02, 0.0], [0, 0, 0])
+    p = make_planner(planner)
+    ctx = _context(tr, [near_duplicate, unseen])
+    choice = p.select(ctx, k=1)[0]
+    assert choice.candidate == 1, choice
+
+
+def test_greedy_fisherrf_batch_does_not_repeat_a_view():
+    model = _cat(_fitted_wall(), _loose_cloud())
+    seen = look_at([0.4, 0.0, 0.0], [0, 0, 0])
+    tr = Trainer(model)
+    tr.add_views([View(rgb=torch.zeros(64, 64, 3), c2w=torch.as_tensor(seen), K=torch.as_tensor(K, dtype=torch.float32))])
+    cands = [look_at([-0.4, 0.0, 0.0], [0, 0, 0]), look_at([-0.4, 0.01, 0.0], [0, 0, 0]), look_at([0.0, 0.4, 0.0], [0, 0, 0])]
+    picks = make_planner("fisherrf").select(_context(tr, cands), k=2)
+    assert len({a.candidate for a in picks}) == 2
+    # greedy: once one of the two near-identical unseen views is taken, its twin is worth
+    # less than the distinct side view
+    assert {a.candidate for a in picks} != {0, 1}
+
+
+def test_random_and_uniform_respect_availability():
+    model = _fitted_wall()
+    tr = Trainer(model)
+    tr.add_views([View(rgb=torch.zeros(64, 64, 3), c2w=torch.as_tensor(look_at([0.4, 0, 0], [0, 0, 0])), K=torch.as_tensor(K, dtype=torch.float32))])
+    cands = [look_at([0.4 * np.cos(a), 0.4 * np.sin(a), 0.1], [0, 0, 0]) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    ctx = _context(tr, cands)
+    ctx.available[[0, 3]] = False
+    for name in ("random", "uniform"):
+        p = make_planner(name)
+        p.reset(ctx)
+        picks = p.select(ctx, k=3)
+        assert all(ctx.available[a.candidate] for a in picks) and len({a.candidate for a in picks}) == 3
+    u = make_planner("uniform")
+    u.reset(ctx)
+    first = u.select(ctx, k=1)[0].candidate
+    assert first == 4  # opposite the initial view at azimuth 0

@@ -3,8 +3,8 @@
     python benchmarks/train.py [--size 128] [--gaussians 10000] [--iters 300] [--json FILE]
 
 Ground truth: Gaussians on a 10 cm sphere with a smooth colour pattern, rendered from 20
-cameras (4 held out). The model starts from the ground truth perturbed (positions 4 mm,
-colours, scales, rotations, opacities reset) and trains with the default TrainConfig.
+cameras (4 held out). The model starts from the ground truth perturbed (``tests/helpers.perturbed``:
+positions 4 mm, colours, scales, rotations, opacities reset) and trains with the default TrainConfig.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     here = os.path.dirname(os.path.abspath(__file__))
     sys.path[:0] = [os.path.join(here, "..", "src"), os.path.join(here, "..", "tests")]
     torch.set_num_threads(args.threads)
-    from helpers import render_views, ring_cameras, sphere_scene
+    from helpers import perturbed, render_views, ring_cameras, sphere_scene
 
     from air_embodied.splat.losses import psnr
     from air_embodied.splat.trainer import TrainConfig, Trainer
@@ -41,13 +41,8 @@ def main(argv=None) -> int:
     views = render_views(gt, ring_cameras(20), args.size, args.size)
     held = [views[i] for i in (1, 5, 11, 17)]
     train = [v for i, v in enumerate(views) if i not in (1, 5, 11, 17)]
-    g = torch.Generator().manual_seed(5)
-    init = gt.detach()
+    init = perturbed(gt)
     n = len(init)
-    init.means = init.means + torch.randn(n, 3, generator=g) * 0.004
-    init.sh0 = init.sh0 + torch.randn(n, 1, 3, generator=g) * 0.5
-    init.scales = init.scales + torch.randn(n, 3, generator=g) * 0.3
-    init.opacities = torch.zeros(n)
     tr = Trainer(init, TrainConfig())
     tr.add_views(train)
     tr.train(10)  # warm-up: numba compilation

@@ -83,3 +83,16 @@ def render_views(gaussians, cams, width: int, height: int, fov_deg: float = 50.0
             alpha = o.alphas[0, ..., 0]
             views.append(View(rgb=o.colors[0], c2w=c2w, K=K, depth=o.depths[0, ..., 0] * (alpha > 0.5)))
     return views
+
+
+def perturbed(gt, seed: int = 5):
+    """``gt`` with noisy positions (4 mm), colours, scales and rotations, opacities reset."""
+    g = torch.Generator().manual_seed(seed)
+    p = gt.detach()
+    n = len(p)
+    p.means = p.means + torch.randn(n, 3, generator=g) * 0.004
+    p.sh0 = p.sh0 + torch.randn(n, 1, 3, generator=g) * 0.5
+    p.scales = p.scales + torch.randn(n, 3, generator=g) * 0.3
+    p.opacities = torch.zeros(n)
+    p.quats = p.quats + torch.randn(n, 4, generator=g) * 0.3
+    return p

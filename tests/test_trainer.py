@@ -7,21 +7,9 @@ import torch
 
 from air_embodied.splat.losses import depth_to_normals, psnr, ssim
 from air_embodied.splat.trainer import TrainConfig, Trainer, View
-from helpers import intrinsics, render_views, ring_cameras, sphere_scene
+from helpers import intrinsics, perturbed, render_views, ring_cameras, sphere_scene
 
 W = H = 64
-
-
-def _perturbed(gt, seed=5):
-    g = torch.Generator().manual_seed(seed)
-    p = gt.detach()
-    n = len(p)
-    p.means = p.means + torch.randn(n, 3, generator=g) * 0.004
-    p.sh0 = p.sh0 + torch.randn(n, 1, 3, generator=g) * 0.5
-    p.scales = p.scales + torch.randn(n, 3, generator=g) * 0.3
-    p.opacities = torch.zeros(n)
-    p.quats = p.quats + torch.randn(n, 4, generator=g) * 0.3
-    return p
 
 
 def _mean_psnr(tr, views):
@@ -40,7 +28,7 @@ def scene():
 
 def test_fit_from_perturbed_init_reaches_30db_on_held_out_views(scene):
     gt, train, test = scene
-    tr = Trainer(_perturbed(gt), TrainConfig(seed=0))
+    tr = Trainer(perturbed(gt), TrainConfig(seed=0))
     tr.add_views(train)
     start = _mean_psnr(tr, test)
     tr.train(600)
@@ -52,12 +40,12 @@ def test_fit_from_perturbed_init_reaches_30db_on_held_out_views(scene):
 def test_resume_continues_bit_exact(scene):
     gt, train, _ = scene
     cfg = TrainConfig(seed=3, densify_every=10, densify_start=10, densify_grad=1e-3)
-    a = Trainer(_perturbed(gt), cfg)
+    a = Trainer(perturbed(gt), cfg)
     a.add_views(train)
     a.train(25)
     state = a.state_dict()
     a.train(25)
-    b = Trainer(_perturbed(gt, seed=99), cfg)  # different start, replaced by the checkpoint
+    b = Trainer(perturbed(gt, seed=99), cfg)  # different start, replaced by the checkpoint
     b.add_views(train)
     b.load_state_dict(state)
     b.train(25)
@@ -68,7 +56,7 @@ def test_resume_continues_bit_exact(scene):
 
 def test_views_can_be_added_to_a_trained_model(scene):
     gt, train, test = scene
-    tr = Trainer(_perturbed(gt), TrainConfig(seed=1))
+    tr = Trainer(perturbed(gt), TrainConfig(seed=1))
     tr.add_views(train[:4])
     tr.train(150)
     before = _mean_psnr(tr, test)

@@ -20,28 +20,6 @@ def _setup_env() -> None:
                 break
 
 
-def _object_record(world, out: Path) -> dict:
-    """object.json: where the mesh is, its scale and world pose, so depth can be checked."""
-    from .world.objects import save_obj
-
-    obj = world.obj
-    if obj.source.startswith("procedural:"):
-        mesh_path = save_obj(obj, out / "object", stem=obj.name)
-        note = "procedural object, mesh written in its object frame"
-    else:
-        mesh_path = Path(obj.source)
-        note = "vertices of the file x scale, re-centred: bottom-centre of the bounding box at the origin (see 'offset')"
-    return {
-        "name": obj.name,
-        "mesh_path": str(mesh_path),
-        "scale": obj.scale,
-        "offset": obj.meta.get("offset", [0.0, 0.0, 0.0]),
-        "pose": world.object_pose().tolist(),
-        "units": "m",
-        "note": note,
-    }
-
-
 def cmd_capture(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
@@ -55,7 +33,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     world.reset(args.object, seed=args.seed)
     poses = spread_views(world, args.views, seed=args.seed)
     writer = DatasetWriter(out, world.cfg.camera.K, args.resolution, args.resolution, meta={"object": world.obj.name, "generator": "air-embodied capture"})
-    (out / "object.json").write_text(json.dumps(_object_record(world, out), indent=1))
+    (out / "object.json").write_text(json.dumps(world.object_record(out), indent=1))
     failed = 0
     errs = []
     for c2w in tqdm(poses, desc="capture", unit="view"):

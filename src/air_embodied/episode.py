@@ -161,9 +161,7 @@ class Episode:
         self.rng = np.random.default_rng(cfg.seed)
         self.available = np.ones(len(self.candidates), bool)
         self.writer = DatasetWriter(self.out / "capture", self.K, res, res, meta={"object": self.world.obj.name, "planner": cfg.planner})
-        from .cli import _object_record
-
-        (self.out / "capture" / "object.json").write_text(json.dumps(_object_record(self.world, self.out / "capture"), indent=1))
+        (self.out / "capture" / "object.json").write_text(json.dumps(self.world.object_record(self.out / "capture"), indent=1))
         self.trainer: Trainer | None = None
         self.steps: list[dict] = []
         self.t_start = time.perf_counter()

@@ -30,6 +30,34 @@ def _sigma_cutoff(opacity):
     return np.log(opacity / ALPHA_MIN) + 1e-3
 
 
+@numba.njit(cache=True, inline="always")
+def _gather_tile(means2d, conics, opacities, feats, ids, start, n):
+    """Copy a tile's n Gaussians (list entries start..start+n) into contiguous arrays:
+    mean x, y; conic a, b, c; opacity; sigma cutoff; features [n,K]."""
+    K = feats.shape[1]
+    dtype = feats.dtype
+    lx = np.empty(n, dtype)
+    ly = np.empty(n, dtype)
+    la = np.empty(n, dtype)
+    lb = np.empty(n, dtype)
+    lc = np.empty(n, dtype)
+    lo = np.empty(n, dtype)
+    ls = np.empty(n, dtype)
+    lf = np.empty((n, K), dtype)
+    for k in range(n):
+        g = ids[start + k]
+        ls[k] = _sigma_cutoff(opacities[g])
+        lx[k] = means2d[g, 0]
+        ly[k] = means2d[g, 1]
+        la[k] = conics[g, 0]
+        lb[k] = conics[g, 1]
+        lc[k] = conics[g, 2]
+        lo[k] = opacities[g]
+        for ch in range(K):
+            lf[k, ch] = feats[g, ch]
+    return lx, ly, la, lb, lc, lo, ls, lf
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
     """Alpha-composite features front to back.
@@ -56,25 +84,7 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
             continue
         ty = t // tiles_x
         tx = t - ty * tiles_x
-        lx = np.empty(n, dtype)
-        ly = np.empty(n, dtype)
-        la = np.empty(n, dtype)
-        lb = np.empty(n, dtype)
-        lc = np.empty(n, dtype)
-        lo = np.empty(n, dtype)
-        ls = np.empty(n, dtype)
-        lf = np.empty((n, K), dtype)
-        for k in range(n):
-            g = ids[start + k]
-            ls[k] = _sigma_cutoff(opacities[g])
-            lx[k] = means2d[g, 0]
-            ly[k] = means2d[g, 1]
-            la[k] = conics[g, 0]
-            lb[k] = conics[g, 1]
-            lc[k] = conics[g, 2]
-            lo[k] = opacities[g]
-            for ch in range(K):
-                lf[k, ch] = feats[g, ch]
+        lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
         acc = np.zeros(K, dtype)
         sig = np.empty(n, dtype)
         for py in range(ty * tile, min((ty + 1) * tile, height)):
@@ -124,25 +134,7 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
             continue
         ty = t // tiles_x
         tx = t - ty * tiles_x
-        lx = np.empty(n, dtype)
-        ly = np.empty(n, dtype)
-        la = np.empty(n, dtype)
-        lb = np.empty(n, dtype)
-        lc = np.empty(n, dtype)
-        lo = np.empty(n, dtype)
-        ls = np.empty(n, dtype)
-        lf = np.empty((n, K), dtype)
-        for k in range(n):
-            g = ids[start + k]
-            ls[k] = _sigma_cutoff(opacities[g])
-            lx[k] = means2d[g, 0]
-            ly[k] = means2d[g, 1]
-            la[k] = conics[g, 0]
-            lb[k] = conics[g, 1]
-            lc[k] = conics[g, 2]
-            lo[k] = opacities[g]
-            for ch in range(K):
-                lf[k, ch] = feats[g, ch]
+        lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
         rec = np.zeros(K, dtype)
         gpix = np.zeros(K, dtype)
         sig = np.empty(n, dtype)

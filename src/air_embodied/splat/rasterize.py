@@ -180,19 +180,24 @@ def rasterization(
             render_normals=render_normals, tile_size=tile_size,
         )
 
-    finite = (
-        torch.isfinite(means).all(-1) & torch.isfinite(quats).all(-1) & torch.isfinite(scales).all(-1)
-        & torch.isfinite(opacities) & (quats.detach().norm(dim=-1) > 0)
-    )
-    col_dims = tuple(range(1, colors.ndim)) if colors.shape[0] == means.shape[0] else (0, 2)
-    finite = finite & torch.isfinite(colors).all(dim=col_dims[-1]).all(dim=col_dims[0]) if colors.ndim == 3 else finite & torch.isfinite(colors).all(-1)
+    N = means.shape[0]
+    def rows(t: Tensor, axis: int = 0) -> Tensor:  # [N] True where every entry of the Gaussian is finite
+        t = t.detach().movedim(axis, 0)
+        return torch.isfinite(t.reshape(N, -1)).all(1) if N > 0 else torch.ones(0, dtype=torch.bool)
+
+    finite = rows(means) & rows(quats) & rows(scales) & rows(opacities) & (quats.detach().norm(dim=-1) > 0)
+    finite &= rows(colors, 1 if (sh_degree is None and colors.ndim == 3) else 0)
     if features is not None:
-        finite = finite & (torch.isfinite(features).all(-1) if features.ndim == 2 else torch.isfinite(features).all(-1).all(0))
+        finite &= rows(features, 1 if features.ndim == 3 else 0)
+    all_finite = bool(finite.all())
     fin3 = finite[:, None]
-    means_s = torch.where(fin3, means, torch.zeros_like(means))
-    quats_s = torch.where(fin3, quats, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype))
-    scales_s = torch.where(fin3, scales, torch.full_like(scales, 1e-3))
-    opac_s = torch.where(finite, opacities, torch.zeros_like(opacities)).clamp(0.0, 1.0)
+    if all_finite:  # the common case: no sanitising ops in the autograd graph
+        means_s, quats_s, scales_s, opac_s = means, quats, scales, opacities.clamp(0.0, 1.0)
+    else:  # replace bad Gaussians by harmless ones that finite=False then culls
+        means_s = torch.where(fin3, means, torch.zeros_like(means))
+        quats_s = torch.where(fin3, quats, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype))
+        scales_s = torch.where(fin3, scales, torch.full_like(scales, 1e-3))
+        opac_s = torch.where(finite, opacities, torch.zeros_like(opacities)).clamp(0.0, 1.0)
     rotmats = quat_to_rotmat(quats_s)
 
     C = viewmats.shape[0]
@@ -205,7 +210,8 @@ def rasterization(
         else:
             campos = torch.linalg.inv(viewmats[ci])[:3, 3]
             col = torch.clamp_min(eval_sh(sh_degree, colors, means_s - campos) + 0.5, 0.0)
-        col = torch.where(fin3, col, torch.zeros_like(col))
+        if not all_finite:
+            col = torch.where(fin3, col, torch.zeros_like(col))
         parts = [col]
         if render_depth:
             parts.append(proj.depths[:, None])
@@ -213,7 +219,7 @@ def rasterization(
             parts.append(proj.normals)
         if features is not None:
             f = features if features.ndim == 2 else features[ci]
-            parts.append(torch.where(fin3, f, torch.zeros_like(f)))
+            parts.append(f if all_finite else torch.where(fin3, f, torch.zeros_like(f)))
         feats = torch.cat(parts, dim=-1)
         with torch.no_grad():
             bins = bin_gaussians(proj.means2d.detach().cpu().double().numpy(), proj.depths.detach().cpu().double().numpy(), proj.radii.cpu().numpy(), width, height, tile_size)

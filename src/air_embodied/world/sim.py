@@ -411,6 +411,27 @@ class SimWorld:
         mesh.apply_transform(self.object_pose())
         return mesh
 
+    def object_record(self, folder) -> dict:
+        """object.json contents: mesh path, scale, offset and 4x4 world pose, so anyone can
+        check captured depth against the mesh. Procedural meshes are written to
+        ``folder/object/``."""
+        from pathlib import Path
+
+        from .objects import save_obj
+
+        self._require()
+        obj = self.obj
+        if obj.source.startswith("procedural:"):
+            mesh_path = save_obj(obj, Path(folder) / "object", stem=obj.name)
+            note = "procedural object, mesh written in its object frame"
+        else:
+            mesh_path = Path(obj.source)
+            note = "object frame = file vertices x scale + offset (bottom centre of the bounding box at the origin)"
+        return {
+            "name": obj.name, "mesh_path": str(mesh_path), "scale": obj.scale,
+            "offset": obj.meta.get("offset", [0.0, 0.0, 0.0]), "pose": self.object_pose().tolist(), "units": "m", "note": note,
+        }
+
     def render_object_only(self, poses: np.ndarray, background: tuple[float, float, float] | None = None):
         """Renders of the object alone (no table, no robot) at its current pose, against a
         fixed background: a list of (rgb, depth, mask), one per camera pose [N,4,4]."""

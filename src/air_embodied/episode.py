@@ -205,24 +205,24 @@ class Episode:
         return last_model + 1
 
     # ---------------------------------------------------------------- pieces
+    def _colored_points(self, v: View) -> tuple[np.ndarray, np.ndarray]:
+        """World points [M,3] and colours [M,3] of a view's object pixels with depth."""
+        depth, mask = v.depth.numpy(), v.mask.numpy()
+        return backproject(depth, self.K, v.c2w.numpy(), mask), v.rgb.numpy()[mask & (depth > 0)]
+
     def _new_trainer(self, views: list[View]) -> Trainer:
-        pts, cols = [], []
-        for v in views:
-            p = backproject(v.depth.numpy(), self.K, v.c2w.numpy(), v.mask.numpy())
-            m = v.mask.numpy() & (v.depth.numpy() > 0)
-            pts.append(p)
-            cols.append(v.rgb.numpy()[m])
-        pts, cols = np.concatenate(pts), np.concatenate(cols)
+        pc = [self._colored_points(v) for v in views]
+        pts, cols = np.concatenate([p for p, _ in pc]), np.concatenate([c for _, c in pc])
         sel = np.random.default_rng(self.cfg.seed).permutation(len(pts))[: self.p.init_points]
         g = from_points(pts[sel], cols[sel], sh_degree=self.p.sh_degree, opacity=0.3)
         tr = Trainer(g, TrainConfig(seed=self.cfg.seed, sh_degree_interval=200), scene_scale=self.radius)
         return tr
 
     def _grow(self, v: View) -> int:
-        p = backproject(v.depth.numpy(), self.K, v.c2w.numpy(), v.mask.numpy())
+        """Seed Gaussians from the view's depth where the model has none within grow_dist."""
+        p, cols = self._colored_points(v)
         if len(p) == 0:
             return 0
-        cols = v.rgb.numpy()[v.mask.numpy() & (v.depth.numpy() > 0)]
         d, _ = cKDTree(self.trainer.gaussians.means.detach().numpy()).query(p)
         far = np.flatnonzero(d > self.p.grow_dist)
         if len(far) == 0:
@@ -319,7 +319,7 @@ class Episode:
                 f.write(json.dumps(self.steps[0]) + "\n")
             self.planner.reset(self._context(0))
         else:
-            if not self.planner.state_dict() and self.cfg.planner == "uniform":
+            if len(self.steps) == 1 and not self._pending:  # died before the first planned view
                 self.planner.reset(self._context(0))
             for v, rec in zip(self._pending, self._pending_records):
                 self._train_step(v, rec, rec.get("select_s", 0.0))

@@ -123,6 +123,25 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, 
         raise ValueError(f"features must be [N,F] or [C,N,F], got {tuple(features.shape)}")
 
 
+def _finite_rows(t: Tensor, n: int, axis: int = 0) -> Tensor:
+    """[n] bool: every entry belonging to Gaussian i (index along ``axis``) is finite."""
+    if n == 0:
+        return torch.ones(0, dtype=torch.bool)
+    return torch.isfinite(t.detach().movedim(axis, 0).reshape(n, -1)).all(1)
+
+
+def _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degree) -> Tensor:
+    """[N] bool: Gaussians whose parameters, colours and features are all finite and whose
+    quaternion is non-zero."""
+    n = means.shape[0]
+    ok = _finite_rows(means, n) & _finite_rows(quats, n) & _finite_rows(scales, n) & _finite_rows(opacities, n)
+    ok &= quats.detach().norm(dim=-1) > 0
+    ok &= _finite_rows(colors, n, 1 if (sh_degree is None and colors.ndim == 3) else 0)
+    if features is not None:
+        ok &= _finite_rows(features, n, 1 if features.ndim == 3 else 0)
+    return ok
+
+
 def rasterization(
     means: Tensor,
     quats: Tensor,
@@ -180,15 +199,7 @@ def rasterization(
             render_normals=render_normals, tile_size=tile_size,
         )
 
-    N = means.shape[0]
-    def rows(t: Tensor, axis: int = 0) -> Tensor:  # [N] True where every entry of the Gaussian is finite
-        t = t.detach().movedim(axis, 0)
-        return torch.isfinite(t.reshape(N, -1)).all(1) if N > 0 else torch.ones(0, dtype=torch.bool)
-
-    finite = rows(means) & rows(quats) & rows(scales) & rows(opacities) & (quats.detach().norm(dim=-1) > 0)
-    finite &= rows(colors, 1 if (sh_degree is None and colors.ndim == 3) else 0)
-    if features is not None:
-        finite &= rows(features, 1 if features.ndim == 3 else 0)
+    finite = _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degree)
     all_finite = bool(finite.all())
     fin3 = finite[:, None]
     if all_finite:  # the common case: no sanitising ops in the autograd graph

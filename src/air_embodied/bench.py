@@ -59,6 +59,7 @@ def _fmt(vals: list, key: str) -> str:
 def summarise(results: list[dict], out: Path) -> str:
     """Markdown table + CSV; distances in mm, ACR in %."""
     rows = []
+    results = [dict(r, object=_slug(r["object"])) for r in results]
     objects = sorted({r["object"] for r in results})
     planners = list(dict.fromkeys(r["planner"] for r in results))
     for obj in objects + ["all"]:
@@ -77,7 +78,11 @@ def summarise(results: list[dict], out: Path) -> str:
             vals = [[r[k] for r in rs if r[k] is not None] for k in METRICS]
             w.writerow([obj, pl, len(rs)] + [float(np.mean(v)) if v else "" for v in vals] + [float(np.std(v)) if v else "" for v in vals])
     table = "\n".join(lines)
-    (out / "results.md").write_text(f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; mean ± std over seeds.\n\n{table}\n")
+    (out / "results.md").write_text(
+        f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views. "
+        "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
+        f"{table}\n"
+    )
     return table
 
 

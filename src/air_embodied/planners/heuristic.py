@@ -48,7 +48,7 @@ class UniformPlanner(Planner):
         out = []
         for _ in range(k):
             nxt = next((i for i in self.plan if ctx.available[i] and i not in [a.candidate for a in out]), None)
-            if nxt is None:  # planned poses used up or failed: nearest available to the plan's next
+            if nxt is None:  # every planned pose used or failed: the first available candidate
                 idx = np.flatnonzero(ctx.available)
                 if len(idx) == 0:
                     break

@@ -85,6 +85,8 @@ class SimWorld:
         at home and the object at ``pose`` (4x4 world; default: on the table at
         ``scene.object_xy``), and let it settle."""
         c = self.cfg
+        if self.m is not None:
+            self.close()  # a previous scene's renderers hold GL contexts
         self.obj = get_object(obj) if isinstance(obj, str) else obj
         scene_cfg = c.scene
         if c.pose_error == "exact" and not scene_cfg.gravity_compensation:
@@ -459,6 +461,9 @@ class SimWorld:
         return out
 
     def close(self) -> None:
+        """Release the offscreen renderers (GL contexts)."""
         for r in (getattr(self, "_renderer", None), self._obj_scene[2] if getattr(self, "_obj_scene", None) else None):
             if r is not None:
                 r.close()
+        self._renderer = None
+        self._obj_scene = None

@@ -34,18 +34,20 @@ class _Killed(Exception):
     pass
 
 
-@pytest.mark.parametrize("kill_in", ["train", "capture"])
+@pytest.mark.parametrize("kill_in", ["train", "capture", "initial"])
 def test_killed_run_resumes_to_the_same_final_state(tmp_path, monkeypatch, kill_in):
     cfg = EpisodeConfig(object="tall_box", planner="random", views=7, profile="smoke", seed=4)
     ref = run_episode(cfg, tmp_path / "ref", progress=False)
 
-    # kill after the 6th view was captured: during its training, or right after capture
-    target = "_train_step" if kill_in == "train" else "_grow"
+    # kill after the 6th view was captured (during its training, or right after capture),
+    # or after 2 of the 4 initial views
+    target = {"train": "_train_step", "capture": "_grow", "initial": "_capture"}[kill_in]
+    at = 2 if kill_in == "initial" else 6
     orig = getattr(Episode, target)
     calls = {"n": 0}
 
     def dying(self, *a, **k):
-        if len(self.writer) == 6:
+        if len(self.writer) == at:
             calls["n"] += 1
             raise _Killed()
         return orig(self, *a, **k)
@@ -55,7 +57,7 @@ def test_killed_run_resumes_to_the_same_final_state(tmp_path, monkeypatch, kill_
         run_episode(cfg, tmp_path / "run", progress=False)
     monkeypatch.setattr(Episode, target, orig)
     frames_before = len(json.loads((tmp_path / "run/capture/transforms.json").read_text())["frames"])
-    assert frames_before == 6
+    assert frames_before == at
     again = run_episode(cfg, tmp_path / "run", progress=False)
     assert len(json.loads((tmp_path / "run/capture/transforms.json").read_text())["frames"]) == 7  # nothing re-captured
     a, b = load_ply(tmp_path / "ref/gaussians.ply"), load_ply(tmp_path / "run/gaussians.ply")

@@ -193,6 +193,7 @@ class Episode:
         self.rng.bit_generator.state = st["rng"]
         self.available = st["available"]
         views = [_frame_view(fr, cap, self.K) for fr, cap in zip(frames, caps)]
+        self._on_disk = (views, caps)
         if last_model < self.cfg.n_initial - 1:  # died during the initial views
             return -n_frames
         ck = torch.load(models[-1], weights_only=False)
@@ -290,13 +291,11 @@ class Episode:
 
         cfg = self.cfg
         self._pending, self._pending_records = [], []
+        self._on_disk: tuple[list[View], list[dict]] = ([], [])
         done = self._resume()
-        if done <= 0:  # fresh start (or died during the initial captures)
-            n_have = -done
+        if done <= 0:  # fresh start (or died during the initial captures: reuse those frames)
             init_idx = farthest_point_order(self.candidates[:, :3, 3], cfg.n_initial + 8, start=int(np.random.default_rng(cfg.seed).integers(len(self.candidates))))
-            frames, _ = load_frames(self.out / "capture") if n_have else ([], None)
-            caps = [pickle.loads((self.out / "checkpoints" / f"capture_{i:03d}.pkl").read_bytes()) for i in range(n_have)]
-            views = [_frame_view(fr, cap, self.K) for fr, cap in zip(frames, caps)]
+            views, caps = list(self._on_disk[0]), self._on_disk[1]
             for i in init_idx:
                 if len(views) >= cfg.n_initial:
                     break

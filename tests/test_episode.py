@@ -5,70 +5,117 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
 from air_embodied.episode import Episode, EpisodeConfig, run_episode
 from air_embodied.splat.ply import load_ply
 
-KEYS = ("psnr", "ssim", "lpips", "accuracy", "completeness", "chamfer", "fscore", "acr", "n_views", "wall_s", "curve")
+KEYS = ("psnr", "ssim", "lpips", "psnr_below", "ssim_below", "accuracy", "completeness", "completeness_bottom", "chamfer", "fscore", "acr", "n_views", "wall_s", "curve",
+        "manipulations", "motion_cost", "registration_error_mm", "registration_error_deg", "failed_views", "stop_reason")
+QUIET = dict(progress=False, log=lambda *a: None)
 
 
 @pytest.mark.parametrize("planner", ["random", "uniform", "uncertainty", "fisherrf"])
 def test_smoke_episode_beats_the_initial_views(tmp_path, planner):
-    m = run_episode(EpisodeConfig(object="tall_box", planner=planner, views=8, profile="smoke"), tmp_path / planner, progress=False)
+    m = run_episode(EpisodeConfig(object="tall_box", planner=planner, views=8, profile="smoke"), tmp_path / planner, **QUIET)
     for k in KEYS:
         assert k in m
-    assert m["n_views"] == 8
+    assert m["n_views"] == 8 and m["stop_reason"] is None
     assert m["curve"][0]["n_views"] == 4 and m["curve"][-1]["n_views"] == 8
-    assert m["curve"][-1]["psnr"] > m["curve"][0]["psnr"], m["curve"]
+    # more than the initial views alone give: better images and geometry
+    assert m["curve"][-1]["psnr"] > m["curve"][0]["psnr"] + 0.3, m["curve"]
     assert m["lpips"] is None or 0 <= m["lpips"] <= 1
-    assert 0 < m["chamfer"] < 0.02 and 0 < m["fscore"] <= 1
+    assert 0 < m["chamfer"] < 0.005 and 0.5 < m["fscore"] <= 1
+    assert m["manipulations"] == [] and m["registration_error_mm"] is None
     out = tmp_path / planner
-    for f in ("metrics.json", "gaussians.ply", "curve.png", "renders.png", "capture/transforms.json", "capture/object.json", "steps.jsonl"):
+    for f in ("metrics.json", "gaussians.ply", "curve.png", "renders.png", "capture/transforms.json", "capture/object.json", "steps.jsonl", "estimates.jsonl"):
         assert (out / f).exists(), f
-    assert len(json.loads((out / "capture/transforms.json").read_text())["frames"]) == 8
+    frames = json.loads((out / "capture/transforms.json").read_text())["frames"]
+    assert len(frames) == 8
+    steps = [json.loads(line) for line in (out / "steps.jsonl").read_text().splitlines()]
+    # the cost of every motion is recorded, and the totals are their sum
+    assert abs(sum(s["cost"]["joint_rad"] for s in steps if "cost" in s) - m["motion_cost"]["joint_rad"]) < 1e-6
+    assert m["motion_cost"]["joint_rad"] > 0 and m["motion_cost"]["tool_m"] > 0 and m["motion_cost"]["time_s"] > 0
+
+
+def test_initial_views_chamfer_is_worse_than_a_full_episode(tmp_path):
+    """The episode's geometry figure is sensitive to the added views (not just the start)."""
+    short = run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=5, profile="smoke"), tmp_path / "short", **QUIET)
+    full = run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=10, profile="smoke"), tmp_path / "full", **QUIET)
+    assert full["completeness"] < short["completeness"] and full["psnr"] > short["psnr"]
 
 
 class _Killed(Exception):
     pass
 
 
-@pytest.mark.parametrize("kill_in", ["train", "capture", "initial"])
-def test_killed_run_resumes_to_the_same_final_state(tmp_path, monkeypatch, kill_in):
-    cfg = EpisodeConfig(object="tall_box", planner="random", views=7, profile="smoke", seed=4)
-    ref = run_episode(cfg, tmp_path / "ref", progress=False)
-
-    # kill after the 6th view was captured (during its training, or right after capture),
-    # or after 2 of the 4 initial views
-    target = {"train": "_train_step", "capture": "_grow", "initial": "_capture"}[kill_in]
-    at = 2 if kill_in == "initial" else 6
-    orig = getattr(Episode, target)
-    calls = {"n": 0}
+def _kill_once(monkeypatch, owner, name: str, when):
+    """Make ``owner.name`` raise _Killed the first time ``when(self)`` holds at a call."""
+    orig = getattr(owner, name)
+    fired = {"n": 0}
 
     def dying(self, *a, **k):
-        if len(self.writer) == at:
-            calls["n"] += 1
-            raise _Killed()
+        if not fired["n"] and when(self, *a):
+            fired["n"] += 1
+            raise _Killed(name)
         return orig(self, *a, **k)
 
-    monkeypatch.setattr(Episode, target, dying)
+    monkeypatch.setattr(owner, name, dying)
+    return lambda: monkeypatch.setattr(owner, name, orig)
+
+
+def count_calls(monkeypatch, owner, name: str) -> dict:
+    orig = getattr(owner, name)
+    calls = {"n": 0}
+
+    def counted(self, *a, **k):
+        calls["n"] += 1
+        return orig(self, *a, **k)
+
+    monkeypatch.setattr(owner, name, counted)
+    return calls
+
+
+def assert_same_run(a: dict, b: dict, dir_a, dir_b) -> None:
+    for k in ("psnr", "ssim", "psnr_below", "chamfer", "fscore", "completeness_bottom", "acr", "n_views", "registration_error_mm", "motion_cost"):
+        assert a[k] == b[k], k
+    assert [c["psnr"] for c in a["curve"]] == [c["psnr"] for c in b["curve"]]
+    pa, pb = load_ply(dir_a / "gaussians.ply"), load_ply(dir_b / "gaussians.ply")
+    for k, v in pa.params().items():
+        assert torch.equal(v, getattr(pb, k)), k
+    fa = json.loads((dir_a / "capture/transforms.json").read_text())["frames"]
+    fb = json.loads((dir_b / "capture/transforms.json").read_text())["frames"]
+    assert len(fa) == len(fb) and all(np.array_equal(x["transform_matrix"], y["transform_matrix"]) for x, y in zip(fa, fb))
+
+
+@pytest.mark.parametrize("kill_in", ["train", "window", "initial"])
+def test_killed_run_resumes_to_the_same_final_state(tmp_path, monkeypatch, kill_in):
+    from air_embodied.dataset import DatasetWriter
+    from air_embodied.splat.trainer import Trainer
+    from air_embodied.world import SimWorld
+
+    cfg = EpisodeConfig(object="tall_box", planner="random", views=7, profile="smoke", seed=4)
+    ref = run_episode(cfg, tmp_path / "ref", **QUIET)
+    if kill_in == "train":  # while training on the 6th view
+        restore = _kill_once(monkeypatch, Trainer, "train", lambda self, *a: len(self.views) == 6)
+    elif kill_in == "window":  # the capture is journaled, its frame not yet in the dataset
+        restore = _kill_once(monkeypatch, DatasetWriter, "add", lambda self, *a: len(self) == 5)
+    else:  # after 2 of the initial views
+        restore = _kill_once(monkeypatch, SimWorld, "move_camera", lambda self, *a: len(list((tmp_path / "run" / "journal").glob("*capture*"))) == 2)
     with pytest.raises(_Killed):
-        run_episode(cfg, tmp_path / "run", progress=False)
-    monkeypatch.setattr(Episode, target, orig)
-    frames_before = len(json.loads((tmp_path / "run/capture/transforms.json").read_text())["frames"])
-    assert frames_before == at
-    again = run_episode(cfg, tmp_path / "run", progress=False)
-    assert len(json.loads((tmp_path / "run/capture/transforms.json").read_text())["frames"]) == 7  # nothing re-captured
-    a, b = load_ply(tmp_path / "ref/gaussians.ply"), load_ply(tmp_path / "run/gaussians.ply")
-    for k, v in a.params().items():
-        assert torch.equal(v, getattr(b, k)), k
-    for k in ("psnr", "ssim", "chamfer", "fscore", "acr"):
-        assert again[k] == ref[k], k
-    assert [c["psnr"] for c in again["curve"]] == [c["psnr"] for c in ref["curve"]]
+        run_episode(cfg, tmp_path / "run", **QUIET)
+    restore()
+    journal = lambda d: len(list((d / "journal").glob("*capture*")))
+    done = journal(tmp_path / "run")
+    calls = count_calls(monkeypatch, SimWorld, "move_camera")
+    again = run_episode(cfg, tmp_path / "run", **QUIET)
+    assert calls["n"] == journal(tmp_path / "ref") - done  # nothing captured before the kill is captured again
+    assert_same_run(ref, again, tmp_path / "ref", tmp_path / "run")
 
 
 def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
-    run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=5, profile="smoke"), tmp_path, progress=False)
+    run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=5, profile="smoke"), tmp_path, **QUIET)
     with pytest.raises(ValueError, match="different run"):
         Episode(EpisodeConfig(object="tall_box", planner="random", views=5, profile="smoke"), tmp_path, progress=False)

@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-METRICS = ("psnr", "ssim", "lpips", "accuracy", "completeness", "chamfer", "fscore", "acr", "wall_s", "select_s_mean")
+METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "wall_s", "select_s_mean")
+HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "wall (s)", "select (s/step)")
+MM = ("accuracy", "completeness", "chamfer", "completeness_bottom")
 
 
 @dataclass
@@ -28,6 +30,7 @@ class BenchConfig:
     views: int = 20
     profile: str = "default"
     workers: int = 1
+    manipulations: int = 2
 
 
 def _slug(obj: str) -> str:
@@ -35,7 +38,7 @@ def _slug(obj: str) -> str:
 
 
 def _one(job: tuple) -> dict:
-    obj, planner, seed, views, profile, out = job
+    obj, planner, seed, views, profile, manipulations, out = job
     metrics_path = Path(out) / "metrics.json"
     if metrics_path.exists():
         return json.loads(metrics_path.read_text())
@@ -44,14 +47,14 @@ def _one(job: tuple) -> dict:
     torch.set_num_threads(1 if int(os.environ.get("AIR_BENCH_WORKERS", "1")) > 1 else torch.get_num_threads())
     from .episode import EpisodeConfig, run_episode
 
-    return run_episode(EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile), out, progress=False)
+    return run_episode(EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile, manipulations=manipulations), out, progress=False)
 
 
 def _fmt(vals: list, key: str) -> str:
     v = [x for x in vals if x is not None]
     if not v:
         return "n/a"
-    scale, nd = (1000.0, 2) if key in ("accuracy", "completeness", "chamfer") else (1.0, 3 if key in ("ssim", "lpips", "fscore") else 2)
+    scale, nd = (1000.0, 2) if key in MM else (1.0, 3 if key in ("ssim", "lpips", "fscore") else 2)
     m, s = float(np.mean(v)) * scale, float(np.std(v)) * scale
     return f"{m:.{nd}f} ± {s:.{nd}f}" if len(v) > 1 else f"{m:.{nd}f}"
 
@@ -59,7 +62,7 @@ def _fmt(vals: list, key: str) -> str:
 def summarise(results: list[dict], out: Path) -> str:
     """Markdown table + CSV; distances in mm, ACR in %."""
     rows = []
-    results = [dict(r, object=_slug(r["object"])) for r in results]
+    results = [dict(r, object=_slug(r["object"]), motion_time_s=(r.get("motion_cost") or {}).get("time_s")) for r in results]
     objects = sorted({r["object"] for r in results})
     planners = list(dict.fromkeys(r["planner"] for r in results))
     for obj in objects + ["all"]:
@@ -67,19 +70,20 @@ def summarise(results: list[dict], out: Path) -> str:
             rs = [r for r in results if r["planner"] == pl and (obj == "all" or r["object"] == obj)]
             if rs:
                 rows.append((obj, pl, rs))
-    head = "| object | planner | PSNR↑ | SSIM↑ | LPIPS↓ | Acc↓ (mm) | Comp↓ (mm) | Chamfer↓ (mm) | F-score↑ | ACR↑ (%) | wall (s) | select (s/step) |"
-    lines = [head, "|" + "---|" * 12]
+    head = "| object | planner | " + " | ".join(HEADERS) + " |"
+    lines = [head, "|" + "---|" * (2 + len(HEADERS))]
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["object", "planner", "n"] + [f"{k}_mean" for k in METRICS] + [f"{k}_std" for k in METRICS])
         for obj, pl, rs in rows:
-            cells = [_fmt([r[k] for r in rs], k) for k in METRICS]
+            cells = [_fmt([r.get(k) for r in rs], k) for k in METRICS]
             lines.append(f"| {obj} | {pl} | " + " | ".join(cells) + " |")
-            vals = [[r[k] for r in rs if r[k] is not None] for k in METRICS]
+            vals = [[r[k] for r in rs if r.get(k) is not None] for k in METRICS]
             w.writerow([obj, pl, len(rs)] + [float(np.mean(v)) if v else "" for v in vals] + [float(np.std(v)) if v else "" for v in vals])
     table = "\n".join(lines)
     (out / "results.md").write_text(
-        f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views. "
+        f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; PSNR below: test views below the object's centre; "
+        "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration error after a manipulation; motion: robot time. "
         "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
         f"{table}\n"
     )
@@ -110,7 +114,7 @@ def plot_curves(results: list[dict], out: Path) -> None:
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(o, p, s, cfg.views, cfg.profile, str(out / _slug(o) / p / f"seed{s}")) for o in cfg.objects for p in cfg.planners for s in cfg.seeds]
+    jobs = [(o, p, s, cfg.views, cfg.profile, cfg.manipulations, str(out / _slug(o) / p / f"seed{s}")) for o in cfg.objects for p in cfg.planners for s in cfg.seeds]
     from tqdm import tqdm
 
     results = []

@@ -54,21 +54,28 @@ def cmd_capture(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, run_episode
 
-    cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error)
+    cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations)
     m = run_episode(cfg, args.out, progress=not args.quiet)
     lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
     print(
         f"{m['planner']} on {m['object']} ({m['n_views']} views, {m['wall_s']:.0f} s): PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, LPIPS {lp}, "
         f"Chamfer {m['chamfer'] * 1000:.2f} mm, F-score@{m['fscore_tau'] * 1000:.0f}mm {m['fscore']:.3f}, ACR {m['acr']:.2f}%"
     )
-    print(f"results in {args.out}: metrics.json, gaussians.ply, mesh.ply, curve.png, renders.png")
+    for mv in m["manipulations"]:
+        err = "" if mv.get("registration_error_mm") is None else f", registration error {mv['registration_error_mm']:.1f} mm / {mv['registration_error_deg']:.2f} deg"
+        print(f"{mv['kind']} after {mv['at_view']} views: {mv['outcome']}{err}")
+    if m["psnr_below"] is not None:
+        print(f"from below the object's centre: PSNR {m['psnr_below']:.2f} dB; Completeness of the bottom faces {m['completeness_bottom'] * 1000:.2f} mm; motion {m['motion_cost']['time_s']:.0f} s of robot time")
+    if m["stop_reason"]:
+        print(f"stopped early: {m['stop_reason']}")
+    print(f"results in {args.out}: metrics.json, steps.jsonl, estimates.jsonl, gaussians.ply, mesh.ply, curve.png, renders.png")
     return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import BenchConfig, run_bench
 
-    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers), args.out)
+    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, manipulations=args.manipulations), args.out)
     return 0
 
 
@@ -93,8 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_capture)
     r = sub.add_parser("run", help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation")
     r.add_argument("--object", default="tall_box", help="built-in object name or path to a textured mesh / dataset folder")
-    r.add_argument("--planner", default="uncertainty", help="random | uniform | uncertainty | fisherrf")
-    r.add_argument("--views", type=int, default=12, help="total view budget including the 4 initial views")
+    r.add_argument("--planner", default="uncertainty", help="random | uniform | uniform-knock | uncertainty | fisherrf")
+    r.add_argument("--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views")
+    r.add_argument("--manipulations", type=int, default=2, help="manipulation budget (separate from the views)")
     r.add_argument("--out", default="runs/demo", help="run directory (an interrupted run here is resumed)")
     r.add_argument("--profile", choices=["smoke", "default"], default="smoke")
     r.add_argument("--seed", type=int, default=0)
@@ -106,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--planners", nargs="+", default=["random", "uniform", "uncertainty", "fisherrf"])
     b.add_argument("--seeds", nargs="+", type=int, default=[0])
     b.add_argument("--views", type=int, default=20)
+    b.add_argument("--manipulations", type=int, default=2)
     b.add_argument("--profile", choices=["smoke", "default"], default="default")
     b.add_argument("--workers", type=int, default=1, help="episodes in parallel processes")
     b.add_argument("--out", required=True)
@@ -119,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     _setup_env()
     args = build_parser().parse_args(argv)
     from .dataset import DatasetError
+    from .episode import EpisodeError, JournalError
     from .world.objects import ObjectError
     from .world.scene import MenagerieError
 
@@ -136,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     try:
         return int(args.func(args) or 0)
-    except (ObjectError, DatasetError, MenagerieError, RuntimeError, ValueError) as e:
+    except (ObjectError, DatasetError, MenagerieError, EpisodeError, JournalError, RuntimeError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -99,8 +99,10 @@ class DatasetWriter:
     def __len__(self) -> int:
         return len(self.data["frames"])
 
-    def add(self, rgb: np.ndarray, depth: np.ndarray | None, mask: np.ndarray | None, c2w: np.ndarray, c2w_commanded: np.ndarray | None = None, extra: dict | None = None) -> int:
-        """Write one frame; returns its index."""
+    def add(self, rgb: np.ndarray, depth: np.ndarray | None, mask: np.ndarray | None, c2w: np.ndarray, c2w_commanded: np.ndarray | None = None, extra: dict | None = None, world_c2w: np.ndarray | None = None) -> int:
+        """Write one frame; returns its index. ``c2w`` is the pose in the dataset's frame;
+        ``world_c2w``, when that frame is not the world (an object frame), the world pose
+        (written as ``world_transform_matrix``, same convention)."""
         i = len(self)
         name = f"frame_{i:05d}.png"
         Image.fromarray(encode_rgb(rgb)).save(self.root / "images" / name)
@@ -111,6 +113,8 @@ class DatasetWriter:
         if mask is not None:
             Image.fromarray(np.asarray(mask, dtype=np.uint8) * 255).save(self.root / "masks" / name)
             fr["mask_path"] = f"masks/{name}"
+        if world_c2w is not None:
+            fr["world_transform_matrix"] = (np.asarray(world_c2w) @ _GL).tolist()
         if c2w_commanded is not None:
             fr["commanded_transform_matrix"] = (np.asarray(c2w_commanded) @ _GL).tolist()
         if extra:

@@ -1,24 +1,28 @@
 """The planner interface: given the model, the candidates and the budget, choose actions.
 
-Planners see observations (through the trainer's views), the model and candidate poses,
-and return actions; they never touch the world. The AIR agent (a later planner) will
-also return ``ManipulationAction``s and may see the object move.
+Planners see observations (through the trainer's views), the model, the perceived
+object and candidate poses, and return actions; they never touch the world or its ground
+truth. Everything is in the object frame (the world frame as it was when the object was
+first seen) except where a field says otherwise; ``T_world_object`` is the robot's
+current estimate of where that frame is now.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
-from typing import ClassVar, Union
+from dataclasses import dataclass, field
+from typing import Callable, ClassVar, Union
 
 import numpy as np
 
+from ..perception import ObjectEstimate
 from ..splat.trainer import Trainer
 
 
 @dataclass
 class ViewAction:
-    """Move the camera to ``c2w`` ([4,4] OpenCV); ``candidate`` indexes the candidate set."""
+    """Move the camera to ``c2w`` ([4,4] OpenCV, object frame); ``candidate`` indexes the
+    candidate set."""
 
     c2w: np.ndarray
     candidate: int | None = None
@@ -27,10 +31,15 @@ class ViewAction:
 
 @dataclass
 class ManipulationAction:
-    """Execute tool-centre-point ``waypoints`` [M,4,4] (e.g. knock the object over)."""
+    """Execute tool-centre-point ``waypoints`` [M,4,4] in the **world** frame (e.g. knock
+    the object over). kind: "knock_over" | "push"; expected_tilt_deg: the tilt the
+    planner expects (> 45: a topple); direction: horizontal push direction (world)."""
 
     waypoints: np.ndarray
+    kind: str = "knock_over"
     reason: str = ""
+    expected_tilt_deg: float = 90.0
+    direction: np.ndarray | None = None
 
 
 Action = Union[ViewAction, ManipulationAction]
@@ -40,10 +49,15 @@ Action = Union[ViewAction, ManipulationAction]
 class PlanContext:
     """What a planner may look at.
 
-    candidates [M,4,4] reachable camera poses; available [M] bool (not used, not failed);
-    trainer: the model and the views so far; K [3,3], width, height: the camera used for
-    scoring; center [3], radius: the object's bounding sphere (m, world); budget_left:
-    views still to capture; rng: the planner's random generator; step: index of the pick.
+    candidates [M,4,4] camera poses (object frame); available [M] bool (reachable now, not
+    used, not failed); trainer: the model and the views so far (object frame); K [3,3],
+    width, height: the camera used for scoring; center [3], radius: the perceived object's
+    bounding sphere (m, object frame); budget_left: views still to capture; rng: the
+    planner's random generator; step: index of the pick. estimate: the perceived object
+    (object frame); T_world_object [4,4]: the estimated object-to-world transform;
+    manipulations_left: manipulation budget; views_total: the whole view budget;
+    can_execute(waypoints_world) -> bool: the robot's own kinematic check of a TCP path;
+    table_z: the support height in the world.
     """
 
     candidates: np.ndarray
@@ -57,10 +71,21 @@ class PlanContext:
     budget_left: int
     rng: np.random.Generator
     step: int
+    estimate: ObjectEstimate | None = None
+    T_world_object: np.ndarray = field(default_factory=lambda: np.eye(4))
+    manipulations_left: int = 0
+    views_total: int = 0
+    can_execute: Callable[[np.ndarray], bool] | None = None
+    table_z: float = 0.0
+    manipulations_done: int = 0
 
 
 class Planner(ABC):
+    """``note``: a line the planner leaves for the run log after a call (why it did or did
+    not do something); the episode records and clears it."""
+
     name: ClassVar[str] = ""
+    note: str = ""
 
     def reset(self, ctx: PlanContext) -> None:
         """Called once, after the initial views, before the first ``select``."""
@@ -68,6 +93,10 @@ class Planner(ABC):
     @abstractmethod
     def select(self, ctx: PlanContext, k: int = 1) -> list[Action]:
         """Choose up to ``k`` actions."""
+
+    def object_moved(self, ctx: PlanContext) -> None:
+        """Called after a manipulation was executed and the object re-perceived; ``ctx``
+        holds the new availability of the candidates."""
 
     def state_dict(self) -> dict:
         return {}

@@ -19,10 +19,32 @@ class RandomPlanner(Planner):
         return [ViewAction(ctx.candidates[i], int(i)) for i in pick]
 
 
+def spread_plan(taken: np.ndarray, candidates: np.ndarray, available: np.ndarray, n: int) -> list[int]:
+    """Indices of ``n`` available candidates in farthest-point order from the positions
+    [T,3] already taken (each pick is the available candidate farthest from all earlier)."""
+    idx = np.flatnonzero(available)
+    if len(idx) == 0 or n <= 0:
+        return []
+    pos = candidates[idx, :3, 3]
+    d = np.min(np.linalg.norm(pos[:, None] - taken[None], axis=-1), axis=1) if len(taken) else np.full(len(idx), np.inf)
+    plan: list[int] = []
+    while len(plan) < min(n, len(idx)):
+        j = int(np.argmax(np.where(np.isin(idx, plan), -1.0, d)))
+        plan.append(int(idx[j]))
+        d = np.minimum(d, np.linalg.norm(pos - pos[j], axis=1))
+    return plan
+
+
+def _taken_positions(ctx: PlanContext) -> np.ndarray:
+    return np.stack([np.asarray(v.c2w)[:3, 3] for v in ctx.trainer.views])
+
+
 @register
 class UniformPlanner(Planner):
     """A fixed trajectory of the budget's size, spread evenly over the candidates
-    (farthest-point order starting from the initial views), independent of the model."""
+    (farthest-point order from the views already taken), independent of the model. After
+    the object moves, the rest of the trajectory is planned again the same way over the
+    candidates that are reachable then."""
 
     name = "uniform"
 
@@ -30,29 +52,20 @@ class UniformPlanner(Planner):
         self.plan: list[int] = []
 
     def reset(self, ctx: PlanContext) -> None:
-        views = np.stack([v.c2w.numpy() if hasattr(v.c2w, "numpy") else v.c2w for v in ctx.trainer.views])[:, :3, 3]
-        cand = ctx.candidates[:, :3, 3]
-        pts = np.concatenate([views, cand])
-        # farthest-point order seeded with the initial views: start from view 0 and
-        # force the other initial views in first
-        order = list(range(len(views)))
-        d = np.min(np.linalg.norm(pts[:, None] - views[None], axis=-1), axis=1)
-        while len(order) < len(views) + min(ctx.budget_left, len(cand)):
-            d_c = np.where(np.isin(np.arange(len(pts)), order), -1, d)
-            i = int(d_c.argmax())
-            order.append(i)
-            d = np.minimum(d, np.linalg.norm(pts - pts[i], axis=1))
-        self.plan = [i - len(views) for i in order[len(views):]]
+        self.plan = spread_plan(_taken_positions(ctx), ctx.candidates, ctx.available, ctx.budget_left)
+
+    def object_moved(self, ctx: PlanContext) -> None:
+        self.reset(ctx)
 
     def select(self, ctx: PlanContext, k: int = 1) -> list[ViewAction]:
         out = []
         for _ in range(k):
             nxt = next((i for i in self.plan if ctx.available[i] and i not in [a.candidate for a in out]), None)
-            if nxt is None:  # every planned pose used or failed: the first available candidate
-                idx = np.flatnonzero(ctx.available)
-                if len(idx) == 0:
+            if nxt is None:  # every planned pose used or failed: the farthest available one
+                rest = spread_plan(_taken_positions(ctx), ctx.candidates, ctx.available, 1)
+                if not rest:
                     break
-                nxt = int(idx[0])
+                nxt = rest[0]
             out.append(ViewAction(ctx.candidates[nxt], nxt))
         return out
 
@@ -61,3 +74,36 @@ class UniformPlanner(Planner):
 
     def load_state_dict(self, state: dict) -> None:
         self.plan = list(state.get("plan", []))
+
+
+@register
+class UniformKnockPlanner(UniformPlanner):
+    """Uniform views; once half the view budget is spent, one scripted knock-over if the
+    perceived geometry says the object can topple (``planners.knock``), then Uniform's
+    spread again in the object frame, which now reaches the newly exposed face. A
+    mechanical control: manipulation without any reasoning."""
+
+    name = "uniform-knock"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.decided = False
+
+    def select(self, ctx: PlanContext, k: int = 1) -> list:
+        from .knock import knock_over_action
+
+        if not self.decided and ctx.manipulations_left > 0 and ctx.views_total - ctx.budget_left >= ctx.views_total / 2:
+            self.decided = True
+            action, why = knock_over_action(ctx)
+            if action is not None:
+                self.note = f"knock over: {action.reason}"
+                return [action]
+            self.note = f"no knock-over: {why}"
+        return super().select(ctx, k)
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "decided": self.decided}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.decided = bool(state.get("decided", False))

@@ -60,20 +60,13 @@ class Gaussians:
     def to(self, device: torch.device | str) -> "Gaussians":
         return Gaussians(**{k: v.to(device) for k, v in self.params().items()})
 
-    def transform(self, T: Tensor) -> "Gaussians":
-        """Rigidly move the Gaussians by a 4x4 world transform (rotation + translation).
+    def transform(self, T) -> "Gaussians":
+        """A detached copy rigidly moved by the 4x4 transform ``T``: means, rotations and
+        SH bands of every degree (see ``ops.rigid_transform``; ``Trainer.transform`` also
+        carries the optimizer state)."""
+        from .ops import rigid_transform  # local: ops imports this module
 
-        SH bands above degree 0 are left as they are (exact only for degree 0)."""
-        from .projection import quat_to_rotmat  # local: avoids a cycle at import time
-
-        T = T.to(self.means)
-        R, t = T[:3, :3], T[:3, 3]
-        means = self.means.detach() @ R.T + t
-        rot = R @ quat_to_rotmat(self.quats.detach())
-        quats = rotmat_to_quat(rot)
-        p = self.detach()
-        p.means, p.quats = means, quats
-        return p
+        return rigid_transform(self, T)
 
 
 def rotmat_to_quat(R: Tensor) -> Tensor:

@@ -303,6 +303,18 @@ class Trainer:
         self._reset_stats()
 
     @torch.no_grad()
+    def transform(self, T) -> None:
+        """Move the model rigidly by the 4x4 transform ``T`` (e.g. to follow an object the
+        robot moved), carrying Adam's moments along (``ops.transform_optimizer``). The
+        training views are not moved: give them in the new frame."""
+        from .ops import rigid_transform, transform_optimizer
+
+        new = rigid_transform(self.g, T)
+        new = Gaussians(**{k: v.requires_grad_(True) for k, v in new.params().items()})
+        transform_optimizer(self.opt, self.g, new, T, self.g.sh_degree)
+        self.g = new
+
+    @torch.no_grad()
     def add_gaussians(self, new: Gaussians) -> None:
         """Append Gaussians (e.g. seeded from a new view's depth); Adam starts them at zero."""
         if new.shN.shape[1] != self.g.shN.shape[1]:

@@ -24,6 +24,23 @@ class Failure(str, enum.Enum):
 
 
 @dataclass
+class MotionCost:
+    """What a motion cost (paper eq. 1): joint-space path length (rad, sum of the L2 norms
+    of the measured joint steps), Cartesian path of the tool centre point (m) and
+    execution time (s of robot time, settling included)."""
+
+    joint_rad: float = 0.0
+    tool_m: float = 0.0
+    time_s: float = 0.0
+
+    def __add__(self, other: "MotionCost") -> "MotionCost":
+        return MotionCost(self.joint_rad + other.joint_rad, self.tool_m + other.tool_m, self.time_s + other.time_s)
+
+    def as_dict(self) -> dict:
+        return {"joint_rad": self.joint_rad, "tool_m": self.tool_m, "time_s": self.time_s}
+
+
+@dataclass
 class Observation:
     """One RGB-D capture.
 
@@ -31,8 +48,8 @@ class Observation:
     mask [H,W] bool (object pixels); K [3,3] float64; c2w [4,4] float64 achieved pose as
     the robot reports it (forward kinematics of measured joints, OpenCV camera);
     c2w_commanded [4,4] the requested pose; joints [6] rad; robot_mask [H,W] bool: pixels
-    showing the robot itself (known from its own model), which may hide the object.
-    On failure the images are None and the robot has not moved.
+    showing the robot itself (known from its own model), which may hide the object;
+    cost: what the motion cost. On failure the images are None and the robot has not moved.
     """
 
     success: bool
@@ -48,6 +65,7 @@ class Observation:
     failure: Failure | None = None
     detail: str = ""
     timings: dict = field(default_factory=dict)
+    cost: MotionCost = field(default_factory=MotionCost)
 
     @property
     def pose_error(self) -> tuple[float, float]:
@@ -61,7 +79,14 @@ class Observation:
 
 @dataclass
 class ManipulationResult:
-    """Outcome of an end-effector trajectory: object pose before and after (4x4 world)."""
+    """Outcome of an end-effector trajectory.
+
+    success: every waypoint was reached; waypoints_done: how many; settled: the scene came
+    to rest within the timeout, after settle_s s; cost: what the motion cost.
+    object_before / object_after: the object's true 4x4 world pose, known only in
+    simulation: for evaluation and tests, never for planners (the robot learns the
+    outcome by re-perceiving the object).
+    """
 
     success: bool
     object_before: np.ndarray
@@ -69,6 +94,9 @@ class ManipulationResult:
     failure: Failure | None = None
     detail: str = ""
     waypoints_done: int = 0
+    settled: bool = True
+    settle_s: float = 0.0
+    cost: MotionCost = field(default_factory=MotionCost)
 
     @property
     def tilt_deg(self) -> float:
@@ -82,6 +110,12 @@ class ManipulationResult:
 
 
 class World(Protocol):
+    """What the episode uses of a robot with a camera (a real-robot adapter implements
+    these). ``get_state`` / ``set_state`` make runs resumable; on a real robot they hold
+    whatever the adapter needs to continue (it cannot rewind the physical world)."""
+
+    table_z: float  # height of the support surface in the world frame, m
+
     def reset(self, obj, pose: np.ndarray | None = None, seed: int = 0) -> None: ...
 
     def move_camera(self, c2w: np.ndarray) -> Observation: ...
@@ -90,6 +124,24 @@ class World(Protocol):
 
     def reachable(self, poses: np.ndarray) -> np.ndarray: ...
 
+    def tcp_reachable(self, waypoints: np.ndarray) -> bool: ...
+
     def execute_trajectory(self, waypoints: np.ndarray, gripper_closed: bool = True) -> ManipulationResult: ...
 
+    def joints(self) -> np.ndarray: ...
+
+    def get_state(self) -> dict: ...
+
+    def set_state(self, state: dict) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class GroundTruth(Protocol):
+    """Simulation-only access to the truth, for evaluation and for tests of estimates."""
+
     def object_pose(self) -> np.ndarray: ...
+
+    def object_mesh_world(self): ...
+
+    def render_object_only(self, poses: np.ndarray, background=None) -> list: ...

@@ -14,7 +14,8 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from .base import Failure, ManipulationResult, Observation
+from ..geometry import check_rigid
+from .base import Failure, ManipulationResult, MotionCost, Observation
 from .camera import CameraConfig
 from .ik import IKConfig, SiteIK
 from .objects import TexturedMesh, get_object
@@ -36,6 +37,12 @@ class WorldConfig:
     object_clearance: float = 0.02  # m the robot keeps from the object when moving the camera
     # (servos lag the planned joint path by millimetres to centimetres)
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)  # for object-only renders
+    # after a manipulation: wait until the object moves slower than these (m/s, rad/s) for
+    # settle_hold s, at most settle_timeout s
+    settle_speed: float = 0.005
+    settle_angular: float = 0.05
+    settle_hold: float = 0.2
+    settle_timeout: float = 3.0
 
     def __post_init__(self) -> None:
         if self.pose_error not in ("realistic", "exact"):
@@ -61,18 +68,12 @@ def _renderer(m: mujoco.MjModel, cam: CameraConfig) -> mujoco.Renderer:
         ) from e
 
 
-def _check_pose(T: np.ndarray, name: str = "pose") -> str | None:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        return f"{name} must be a finite 4x4 matrix"
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
-        return f"{name} rotation is not a proper rotation matrix"
-    return None
 
 
 class SimWorld:
     """A MuJoCo tabletop with a UR5e and a wrist RGB-D camera (see module docstring)."""
+
+    table_z = 0.0  # the table top is the world's z = 0
 
     def __init__(self, config: WorldConfig | None = None) -> None:
         self.cfg = config or WorldConfig()
@@ -120,7 +121,7 @@ class SimWorld:
         if pose is None:
             pose = np.eye(4)
             pose[:2, 3] = scene_cfg.object_xy
-        err = _check_pose(pose, "object pose")
+        err = check_rigid(pose, "object pose")
         if err:
             raise ValueError(err)
         self._set_object_pose(pose, lift=0.002)
@@ -158,10 +159,15 @@ class SimWorld:
         mujoco.mj_step(self.m, self.d, nstep=n)
 
     # ------------------------------------------------------------------ kinematics
-    def object_pose(self) -> np.ndarray:
-        """4x4 world pose of the object frame (bottom centre of its bounding box at rest)."""
-        self._require()
+    def _object_pose(self) -> np.ndarray:
         return _pose(self.d.xpos[self.obj_body], self.d.xmat[self.obj_body])
+
+    def object_pose(self) -> np.ndarray:
+        """Ground truth: 4x4 world pose of the object frame (bottom centre of its bounding
+        box at rest). For evaluation and tests; the world's own motion code uses it
+        privately, planners never."""
+        self._require()
+        return self._object_pose()
 
     def joints(self) -> np.ndarray:
         self._require()
@@ -213,11 +219,11 @@ class SimWorld:
                 return hit
         return None
 
-    def _solve(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False) -> tuple[np.ndarray | None, Failure | None, str]:
+    def _solve(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, Failure | None, str]:
         shoulder = self.d.xpos[self.m.body("shoulder_link").id]
         if np.linalg.norm(T_site[:3, 3] - shoulder) > REACH:
             return None, Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
-        q, ep, er = self.ik.solve(T_site, q_from, self.d.qpos, self.rng, extra_seeds=[HOME_Q], restarts=restarts)
+        q, ep, er = self.ik.solve(T_site, q_from, self.d.qpos, self.rng if rng is None else rng, extra_seeds=[HOME_Q], restarts=restarts)
         if q is None:
             return None, Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
         hit = self._collides(q, ignore_object)
@@ -234,34 +240,46 @@ class SimWorld:
         inv = np.linalg.inv(self.T_site_cam)
         q_now = self.joints()
         for i, c2w in enumerate(poses):
-            if _check_pose(c2w) is None and c2w[2, 3] > 0.02:
+            if check_rigid(c2w) is None and c2w[2, 3] > 0.02:
                 q, fail, _ = self._solve(c2w @ inv, q_now, restarts=restarts)
                 out[i] = q is not None
         return out
 
     # ------------------------------------------------------------------ motion
-    def _drive(self, q_target: np.ndarray, grip: float | None = None) -> None:
+    def _drive(self, q_target: np.ndarray, grip: float | None = None) -> MotionCost:
         """Servo the arm along a straight joint-space line to q_target, then settle."""
         q0 = self.d.ctrl[self.arm_act].copy()
         dur = max(float(np.abs(q_target - q0).max()) / self.cfg.joint_speed, 0.05)
         n = max(1, int(dur / self.m.opt.timestep))
         if grip is not None:
             self.d.ctrl[self.grip_act] = grip
+        mujoco.mj_forward(self.m, self.d)  # positions of this state, also right after set_state
+        q_prev, p_prev = self.joints(), self._tcp_position()
+        joint, tool = 0.0, 0.0
         for k in range(1, n + 1):
             self.d.ctrl[self.arm_act] = q0 + (k / n) * (q_target - q0)
             mujoco.mj_step(self.m, self.d)
+            q, p = self.d.qpos[self.arm_q], self._tcp_position()
+            joint += float(np.linalg.norm(q - q_prev))
+            tool += float(np.linalg.norm(p - p_prev))
+            q_prev, p_prev = q.copy(), p
         self._step(self.cfg.settle_time)
         if self.cfg.pose_error == "exact":
             self.d.qpos[self.arm_q] = q_target
             self.d.qvel[:] = 0
             mujoco.mj_forward(self.m, self.d)
+        return MotionCost(joint, tool, n * self.m.opt.timestep + self.cfg.settle_time)
+
+    def _tcp_position(self) -> np.ndarray:
+        s = self.ik.site
+        return self.d.site_xpos[s] + self.d.site_xmat[s].reshape(3, 3)[:, 2] * TCP_OFFSET
 
     def _via_points(self) -> list[np.ndarray]:
         """Intermediate configurations for detours: home, and the camera 0.4 m above the object."""
         if getattr(self, "_via", None) is None:
             from .camera import look_at
 
-            c = self.object_pose()[:3, 3]
+            c = self._object_pose()[:3, 3]
             above = look_at(c + [0.0, 0.0, 0.4], c, up=(1.0, 0.0, 0.0))
             q, _, _ = self._solve(above @ np.linalg.inv(self.T_site_cam), HOME_Q)
             self._via = [HOME_Q] + ([q] if q is not None else [])
@@ -277,7 +295,7 @@ class SimWorld:
         self._require()
         t0 = time.perf_counter()
         c2w = np.asarray(c2w, dtype=np.float64)
-        err = _check_pose(c2w, "camera pose")
+        err = check_rigid(c2w, "camera pose")
         if err:
             return Observation(success=False, c2w_commanded=c2w, failure=Failure.INVALID, detail=err)
         if c2w[2, 3] < 0.02:
@@ -296,46 +314,109 @@ class SimWorld:
                     break
             else:
                 return Observation(success=False, c2w_commanded=c2w, failure=Failure.COLLISION, detail=f"every path collides ({hit})")
-        obj_before = self.object_pose()
+        obj_before = self._object_pose()
+        cost = MotionCost()
         for w in via + [q]:
-            self._drive(w)
+            cost = cost + self._drive(w)
         t_move = time.perf_counter()
         obs = self.capture(commanded=c2w)
-        moved = float(np.linalg.norm(self.object_pose()[:3, 3] - obj_before[:3, 3]))
+        obs.cost = cost
+        moved = float(np.linalg.norm(self._object_pose()[:3, 3] - obj_before[:3, 3]))
         if moved > 0.005:
             obs.object_moved = moved
             obs.detail = f"the object moved {moved * 1000:.0f} mm during the motion"
         obs.timings.update(ik_s=t_ik - t0, motion_s=t_move - t_ik, total_s=time.perf_counter() - t0)
         return obs
 
-    def execute_trajectory(self, waypoints: np.ndarray, gripper_closed: bool = True) -> ManipulationResult:
-        """Move the tool centre point (between the fingertips; tool z = approach axis)
-        through ``waypoints`` [M,4,4] world poses, contact with the object allowed."""
-        self._require()
-        before = self.object_pose()
-        wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 4, 4)
+    def _tcp_configs(self, waypoints: np.ndarray) -> tuple[list[np.ndarray], int, Failure | None, str]:
+        """Joint configurations for TCP waypoints [M,4,4], stopping at the first that fails.
+
+        The arm reaches the first waypoint (the stand-off) keeping clear of the object, by
+        a detour if need be, as when moving the camera; from there on contact with the
+        object is allowed (that is the manipulation) but not with the table or itself.
+        Returns (configurations to drive through, how many of them are a detour, failure, detail)."""
         tcp = np.eye(4)
         tcp[2, 3] = TCP_OFFSET
         inv_tcp = np.linalg.inv(tcp)
-        grip = 255.0 if gripper_closed else 0.0
+        q_prev = self.joints()
+        wps = np.asarray(waypoints, dtype=np.float64)
+        # IK restarts seeded by the request itself: the check and the execution agree
+        rng = np.random.default_rng(np.frombuffer(np.round(np.concatenate([wps.ravel(), q_prev]), 6).tobytes(), dtype=np.uint32))
+        qs: list[np.ndarray] = []
+        detour = 0
+        for i, T in enumerate(np.asarray(waypoints, dtype=np.float64).reshape(-1, 4, 4)):
+            err = check_rigid(T, f"waypoint {i}")
+            if err:
+                return qs, detour, Failure.INVALID, err
+            free = i == 0
+            q, fail, detail = self._solve(T @ inv_tcp, q_prev, ignore_object=not free, rng=rng)
+            if q is None:
+                return qs, detour, fail, f"waypoint {i}: {detail}"
+            hit = self._path_collision(q_prev, q, ignore_object=not free)
+            if hit and free:
+                via = next((w for w in self._via_points() if not self._path_collision(q_prev, w) and not self._path_collision(w, q)), None)
+                if via is not None:
+                    qs.append(via)
+                    detour, hit = 1, None
+            if hit:
+                return qs, detour, Failure.COLLISION, f"waypoint {i}: {hit}"
+            qs.append(q)
+            q_prev = q
+        return qs, detour, None, ""
+
+    def tcp_reachable(self, waypoints: np.ndarray) -> bool:
+        """Whether every TCP waypoint [M,4,4] has an IK solution joined to the previous one
+        (the first to the arm's configuration now) by a path free of the table and of the
+        robot itself. Nothing moves; the object is assumed not in the way."""
+        self._require()
+        saved = self.get_state()
+        self._close_gripper(255.0)  # as execute_trajectory does before it plans
+        _, _, fail, _ = self._tcp_configs(waypoints)
+        self.set_state(saved)
+        return fail is None
+
+    def _close_gripper(self, grip: float) -> MotionCost:
         self.d.ctrl[self.grip_act] = grip
         self._step(0.3)
-        q_prev = self.joints()
-        for i, T in enumerate(wps):
-            err = _check_pose(T, f"waypoint {i}")
-            if err:
-                return ManipulationResult(False, before, self.object_pose(), Failure.INVALID, err, i)
-            q, fail, detail = self._solve(T @ inv_tcp, q_prev, ignore_object=True)
-            if q is None:
-                return ManipulationResult(False, before, self.object_pose(), fail, f"waypoint {i}: {detail}", i)
-            hit = self._path_collision(q_prev, q, ignore_object=True)
-            if hit:
-                return ManipulationResult(False, before, self.object_pose(), Failure.COLLISION, f"waypoint {i}: {hit}", i)
-            self._drive(q, grip)
-            q_prev = q
-        self._step(1.0)  # let the object come to rest
+        return MotionCost(time_s=0.3)
+
+    def execute_trajectory(self, waypoints: np.ndarray, gripper_closed: bool = True) -> ManipulationResult:
+        """Move the tool centre point (between the fingertips; tool z = approach axis)
+        through ``waypoints`` [M,4,4] world poses, contact with the object allowed, then
+        wait until the object has settled (``settle_*`` in the config)."""
+        self._require()
+        before = self._object_pose()
+        saved = self.get_state()
+        cost = self._close_gripper(255.0 if gripper_closed else 0.0)
+        qs, detour, fail, detail = self._tcp_configs(waypoints)
+        if fail is not None and len(qs) - detour < 2:  # reaching the stand-off alone touches nothing: do not move
+            self.set_state(saved)
+            return ManipulationResult(False, before, self._object_pose(), fail, detail, 0, cost=MotionCost())
+        for q in qs:
+            cost = cost + self._drive(q)
+        settled, settle_s = self._settle()
+        cost = cost + MotionCost(time_s=settle_s)
         self._via = None  # the detour above the object follows the object
-        return ManipulationResult(True, before, self.object_pose(), None, "", len(wps))
+        return ManipulationResult(fail is None, before, self._object_pose(), fail, detail, len(qs) - detour, settled, settle_s, cost)
+
+    def _settle(self) -> tuple[bool, float]:
+        """Step until the object is slower than the thresholds for ``settle_hold`` s."""
+        c = self.cfg
+        dof = self.m.joint("object_joint").dofadr[0]
+        dt = self.m.opt.timestep
+        still, t = 0.0, 0.0
+        chunk = max(1, int(round(0.02 / dt)))
+        while t < c.settle_timeout:
+            mujoco.mj_step(self.m, self.d, nstep=chunk)
+            t += chunk * dt
+            v = self.d.qvel[dof : dof + 6]
+            if np.linalg.norm(v[:3]) < c.settle_speed and np.linalg.norm(v[3:]) < c.settle_angular:
+                still += chunk * dt
+                if still >= c.settle_hold:
+                    return True, t
+            else:
+                still = 0.0
+        return False, t
 
     def get_state(self) -> dict:
         """Everything needed to continue the simulation bit for bit (for resumable runs)."""
@@ -343,13 +424,14 @@ class SimWorld:
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         st = np.zeros(mujoco.mj_stateSize(self.m, spec))
         mujoco.mj_getState(self.m, self.d, st, spec)
-        return {"mj_state": st, "rng": self.rng.bit_generator.state}
+        return {"mj_state": st, "rng": self.rng.bit_generator.state, "via": None if self._via is None else [q.copy() for q in self._via]}
 
     def set_state(self, state: dict) -> None:
         self._require()
         mujoco.mj_setState(self.m, self.d, np.asarray(state["mj_state"], dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(self.m, self.d)
         self.rng.bit_generator.state = state["rng"]
+        self._via = None if state.get("via") is None else [np.array(q) for q in state["via"]]
 
     def step_physics(self, seconds: float) -> None:
         """Advance the simulation (the arm holds its targets)."""
@@ -410,7 +492,7 @@ class SimWorld:
         """Ground-truth mesh (trimesh) at the object's current pose, world frame, m."""
         self._require()
         mesh = self.obj.trimesh()
-        mesh.apply_transform(self.object_pose())
+        mesh.apply_transform(self._object_pose())
         return mesh
 
     def object_record(self, folder) -> dict:
@@ -431,7 +513,7 @@ class SimWorld:
             note = "object frame = file vertices x scale + offset (bottom centre of the bounding box at the origin)"
         return {
             "name": obj.name, "mesh_path": str(mesh_path), "scale": obj.scale,
-            "offset": obj.meta.get("offset", [0.0, 0.0, 0.0]), "pose": self.object_pose().tolist(), "units": "m", "note": note,
+            "offset": obj.meta.get("offset", [0.0, 0.0, 0.0]), "pose": self._object_pose().tolist(), "units": "m", "note": note,
         }
 
     def render_object_only(self, poses: np.ndarray, background: tuple[float, float, float] | None = None):
@@ -445,7 +527,7 @@ class SimWorld:
             self._obj_scene = (m, d, r, m.body_mocapid[m.body("object").id], m.body_mocapid[m.body("free_cam_body").id], m.camera("free_cam").id, m.geom("object_geom").id)
         m, d, r, obj_mocap, cam_mocap, cam, geom = self._obj_scene
         bg = np.asarray(background if background is not None else self.cfg.background, dtype=np.float32)
-        T = self.object_pose()
+        T = self._object_pose()
         q = np.zeros(4)
         mujoco.mju_mat2Quat(q, T[:3, :3].ravel())
         d.mocap_pos[obj_mocap] = T[:3, 3]

@@ -4,25 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import fibonacci_sphere, look_at
-
-
-def sphere_poses(center, radius: float, n: int, min_elev_deg: float = 10.0, max_elev_deg: float = 75.0, seed: int | None = None) -> np.ndarray:
-    """[n,4,4] OpenCV camera poses on a sphere band, all looking at ``center``."""
-    pts = fibonacci_sphere(n, radius, center, min_elev_deg, max_elev_deg, seed=seed)
-    return np.stack([look_at(p, center) for p in pts])
-
-
-def farthest_point_order(positions: np.ndarray, k: int, start: int = 0) -> np.ndarray:
-    """Indices of ``k`` positions [N,3] chosen greedily to be far from each other."""
-    k = min(k, len(positions))
-    chosen = [start]
-    d = np.linalg.norm(positions - positions[start], axis=1)
-    while len(chosen) < k:
-        i = int(d.argmax())
-        chosen.append(i)
-        d = np.minimum(d, np.linalg.norm(positions - positions[i], axis=1))
-    return np.asarray(chosen)
+from ..geometry import farthest_point_order, sphere_poses  # noqa: F401  (re-exported)
 
 
 def spread_views(world, n: int, radii=(0.3, 0.4), seed: int = 0) -> np.ndarray:

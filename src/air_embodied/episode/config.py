@@ -1,0 +1,75 @@
+"""What an episode runs: the profile (its cost) and the configuration (its protocol)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Everything that sets an episode's cost. ``smoke`` is for tests (<= 60 s here);
+    ``default`` is the benchmark protocol (a 20-view episode <= 10 min here)."""
+
+    name: str
+    resolution: int
+    init_iters: int
+    iters_per_view: int
+    n_candidates: int  # per radius, on the viewing band 10-75 deg above the object's centre
+    init_points: int
+    grow_points: int  # at most this many Gaussians seeded per new view
+    grow_dist: float  # m: depth points farther than this from any Gaussian seed new ones
+    n_test_views: int
+    curve_views: int  # test views used for the per-step curve
+    score_resolution: int  # image side for planner scoring renders
+    tsdf_voxel: float  # m
+    sh_degree: int = 1
+    fisher_samples: int = 2
+
+
+PROFILES = {
+    "smoke": Profile("smoke", resolution=64, init_iters=150, iters_per_view=25, n_candidates=24, init_points=1500, grow_points=300, grow_dist=0.004, n_test_views=24, curve_views=6, score_resolution=32, tsdf_voxel=0.004, sh_degree=0, fisher_samples=1),
+    "default": Profile("default", resolution=128, init_iters=600, iters_per_view=150, n_candidates=80, init_points=5000, grow_points=1500, grow_dist=0.003, n_test_views=120, curve_views=12, score_resolution=64, tsdf_voxel=0.002, sh_degree=1, fisher_samples=2),
+}
+
+
+@dataclass
+class EpisodeConfig:
+    """The protocol of one episode (DESIGN §6-7).
+
+    views: total view budget, initial and re-perception views included. manipulations:
+    the separate budget of manipulations. workspace_xy: where on the table the object is
+    known to be (m, world), the only prior the robot has; everything else about the
+    object is perceived. reperception_views: captures after each manipulation (a search
+    view from above, then views around the object's new place). candidate_radii: viewing
+    distances of the candidate views (m, from the estimated centre); candidate_elev_deg:
+    their band of elevations in the object frame (the part below the table becomes
+    reachable once the object is turned over).
+    """
+
+    object: str = "tall_box"
+    planner: str = "uniform"
+    views: int = 20
+    seed: int = 0
+    profile: str = "smoke"
+    pose_error: str = "realistic"
+    n_initial: int = 4
+    manipulations: int = 2
+    reperception_views: int = 3
+    workspace_xy: tuple[float, float] = (0.45, 0.0)
+    test_radius: float = 0.25  # m
+    candidate_radii: tuple[float, float] = (0.25, 0.35)  # m
+    candidate_elev_deg: tuple[float, float] = (-75.0, 75.0)
+    fscore_tau: float = 0.005  # m
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise ValueError(f"unknown profile {self.profile!r}; choose {', '.join(PROFILES)}")
+        if self.views <= self.n_initial:
+            raise ValueError(f"--views must exceed the {self.n_initial} initial views, got {self.views}")
+        if self.manipulations < 0:
+            raise ValueError(f"--manipulations must be >= 0, got {self.manipulations}")
+        if self.reperception_views < 1:
+            raise ValueError(f"reperception_views must be >= 1, got {self.reperception_views}")
+        self.workspace_xy = tuple(float(v) for v in self.workspace_xy)
+        self.candidate_radii = tuple(float(v) for v in self.candidate_radii)
+        self.candidate_elev_deg = tuple(float(v) for v in self.candidate_elev_deg)

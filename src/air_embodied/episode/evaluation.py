@@ -1,0 +1,135 @@
+"""Evaluation of an episode against the simulator's ground truth (the only place the
+episode reads it).
+
+The object frame is the world frame as it was when the object was first seen, so the
+object's initial true pose places the ground truth in it. Test views lie on a full
+sphere around the object (also from below) in that frame; ground-truth renders show the
+object alone at its initial pose; geometry is scored against the mesh at that pose. A
+model that learned faces revealed by a manipulation, with a correct registration, scores
+them; a wrong registration shows up as worse metrics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..eval.geometry import point_metrics, sample_surface, tsdf_fusion, tsdf_mesh
+from ..eval.images import LPIPS, psnr, ssim
+from ..geometry import inverse, pose_error, random_sphere_poses
+from .config import EpisodeConfig, Profile
+
+BOTTOM_NORMAL_Z = -0.7  # a face "points downward" when its unit normal's z is below this (within ~45 deg of straight down)
+
+
+@dataclass
+class Renders:
+    """The model seen from the test views: rgb [N,H,W,3], depth [N,H,W], alpha [N,H,W]."""
+
+    rgb: list
+    depth: list
+    alpha: list
+
+
+class Evaluation:
+    """Ground truth for one episode, fixed at setup (the object at its initial pose).
+
+    test_poses [N,4,4] (object frame); below [N] bool: test views below the object's
+    centre; gt: object-only renders (rgb, depth, mask) per test view; gt_mesh: trimesh in
+    the object frame.
+    """
+
+    def __init__(self, world, cfg: EpisodeConfig, profile: Profile) -> None:
+        self.world, self.cfg, self.p = world, cfg, profile
+        self.T_world_object0 = world.object_pose()  # true pose when first seen
+        self.gt_mesh = world.object_mesh_world()  # world at that time = the object frame
+        lo, hi = self.gt_mesh.bounds
+        self.center = (lo + hi) / 2
+        self.radius = float(np.linalg.norm(hi - lo) / 2) * 1.1
+        self.test_poses = random_sphere_poses(profile.n_test_views, cfg.test_radius, self.center, seed=1000 + cfg.seed)
+        self.below = self.test_poses[:, 2, 3] < self.center[2]
+        self.curve_idx = np.linspace(0, len(self.test_poses) - 1, profile.curve_views).round().astype(int)
+        self.gt = world.render_object_only(self.test_poses)
+        down = self.gt_mesh.face_normals[:, 2] < BOTTOM_NORMAL_Z
+        self.bottom_points = self._sample_faces(np.flatnonzero(down), 20_000)
+
+    def _sample_faces(self, faces: np.ndarray, n: int) -> np.ndarray:
+        if len(faces) == 0:
+            return np.zeros((0, 3))
+        sub = self.gt_mesh.submesh([faces], append=True)
+        return sample_surface(sub, n, seed=3)
+
+    # ---------------------------------------------------------------- during the run
+    def registration_error(self, T_world_object_est: np.ndarray) -> tuple[float, float]:
+        """(mm, deg): the estimated object-to-world transform against the true motion of
+        the object since it was first seen, measured at the object's centre."""
+        T_true = self.world.object_pose() @ inverse(self.T_world_object0)
+        e_t, e_r = pose_error(T_world_object_est, T_true, at=self.center)
+        return e_t * 1000, float(np.degrees(e_r))
+
+    def true_motion(self, before: np.ndarray, after: np.ndarray) -> dict:
+        """Ground-truth tilt (deg) and displacement (m) of a manipulation, for the log."""
+        c = float(np.clip(before[:3, 2] @ after[:3, 2], -1, 1))
+        return {"true_tilt_deg": float(np.degrees(np.arccos(c))), "true_displacement_m": float(np.linalg.norm(after[:3, 3] - before[:3, 3]))}
+
+    def curve_quality(self, render) -> dict:
+        """Mean PSNR over the curve subset of the test views; ``render(c2w) -> (rgb, depth, alpha)``."""
+        return {"psnr": float(np.mean([psnr(render(self.test_poses[i])[0], self.gt[i][0]) for i in self.curve_idx]))}
+
+    # ---------------------------------------------------------------- at the end
+    def final(self, render, K: np.ndarray, log=print) -> tuple[dict, Renders, object]:
+        """Image and geometry metrics over all test views: (metrics, renders, TSDF mesh)."""
+        lp = LPIPS()
+        out = [render(c) for c in self.test_poses]
+        r = Renders([o[0] for o in out], [o[1] for o in out], [o[2] for o in out])
+        ps = np.array([psnr(a, g[0]) for a, g in zip(r.rgb, self.gt)])
+        ss = np.array([ssim(a, g[0]) for a, g in zip(r.rgb, self.gt)])
+        lpv = [lp(a, g[0]) for a, g in zip(r.rgb, self.gt)] if lp.available else None
+        if not lp.available:
+            log(f"LPIPS: n/a ({lp.reason})")
+        depths = [np.where(a > 0.5, d, 0.0) for d, a in zip(r.depth, r.alpha)]
+        tsdf, w, origin = tsdf_fusion(depths, list(self.test_poses), K, self.center, self.radius * 1.2, self.p.tsdf_voxel)
+        mesh = tsdf_mesh(tsdf, w, origin, self.p.tsdf_voxel)
+        rec = sample_surface(mesh, 50_000, seed=1)
+        geo = point_metrics(rec, sample_surface(self.gt_mesh, 50_000, seed=2), tau=self.cfg.fscore_tau)
+        if len(self.bottom_points) and len(rec):
+            comp_bottom = float(cKDTree(rec).query(self.bottom_points)[0].mean())
+        else:
+            comp_bottom = None if not len(self.bottom_points) else float("inf")
+        below = self.below
+        m = {
+            "psnr": float(ps.mean()), "ssim": float(ss.mean()), "lpips": float(np.mean(lpv)) if lpv else None,
+            "psnr_below": float(ps[below].mean()) if below.any() else None, "ssim_below": float(ss[below].mean()) if below.any() else None,
+            "n_test_below": int(below.sum()),
+            "accuracy": geo.accuracy, "completeness": geo.completeness, "chamfer": geo.chamfer, "fscore": geo.fscore, "fscore_tau": geo.tau,
+            "completeness_bottom": comp_bottom,
+        }
+        return m, r, mesh
+
+    def plots(self, renders: Renders, metrics: dict, out) -> None:
+        """curve.png (quality vs views) and renders.png (model above, ground truth below)."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from PIL import Image
+
+        c = metrics["curve"]
+        fig, ax = plt.subplots(figsize=(4, 3), dpi=100)
+        ax.plot([e["n_views"] for e in c], [e["psnr"] for e in c], marker="o")
+        for mv in metrics.get("manipulations", []):
+            ax.axvline(mv["at_view"], color="0.6", ls="--", lw=1)
+        ax.set_xlabel("views (dashed: manipulation)")
+        ax.set_ylabel("PSNR (dB), curve test views")
+        ax.set_title(f"{metrics['planner']} on {metrics['object']}")
+        fig.tight_layout()
+        fig.savefig(out / "curve.png")
+        plt.close(fig)
+        # three views from above the centre and three from below, when there are such
+        up, down = np.flatnonzero(~self.below), np.flatnonzero(self.below)
+        idx = np.concatenate([up[np.linspace(0, len(up) - 1, min(3, len(up))).round().astype(int)] if len(up) else [], down[np.linspace(0, len(down) - 1, min(3, len(down))).round().astype(int)] if len(down) else []]).astype(int)
+        top = np.concatenate([renders.rgb[i] for i in idx], 1)
+        bottom = np.concatenate([self.gt[i][0] for i in idx], 1)
+        Image.fromarray((np.clip(np.concatenate([top, bottom], 0), 0, 1) * 255).astype(np.uint8)).save(out / "renders.png")

@@ -1,0 +1,500 @@
+"""One active-reconstruction episode: plan -> execute -> integrate, then evaluate.
+
+Protocol, identical for every planner (docs/episode.md): a survey view from above the
+workspace and 3 spread views make the 4 initial views; the object is perceived from them
+(``perception``), which fixes the object frame (the world frame as it is then) and the
+candidate views around the estimated centre. The planner then picks views, or a
+manipulation, until the view budget is spent. A manipulation is executed in physics,
+the object is found again and its new pose registered to the model, which updates the
+estimated ``T_world_object``; the re-perception views count as views and are trained on.
+
+Run directory::
+
+    config.json              what was run
+    journal/NNNNN_<kind>.pkl every world action, planner decision, registration and step,
+                             with the states after it (see ``journal.py``)
+    checkpoints/model_NNN.pt trainer state after integration unit NNN
+    capture/                 the dataset (transforms.json: object-frame poses, world poses beside)
+    capture/object.json      ground-truth mesh path and pose (for other tools)
+    steps.jsonl              one record per view, failed view and manipulation
+    estimates.jsonl          every object estimate and T_world_object
+    gaussians.ply  mesh.ply  metrics.json  curve.png  renders.png   (at the end)
+
+A killed run resumes from its directory bit-identically: nothing captured is re-captured.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from ..dataset import DatasetWriter, as_stored
+from ..eval.images import average_contribution_rate
+from ..geometry import farthest_point_order, inverse, look_at, sphere_poses
+from ..perception import RGBD, estimate_object, observed_points, register, voxel_downsample
+from ..planners import ManipulationAction, PlanContext, ViewAction, make_planner
+from ..splat.gaussians import from_points
+from ..splat.ply import save_ply
+from ..splat.trainer import TrainConfig, Trainer, View
+from ..world import CameraConfig, SimWorld, WorldConfig
+from ..world.base import MotionCost, Observation
+from . import reperception as rp
+from .config import PROFILES, EpisodeConfig
+from .evaluation import Evaluation
+from .journal import Journal
+
+SURVEY_HEIGHT = 0.45  # m: the first view looks straight down from this high above the workspace point
+BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profile's n_candidates
+
+
+class EpisodeError(RuntimeError):
+    """The episode cannot go on (the object is not found, too few reachable views)."""
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def candidate_poses(center: np.ndarray, radii, n_per_radius: int, elev_deg: tuple[float, float], seed: int) -> np.ndarray:
+    """[M,4,4] look-at poses around ``center`` on an elevation band, at each radius; the
+    count per radius is ``n_per_radius`` scaled from the 10-75 deg band to ``elev_deg``."""
+    s = lambda a: np.sin(np.radians(a))
+    n = int(round(n_per_radius * (s(elev_deg[1]) - s(elev_deg[0])) / (s(BAND_DEG[1]) - s(BAND_DEG[0]))))
+    return np.concatenate([sphere_poses(center, r, n, elev_deg[0], elev_deg[1], seed=seed + i) for i, r in enumerate(radii)])
+
+
+def _rgbd(obs: Observation, c2w: np.ndarray | None = None) -> RGBD:
+    return RGBD(obs.rgb, obs.depth, obs.mask, obs.K, obs.c2w if c2w is None else c2w)
+
+
+def _view_rgbd(v: View) -> RGBD:
+    return RGBD(v.rgb.numpy(), v.depth.numpy(), v.mask.numpy(), v.K.numpy().astype(np.float64), v.c2w.numpy())
+
+
+def _sees_object(obs: Observation) -> bool:
+    return obs.success and int((obs.mask & (obs.depth > 0)).sum()) >= rp.MIN_OBJECT_PIXELS
+
+
+class Episode:
+    """Set up (or resume) an episode in ``out``; ``run()`` completes it.
+
+    ``world``: a ``World`` (default: a ``SimWorld`` for the config); evaluation needs the
+    simulator's ground truth (``GroundTruth`` methods), nothing else does.
+    """
+
+    def __init__(self, cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=print, world=None) -> None:
+        self.cfg = cfg
+        self.p = PROFILES[cfg.profile]
+        self.out = Path(out)
+        self.progress = progress
+        self.log = log
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "checkpoints").mkdir(exist_ok=True)
+        cfg_path = self.out / "config.json"
+        if cfg_path.exists():
+            old = json.loads(cfg_path.read_text())
+            if old != json.loads(json.dumps(asdict(cfg))):
+                raise ValueError(f"{cfg_path}: this directory holds a different run ({old}); choose another --out or delete it")
+        else:
+            cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
+        res = self.p.resolution
+        self.world = world or SimWorld(WorldConfig(camera=CameraConfig(res, res), pose_error=cfg.pose_error))
+        self.world.reset(cfg.object, seed=cfg.seed)
+        self.K = self.world.cfg.camera.K
+        self.eval = Evaluation(self.world, cfg, self.p)  # ground truth, for evaluation only
+        self.journal = Journal(self.out / "journal")
+        self.writer = DatasetWriter(self.out / "capture", self.K, res, res, meta={"object": self.world.obj.name, "planner": cfg.planner, "frame": "object (the world as the object was first seen); world poses in world_transform_matrix"})
+        (self.out / "capture" / "object.json").write_text(json.dumps(self.world.object_record(self.out / "capture"), indent=1))
+        self.planner = make_planner(cfg.planner, **({"seed": cfg.seed} if cfg.planner == "fisherrf" else {}))
+        self.rng = np.random.default_rng(cfg.seed)
+        # what the robot knows (object frame unless named otherwise)
+        self.T_wo = np.eye(4)
+        self.estimate = None
+        self.views: list[View] = []
+        self.committed = 0
+        self.trainer: Trainer | None = None
+        self.units = 0  # integration units done (= model checkpoints)
+        self.steps: list[dict] = []
+        self.estimates: list[dict] = []
+        self.manipulations: list[dict] = []
+        self.manip_left = cfg.manipulations
+        self.cost = MotionCost()
+        self.failed_views = 0
+        self.stop_reason: str | None = None
+        self.t_start = time.perf_counter()
+
+    # ---------------------------------------------------------------- journal
+    def _snapshot(self) -> dict:
+        return {"world": self.world.get_state(), "planner": self.planner.state_dict(), "rng": self.rng.bit_generator.state}
+
+    def _journaled(self, kind: str, fn):
+        """``fn()``'s result, recorded; or, when resuming, the recorded one (states restored)."""
+        e = self.journal.next(kind)
+        if e is not None:
+            self._restore(e)
+            return e["result"]
+        result = fn()
+        self.journal.append(kind, {"result": result, **self._snapshot()})
+        return result
+
+    def _restore(self, e: dict) -> None:
+        self.world.set_state(e["world"])
+        self.planner.load_state_dict(e["planner"])
+        self.rng.bit_generator.state = e["rng"]
+
+    def _move(self, c2w_world: np.ndarray) -> Observation:
+        obs = self._journaled("capture", lambda: self.world.move_camera(c2w_world))
+        self.cost = self.cost + obs.cost
+        return obs
+
+    # ---------------------------------------------------------------- model
+    def _new_trainer(self, views: list[View]) -> Trainer:
+        pts, cols = observed_points([_view_rgbd(v) for v in views])
+        sel = np.random.default_rng(self.cfg.seed).permutation(len(pts))[: self.p.init_points]
+        g = from_points(pts[sel], cols[sel], sh_degree=self.p.sh_degree, opacity=0.3)
+        return Trainer(g, TrainConfig(seed=self.cfg.seed, sh_degree_interval=200), scene_scale=self.radius)
+
+    @property
+    def radius(self) -> float:
+        """The perceived object's bounding-sphere radius with a 10% margin, m."""
+        return self.estimate.radius * 1.1
+
+    def _model_path(self, unit: int) -> Path:
+        return self.out / "checkpoints" / f"model_{unit:03d}.pt"
+
+    def _ensure_trainer(self) -> Trainer:
+        """The trainer as of the last integration unit (loaded from its checkpoint when the
+        units were replayed rather than trained)."""
+        if self.trainer is None or self._stale:
+            tr = self._new_trainer(self.views[: self.cfg.n_initial])
+            tr.load_state_dict(torch.load(self._model_path(self.units - 1), weights_only=False))
+            tr.views = list(self.views)
+            self.trainer, self._stale = tr, False
+        return self.trainer
+
+    _stale = False
+
+    def _grow(self, v: View) -> int:
+        """Seed Gaussians from the view's depth where the model has none within grow_dist."""
+        p, cols = observed_points([_view_rgbd(v)])
+        if len(p) == 0:
+            return 0
+        d, _ = cKDTree(self.trainer.gaussians.means.detach().numpy()).query(p)
+        far = np.flatnonzero(d > self.p.grow_dist)
+        if len(far) == 0:
+            return 0
+        far = np.random.default_rng(self.cfg.seed + len(self.trainer.views)).permutation(far)[: self.p.grow_points]
+        self.trainer.add_gaussians(from_points(p[far], cols[far], sh_degree=self.p.sh_degree, opacity=0.3))
+        return len(far)
+
+    def _render(self, c2w: np.ndarray):
+        res = self.p.resolution
+        with torch.no_grad():
+            out = self.trainer.render(torch.as_tensor(c2w), torch.as_tensor(self.K, dtype=torch.float32), res, res, depth=True)
+        return out.colors[0].numpy(), out.depths[0, ..., 0].numpy(), out.alphas[0, ..., 0].numpy()
+
+    def _integrate(self, new: list[View], rec: dict) -> None:
+        """Train on new views (one unit: the initial views, or one view), checkpoint, and
+        record the step with the curve quality."""
+        e = self.journal.next("step")
+        if e is not None:  # replayed: trained before the kill
+            self.views.extend(new)
+            self.units += 1
+            self._stale = True
+            self._restore(e)
+            self._add_step(e["result"])
+            return
+        if self.units:
+            self._ensure_trainer()
+        t0 = time.perf_counter()
+        grown = 0
+        if self.units == 0:
+            self.trainer = self._new_trainer(new)
+            self.trainer.add_views(new)
+            self.trainer.train(self.p.init_iters, progress=self.progress)
+        else:
+            for v in new:
+                grown += self._grow(v)
+            self.trainer.add_views(new)
+            self.trainer.train(self.p.iters_per_view * len(new))
+        self.views.extend(new)
+        train_s = time.perf_counter() - t0
+        tmp = self._model_path(self.units).with_suffix(".pt.tmp")
+        torch.save(self.trainer.state_dict(), tmp)
+        os.replace(tmp, self._model_path(self.units))
+        rec = {**rec, "n_views": len(self.views), "train_s": train_s, "grown": grown, "n_gaussians": len(self.trainer.gaussians), **self.eval.curve_quality(self._render)}
+        self.journal.append("step", {"result": rec, **self._snapshot()})
+        self.units += 1
+        self._add_step(rec)
+
+    def _add_step(self, rec: dict) -> None:
+        self.steps.append(rec)
+        _atomic_write(self.out / "steps.jsonl", "".join(json.dumps(s) + "\n" for s in self.steps).encode())
+
+    def _commit(self, obs: Observation, kind: str, candidate: int | None = None) -> View:
+        """Write a capture to the dataset with its object-frame pose (unless a resumed run
+        already did) and return it as a training view."""
+        T_ow = inverse(self.T_wo)
+        c2w = T_ow @ obs.c2w
+        if self.committed >= len(self.writer):
+            self.writer.add(obs.rgb, obs.depth, obs.mask, c2w, T_ow @ obs.c2w_commanded, world_c2w=obs.c2w,
+                            extra={"kind": kind, "joints": obs.joints.tolist(), "candidate": candidate, "T_world_object": self.T_wo.tolist()})
+        self.committed += 1
+        rgb, depth = as_stored(obs.rgb, obs.depth)
+        return View(
+            rgb=torch.as_tensor(rgb), c2w=torch.as_tensor(c2w), K=torch.as_tensor(self.K, dtype=torch.float32), depth=torch.as_tensor(depth),
+            mask=torch.as_tensor(obs.mask), ignore=torch.as_tensor(np.asarray(obs.robot_mask, bool) & ~np.asarray(obs.mask)),
+        )
+
+    # ---------------------------------------------------------------- candidates
+    def _refresh_reach(self) -> None:
+        """Which unused candidates are reachable now (the object may have moved)."""
+        world_poses = np.einsum("ij,njk->nik", self.T_wo, self.candidates)
+        self.reach = np.zeros(len(self.candidates), bool)
+        todo = ~self.used
+        self.reach[todo] = self.world.reachable(world_poses[todo])
+
+    @property
+    def available(self) -> np.ndarray:
+        return self.reach & ~self.used & ~self.failed
+
+    def _context(self) -> PlanContext:
+        s = self.p.score_resolution
+        K = self.K * (s / self.p.resolution)
+        K[2, 2] = 1.0
+        return PlanContext(
+            self.candidates, self.available, self._ensure_trainer(), K, s, s, self.estimate.center, self.radius, self.cfg.views - len(self.views), self.rng, len(self.steps),
+            estimate=self.estimate, T_world_object=self.T_wo.copy(), manipulations_left=self.manip_left, views_total=self.cfg.views,
+            can_execute=self.world.tcp_reachable, table_z=self.world.table_z, manipulations_done=len(self.manipulations),
+        )
+
+    def _record_estimate(self, kind: str, **extra) -> None:
+        self.estimates.append({"kind": kind, "n_views": len(self.views), "T_world_object": self.T_wo.tolist(), "object": self.estimate.summary(), **extra})
+        _atomic_write(self.out / "estimates.jsonl", "".join(json.dumps(e) + "\n" for e in self.estimates).encode())
+
+    def _perceive(self) -> None:
+        """Estimate the object (object frame) from every view so far."""
+        self.estimate = estimate_object([_view_rgbd(v) for v in self.views], support_z=self.world.table_z)
+
+    # ---------------------------------------------------------------- the loop
+    def initial_views(self) -> None:
+        """The 4 initial views (a survey from above the workspace point, then views spread
+        around what it saw), the first object estimate, the candidates, the first training."""
+        cfg = self.cfg
+        z0 = self.world.table_z
+        prior = np.array([*cfg.workspace_xy, z0])
+        survey = self._move(look_at(prior + [0.0, 0.0, SURVEY_HEIGHT], prior, up=(1.0, 0.0, 0.0)))
+        if not _sees_object(survey):
+            raise EpisodeError(f"the survey view from {SURVEY_HEIGHT} m above the workspace point {cfg.workspace_xy} does not see the object ({survey.detail or 'no object pixels'}); put the object there or set workspace_xy")
+        rough = estimate_object([_rgbd(survey)], support_z=z0)
+        prov = candidate_poses(rough.center, cfg.candidate_radii, self.p.n_candidates, BAND_DEG, cfg.seed)
+        prov = prov[self.world.reachable(prov)]
+        # spread from the survey view; the seed turns the candidate spheres
+        order = farthest_point_order(np.concatenate([survey.c2w[None, :3, 3], prov[:, :3, 3]]), len(prov) + 1, start=0)[1:]
+        obs = [survey]
+        for i in order:
+            if len(obs) >= cfg.n_initial:
+                break
+            o = self._move(prov[i - 1])
+            if _sees_object(o):
+                obs.append(o)
+        if len(obs) < cfg.n_initial:
+            raise EpisodeError(f"only {len(obs)} of the {cfg.n_initial} initial views could be captured around the object")
+        views = [self._commit(o, "initial") for o in obs]
+        self.estimate = estimate_object([_view_rgbd(v) for v in views], support_z=z0)
+        self.candidates = candidate_poses(self.estimate.center, cfg.candidate_radii, self.p.n_candidates, cfg.candidate_elev_deg, cfg.seed)
+        self.used = np.zeros(len(self.candidates), bool)
+        self.failed = np.zeros(len(self.candidates), bool)
+        self._refresh_reach()
+        if self.available.sum() < cfg.views - cfg.n_initial:
+            raise EpisodeError(f"only {int(self.available.sum())} reachable candidate views for a budget of {cfg.views - cfg.n_initial} more")
+        self._record_estimate("initial")
+        self._integrate(views, {"kind": "initial", "initial": True, "select_s": 0.0, "cost": sum((o.cost for o in obs), MotionCost()).as_dict(), "object": self.estimate.summary()})
+
+    def run(self) -> dict:
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        self.initial_views()
+        self._journaled("reset", lambda: self.planner.reset(self._context()))
+        bar = tqdm(total=cfg.views, initial=len(self.views), desc=f"{cfg.planner} on {self.world.obj.name}", unit="view", disable=not self.progress)
+        attempts = 0
+        while len(self.views) < cfg.views and self.stop_reason is None:
+            if attempts >= 4 * cfg.views:
+                self.stop_reason = f"{attempts} planner picks without filling the budget"
+                break
+            if not self.available.any():
+                self.stop_reason = "no reachable candidate view is left"
+                break
+            attempts += 1
+            res = self._journaled("plan", self._select)
+            if res["note"]:
+                self.log(f"  {cfg.planner}: {res['note']}")
+            if not res["actions"]:
+                self.stop_reason = "the planner chose no action"
+                break
+            a = res["actions"][0]
+            n0 = len(self.views)
+            if isinstance(a, ManipulationAction):
+                self._manipulate(a, res)
+            else:
+                self._take_view(a, res)
+            bar.update(len(self.views) - n0)
+            if self.steps and "psnr" in self.steps[-1]:
+                bar.set_postfix(psnr=f"{self.steps[-1]['psnr']:.2f}")
+        bar.close()
+        if self.stop_reason:
+            self.log(f"  stopped with {len(self.views)} of {cfg.views} views: {self.stop_reason}")
+        return self.finish()
+
+    def _select(self) -> dict:
+        t0 = time.perf_counter()
+        actions = self.planner.select(self._context(), k=1)
+        note, self.planner.note = self.planner.note, ""
+        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": note}
+
+    def _take_view(self, a: ViewAction, plan: dict) -> None:
+        c2w_world = self.T_wo @ a.c2w
+        obs = self._move(c2w_world)
+        rec = {"kind": "view", "candidate": a.candidate, "score": a.score, "select_s": plan["select_s"], "note": plan["note"], "requested": c2w_world.tolist(),
+               "success": obs.success, "failure": obs.failure.value if obs.failure else None, "detail": obs.detail, "cost": obs.cost.as_dict()}
+        if not obs.success:
+            if a.candidate is not None:
+                self.failed[a.candidate] = True
+            self.failed_views += 1
+            self.log(f"  view failed ({rec['failure']}: {rec['detail']}); the planner picks again")
+            self._add_step(rec)
+            return
+        if a.candidate is not None:
+            self.used[a.candidate] = True
+        rec["achieved"] = obs.c2w.tolist()
+        rec["pose_error_m"], rec["pose_error_rad"] = obs.pose_error
+        rec["object_moved_m"] = obs.object_moved
+        if obs.object_moved:
+            self.log(f"  warning: {obs.detail}")
+        self._integrate([self._commit(obs, "view", a.candidate)], rec)
+
+    # ---------------------------------------------------------------- manipulation
+    def _manipulate(self, a: ManipulationAction, plan: dict) -> None:
+        cfg = self.cfg
+        rec = {"kind": "manipulation", "manipulation": a.kind, "reason": a.reason, "select_s": plan["select_s"], "at_view": len(self.views)}
+        if self.manip_left <= 0:
+            self._add_step({**rec, "success": False, "detail": "refused: the manipulation budget is spent"})
+            return
+        self.manip_left -= 1
+        self.log(f"  {a.kind}: {a.reason}")
+        res = self._journaled("manipulation", lambda: self.world.execute_trajectory(a.waypoints))
+        self.cost = self.cost + res.cost
+        rec.update(success=res.success, failure=res.failure.value if res.failure else None, detail=res.detail, waypoints_done=res.waypoints_done,
+                   settled=res.settled, settle_s=res.settle_s, cost=res.cost.as_dict(), **self.eval.true_motion(res.object_before, res.object_after))
+        summary = {"kind": a.kind, "at_view": len(self.views), "executed": res.waypoints_done > 0}
+        if res.waypoints_done == 0:
+            summary["outcome"] = "not_executed"
+            self.manipulations.append(summary)
+            self._add_step({**rec, "outcome": "not_executed"})
+            self.log(f"  {a.kind} not executed: {res.detail}")
+            return
+        # re-perceive: find the object, view it, register the views to the model
+        T_prev = self.T_wo
+        budget = min(cfg.reperception_views, cfg.views - len(self.views))
+        found = self._reperceive(a, T_prev, budget) if budget > 0 else []
+        if not found:
+            summary["outcome"] = "lost" if budget > 0 else "not_perceived"
+            self.stop_reason = "the object was not found after the manipulation (it fell off the table or out of reach)" if budget > 0 else "no view left to re-perceive the object"
+            self.manipulations.append(summary)
+            self._add_step({**rec, "outcome": summary["outcome"]})
+            return
+        src, src_col = observed_points([_rgbd(o) for o in found])
+        tgt, tgt_col = observed_points([_view_rgbd(v) for v in self.views])
+        tgt, tgt_col = voxel_downsample(tgt, 0.002, tgt_col)
+        reg = self._journaled("registration", lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed))
+        self.T_wo = inverse(reg.T)
+        label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
+        err_mm, err_deg = self.eval.registration_error(self.T_wo)  # ground truth: logged, never used
+        self._refresh_reach()
+        if not self.available.any():
+            label = "out_of_reach"
+        summary.update(outcome=label, tilt_deg=tilt, displacement_m=disp, registration_fitness=reg.fitness, registration_error_mm=err_mm, registration_error_deg=err_deg,
+                       true_tilt_deg=rec["true_tilt_deg"], true_displacement_m=rec["true_displacement_m"])
+        self.manipulations.append(summary)
+        self.log(f"  outcome: {label} (tilt {tilt:.0f} deg, moved {disp * 1000:.0f} mm); registration fitness {reg.fitness:.2f}, error {err_mm:.1f} mm / {err_deg:.2f} deg")
+        self._add_step({**rec, **{k: v for k, v in summary.items() if k != "kind"}, "registration": reg.summary()})
+        for o in found:
+            self._integrate([self._commit(o, "reperception")], {"kind": "reperception", "select_s": 0.0, "cost": o.cost.as_dict(), "achieved": o.c2w.tolist()})
+        self._perceive()
+        self._record_estimate("registration", registration=reg.summary(), outcome=label)
+        self._journaled("replan", lambda: self.planner.object_moved(self._context()))
+
+    def _reperceive(self, a: ManipulationAction, T_prev: np.ndarray, budget: int) -> list[Observation]:
+        """Captures that see the object after a manipulation: the first search view that
+        finds it, then views on a ring around where it was found (at most ``budget``)."""
+        est_w = self.estimate.transformed(T_prev, support_z=self.world.table_z)
+        ws = np.array([*self.cfg.workspace_xy, self.world.table_z])
+        pred = rp.predicted_center(est_w.center, est_w.height, a.direction)
+        found: list[Observation] = []
+        for pose in rp.search_poses(pred, est_w.center, ws):
+            if len(found) or len(self.views) + 1 > self.cfg.views:
+                break
+            o = self._move(pose)
+            if _sees_object(o):
+                found.append(o)
+        if not found:
+            return []
+        seen = estimate_object([_rgbd(found[0])], support_z=self.world.table_z)
+        long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
+        ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg))
+        ok = self.world.reachable(ring)
+        for pose in ring[ok]:
+            if len(found) >= budget:
+                break
+            o = self._move(pose)
+            if _sees_object(o):
+                found.append(o)
+        return found
+
+    # ---------------------------------------------------------------- evaluation
+    def finish(self) -> dict:
+        cfg = self.cfg
+        self._ensure_trainer()
+        m, renders, mesh = self.eval.final(self._render, self.K, self.log)
+        curve = [s for s in self.steps if "psnr" in s]
+        reg = [mv for mv in self.manipulations if "registration_error_mm" in mv]
+        metrics = {
+            "object": cfg.object, "planner": cfg.planner, "seed": cfg.seed, "profile": cfg.profile, **m,
+            "acr": average_contribution_rate([s["psnr"] for s in curve]), "acr_measure": "psnr on the curve test views",
+            "n_views": len(self.views), "n_gaussians": len(self.trainer.gaussians), "failed_views": self.failed_views,
+            "stop_reason": self.stop_reason,
+            "manipulations": self.manipulations,
+            "registration_error_mm": max((mv["registration_error_mm"] for mv in reg), default=None),
+            "registration_error_deg": max((mv["registration_error_deg"] for mv in reg), default=None),
+            "motion_cost": self.cost.as_dict(),
+            "wall_s": time.perf_counter() - self.t_start,
+            "select_s_mean": float(np.mean([s["select_s"] for s in self.steps if s.get("kind") in ("view", "manipulation")] or [0.0])),
+            "curve": [{"n_views": s["n_views"], "psnr": s["psnr"]} for s in curve],
+            "renders_png": "top row: the model, bottom row: ground truth; left: test views above the object's centre, right: below",
+        }
+        save_ply(self.trainer.gaussians, self.out / "gaussians.ply")
+        if len(mesh.faces):
+            mesh.export(self.out / "mesh.ply")
+        _atomic_write(self.out / "metrics.json", json.dumps(metrics, indent=1).encode())
+        self.eval.plots(renders, metrics, self.out)
+        return metrics
+
+
+def run_episode(cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=print) -> dict:
+    ep = Episode(cfg, out, progress=progress, log=log)
+    try:
+        return ep.run()
+    finally:
+        ep.world.close()
+
+

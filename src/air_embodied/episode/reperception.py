@@ -1,0 +1,74 @@
+"""Finding the object again after a manipulation, and naming what happened to it.
+
+Pure functions of the robot's own knowledge (what it did, what it saw): search poses to
+look for the object, views around its new place, and the outcome read from the
+estimated motion. The episode executes the poses and registers the views to the model.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..geometry import look_at
+
+SEARCH_HEIGHT = 0.45  # m above the table for a search view looking straight down
+MIN_OBJECT_PIXELS = 20  # fewer object pixels than this: the object is not in view
+TOPPLE_DEG = 45.0  # tilt of the object's up axis above which it toppled
+SLID_M = 0.01  # displacement above which it slid
+SLID_DEG = 10.0  # or a spin about the vertical above this
+
+
+def search_poses(predicted: np.ndarray, previous: np.ndarray, workspace: np.ndarray) -> list[np.ndarray]:
+    """Camera poses looking straight down at the predicted new place of the object, its old
+    place, and (higher, a wider look) the workspace centre; world frame, [4,4] each."""
+    out = []
+    for p, h in ((predicted, SEARCH_HEIGHT), (previous, SEARCH_HEIGHT), (workspace, SEARCH_HEIGHT + 0.2)):
+        g = np.array([p[0], p[1], workspace[2]])
+        out.append(look_at(g + [0.0, 0.0, h], g, up=(1.0, 0.0, 0.0)))
+    return out
+
+
+def ring_poses(center: np.ndarray, radius: float, long_axis_deg: float, base_xy=(0.0, 0.0), elev_deg: float = 40.0) -> list[np.ndarray]:
+    """Look-at poses around ``center`` at ``elev_deg``, on the four diagonals of the
+    object's footprint (long side at ``long_axis_deg``, world azimuth), so that every view
+    sees a side and an end and the views together pin down the pose in all directions
+    (views square to a long object leave it free to slide along its length). The
+    diagonal nearest the robot comes first, the opposite one second."""
+    az = [math.radians(long_axis_deg + 45 + 90 * k) for k in range(4)]
+    to_base = math.atan2(base_xy[1] - center[1], base_xy[0] - center[0])
+    first = int(np.argmin([abs(math.remainder(a - to_base, 2 * math.pi)) for a in az]))
+    e = math.radians(elev_deg)
+    out = []
+    for k in (0, 2, 1, 3):
+        a = az[(first + k) % 4]
+        eye = center + radius * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+        out.append(look_at(eye, center))
+    return out
+
+
+def predicted_center(center_world: np.ndarray, height: float, direction: np.ndarray | None) -> np.ndarray:
+    """Where a knocked-over object's centre should land: about half its height further
+    along the push (it turns about its far bottom edge)."""
+    if direction is None:
+        return center_world.copy()
+    d = np.array([direction[0], direction[1], 0.0])
+    return center_world + d / max(np.linalg.norm(d), 1e-9) * height / 2
+
+
+def outcome(T_before: np.ndarray, T_after: np.ndarray, center_obj: np.ndarray) -> tuple[str, float, float]:
+    """(label, tilt deg, displacement m) of an estimated object motion. Labels: "toppled"
+    (its up axis turned by more than TOPPLE_DEG), "slid", "not_moved"."""
+    c = float(np.clip(T_before[:3, 2] @ T_after[:3, 2], -1, 1))
+    tilt = math.degrees(math.acos(c))
+    p0 = T_before[:3, :3] @ center_obj + T_before[:3, 3]
+    p1 = T_after[:3, :3] @ center_obj + T_after[:3, 3]
+    disp = float(np.linalg.norm(p1 - p0))
+    R = T_before[:3, :3].T @ T_after[:3, :3]
+    spin = math.degrees(math.acos(float(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    if tilt > TOPPLE_DEG:
+        return "toppled", tilt, disp
+    if disp > SLID_M or spin > SLID_DEG:
+        return "slid", tilt, disp
+    return "not_moved", tilt, disp

@@ -1,0 +1,192 @@
+"""Rigid registration of new views to the model: point-to-plane ICP from several rotation
+hypotheses, the best kept by a stated criterion.
+
+After a manipulation the object may have turned by any amount (a knock-over is about a
+quarter turn about a horizontal axis, then some spin on the table), so ICP, which only
+converges from within some tens of degrees, is started from a family of orientations and
+the fits are compared. Why our own scipy implementation and not Open3D: see
+docs/perception.md (measured with ``benchmarks/registration.py``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..geometry import axis_angle, make_pose, rotation_angle, so3_exp
+
+
+@dataclass(frozen=True)
+class ICPConfig:
+    """Distances in metres.
+
+    coarse_points / coarse_iters: every hypothesis is first fitted on this many source
+    points; the ``refine`` best are refitted on all points for ``iters`` iterations.
+    max_dist_start -> max_dist_end: correspondence cut-off, shrinking geometrically over the
+    iterations (trims the parts of the new views that the model has never seen).
+    inlier_dist: a source point within this of the model is a geometric match; None: 1.5x
+    the model's median point spacing (at least 2 mm).
+    colour_tol: a geometric match whose mean absolute RGB difference from its model point
+    is below this also matches in colour. The selection criterion is the share of source
+    points that match both ways (``fitness``): geometry alone cannot tell apart the
+    symmetric poses of a box or a can, and parts the model has not yet seen match nothing
+    in any pose (measured: docs/perception.md).
+    """
+
+    coarse_points: int = 800
+    coarse_iters: int = 15
+    refine: int = 4
+    iters: int = 40
+    max_dist_start: float = 0.03
+    max_dist_end: float = 0.004
+    inlier_dist: float | None = None
+    colour_tol: float = 0.08
+    normal_k: int = 12
+
+
+@dataclass
+class RegistrationResult:
+    """T [4,4] maps source points onto the target (model) frame. fitness: share of source
+    points within ``inlier_dist`` of the model and within ``colour_tol`` of its colour (the
+    criterion that picked this fit among ``n_hypotheses``); geometric_fitness: share within
+    ``inlier_dist``; rmse (m) and colour_error (median absolute RGB difference) over those;
+    hypothesis: index of the winning start; runner_up_fitness: the best fit at another pose (how
+    clear the choice was)."""
+
+    T: np.ndarray
+    fitness: float
+    geometric_fitness: float
+    rmse: float
+    colour_error: float
+    hypothesis: int
+    n_hypotheses: int
+    inlier_dist: float
+    time_s: float
+    runner_up_fitness: float
+
+    def summary(self) -> dict:
+        d = asdict(self)
+        d["T"] = self.T.tolist()
+        return d
+
+
+def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
+    """Unit normals [N,3] from the smallest principal axis of each point's k neighbours
+    (unoriented: point-to-plane residuals do not need a sign)."""
+    tree = tree or cKDTree(points)
+    k = min(k, len(points))
+    _, idx = tree.query(points, k=k)
+    nb = points[idx] - points[idx].mean(1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb)
+    _, vec = np.linalg.eigh(cov)
+    return vec[:, :, 0]
+
+
+def icp_point_to_plane(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, T0: np.ndarray, iters: int, max_dist: tuple[float, float], tree: cKDTree | None = None) -> np.ndarray:
+    """Point-to-plane ICP (Gauss-Newton on sum ((R p + t - q) . n)^2 over correspondences
+    closer than the cut-off). Returns the refined T [4,4] (source -> target)."""
+    tree = tree or cKDTree(tgt)
+    T = T0.copy()
+    for it in range(iters):
+        cut = max_dist[0] * (max_dist[1] / max_dist[0]) ** (it / max(iters - 1, 1))
+        p = src @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(p, distance_upper_bound=cut)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            break
+        p, q, n = p[ok], tgt[j[ok]], tgt_normals[j[ok]]
+        r = np.einsum("ij,ij->i", p - q, n)
+        J = np.concatenate([np.cross(p, n), n], 1)  # d r / d (w, t) for a left update
+        x = np.linalg.lstsq(J.T @ J + 1e-9 * np.eye(6), -J.T @ r, rcond=None)[0]
+        dT = make_pose(so3_exp(x[:3]), x[3:])
+        T = dT @ T
+        if np.linalg.norm(x) < 1e-7:
+            break
+    return T
+
+
+def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 4) -> np.ndarray:
+    """Rotations [M,3,3] (source -> target, z up) that cover the ways a rigid object can come
+    to rest after a push or a knock-over: upright or upside down with any spin about the
+    vertical (``n_azimuth`` steps), and lying on a side (a quarter turn about a horizontal
+    axis) with the fall direction at ``n_azimuth`` azimuths and ``n_roll`` rolls about the
+    object's own axis. The identity comes first."""
+    az = [2 * math.pi * i / n_azimuth for i in range(n_azimuth)]
+    out = [axis_angle((0, 0, 1), a) for a in az]
+    out += [axis_angle((0, 0, 1), a) @ axis_angle((1, 0, 0), math.pi) for a in az]
+    for a in az:
+        for r in range(n_roll):
+            # object z axis turned to horizontal (towards azimuth a), rolled about itself
+            out.append(axis_angle((0, 0, 1), a) @ axis_angle((0, 1, 0), math.pi / 2) @ axis_angle((0, 0, 1), 2 * math.pi * r / n_roll))
+    # a motion maps model (target) points to the new (source) ones: the registration
+    # rotation source -> target is its inverse
+    return np.stack([R.T for R in out])
+
+
+def _score(src: np.ndarray, src_col: np.ndarray, tgt_col: np.ndarray, tree: cKDTree, T: np.ndarray, inlier: float, colour_tol: float) -> tuple[float, float, float, float]:
+    """(fitness, geometric fitness, rmse m, median colour error) of the fit T."""
+    p = src @ T[:3, :3].T + T[:3, 3]
+    d, j = tree.query(p, distance_upper_bound=inlier)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return 0.0, 0.0, float("inf"), 1.0
+    cd = np.abs(src_col[ok] - tgt_col[j[ok]]).mean(1)
+    return float((cd < colour_tol).sum() / len(src)), float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))), float(np.median(cd))
+
+
+def _same_pose(A: np.ndarray, B: np.ndarray) -> bool:
+    """Within 5 degrees and 5 mm: fits from different starts that reached one pose."""
+    return rotation_angle(A[:3, :3], B[:3, :3]) < math.radians(5) and float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < 0.005
+
+
+def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.ndarray, hypotheses: np.ndarray | None = None, cfg: ICPConfig | None = None, seed: int = 0) -> RegistrationResult:
+    """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
+    target model points [M,3] with colours [M,3].
+
+    Each rotation hypothesis R is applied about the source centroid and the centroids are
+    aligned; point-to-plane ICP refines it (coarse on a subsample, the ``refine`` best
+    distinct fits again on all points); the fit with the highest ``fitness`` (geometry and
+    colour both match) wins, so that symmetric poses are told apart by texture.
+    """
+    cfg = cfg or ICPConfig()
+    t0 = time.perf_counter()
+    if len(src) < 20 or len(tgt) < 20:
+        raise ValueError(f"registration needs at least 20 points on each side, got {len(src)} new and {len(tgt)} model points")
+    hyps = topple_hypotheses() if hypotheses is None else np.asarray(hypotheses)
+    tree = cKDTree(tgt)
+    normals = estimate_normals(tgt, cfg.normal_k, tree)
+    if cfg.inlier_dist is None:
+        spacing = float(np.median(tree.query(tgt[:: max(1, len(tgt) // 2000)], k=2)[0][:, 1]))
+        inlier = max(1.5 * spacing, 0.002)
+    else:
+        inlier = cfg.inlier_dist
+    rng = np.random.default_rng(seed)
+    pick = rng.permutation(len(src))[: cfg.coarse_points]
+    sub, sub_col = src[pick], src_col[pick]
+    cs, ct = src.mean(0), tgt.mean(0)
+    coarse = []
+    for h, R in enumerate(hyps):
+        T = icp_point_to_plane(sub, tgt, normals, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2), tree)
+        coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg.colour_tol)[0], h, T))
+    coarse.sort(key=lambda x: (x[0], x[1]))
+    distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
+    for c in coarse:
+        if not any(_same_pose(c[2], d[2]) for d in distinct):
+            distinct.append(c)
+        if len(distinct) == cfg.refine:
+            break
+    best = []
+    for _, h, T in distinct:
+        T = icp_point_to_plane(src, tgt, normals, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), tree)
+        best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg.colour_tol)))
+    best.sort(key=lambda x: (-x[2], x[0]))
+    h, T, fit, geo, rmse, col = best[0]
+    others = [b[2] for b in best[1:] if not _same_pose(b[1], T)]
+    return RegistrationResult(
+        T=T, fitness=fit, geometric_fitness=geo, rmse=rmse, colour_error=col, hypothesis=int(h), n_hypotheses=len(hyps), inlier_dist=inlier,
+        time_s=time.perf_counter() - t0, runner_up_fitness=float(others[0]) if others else 0.0,
+    )

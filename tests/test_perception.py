@@ -1,0 +1,121 @@
+"""Perception from observations: object estimates against ground truth, 2D masks against
+the renderer's, registration against known motions, manipulation outcomes."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from air_embodied.episode import Episode, EpisodeConfig
+from air_embodied.episode import reperception as rp
+from air_embodied.geometry import axis_angle, inverse, make_pose, pose_error, transform_points
+from air_embodied.perception import ICPConfig, estimate_from_points, mask_in_view, register, topple_hypotheses
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "objects" / "glue_2"
+
+
+@pytest.mark.parametrize("obj", ["tall_box", "glue_2"])
+def test_estimate_after_the_initial_views_is_within_5mm(tmp_path, obj):
+    if obj == "glue_2":
+        if not REAL.is_dir():
+            pytest.skip(f"the scanned development objects are not at {REAL.parent}")
+        obj = str(REAL)
+    ep = Episode(EpisodeConfig(object=obj, planner="uniform", views=6, profile="smoke"), tmp_path, progress=False, log=lambda *a: None)
+    ep.initial_views()
+    lo, hi = ep.world.object_mesh_world().bounds  # ground truth (test only)
+    est = ep.estimate
+    assert est.n_frames == 4
+    assert np.abs(est.center - (lo + hi) / 2).max() < 0.005, (est.center, (lo + hi) / 2)
+    assert np.abs(est.extent - (hi - lo)).max() < 0.005, (est.extent, hi - lo)
+    # the 2D mask in views the robot never took matches the renderer's (measured 0.83-0.91)
+    c = (lo + hi) / 2
+    from air_embodied.geometry import look_at
+
+    for eye in (c + [0.05, 0.3, 0.15], c + [-0.25, -0.1, 0.2]):
+        c2w = look_at(eye, c)
+        _, _, true_mask = ep.world.render_from(c2w)
+        m = est.mask(ep.K, c2w, *true_mask.shape[::-1])
+        iou = (m & true_mask).sum() / (m | true_mask).sum()
+        assert iou > 0.8, iou  # 64 px images: a one-pixel rim is 10-20% of a small silhouette
+    ep.world.close()
+
+
+def _box_cloud(n=4000, seed=0, size=(0.05, 0.04, 0.16)):
+    """Points on a box's surface (bottom at z=0), each face its own colour."""
+    rng = np.random.default_rng(seed)
+    s = np.asarray(size)
+    face = rng.integers(0, 6, n)
+    p = rng.uniform(-0.5, 0.5, (n, 3)) * s
+    ax, sign = face // 2, np.where(face % 2, -1.0, 1.0)
+    p[np.arange(n), ax] = sign * s[ax] / 2
+    col = np.eye(3)[face % 3] * np.where(face < 3, 0.9, 0.4)[:, None] + 0.05
+    p[:, 2] += s[2] / 2
+    return p, col, face
+
+
+def test_registration_recovers_a_topple_from_partial_views():
+    p, col, face = _box_cloud()
+    model = face != 5  # the model never saw the bottom (-z)
+    T = make_pose(axis_angle((0, 0, 1), 0.7) @ axis_angle((1, 0, 0), -math.pi / 2), (0.05, -0.12, 0.02))
+    moved = transform_points(T, p)
+    new = face != 2  # the new views do not see one side; they do see the old bottom
+    r = register(moved[new], col[new], p[model], col[model])
+    e_t, e_r = pose_error(inverse(r.T), T, at=p.mean(0))
+    assert e_t < 1e-3 and math.degrees(e_r) < 0.5, (e_t, math.degrees(e_r))
+    assert r.n_hypotheses == len(topple_hypotheses())
+
+
+def test_colour_tells_apart_poses_that_geometry_cannot():
+    """A box turned by a half turn about its axis fits the model equally well either way;
+    only the face colours say which it is."""
+    p, col, _ = _box_cloud(seed=1)
+    q, qcol, _ = _box_cloud(seed=2)  # the new views sample the surface anew
+    T = make_pose(axis_angle((0, 0, 1), math.pi), (0.02, 0.01, 0.0))
+    moved = transform_points(T, q)
+    r = register(moved, qcol, p, col)
+    assert math.degrees(pose_error(inverse(r.T), T, at=p.mean(0))[1]) < 0.5
+    assert r.fitness > r.runner_up_fitness + 0.3
+    grey_p, grey_q = np.full_like(col, 0.5), np.full_like(qcol, 0.5)  # without colour: a tie
+    r2 = register(moved, grey_q, p, grey_p, cfg=ICPConfig())
+    assert r2.runner_up_fitness > r2.fitness - 0.03
+
+
+def test_registration_refuses_too_few_points():
+    with pytest.raises(ValueError, match="at least 20 points"):
+        register(np.zeros((5, 3)), np.zeros((5, 3)), np.zeros((100, 3)), np.zeros((100, 3)))
+
+
+def test_estimate_boxes_of_a_rotated_box():
+    p, col, _ = _box_cloud(size=(0.1, 0.04, 0.05))
+    R = axis_angle((0, 0, 1), 0.5)
+    est = estimate_from_points(transform_points(make_pose(R, (0.4, 0.1, 0.0)), p), col, support_z=0.0)
+    assert np.allclose(est.obb_extents, (0.1, 0.04, 0.05), atol=2e-3)
+    long_axis = est.obb_pose[:3, 0]
+    assert abs(abs(long_axis @ R[:, 0]) - 1) < 1e-3
+    assert est.footprint[0] >= est.footprint[1]
+    m = mask_in_view(est.points, np.array([[60.0, 0, 32], [0, 60, 32], [0, 0, 1]]), make_pose(axis_angle((1, 0, 0), math.pi), (0.4, 0.1, 0.5)), 64, 64)
+    assert 0 < m.sum() < 64 * 64
+
+
+def test_manipulation_outcomes_are_named_from_the_estimated_motion():
+    c = np.array([0.0, 0.0, 0.08])
+    I = np.eye(4)
+    assert rp.outcome(I, make_pose(axis_angle((1, 0, 0), math.pi / 2), (0, 0.1, -0.06)), c)[0] == "toppled"
+    assert rp.outcome(I, make_pose(axis_angle((0, 0, 1), 0.05), (0.03, 0, 0)), c)[0] == "slid"
+    assert rp.outcome(I, make_pose(axis_angle((0, 0, 1), 0.5), (0, 0, 0)), c)[0] == "slid"  # spun in place
+    label, tilt, disp = rp.outcome(I, make_pose(None, (0.002, 0, 0)), c)
+    assert label == "not_moved" and tilt == 0 and abs(disp - 0.002) < 1e-12
+
+
+def test_reperception_ring_views_lie_on_the_footprint_diagonals():
+    c = np.array([0.4, 0.1, 0.02])
+    poses = rp.ring_poses(c, 0.25, long_axis_deg=90.0)
+    az = sorted(round(math.degrees(math.atan2(p[1, 3] - c[1], p[0, 3] - c[0])) % 360) for p in poses)
+    assert az == [45, 135, 225, 315]
+    first = poses[0][:3, 3] - c
+    assert first[0] < 0  # the robot's side (base at the origin) first
+    for p in poses:  # each looks at the centre
+        assert np.allclose(np.cross(p[:3, 2], c - p[:3, 3]), 0, atol=1e-9)

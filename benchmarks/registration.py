@@ -139,7 +139,12 @@ def main(argv=None) -> int:
     for c in cases:
         for name, fn in engines.items():
             t0 = time.perf_counter()
-            T = fn(*c["args"])
+            try:
+                T = fn(*c["args"])
+            except RuntimeError as e:  # Open3D's coloured ICP raises when it loses every correspondence
+                print(f"{c['object']:>10s} seed {c['seed']} {name:>15s}: failed ({str(e).splitlines()[0][-80:]})")
+                rows.append({"object": c["object"], "seed": c["seed"], "engine": name, "error_mm": float("inf"), "error_deg": 180.0, "time_s": time.perf_counter() - t0, "failed": True})
+                continue
             dt = time.perf_counter() - t0
             e_t, e_r = pose_error(inverse(T), c["T_true"], at=c["center"])
             rows.append({"object": c["object"], "seed": c["seed"], "engine": name, "error_mm": e_t * 1000, "error_deg": float(np.degrees(e_r)), "time_s": dt, "n_src": len(c["args"][0]), "n_model": len(c["args"][2])})

@@ -1,6 +1,6 @@
 import os
 
-# Two cores: keep thread pools small and explicit (see DESIGN §8).
+# Two cores: keep thread pools small and explicit (two busy processes with two threads each collapse).
 os.environ.setdefault("NUMBA_NUM_THREADS", "2")
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 os.environ.setdefault("MUJOCO_GL", "egl")

@@ -119,3 +119,19 @@ def test_reperception_ring_views_lie_on_the_footprint_diagonals():
     assert first[0] < 0  # the robot's side (base at the origin) first
     for p in poses:  # each looks at the centre
         assert np.allclose(np.cross(p[:3, 2], c - p[:3, 3]), 0, atol=1e-9)
+
+
+def test_the_push_direction_settles_a_half_turn_that_nothing_else_can():
+    """An untextured box knocked over along +x: lying with its top at +x or at -x fits the
+    new views equally; the robot knows it pushed along +x, so the top must be there."""
+    p, _, _ = _box_cloud(seed=3)
+    q, _, _ = _box_cloud(seed=4)
+    grey_p, grey_q = np.full_like(p, 0.5), np.full_like(q, 0.5)
+    T = make_pose(axis_angle((0, 1, 0), math.pi / 2), (0.1, 0.0, -0.055))  # top falls towards +x
+    moved = transform_points(T, q)
+    r = register(moved, grey_q, p, grey_p, expected_up=(1.0, 0.0, 0.0))
+    up = inverse(r.T)[:3, 2]
+    assert up[0] > 0.99, up
+    assert pose_error(inverse(r.T), T, at=p.mean(0))[0] < 1e-3
+    r_flip = register(moved, grey_q, p, grey_p, expected_up=(-1.0, 0.0, 0.0))
+    assert inverse(r_flip.T)[:3, 2][0] < -0.99  # the prior decides

@@ -34,7 +34,7 @@ PROFILES = {
 
 @dataclass
 class EpisodeConfig:
-    """The protocol of one episode (DESIGN §6-7).
+    """The protocol of one episode (docs/episode.md).
 
     views: total view budget, initial and re-perception views included. manipulations:
     the separate budget of manipulations. workspace_xy: where on the table the object is

@@ -416,7 +416,10 @@ class Episode:
         src, src_col = observed_points([_rgbd(o) for o in found])
         tgt, tgt_col = observed_points([_view_rgbd(v) for v in self.views])
         tgt, tgt_col = voxel_downsample(tgt, 0.002, tgt_col)
-        reg = self._journaled("registration", lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed))
+        up = None  # after a topple the object's up axis should point along the push
+        if a.direction is not None and a.expected_tilt_deg > rp.TOPPLE_DEG:
+            up = np.array([a.direction[0], a.direction[1], 0.0])
+        reg = self._journaled("registration", lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed, expected_up=up))
         self.T_wo = inverse(reg.T)
         label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
         err_mm, err_deg = self.eval.registration_error(self.T_wo)  # ground truth: logged, never used

@@ -1,5 +1,5 @@
 """Geometry: TSDF fusion of rendered depth, marching cubes, Accuracy / Completeness /
-Chamfer / F-score against the ground-truth mesh (DESIGN §6)."""
+Chamfer / F-score against the ground-truth mesh (docs/episode.md)."""
 
 from __future__ import annotations
 

@@ -143,7 +143,17 @@ def _same_pose(A: np.ndarray, B: np.ndarray) -> bool:
     return rotation_angle(A[:3, :3], B[:3, :3]) < math.radians(5) and float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < 0.005
 
 
-def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.ndarray, hypotheses: np.ndarray | None = None, cfg: ICPConfig | None = None, seed: int = 0) -> RegistrationResult:
+def _plausible(T: np.ndarray, expected_up: np.ndarray | None, max_deg: float) -> bool:
+    """Whether the fit puts the model's up axis (z) within ``max_deg`` of ``expected_up``
+    (source frame): T maps source to model, so that axis is T's third row."""
+    if expected_up is None:
+        return True
+    u = T[2, :3] / np.linalg.norm(T[2, :3])
+    e = np.asarray(expected_up, dtype=np.float64)
+    return float(u @ e / np.linalg.norm(e)) >= math.cos(math.radians(max_deg))
+
+
+def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.ndarray, hypotheses: np.ndarray | None = None, cfg: ICPConfig | None = None, seed: int = 0, expected_up: np.ndarray | None = None, prior_deg: float = 60.0) -> RegistrationResult:
     """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
     target model points [M,3] with colours [M,3].
 
@@ -151,6 +161,12 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     aligned; point-to-plane ICP refines it (coarse on a subsample, the ``refine`` best
     distinct fits again on all points); the fit with the highest ``fitness`` (geometry and
     colour both match) wins, so that symmetric poses are told apart by texture.
+
+    ``expected_up``: where the robot expects the model's up axis to point now (source
+    frame; after a knock-over, along the push). Fits within ``prior_deg`` of it are
+    preferred, at both stages; if none is, all compete. This settles the half-turn
+    ambiguity of objects whose texture does not (a bottle that fell away from the pusher
+    cannot have its top towards it).
     """
     cfg = cfg or ICPConfig()
     t0 = time.perf_counter()
@@ -172,7 +188,7 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     for h, R in enumerate(hyps):
         T = icp_point_to_plane(sub, tgt, normals, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2), tree)
         coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg.colour_tol)[0], h, T))
-    coarse.sort(key=lambda x: (x[0], x[1]))
+    coarse.sort(key=lambda x: (not _plausible(x[2], expected_up, prior_deg), x[0], x[1]))
     distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
     for c in coarse:
         if not any(_same_pose(c[2], d[2]) for d in distinct):
@@ -183,7 +199,7 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     for _, h, T in distinct:
         T = icp_point_to_plane(src, tgt, normals, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), tree)
         best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg.colour_tol)))
-    best.sort(key=lambda x: (-x[2], x[0]))
+    best.sort(key=lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0]))
     h, T, fit, geo, rmse, col = best[0]
     others = [b[2] for b in best[1:] if not _same_pose(b[1], T)]
     return RegistrationResult(

@@ -1,4 +1,4 @@
-"""Pinhole camera helpers in the project's conventions (DESIGN §3).
+"""Pinhole camera configuration in the project's conventions (docs/architecture.md).
 
 OpenCV camera frame (x right, y down, z forward); poses are camera-to-world 4x4 float64.
 """

@@ -36,3 +36,34 @@ def test_summary_table_is_mean_and_std_over_seeds(tmp_path):
 def test_run_rejects_unknown_planner(capsys, tmp_path):
     assert main(["run", "--planner", "oracle", "--out", str(tmp_path)]) == 2
     assert "unknown planner 'oracle'" in capsys.readouterr().err
+
+
+def test_objects_are_named_unambiguously():
+    from air_embodied.bench import object_name, resolve_objects
+
+    assert object_name("tall_box") == ("tall_box", "tall_box")
+    assert object_name("scans/mug/textured.obj")[0] == "mug"
+    assert object_name("ycb/003_cracker_box/google_16k/textured.obj")[0] == "003_cracker_box"
+    assert object_name("omni/toy_001/Scan/Scan.obj")[0] == "toy_001"
+    assert object_name("objects/glue_2")[0] == "glue_2"
+    assert object_name("mug=/data/x/textured.obj") == ("mug", "/data/x/textured.obj")
+    with pytest.raises(ValueError, match="no folder in the path names the object"):
+        object_name("./textured.obj")
+    with pytest.raises(ValueError, match="plain name"):
+        object_name("a/b=c.obj")
+    with pytest.raises(ValueError, match="would both be named 'mug'"):
+        resolve_objects(["scans/mug/textured.obj", "other/mug/model.obj"])
+    assert [n for n, _ in resolve_objects(["scans/mug/textured.obj", "scans/box/textured.obj"])] == ["mug", "box"]
+
+
+def test_a_finished_episode_of_another_config_is_not_reused(tmp_path):
+    import json
+
+    from air_embodied.bench import _one
+
+    out = tmp_path / "box" / "uniform" / "seed0"
+    out.mkdir(parents=True)
+    (out / "metrics.json").write_text(json.dumps({"psnr": 30.0}))
+    (out / "config.json").write_text(json.dumps({"object": "scans/mug/textured.obj", "planner": "uniform", "seed": 0, "views": 20, "profile": "default"}))
+    with pytest.raises(ValueError, match="holds a different episode.*object"):
+        _one(("scans/box/textured.obj", "uniform", 0, 20, "default", 2, str(out)))

@@ -32,6 +32,23 @@ def test_capture_writes_a_dataset_whose_depth_lies_on_the_mesh(tmp_path, capsys)
         _, d, _ = trimesh.proximity.closest_point(mesh, pts[:: max(1, len(pts) // 1000)])
         assert np.median(d) < 1.5e-3  # 1 mm depth quantisation of the PNG included
     assert "wrote 4 views" in capsys.readouterr().out
+    # the starting point cloud other tools (splatfacto, OpenSplat) need lies on the mesh too
+    from plyfile import PlyData
+
+    assert data["ply_file_path"] == "points3D.ply"
+    v = PlyData.read(str(out / "points3D.ply"))["vertex"].data
+    assert len(v) == 4 * 500
+    pts = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
+    _, d, _ = trimesh.proximity.closest_point(mesh, pts[::10])
+    assert np.median(d) < 1.5e-3
+    assert np.ptp(np.stack([v["red"], v["green"], v["blue"]], 1), axis=0).max() > 50  # coloured, not blank
+    # a second capture into the same folder appends frames (and points)
+    assert main(["capture", "--object", "can", "--views", "3", "--resolution", "128", "--out", str(out), "--pose-error", "exact", "--seed", "1"]) == 0
+    data2 = json.loads((out / "transforms.json").read_text())
+    assert len(data2["frames"]) == 7 and data2["frames"][:4] == data["frames"]
+    assert len(PlyData.read(str(out / "points3D.ply"))["vertex"].data) == 7 * 500
+    assert main(["capture", "--object", "can", "--views", "2", "--resolution", "64", "--out", str(out)]) == 2  # another size is refused
+    assert "cannot append 64x64" in capsys.readouterr().err
 
 
 def test_capture_rejects_bad_arguments(tmp_path, capsys):

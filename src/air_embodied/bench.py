@@ -33,21 +33,71 @@ class BenchConfig:
     manipulations: int = 2
 
 
+GENERIC = {"textured", "model", "models", "scan", "scene", "mesh", "meshes", "google_16k", "google_64k", "poisson", "tsdf", "untitled"}
+
+
+def object_name(spec: str) -> tuple[str, str]:
+    """(name, object) of an ``--objects`` entry: ``NAME=PATH``; a built-in name; or a path,
+    named by its file (or folder) unless that name is generic (``textured``, ``model``,
+    ``Scan``, ``google_16k``, ...), in which case by the nearest folder above that is not."""
+    if "=" in spec:
+        name, obj = spec.split("=", 1)
+        if not name or "/" in name or os.sep in name:
+            raise ValueError(f"--objects {spec!r}: NAME=PATH needs a plain name before '='")
+        return name, obj
+    if os.sep not in spec and "/" not in spec:
+        return spec, spec
+    p = Path(spec)
+    for part in [p.stem if p.suffix else p.name] + [q.name for q in p.parents]:
+        if part and part.lower() not in GENERIC:
+            return part, spec
+    raise ValueError(f"--objects {spec!r}: no folder in the path names the object; give it as NAME={spec}")
+
+
+def resolve_objects(specs: list[str]) -> list[tuple[str, str]]:
+    """Names for every object; two objects with the same name are refused (their results
+    would share one run directory and one table row)."""
+    out = [object_name(s) for s in specs]
+    seen: dict[str, str] = {}
+    for name, obj in out:
+        if name in seen:
+            raise ValueError(f"--objects: {seen[name]!r} and {obj!r} would both be named {name!r}; name them as NAME=PATH")
+        seen[name] = obj
+    return out
+
+
 def _slug(obj: str) -> str:
-    return Path(obj).name if os.sep in obj or "/" in obj else obj
+    return object_name(obj)[0]
+
+
+def _check_reuse(out: Path, expected: dict) -> None:
+    """A finished episode is reused only if its recorded config is the one asked for."""
+    path = out / "config.json"
+    if not path.exists():
+        raise ValueError(f"{out}: has metrics.json but no config.json; it is not an episode of this bench, use another --out")
+    old = json.loads(path.read_text())
+    diff = {k: (old.get(k), v) for k, v in expected.items() if old.get(k) != v}
+    if diff:
+        raise ValueError(f"{out}: holds a different episode ({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, (a, b) in diff.items())}); use another --out")
 
 
 def _one(job: tuple) -> dict:
     obj, planner, seed, views, profile, manipulations, out = job
+    from dataclasses import asdict
+
+    from .episode import EpisodeConfig
+
+    cfg = EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile, manipulations=manipulations)
     metrics_path = Path(out) / "metrics.json"
     if metrics_path.exists():
+        _check_reuse(Path(out), json.loads(json.dumps(asdict(cfg))))
         return json.loads(metrics_path.read_text())
     import torch
 
     torch.set_num_threads(1 if int(os.environ.get("AIR_BENCH_WORKERS", "1")) > 1 else torch.get_num_threads())
-    from .episode import EpisodeConfig, run_episode
+    from .episode import run_episode
 
-    return run_episode(EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile, manipulations=manipulations), out, progress=False)
+    return run_episode(cfg, out, progress=False)
 
 
 def _fmt(vals: list, key: str) -> str:
@@ -62,7 +112,7 @@ def _fmt(vals: list, key: str) -> str:
 def summarise(results: list[dict], out: Path) -> str:
     """Markdown table + CSV; distances in mm, ACR in %."""
     rows = []
-    results = [dict(r, object=_slug(r["object"]), motion_time_s=(r.get("motion_cost") or {}).get("time_s")) for r in results]
+    results = [dict(r, object=r.get("object_name") or _slug(r["object"]), motion_time_s=(r.get("motion_cost") or {}).get("time_s")) for r in results]
     objects = sorted({r["object"] for r in results})
     planners = list(dict.fromkeys(r["planner"] for r in results))
     for obj in objects + ["all"]:
@@ -114,18 +164,20 @@ def plot_curves(results: list[dict], out: Path) -> None:
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(o, p, s, cfg.views, cfg.profile, cfg.manipulations, str(out / _slug(o) / p / f"seed{s}")) for o in cfg.objects for p in cfg.planners for s in cfg.seeds]
+    named = resolve_objects(cfg.objects)
+    jobs = [(o, p, s, cfg.views, cfg.profile, cfg.manipulations, str(out / n / p / f"seed{s}")) for n, o in named for p in cfg.planners for s in cfg.seeds]
+    names = {j: n for j, (n, _) in zip(range(len(jobs)), [(n, o) for n, o in named for p in cfg.planners for s in cfg.seeds])}
     from tqdm import tqdm
 
     results = []
     if cfg.workers > 1:
         os.environ["AIR_BENCH_WORKERS"] = str(cfg.workers)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
-            for r in tqdm(pool.imap(_one, jobs), total=len(jobs), desc="bench", unit="episode"):
-                results.append(r)
+            for i, r in enumerate(tqdm(pool.imap(_one, jobs), total=len(jobs), desc="bench", unit="episode")):
+                results.append(dict(r, object_name=names[i]))
     else:
-        for job in tqdm(jobs, desc="bench", unit="episode"):
-            results.append(_one(job))
+        for i, job in enumerate(tqdm(jobs, desc="bench", unit="episode")):
+            results.append(dict(_one(job), object_name=names[i]))
     print(summarise(results, out))
     plot_curves(results, out)
     print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'curves.png'}")

@@ -6,6 +6,10 @@ Per frame: ``file_path`` (RGB PNG), ``depth_file_path`` (16-bit PNG, millimetres
 ``commanded_transform_matrix`` (the requested pose, same convention) and free-form
 ``extra``. Frames are written image-first and the JSON is replaced atomically, so a run
 killed mid-capture loses nothing that was listed.
+
+``points3D.ply`` (``ply_file_path``) holds a starting point cloud, as nerfstudio's
+splatfacto and OpenSplat expect: the frames' masked depth back-projected in the dataset's
+frame, coloured, at most ``POINTS_PER_FRAME`` per frame and ``MAX_POINTS`` in all.
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ import numpy as np
 from PIL import Image
 
 _GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV <-> OpenGL camera axes
+POINTS_PER_FRAME = 500
+MAX_POINTS = 5000
 
 
 @dataclass
@@ -119,9 +125,39 @@ class DatasetWriter:
             fr["commanded_transform_matrix"] = (np.asarray(c2w_commanded) @ _GL).tolist()
         if extra:
             fr["extra"] = extra
+        if depth is not None:
+            self._add_points(rgb, depth, mask, c2w, i)
         self.data["frames"].append(fr)
         _write_json(self.json_path, self.data)
         return i
+
+    def _add_points(self, rgb, depth, mask, c2w, i: int) -> None:
+        """Append the frame's back-projected (masked) depth to ``points3D.ply``."""
+        from plyfile import PlyData, PlyElement
+
+        from .geometry import backproject
+
+        sel = np.asarray(depth) > 0
+        if mask is not None:
+            sel &= np.asarray(mask, bool)
+        K = intrinsics(self.data)
+        pts = backproject(np.asarray(depth, dtype=np.float64), K, np.asarray(c2w, dtype=np.float64), sel)
+        cols = encode_rgb(np.asarray(rgb))[sel]
+        pick = np.random.default_rng(i).permutation(len(pts))[:POINTS_PER_FRAME]
+        path = self.root / "points3D.ply"
+        new = np.empty(len(pick), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+        for k, a in zip(("x", "y", "z"), pts[pick].T):
+            new[k] = a
+        for k, a in zip(("red", "green", "blue"), cols[pick].T):
+            new[k] = a
+        if path.exists() and self.data.get("ply_file_path"):
+            new = np.concatenate([PlyData.read(str(path))["vertex"].data, new])
+        if len(new) > MAX_POINTS:  # thin evenly over the frames, deterministically
+            new = new[np.random.default_rng(len(new)).permutation(len(new))[:MAX_POINTS]]
+        tmp = path.with_suffix(".ply.tmp")
+        PlyData([PlyElement.describe(new, "vertex")], text=False).write(str(tmp))
+        os.replace(tmp, path)
+        self.data["ply_file_path"] = "points3D.ply"
 
 
 def read_transforms(root: str | Path) -> dict:

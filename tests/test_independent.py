@@ -1,0 +1,111 @@
+"""Stages of the splat engine against independent references: spherical harmonics against
+scipy's, the EWA projection against a per-Gaussian numpy twin, SSIM against known values."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from air_embodied.splat.losses import ssim
+from air_embodied.splat.projection import project, quat_to_rotmat
+from air_embodied.splat.sh import eval_sh
+from helpers import intrinsics, look_at, random_gaussians
+
+
+def _real_sh_3dgs(l: int, m: int, d: np.ndarray) -> np.ndarray:
+    """3DGS's real SH basis from scipy's complex harmonics: the real harmonics with the
+    Condon-Shortley phase kept, (-1)^m x the textbook real form, ordered m = -l..l."""
+    from scipy.special import sph_harm_y
+
+    theta = np.arccos(np.clip(d[:, 2], -1, 1))  # polar
+    phi = np.arctan2(d[:, 1], d[:, 0])  # azimuth
+    Y = sph_harm_y(l, abs(m), theta, phi)
+    if m < 0:
+        real = np.sqrt(2) * (-1) ** m * Y.imag
+    elif m == 0:
+        real = Y.real
+    else:
+        real = np.sqrt(2) * (-1) ** m * Y.real
+    return (-1) ** m * real
+
+
+def test_eval_sh_is_the_real_spherical_harmonics_in_3dgs_order():
+    d = np.random.default_rng(0).normal(size=(40, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    eye = torch.eye(16, dtype=torch.float64)[None].expand(40, 16, 16)
+    ours = eval_sh(3, eye, torch.as_tensor(d)).numpy()  # column k: basis function k
+    k = 0
+    for l in range(4):
+        for m in range(-l, l + 1):
+            np.testing.assert_allclose(ours[:, k], _real_sh_3dgs(l, m, d), atol=1e-12, err_msg=f"l={l} m={m}")
+            k += 1
+
+
+def _ewa_twin(means, rotmats, scales, viewmat, K, eps2d=0.3):
+    """Per-Gaussian numpy EWA splatting (Zwicker et al.), written independently of
+    projection.py: Sigma = R S S^T R^T, Sigma_2d = J W Sigma W^T J^T + eps I."""
+    out_mean, out_conic, out_depth = [], [], []
+    W, t = viewmat[:3, :3], viewmat[:3, 3]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    for mu, R, s in zip(means, rotmats, scales):
+        x, y, z = W @ mu + t
+        cov = R @ np.diag(s**2) @ R.T
+        J = np.array([[fx / z, 0.0, -fx * x / z**2], [0.0, fy / z, -fy * y / z**2]])
+        c2 = J @ W @ cov @ W.T @ J.T + eps2d * np.eye(2)
+        inv = np.linalg.inv(c2)
+        out_mean.append([fx * x / z + cx, fy * y / z + cy])
+        out_conic.append([inv[0, 0], inv[0, 1], inv[1, 1]])
+        out_depth.append(z)
+    return np.array(out_mean), np.array(out_conic), np.array(out_depth)
+
+
+def test_projection_matches_an_independent_ewa_twin():
+    means, quats, scales, _, _ = random_gaussians(50, seed=7, spread=0.08, scale=0.02)
+    rot = quat_to_rotmat(quats)
+    viewmat = torch.linalg.inv(look_at((0.25, -0.3, 0.2)))  # a rotated, translated camera
+    K = intrinsics(64, 48, 60.0)
+    pr = project(means, rot, scales, torch.ones(50, dtype=torch.bool), viewmat, K, 64, 48, 0.01, 100.0, 0.3)
+    m2, conic, depth = _ewa_twin(means.numpy(), rot.numpy(), scales.numpy(), viewmat.numpy(), K.numpy())
+    inside = (pr.radii > 0).all(-1).numpy()
+    assert inside.sum() > 40
+    np.testing.assert_allclose(pr.means2d.detach().numpy()[inside], m2[inside], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(pr.depths.detach().numpy()[inside], depth[inside], rtol=1e-12)
+    np.testing.assert_allclose(pr.conics.detach().numpy()[inside], conic[inside], rtol=1e-6)
+
+
+def _ssim_twin(x: np.ndarray, y: np.ndarray) -> float:
+    """SSIM with scipy.ndimage: 11x11 Gaussian window (sigma 1.5, normalised), zero
+    padding, C1 = 0.01^2, C2 = 0.03^2, per channel, mean over pixels and channels."""
+    from scipy.ndimage import correlate
+
+    r = np.arange(11) - 5
+    g = np.exp(-(r**2) / (2 * 1.5**2))
+    win = np.outer(g, g) / np.outer(g, g).sum()
+    f = lambda a: correlate(a, win, mode="constant", cval=0.0)
+    out = []
+    for c in range(x.shape[2]):
+        a, b = x[..., c], y[..., c]
+        ma, mb = f(a), f(b)
+        saa, sbb, sab = f(a * a) - ma**2, f(b * b) - mb**2, f(a * b) - ma * mb
+        c1, c2 = 0.01**2, 0.03**2
+        out.append(((2 * ma * mb + c1) * (2 * sab + c2)) / ((ma**2 + mb**2 + c1) * (saa + sbb + c2)))
+    return float(np.mean(out))
+
+
+def test_ssim_known_values():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(40, 32, 3, generator=g, dtype=torch.float64)
+    noisy = (x + 0.1 * torch.randn(40, 32, 3, generator=g, dtype=torch.float64)).clamp(0, 1)
+    assert float(ssim(x, x)) == pytest.approx(1.0, abs=1e-12)
+    for y in (noisy, 1 - x, torch.full_like(x, 0.5)):
+        assert float(ssim(x, y)) == pytest.approx(_ssim_twin(x.numpy(), y.numpy()), abs=1e-10)
+    # a hand-computed value: two constant images, away from the zero-padded border the
+    # structure terms cancel and SSIM = (2ab + C1) / (a^2 + b^2 + C1)
+    a, b = np.full((60, 60, 1), 0.2), np.full((60, 60, 1), 0.6)
+    inner = (2 * 0.2 * 0.6 + 1e-4) / (0.2**2 + 0.6**2 + 1e-4)
+    assert inner == pytest.approx(0.6001, abs=1e-4)
+    full = float(ssim(torch.as_tensor(a), torch.as_tensor(b)))
+    assert full == pytest.approx(_ssim_twin(a, b), abs=1e-10)
+    assert abs(full - inner) < 0.1  # the zero-padded border pulls the mean (measured 0.06)
+    assert float(ssim(x, 1 - x)) < 0  # anti-correlated structure

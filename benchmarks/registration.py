@@ -10,9 +10,11 @@ hypotheses (``topple_hypotheses``) and the same selection criterion (share of po
 that match in geometry and colour), so only the ICP itself differs:
 
 - ``ours``: ``perception.register`` (coarse fits on 800 points, the 4 best refined);
-- ``open3d``: ``registration_icp`` point-to-plane, the same coarse/refine schedule with
-  the correspondence distance in three fixed stages;
-- ``open3d-colored``: ``registration_colored_icp`` for the refinement.
+- ``open3d``: ``registration_icp`` point-to-plane inside ``register`` (its ``icp``
+  argument), the correspondence distance in three fixed stages over the same schedule;
+- ``open3d-colored``: ``registration_colored_icp`` for the refinement on all points.
+
+The episode's own arguments (the push direction as prior) are passed to every engine.
 
 Prints error (mm at the object's centre, degrees) and time per registration; medians.
 Open3D is optional (``pip install open3d``); without it only ours runs.
@@ -43,7 +45,7 @@ def _cases(objects, seeds, profile):
             kept = {}
 
             def capture(*a, **k):
-                kept["args"] = a
+                kept["args"], kept["kwargs"] = a, k
                 return orig(*a, **k)
 
             loop.register = capture
@@ -55,58 +57,43 @@ def _cases(objects, seeds, profile):
                     loop.register = orig
                 if "args" in kept:
                     T_true = ep.world.object_pose() @ inverse(ep.eval.T_world_object0)
-                    cases.append({"object": os.path.basename(obj.rstrip("/")), "seed": seed, "args": kept["args"], "T_true": T_true, "center": ep.eval.center})
+                    cases.append({"object": os.path.basename(obj.rstrip("/")), "seed": seed, "args": kept["args"], "kwargs": kept["kwargs"], "T_true": T_true, "center": ep.eval.center})
                 ep.world.close()
     return cases
 
 
-def _open3d_register(src, scol, tgt, tcol, colored: bool):
-    """The same hypotheses, schedule and selection as ``register``, Open3D's ICP inside."""
+def _open3d_icp(colored: bool):
+    """An ICP engine for ``register`` on Open3D: point-to-plane (or, for the refinement on
+    all points, coloured) ICP with the cut-off in three fixed stages over the schedule."""
     import open3d as o3d
 
-    from air_embodied.geometry import make_pose
-    from air_embodied.perception.registration import ICPConfig, _same_pose, _score, topple_hypotheses
-    from scipy.spatial import cKDTree
-
-    cfg = ICPConfig()
     reg = o3d.pipelines.registration
 
-    def cloud(p, c):
+    def cloud(p, c=None):
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-        pc.colors = o3d.utility.Vector3dVector(np.clip(c, 0, 1))
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(cfg.normal_k))
+        if c is not None:
+            pc.colors = o3d.utility.Vector3dVector(np.clip(c, 0, 1))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
         return pc
 
-    tree = cKDTree(tgt)
-    spacing = float(np.median(tree.query(tgt[:: max(1, len(tgt) // 2000)], k=2)[0][:, 1]))
-    inlier = max(1.5 * spacing, 0.002)
-    pick = np.random.default_rng(0).permutation(len(src))[: cfg.coarse_points]
-    S, Ss, Tg = cloud(src, scol), cloud(src[pick], scol[pick]), cloud(tgt, tcol)
-    cs, ct = src.mean(0), tgt.mean(0)
-    p2p = reg.TransformationEstimationPointToPlane()
-    coarse = []
-    for h, R in enumerate(topple_hypotheses()):
-        T = make_pose(R, ct - R @ cs)
-        for dist in (cfg.max_dist_start, 0.01, cfg.max_dist_end * 2):
-            T = reg.registration_icp(Ss, Tg, dist, T, p2p, reg.ICPConvergenceCriteria(max_iteration=cfg.coarse_iters // 3)).transformation
-        coarse.append((-_score(src[pick], scol[pick], tcol, tree, T, inlier * 2, cfg.colour_tol)[0], h, T))
-    coarse.sort(key=lambda x: (x[0], x[1]))
-    distinct = []
-    for c in coarse:
-        if not any(_same_pose(c[2], d[2]) for d in distinct):
-            distinct.append(c)
-        if len(distinct) == cfg.refine:
-            break
-    best = []
-    for _, h, T in distinct:
-        for dist in (cfg.max_dist_start / 3, 0.006, cfg.max_dist_end):
-            if colored:
-                T = reg.registration_colored_icp(S, Tg, dist, T, reg.TransformationEstimationForColoredICP(), reg.ICPConvergenceCriteria(max_iteration=cfg.iters // 3)).transformation
-            else:
-                T = reg.registration_icp(S, Tg, dist, T, p2p, reg.ICPConvergenceCriteria(max_iteration=cfg.iters // 3)).transformation
-        best.append((_score(src, scol, tcol, tree, T, inlier, cfg.colour_tol)[0], h, np.asarray(T)))
-    best.sort(key=lambda x: (-x[0], x[1]))
-    return best[0][2]
+    def build(tgt, normals, tree, tgt_col=None, src_all=None, src_col=None):
+        T_cloud = cloud(tgt, tgt_col)
+        full = None if src_all is None else cloud(src_all, src_col)
+
+        def fit(src, T0, iters, cut):
+            stages = np.geomspace(cut[0], cut[1], 3)
+            use_colour = colored and full is not None and len(src) == len(src_all)
+            S = full if use_colour else cloud(src)
+            T = T0
+            for d in stages:
+                est = reg.TransformationEstimationForColoredICP() if use_colour else reg.TransformationEstimationPointToPlane()
+                fn = reg.registration_colored_icp if use_colour else reg.registration_icp
+                T = np.asarray(fn(S, T_cloud, float(d), T, est, reg.ICPConvergenceCriteria(max_iteration=max(1, iters // 3))).transformation)
+            return T
+
+        return fit
+
+    return build
 
 
 def main(argv=None) -> int:
@@ -126,12 +113,12 @@ def main(argv=None) -> int:
     from air_embodied.geometry import inverse, pose_error
     from air_embodied.perception import register
 
-    engines = {"ours": lambda *a: register(*a).T}
+    engines = {"ours": lambda src, sc, tgt, tc, kw: register(src, sc, tgt, tc, **kw).T}
     try:
         import open3d  # noqa: F401
 
-        engines["open3d"] = lambda *a: _open3d_register(*a, colored=False)
-        engines["open3d-colored"] = lambda *a: _open3d_register(*a, colored=True)
+        for name, col in (("open3d", False), ("open3d-colored", True)):
+            engines[name] = lambda src, sc, tgt, tc, kw, col=col: register(src, sc, tgt, tc, **kw, icp=lambda t, n, tr: _open3d_icp(col)(t, n, tr, tc, src, sc)).T
     except ImportError:
         print("open3d is not installed: only our ICP runs")
     cases = _cases(args.objects, args.seeds, args.profile)
@@ -140,7 +127,7 @@ def main(argv=None) -> int:
         for name, fn in engines.items():
             t0 = time.perf_counter()
             try:
-                T = fn(*c["args"])
+                T = fn(*c["args"][:4], c["kwargs"])
             except RuntimeError as e:  # Open3D's coloured ICP raises when it loses every correspondence
                 print(f"{c['object']:>10s} seed {c['seed']} {name:>15s}: failed ({str(e).splitlines()[0][-80:]})")
                 rows.append({"object": c["object"], "seed": c["seed"], "engine": name, "error_mm": float("inf"), "error_deg": 180.0, "time_s": time.perf_counter() - t0, "failed": True})

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -138,6 +139,10 @@ def _score(src: np.ndarray, src_col: np.ndarray, tgt_col: np.ndarray, tree: cKDT
     return float((cd < colour_tol).sum() / len(src)), float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))), float(np.median(cd))
 
 
+def _scipy_icp(tgt: np.ndarray, normals: np.ndarray, tree: cKDTree) -> ICP:
+    return lambda src, T0, iters, cut: icp_point_to_plane(src, tgt, normals, T0, iters, cut, tree)
+
+
 def _same_pose(A: np.ndarray, B: np.ndarray) -> bool:
     """Within 5 degrees and 5 mm: fits from different starts that reached one pose."""
     return rotation_angle(A[:3, :3], B[:3, :3]) < math.radians(5) and float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < 0.005
@@ -153,7 +158,11 @@ def _plausible(T: np.ndarray, expected_up: np.ndarray | None, max_deg: float) ->
     return float(u @ e / np.linalg.norm(e)) >= math.cos(math.radians(max_deg))
 
 
-def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.ndarray, hypotheses: np.ndarray | None = None, cfg: ICPConfig | None = None, seed: int = 0, expected_up: np.ndarray | None = None, prior_deg: float = 60.0) -> RegistrationResult:
+ICP = Callable[[np.ndarray, np.ndarray, int, tuple[float, float]], np.ndarray]
+"""An ICP engine: (source points [n,3], start T [4,4], iterations, (first, last) cut-off m) -> T."""
+
+
+def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.ndarray, hypotheses: np.ndarray | None = None, cfg: ICPConfig | None = None, seed: int = 0, expected_up: np.ndarray | None = None, prior_deg: float = 60.0, icp: Callable[..., ICP] | None = None) -> RegistrationResult:
     """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
     target model points [M,3] with colours [M,3].
 
@@ -167,6 +176,10 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     preferred, at both stages; if none is, all compete. This settles the half-turn
     ambiguity of objects whose texture does not (a bottle that fell away from the pusher
     cannot have its top towards it).
+
+    ``icp(tgt, tgt_normals, tree)`` builds the ICP engine for a model (default: our
+    point-to-plane ``icp_point_to_plane``); ``benchmarks/registration.py`` swaps in
+    Open3D's to compare engines under the same hypotheses and selection.
     """
     cfg = cfg or ICPConfig()
     t0 = time.perf_counter()
@@ -180,13 +193,14 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
         inlier = max(1.5 * spacing, 0.002)
     else:
         inlier = cfg.inlier_dist
+    fit = (icp or _scipy_icp)(tgt, normals, tree)
     rng = np.random.default_rng(seed)
     pick = rng.permutation(len(src))[: cfg.coarse_points]
     sub, sub_col = src[pick], src_col[pick]
     cs, ct = src.mean(0), tgt.mean(0)
     coarse = []
     for h, R in enumerate(hyps):
-        T = icp_point_to_plane(sub, tgt, normals, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2), tree)
+        T = fit(sub, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2))
         coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg.colour_tol)[0], h, T))
     coarse.sort(key=lambda x: (not _plausible(x[2], expected_up, prior_deg), x[0], x[1]))
     distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
@@ -197,7 +211,7 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
             break
     best = []
     for _, h, T in distinct:
-        T = icp_point_to_plane(src, tgt, normals, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), tree)
+        T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
         best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg.colour_tol)))
     best.sort(key=lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0]))
     h, T, fit, geo, rmse, col = best[0]

@@ -67,3 +67,18 @@ def test_a_finished_episode_of_another_config_is_not_reused(tmp_path):
     (out / "config.json").write_text(json.dumps({"object": "scans/mug/textured.obj", "planner": "uniform", "seed": 0, "views": 20, "profile": "default"}))
     with pytest.raises(ValueError, match="holds a different episode.*object"):
         _one(("scans/box/textured.obj", "uniform", 0, 20, "default", 2, str(out)))
+
+
+def test_paired_differences_with_a_bootstrap_interval(tmp_path):
+    from air_embodied.bench import paired_differences, paired_table
+
+    rs = []
+    for seed, (u, k) in enumerate([(20.0, 21.0), (22.0, 23.5), (21.0, 21.5)]):
+        rs += [_result("cup", "uniform", seed, u, 0.002), _result("cup", "knock", seed, k, 0.002)]
+    m, lo, hi, n = paired_differences(rs, "knock", "psnr")
+    assert n == 3 and m == pytest.approx(1.0)  # (1 + 1.5 + 0.5) / 3 by hand
+    assert 0.5 <= lo < m < hi <= 1.5  # a resampled mean lies within the smallest and largest pair
+    table = paired_table(rs)
+    assert "| knock | 3 | +1.00 [" in table and "]*" in table  # the interval excludes 0
+    rs.append(_result("box", "knock", 0, 30.0, 0.002))  # no uniform partner: not paired
+    assert paired_differences(rs, "knock", "psnr")[3] == 3

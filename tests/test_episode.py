@@ -119,3 +119,29 @@ def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
     run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=5, profile="smoke"), tmp_path, **QUIET)
     with pytest.raises(ValueError, match="different run"):
         Episode(EpisodeConfig(object="tall_box", planner="random", views=5, profile="smoke"), tmp_path, progress=False)
+
+
+def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
+    from air_embodied.planners.base import REGISTRY, Planner, ViewAction, register
+
+    @register
+    class _Unreachable(Planner):
+        name = "_test_unreachable"
+
+        def select(self, ctx, k=1):
+            eye = np.array([2.0, 0.0, 0.5])  # 2 m away: beyond the arm's reach
+            from air_embodied.geometry import look_at
+
+            return [ViewAction(look_at(eye, ctx.center), None)]
+
+    try:
+        lines = []
+        m = run_episode(EpisodeConfig(object="tall_box", planner="_test_unreachable", views=6, profile="smoke"), tmp_path, progress=False, log=lines.append)
+    finally:
+        REGISTRY.pop("_test_unreachable")
+    assert m["n_views"] == 4  # the initial views only: no failed view was counted
+    assert m["failed_views"] == 4 * 6 and "picks without filling the budget" in m["stop_reason"]
+    steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
+    assert sum(1 for s in steps if s.get("kind") == "view" and not s["success"]) == 24
+    assert all(s["failure"] == "unreachable" for s in steps if s.get("kind") == "view")
+    assert any("stopped with 4 of 6 views" in line for line in lines)

@@ -238,3 +238,29 @@ def test_loader_reads_glb(tmp_path):
     assert m.faces.shape == src.faces.shape
     assert np.abs(m.uv - src.uv).max() < 1e-6
     assert np.array_equal(m.texture, src.texture)
+
+
+def test_reachability_uses_a_subset_of_the_configurations_motion_tries(world):
+    """What ``reachable`` finds (2 restarts) is among what ``move_camera`` tries (8): the
+    restarts are seeded by the pose, the first 2 shared."""
+    c, poses = _views(world)
+    inv = np.linalg.inv(world.T_site_cam)
+    q = world.joints()
+    for c2w in poses:
+        few, _, _ = world._solutions(c2w @ inv, q, restarts=2)
+        many, _, _ = world._solutions(c2w @ inv, q, restarts=8)
+        assert few and all(any(np.abs(a - b).max() < 1e-3 for b in many) for a in few)
+        again, _, _ = world._solutions(c2w @ inv, q, restarts=2)
+        assert len(again) == len(few) and all(np.array_equal(a, b) for a, b in zip(again, few))  # repeatable
+
+
+def test_reachable_candidates_execute(world):
+    """Of candidate views the query accepts, nearly all execute from wherever the arm is."""
+    from air_embodied.geometry import sphere_poses
+
+    c = world.object_pose()[:3, 3] + [0, 0, 0.08]
+    cands = np.concatenate([sphere_poses(c, r, 20, seed=i) for i, r in enumerate((0.25, 0.35))])
+    ok = world.reachable(cands)
+    assert ok.sum() >= 20
+    results = [world.move_camera(p).success for p in cands[ok]]
+    assert np.mean(results) >= 0.9, f"{sum(results)} of {len(results)} executed"

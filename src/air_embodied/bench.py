@@ -131,13 +131,52 @@ def summarise(results: list[dict], out: Path) -> str:
             vals = [[r[k] for r in rs if r.get(k) is not None] for k in METRICS]
             w.writerow([obj, pl, len(rs)] + [float(np.mean(v)) if v else "" for v in vals] + [float(np.std(v)) if v else "" for v in vals])
     table = "\n".join(lines)
+    paired = paired_table(results)
     (out / "results.md").write_text(
         f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; PSNR below: test views below the object's centre; "
         "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration error after a manipulation; motion: robot time. "
         "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
-        f"{table}\n"
+        f"{table}\n\n{paired}\n"
     )
-    return table
+    return table + "\n\n" + paired
+
+
+PAIRED = ("psnr", "psnr_below", "chamfer", "fscore", "completeness_bottom", "motion_time_s")
+
+
+def paired_differences(results: list[dict], planner: str, key: str, baseline: str = "uniform", n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float, int] | None:
+    """Mean over (object, seed) pairs of ``planner`` minus ``baseline`` on ``key``, with a
+    percentile-bootstrap 95% interval (pairs resampled, ``n_boot`` times, fixed seed):
+    (mean, low, high, n pairs), or None without pairs."""
+    base = {(r["object"], r["seed"]): r.get(key) for r in results if r["planner"] == baseline}
+    d = np.array([r[key] - base[(r["object"], r["seed"])] for r in results if r["planner"] == planner and r.get(key) is not None and base.get((r["object"], r["seed"])) is not None], dtype=np.float64)
+    if len(d) == 0:
+        return None
+    boot = d[np.random.default_rng(seed).integers(0, len(d), (n_boot, len(d)))].mean(1)
+    return float(d.mean()), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5)), len(d)
+
+
+def paired_table(results: list[dict], baseline: str = "uniform") -> str:
+    """Markdown: every planner's mean paired difference from ``baseline`` (same object and
+    seed) with its bootstrap 95% interval; * where the interval excludes 0."""
+    planners = [p for p in dict.fromkeys(r["planner"] for r in results) if p != baseline]
+    if not planners or not any(r["planner"] == baseline for r in results):
+        return ""
+    lines = [f"Paired differences from `{baseline}` (same object and seed): mean [bootstrap 95% interval], * = the interval excludes 0; distances in mm.", "",
+             "| planner | pairs | " + " | ".join(f"Δ {HEADERS[METRICS.index(k)]}" for k in PAIRED) + " |", "|" + "---|" * (2 + len(PAIRED))]
+    for pl in planners:
+        cells, n = [], 0
+        for k in PAIRED:
+            r = paired_differences(results, pl, k, baseline)
+            if r is None:
+                cells.append("n/a")
+                continue
+            m, lo, hi, n = r
+            sc = 1000.0 if k in MM else 1.0
+            nd = 3 if k == "fscore" else 2
+            cells.append(f"{m * sc:+.{nd}f} [{lo * sc:+.{nd}f}, {hi * sc:+.{nd}f}]{'*' if lo > 0 or hi < 0 else ''}")
+        lines.append(f"| {pl} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def plot_curves(results: list[dict], out: Path) -> None:

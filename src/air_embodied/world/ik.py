@@ -86,18 +86,27 @@ class SiteIK:
     def solve(self, T_des: np.ndarray, q_current: np.ndarray, base_qpos: np.ndarray, rng: np.random.Generator, extra_seeds: list[np.ndarray] | None = None, restarts: int | None = None) -> tuple[np.ndarray | None, float, float]:
         """Solve for q reaching T_des; among converged solutions the one closest to
         ``q_current``. Returns (q or None, best position error m, best rotation error rad)."""
+        sols, ep, er = self.solve_all(T_des, q_current, base_qpos, rng, extra_seeds, restarts)
+        return (sols[0] if sols else None), ep, er
+
+    def solve_all(self, T_des: np.ndarray, q_current: np.ndarray, base_qpos: np.ndarray, rng: np.random.Generator, extra_seeds: list[np.ndarray] | None = None, restarts: int | None = None) -> tuple[list[np.ndarray], float, float]:
+        """Every distinct converged solution (closest to ``q_current`` first: L1 distance,
+        solutions within 1e-3 rad of each other counted once), and the best errors."""
         c = self.cfg
         self.d.qpos[:] = base_qpos
         seeds = [q_current] + list(extra_seeds or [])
         n_rand = c.restarts if restarts is None else restarts
         seeds += [rng.uniform(np.maximum(self.lo, -np.pi), np.minimum(self.hi, np.pi)) for _ in range(n_rand)]
-        best, best_cost, best_err = None, np.inf, (np.inf, np.inf)
+        sols: list[tuple[float, np.ndarray]] = []
+        best_err = (np.inf, np.inf)
         for s in seeds:
             q, ep, er = self._solve_from(T_des, s)
             if ep < 10 * c.tol_pos and er < 10 * c.tol_rot:
-                cost = float(np.abs(q - q_current).sum())
-                if cost < best_cost:
-                    best, best_cost, best_err = q, cost, (ep, er)
-            elif best is None and ep + er < sum(best_err):
+                if all(np.abs(q - o).max() > 1e-3 for _, o in sols):
+                    sols.append((float(np.abs(q - q_current).sum()), q))
+                if not sols or ep + er < sum(best_err):
+                    best_err = (ep, er)
+            elif not sols and ep + er < sum(best_err):
                 best_err = (ep, er)
-        return best, best_err[0], best_err[1]
+        sols.sort(key=lambda x: x[0])
+        return [q for _, q in sols], best_err[0], best_err[1]

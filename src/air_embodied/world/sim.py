@@ -219,17 +219,32 @@ class SimWorld:
                 return hit
         return None
 
-    def _solve(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, Failure | None, str]:
+    def _solutions(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None) -> tuple[list[np.ndarray], Failure | None, str]:
+        """Collision-free IK solutions for a flange pose (closest to ``q_from`` first), or
+        why there are none. The restarts are seeded by the pose (``rng`` overrides): a
+        query with fewer restarts tries a subset of the configurations a query with more
+        tries, so what ``reachable`` finds, ``move_camera`` finds too."""
         shoulder = self.d.xpos[self.m.body("shoulder_link").id]
         if np.linalg.norm(T_site[:3, 3] - shoulder) > REACH:
-            return None, Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
-        q, ep, er = self.ik.solve(T_site, q_from, self.d.qpos, self.rng if rng is None else rng, extra_seeds=[HOME_Q], restarts=restarts)
-        if q is None:
-            return None, Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
-        hit = self._collides(q, ignore_object)
-        if hit:
-            return None, Failure.COLLISION, f"target configuration collides: {hit}"
-        return q, None, ""
+            return [], Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
+        if rng is None:
+            rng = np.random.default_rng(np.frombuffer(np.round(T_site, 6).tobytes(), dtype=np.uint32))
+        sols, ep, er = self.ik.solve_all(T_site, q_from, self.d.qpos, rng, extra_seeds=[HOME_Q], restarts=restarts)
+        if not sols:
+            return [], Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
+        free, hit = [], None
+        for q in sols:
+            h = self._collides(q, ignore_object)
+            if h is None:
+                free.append(q)
+            hit = hit or h
+        if not free:
+            return [], Failure.COLLISION, f"target configuration collides: {hit}"
+        return free, None, ""
+
+    def _solve(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, Failure | None, str]:
+        sols, fail, detail = self._solutions(T_site, q_from, restarts, ignore_object, rng)
+        return (sols[0] if sols else None), fail, detail
 
     def reachable(self, poses: np.ndarray, restarts: int = 2) -> np.ndarray:
         """[N] bool: is each camera pose [N,4,4] reachable without collision (no motion,
@@ -285,6 +300,21 @@ class SimWorld:
             self._via = [HOME_Q] + ([q] if q is not None else [])
         return self._via
 
+    def _camera_path(self, q_now: np.ndarray, sols: list[np.ndarray]) -> tuple[list[np.ndarray] | None, str | None]:
+        """Configurations to drive through to the first solution reachable from ``q_now``
+        by a collision-free joint path: directly, else through home or a pose high above
+        the object. (None, the first collision) when every one collides."""
+        first_hit = None
+        for q in sols:
+            hit = self._path_collision(q_now, q)
+            if hit is None:
+                return [q], None
+            first_hit = first_hit or hit
+            for w in self._via_points():
+                if not self._path_collision(q_now, w) and not self._path_collision(w, q):
+                    return [w, q], None
+        return None, first_hit
+
     def move_camera(self, c2w: np.ndarray) -> Observation:
         """Move the wrist camera to ``c2w`` (OpenCV camera-to-world) and capture.
 
@@ -301,22 +331,16 @@ class SimWorld:
         if c2w[2, 3] < 0.02:
             return Observation(success=False, c2w_commanded=c2w, failure=Failure.UNREACHABLE, detail=f"camera height {c2w[2, 3]:.3f} m is at or below the table")
         q_now = self.joints()
-        q, fail, detail = self._solve(c2w @ np.linalg.inv(self.T_site_cam), q_now)
-        if q is None:
+        sols, fail, detail = self._solutions(c2w @ np.linalg.inv(self.T_site_cam), q_now)
+        if not sols:
             return Observation(success=False, c2w_commanded=c2w, failure=fail, detail=detail)
         t_ik = time.perf_counter()
-        via: list[np.ndarray] = []
-        hit = self._path_collision(q_now, q)
-        if hit:  # go round: through home, or through a pose high above the object
-            for w in self._via_points():
-                if not self._path_collision(q_now, w) and not self._path_collision(w, q):
-                    via = [w]
-                    break
-            else:
-                return Observation(success=False, c2w_commanded=c2w, failure=Failure.COLLISION, detail=f"every path collides ({hit})")
+        path, hit = self._camera_path(q_now, sols)
+        if path is None:
+            return Observation(success=False, c2w_commanded=c2w, failure=Failure.COLLISION, detail=f"every path collides ({hit})")
         obj_before = self._object_pose()
         cost = MotionCost()
-        for w in via + [q]:
+        for w in path:
             cost = cost + self._drive(w)
         t_move = time.perf_counter()
         obs = self.capture(commanded=c2w)

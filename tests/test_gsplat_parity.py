@@ -13,8 +13,15 @@ pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not gsplat_available(), reaso
 W, H = 64, 48
 
 
-def test_gsplat_matches_cpu_backend_outputs_and_gradients():
-    params = random_gaussians(500, seed=0, dtype=torch.float32)
+@pytest.mark.parametrize("case", ["plain", "saturated", "sh3"])
+def test_gsplat_matches_cpu_backend_outputs_and_gradients(case):
+    params = list(random_gaussians(500, seed=0, dtype=torch.float32))
+    sh_degree = None
+    if case == "saturated":  # opacities near 1: both backends clamp alpha at 0.999
+        params[3] = torch.full_like(params[3], 0.9995)
+    if case == "sh3":
+        params[4] = torch.randn(500, 16, 3, generator=torch.Generator().manual_seed(1)) * 0.3
+        sh_degree = 3
     feats = torch.rand(500, 4)
     vm = torch.stack([torch.linalg.inv(look_at(e, dtype=torch.float32)) for e in [(0, -1.2, 0.4), (1.0, 0.5, 0.3)]])
     Ks = torch.stack([intrinsics(W, H, 60, dtype=torch.float32)] * 2)
@@ -22,7 +29,7 @@ def test_gsplat_matches_cpu_backend_outputs_and_gradients():
     res = {}
     for backend, dev in (("cpu", "cpu"), ("gsplat", "cuda")):
         leaves = [p.clone().to(dev).requires_grad_() for p in params] + [feats.clone().to(dev).requires_grad_()]
-        out = rasterization(*leaves[:5], vm.to(dev), Ks.to(dev), W, H, features=leaves[5], backgrounds=bg.to(dev), backend=backend)
+        out = rasterization(*leaves[:5], vm.to(dev), Ks.to(dev), W, H, sh_degree=sh_degree, features=leaves[5], backgrounds=bg.to(dev), backend=backend)
         loss = out.colors.square().sum() + out.depths.sum() + out.normals.sum() + out.features.sum() + out.alphas.sum()
         grads = torch.autograd.grad(loss, leaves)
         res[backend] = ([t.detach().cpu() for t in (out.colors, out.alphas, out.depths, out.normals, out.features)], [g.cpu() for g in grads])

@@ -58,6 +58,19 @@ def test_single_gaussian_matches_analytic_value():
             assert out.normals[0, v, u].tolist() == pytest.approx([0, 0, -a], abs=2e-6)
 
 
+def test_alpha_is_clamped_at_0999_as_gsplat_does():
+    """A nearly opaque Gaussian at a pixel centre: alpha = min(0.999, o), on both CPU paths."""
+    for backend in ("cpu", "torch"):
+        out = rasterization(
+            torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64), torch.tensor([[0.2, 0.2, 0.01]], dtype=torch.float64),
+            torch.tensor([0.9999], dtype=torch.float64), torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64), torch.eye(4, dtype=torch.float64)[None],
+            torch.tensor([[[50.0, 0, 16.5], [0, 50.0, 16.5], [0, 0, 1]]], dtype=torch.float64), 32, 32, backend=backend, backgrounds=torch.ones(1, 3, dtype=torch.float64),
+        )
+        a = out.alphas[0, 16, 16, 0].item()  # the Gaussian sits on the centre (16.5, 16.5): sigma = 0
+        assert a == pytest.approx(0.999, abs=1e-6), backend
+        assert out.colors[0, 16, 16].tolist() == pytest.approx([1.0, 0.001, 0.001], abs=1e-5)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_kernel_matches_reference_outputs_and_gradients(dtype):
     params = [p.requires_grad_() for p in random_gaussians(60, seed=1, dtype=dtype)]

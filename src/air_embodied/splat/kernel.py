@@ -5,7 +5,7 @@ contiguous local arrays. The backward pass writes each tile's gradient into its 
 of a per-intersection buffer, reduced afterwards in a fixed order, so results are
 bit-identical run to run whatever the thread count.
 
-Numerics (3DGS / gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.99,
+Numerics (gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.999,
 o exp(-sigma)), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
 Gaussian that would take its transmittance below 1e-4.
 """
@@ -16,7 +16,7 @@ import numba
 import numpy as np
 from numba import prange
 
-ALPHA_MAX = 0.99
+ALPHA_MAX = 0.999  # as gsplat (the Inria code clamps at 0.99); both backends must agree
 ALPHA_MIN = 1.0 / 255.0
 T_MIN = 1e-4
 

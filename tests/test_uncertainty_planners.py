@@ -110,3 +110,39 @@ def test_random_and_uniform_respect_availability():
     u.reset(ctx)
     first = u.select(ctx, k=1)[0].candidate
     assert first == 4  # opposite the initial view at azimuth 0
+
+
+def test_entropy_of_two_surfaces_in_one_pixel_is_the_entropy_of_their_weights():
+    """Two half-transparent layers in front of each other: weights 0.5 and 0.25 with 0.25
+    left for the background. In different depth bins: P = (0.5, 0.25, 0.25); in the same
+    bin: P = (0.75, 0.25). Gaussians large enough to be flat over the centre pixel."""
+    import math
+
+    from air_embodied.uncertainty import UncertaintyConfig
+
+    cam = look_at([0.4, 0, 0], [0, 0, 0])
+    sig = math.log(0.5 / (1 - 0.5))
+    big = torch.log(torch.tensor([0.002, 0.2, 0.2]))
+    apart = _gaussians([[0.03, 0, 0], [-0.03, 0, 0]], big, sig)  # 6 cm apart: different bins
+    close = _gaussians([[0.0045, 0, 0], [0.0025, 0, 0]], big, sig)  # 2 mm apart inside one 7.5 mm bin
+    cfg = UncertaintyConfig(n_bins=16)
+    e_apart = entropy_map(apart, cam, K, 64, 64, np.zeros(3), 0.06, cfg).entropy[32, 32]
+    e_close = entropy_map(close, cam, K, 64, 64, np.zeros(3), 0.06, cfg).entropy[32, 32]
+    H = lambda p: -sum(x * math.log(x) for x in p)
+    assert e_apart == pytest.approx(H([0.5, 0.25, 0.25]), abs=2e-3)
+    assert e_close == pytest.approx(H([0.75, 0.25]), abs=2e-3)
+
+
+def test_footprint_normalisation_does_not_favour_close_views():
+    """The same unobserved object seen from near and far: over all pixels the near view
+    has the larger Omega (it fills the image); over the object's own pixels both agree."""
+    from air_embodied.uncertainty import UncertaintyConfig
+
+    g = _loose_cloud(center_x=0.0)
+    near, far = look_at([0.25, 0, 0], [0, 0, 0]), look_at([0.5, 0, 0], [0, 0, 0])
+    a = [entropy_map(g, c, K, 64, 64, np.zeros(3), 0.05).omega for c in (near, far)]
+    f = [entropy_map(g, c, K, 64, 64, np.zeros(3), 0.05, UncertaintyConfig(normalise="footprint")).omega for c in (near, far)]
+    assert a[0] > 2 * a[1]
+    assert abs(f[0] - f[1]) < 0.25 * max(f)
+    with pytest.raises(ValueError, match="normalise"):
+        UncertaintyConfig(normalise="pixels")

@@ -7,12 +7,21 @@ channels. With a background bin holding 1 - sum(w):
 
     P_b = W_b / sum_b W_b,   xi_j = -sum_b P_b log P_b   (nats, 0 .. log(K+1))
 
-A view's uncertainty Omega = (# pixels with xi_j > xi_t) / M over all M pixels. Pixels
+A view's uncertainty Omega = (# pixels with xi_j > xi_t) / M over all M pixels (the
+paper's definition, the default; ``normalise="footprint"`` divides by the pixels of the
+object's projected bounding circle instead, which does not favour close views). Pixels
 the model does not cover (alpha < ``min_alpha``) inside the object's projected bounding
 circle count as uncertain too: nothing was reconstructed there (our decision; Lee et al.
 RA-L 2022 treat unobserved space the same way). A surface fitted by a thin opaque layer
 gives one dominant bin (xi ~ 0); a never-observed region holds the loose initial cloud
 spread over many bins (xi high) or nothing at all (uncovered).
+
+Approximation: each Gaussian's weight goes to the bin of its *centre's* camera depth,
+not spread over the depths its footprint covers along the ray (the paper bins the weight
+distribution along the ray). Gaussians are small next to the bins (16 bins over the
+object's diameter, a few cm each), so the two differ only for Gaussians that straddle a
+bin edge; the crafted two-surface test in tests/test_uncertainty_planners.py shows the
+entropy behaving as defined.
 """
 
 from __future__ import annotations
@@ -33,13 +42,19 @@ class UncertaintyConfig:
     n_bins: int = 16
     threshold: float = 0.5  # xi_t as a fraction of log(n_bins + 1)
     min_alpha: float = 0.5  # below this inside the object's footprint: not reconstructed
+    normalise: str = "all"  # "all": / all pixels (paper); "footprint": / the object's projected pixels
     backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.normalise not in ("all", "footprint"):
+            raise ValueError(f"UncertaintyConfig.normalise must be 'all' or 'footprint', got {self.normalise!r}")
 
 
 @dataclass
 class EntropyMap:
     """entropy [H,W] nats; alpha [H,W]; roi [H,W] bool (object footprint); uncertain [H,W]
-    bool (xi > xi_t, or uncovered inside the roi); omega: uncertain fraction of all pixels."""
+    bool (xi > xi_t, or uncovered inside the roi); omega: uncertain fraction of all pixels
+    (or of the footprint's, with ``normalise="footprint"``)."""
 
     entropy: np.ndarray
     alpha: np.ndarray
@@ -97,4 +112,5 @@ def entropy_map(g: Gaussians, c2w: np.ndarray, K: np.ndarray, width: int, height
     alpha_np = alpha.numpy()
     xi_t = cfg.threshold * math.log(cfg.n_bins + 1)
     uncertain = ((ent > xi_t) & (alpha_np > 1e-3)) | (roi & (alpha_np < cfg.min_alpha))
-    return EntropyMap(entropy=ent.astype(np.float32), alpha=alpha_np.astype(np.float32), roi=roi, uncertain=uncertain, omega=float(uncertain.mean()))
+    omega = float(uncertain.mean()) if cfg.normalise == "all" else float(uncertain.sum() / max(int(roi.sum()), 1))
+    return EntropyMap(entropy=ent.astype(np.float32), alpha=alpha_np.astype(np.float32), roi=roi, uncertain=uncertain, omega=omega)

@@ -29,6 +29,17 @@ class UncertaintyPlanner(Planner):
         return best_available(scores, ctx, k)
 
 
+@register
+class UncertaintyFootprintPlanner(UncertaintyPlanner):
+    """``uncertainty`` with Omega over the object's projected pixels rather than all
+    pixels (the paper's M), so that a close view does not win by filling the image."""
+
+    name = "uncertainty-footprint"
+
+    def __init__(self, config: UncertaintyConfig | None = None) -> None:
+        super().__init__(config or UncertaintyConfig(normalise="footprint"))
+
+
 FISHER_PARAMS = ("means", "quats", "scales", "opacities", "sh0")
 
 

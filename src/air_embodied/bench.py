@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "wall_s", "select_s_mean")
-HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "wall (s)", "select (s/step)")
+METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "n_views", "wall_s", "select_s_mean")
+HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "views", "wall (s)", "select (s/step)")
 MM = ("accuracy", "completeness", "chamfer", "completeness_bottom")
 
 
@@ -134,7 +134,8 @@ def summarise(results: list[dict], out: Path) -> str:
     paired = paired_table(results)
     (out / "results.md").write_text(
         f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; PSNR below: test views below the object's centre; "
-        "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration error after a manipulation; motion: robot time. "
+        "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration error after a manipulation; motion: robot time; "
+        "failed views: picks that could not be executed (they cost no budget); views: views captured (the budget unless an episode stopped short). "
         "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
         f"{table}\n\n{paired}\n"
     )

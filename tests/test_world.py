@@ -247,10 +247,10 @@ def test_reachability_uses_a_subset_of_the_configurations_motion_tries(world):
     inv = np.linalg.inv(world.T_site_cam)
     q = world.joints()
     for c2w in poses:
-        few, _, _ = world._solutions(c2w @ inv, q, restarts=2)
-        many, _, _ = world._solutions(c2w @ inv, q, restarts=8)
+        few, _, _ = world._solutions(c2w @ inv, q, restarts=2, seed_current=False)  # as reachable() asks
+        many, _, _ = world._solutions(c2w @ inv, q + 0.3, restarts=8)  # as move_camera asks, from elsewhere
         assert few and all(any(np.abs(a - b).max() < 1e-3 for b in many) for a in few)
-        again, _, _ = world._solutions(c2w @ inv, q, restarts=2)
+        again, _, _ = world._solutions(c2w @ inv, q, restarts=2, seed_current=False)
         assert len(again) == len(few) and all(np.array_equal(a, b) for a, b in zip(again, few))  # repeatable
 
 

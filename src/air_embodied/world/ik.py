@@ -89,12 +89,13 @@ class SiteIK:
         sols, ep, er = self.solve_all(T_des, q_current, base_qpos, rng, extra_seeds, restarts)
         return (sols[0] if sols else None), ep, er
 
-    def solve_all(self, T_des: np.ndarray, q_current: np.ndarray, base_qpos: np.ndarray, rng: np.random.Generator, extra_seeds: list[np.ndarray] | None = None, restarts: int | None = None) -> tuple[list[np.ndarray], float, float]:
+    def solve_all(self, T_des: np.ndarray, q_current: np.ndarray, base_qpos: np.ndarray, rng: np.random.Generator, extra_seeds: list[np.ndarray] | None = None, restarts: int | None = None, seed_current: bool = True) -> tuple[list[np.ndarray], float, float]:
         """Every distinct converged solution (closest to ``q_current`` first: L1 distance,
-        solutions within 1e-3 rad of each other counted once), and the best errors."""
+        solutions within 1e-3 rad of each other counted once), and the best errors.
+        ``seed_current``: start one descent from ``q_current`` (else it only orders)."""
         c = self.cfg
         self.d.qpos[:] = base_qpos
-        seeds = [q_current] + list(extra_seeds or [])
+        seeds = ([q_current] if seed_current else []) + list(extra_seeds or [])
         n_rand = c.restarts if restarts is None else restarts
         seeds += [rng.uniform(np.maximum(self.lo, -np.pi), np.minimum(self.hi, np.pi)) for _ in range(n_rand)]
         sols: list[tuple[float, np.ndarray]] = []

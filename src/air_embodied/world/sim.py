@@ -219,17 +219,19 @@ class SimWorld:
                 return hit
         return None
 
-    def _solutions(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None) -> tuple[list[np.ndarray], Failure | None, str]:
+    def _solutions(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None, seed_current: bool = True) -> tuple[list[np.ndarray], Failure | None, str]:
         """Collision-free IK solutions for a flange pose (closest to ``q_from`` first), or
         why there are none. The restarts are seeded by the pose (``rng`` overrides): a
-        query with fewer restarts tries a subset of the configurations a query with more
-        tries, so what ``reachable`` finds, ``move_camera`` finds too."""
+        query with fewer restarts and without the descent from the current joints
+        (``seed_current=False``, as ``reachable`` asks) tries a subset of the starts a
+        full query tries, so what ``reachable`` finds, ``move_camera`` finds too, from
+        wherever the arm is then."""
         shoulder = self.d.xpos[self.m.body("shoulder_link").id]
         if np.linalg.norm(T_site[:3, 3] - shoulder) > REACH:
             return [], Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
         if rng is None:
             rng = np.random.default_rng(np.frombuffer(np.round(T_site, 6).tobytes(), dtype=np.uint32))
-        sols, ep, er = self.ik.solve_all(T_site, q_from, self.d.qpos, rng, extra_seeds=[HOME_Q], restarts=restarts)
+        sols, ep, er = self.ik.solve_all(T_site, q_from, self.d.qpos, rng, extra_seeds=[HOME_Q], restarts=restarts, seed_current=seed_current)
         if not sols:
             return [], Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
         free, hit = [], None
@@ -248,7 +250,9 @@ class SimWorld:
 
     def reachable(self, poses: np.ndarray, restarts: int = 2) -> np.ndarray:
         """[N] bool: is each camera pose [N,4,4] reachable without collision (no motion,
-        no rendering; cheaper IK than ``move_camera``)."""
+        no rendering; cheaper IK than ``move_camera``, whose starts include these, so a
+        pose found here has a collision-free configuration there too; its path is checked
+        only when the pose is asked for)."""
         self._require()
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
         out = np.zeros(len(poses), bool)
@@ -256,8 +260,8 @@ class SimWorld:
         q_now = self.joints()
         for i, c2w in enumerate(poses):
             if check_rigid(c2w) is None and c2w[2, 3] > 0.02:
-                q, fail, _ = self._solve(c2w @ inv, q_now, restarts=restarts)
-                out[i] = q is not None
+                sols, _, _ = self._solutions(c2w @ inv, q_now, restarts=restarts, seed_current=False)
+                out[i] = bool(sols)
         return out
 
     # ------------------------------------------------------------------ motion

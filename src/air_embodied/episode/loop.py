@@ -123,6 +123,7 @@ class Episode:
         self.committed = 0
         self.trainer: Trainer | None = None
         self.units = 0  # integration units done (= model checkpoints)
+        self._stale = False  # True after replayed units: the trainer must be loaded from the last checkpoint
         self.steps: list[dict] = []
         self.estimates: list[dict] = []
         self.manipulations: list[dict] = []
@@ -180,8 +181,6 @@ class Episode:
             tr.views = list(self.views)
             self.trainer, self._stale = tr, False
         return self.trainer
-
-    _stale = False
 
     def _grow(self, v: View) -> int:
         """Seed Gaussians from the view's depth where the model has none within grow_dist."""

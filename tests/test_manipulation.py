@@ -40,7 +40,8 @@ def test_knock_over_topples_registers_and_reveals_the_bottom(knock_runs):
     manip = [s for s in steps if s.get("kind") == "manipulation"]
     assert len(manip) == 1 and manip[0]["cost"]["tool_m"] > 0.1 and manip[0]["settled"]
     assert [s["kind"] for s in steps].count("reperception") == KNOCK.reperception_views
-    assert m["motion_cost"]["time_s"] > base["motion_cost"]["time_s"]  # the knock costs time
+    assert manip[0]["cost"]["time_s"] > 1.0 and manip[0]["settle_s"] > 0  # the push and the settling take robot time
+    assert abs(sum(s["cost"]["time_s"] for s in steps if "cost" in s) - m["motion_cost"]["time_s"]) < 1e-6  # every motion counted
     est = [json.loads(line) for line in (d / "knock/estimates.jsonl").read_text().splitlines()]
     assert [e["kind"] for e in est] == ["initial", "registration"]
     assert not np.allclose(est[1]["T_world_object"], np.eye(4), atol=0.01)

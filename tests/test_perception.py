@@ -119,6 +119,10 @@ def test_reperception_ring_views_lie_on_the_footprint_diagonals():
     assert first[0] < 0  # the robot's side (base at the origin) first
     for p in poses:  # each looks at the centre
         assert np.allclose(np.cross(p[:3, 2], c - p[:3, 3]), 0, atol=1e-9)
+    # after a knock-over along +y the old top lies at +y: the two diagonals there first
+    towards = rp.ring_poses(c, 0.25, long_axis_deg=90.0, towards=np.array([0.0, 1.0, 0.0]))
+    assert all(p[1, 3] > c[1] for p in towards[:2]) and all(p[1, 3] < c[1] for p in towards[2:])
+    assert towards[0][0, 3] < c[0]  # and the robot's side first among them
 
 
 def test_the_push_direction_settles_a_half_turn_that_nothing_else_can():

@@ -453,7 +453,8 @@ class Episode:
             return []
         seen = estimate_object([_rgbd(found[0])], support_z=self.world.table_z)
         long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
-        ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg))
+        toppling = a.direction is not None and a.expected_tilt_deg > rp.TOPPLE_DEG
+        ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, towards=a.direction if toppling else None))
         ok = self.world.reachable(ring)
         for pose in ring[ok]:
             if len(found) >= budget:

@@ -30,19 +30,29 @@ def search_poses(predicted: np.ndarray, previous: np.ndarray, workspace: np.ndar
     return out
 
 
-def ring_poses(center: np.ndarray, radius: float, long_axis_deg: float, base_xy=(0.0, 0.0), elev_deg: float = 40.0) -> list[np.ndarray]:
+def ring_poses(center: np.ndarray, radius: float, long_axis_deg: float, base_xy=(0.0, 0.0), elev_deg: float = 40.0, towards=None) -> list[np.ndarray]:
     """Look-at poses around ``center`` at ``elev_deg``, on the four diagonals of the
     object's footprint (long side at ``long_axis_deg``, world azimuth), so that every view
     sees a side and an end and the views together pin down the pose in all directions
-    (views square to a long object leave it free to slide along its length). The
-    diagonal nearest the robot comes first, the opposite one second."""
+    (views square to a long object leave it free to slide along its length).
+
+    Order: with ``towards`` (a horizontal direction, world), the two diagonals on that
+    side first: after a knock-over the object's old top lies along the push, and the
+    model knows the top, not the bottom now exposed at the other end. Otherwise, and
+    among those two, the diagonal nearest the robot first."""
     az = [math.radians(long_axis_deg + 45 + 90 * k) for k in range(4)]
     to_base = math.atan2(base_xy[1] - center[1], base_xy[0] - center[0])
-    first = int(np.argmin([abs(math.remainder(a - to_base, 2 * math.pi)) for a in az]))
+    near_robot = lambda a: abs(math.remainder(a - to_base, 2 * math.pi))
+    if towards is not None and np.linalg.norm(towards[:2]) > 1e-9:
+        t = math.atan2(towards[1], towards[0])
+        order = sorted(range(4), key=lambda k: (abs(math.remainder(az[k] - t, 2 * math.pi)) > math.pi / 2, near_robot(az[k])))
+    else:
+        first = int(np.argmin([near_robot(a) for a in az]))
+        order = [(first + k) % 4 for k in (0, 2, 1, 3)]
     e = math.radians(elev_deg)
     out = []
-    for k in (0, 2, 1, 3):
-        a = az[(first + k) % 4]
+    for k in order:
+        a = az[k]
         eye = center + radius * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
         out.append(look_at(eye, center))
     return out

@@ -57,7 +57,7 @@ class PlanContext:
     (object frame); T_world_object [4,4]: the estimated object-to-world transform;
     manipulations_left: manipulation budget; views_total: the whole view budget;
     can_execute(waypoints_world) -> bool: the robot's own kinematic check of a TCP path;
-    table_z: the support height in the world.
+    table_z: the support height in the world; manipulations_done: how many were executed.
     """
 
     candidates: np.ndarray

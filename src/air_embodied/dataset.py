@@ -15,12 +15,13 @@ frame, coloured, at most ``POINTS_PER_FRAME`` per frame and ``MAX_POINTS`` in al
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from .fileio import atomic_write
 
 _GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV <-> OpenGL camera axes
 POINTS_PER_FRAME = 500
@@ -69,9 +70,7 @@ def as_stored(rgb: np.ndarray, depth: np.ndarray | None) -> tuple[np.ndarray, np
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(obj, indent=1).encode())
 
 
 class DatasetWriter:
@@ -86,6 +85,7 @@ class DatasetWriter:
         for sub in ("images", "depth", "masks"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         self.json_path = self.root / "transforms.json"
+        self._points = None  # points3D.ply's rows, once read or written
         if self.json_path.exists():
             self.data = read_transforms(self.root)
             if (self.data["w"], self.data["h"]) != (width, height):
@@ -150,13 +150,13 @@ class DatasetWriter:
             new[k] = a
         for k, a in zip(("red", "green", "blue"), cols[pick].T):
             new[k] = a
-        if path.exists() and self.data.get("ply_file_path"):
-            new = np.concatenate([PlyData.read(str(path))["vertex"].data, new])
+        if self._points is None:  # read once: a continued dataset's points so far
+            self._points = PlyData.read(str(path))["vertex"].data if path.exists() and self.data.get("ply_file_path") else new[:0]
+        new = np.concatenate([self._points, new])
         if len(new) > MAX_POINTS:  # thin evenly over the frames, deterministically
             new = new[np.random.default_rng(len(new)).permutation(len(new))[:MAX_POINTS]]
-        tmp = path.with_suffix(".ply.tmp")
-        PlyData([PlyElement.describe(new, "vertex")], text=False).write(str(tmp))
-        os.replace(tmp, path)
+        atomic_write(path, PlyData([PlyElement.describe(new, "vertex")], text=False).write)
+        self._points = new
         self.data["ply_file_path"] = "points3D.ply"
 
 

@@ -12,10 +12,11 @@ of acting, and the run continues live after the last entry.
 
 from __future__ import annotations
 
-import os
 import pickle
 from pathlib import Path
 from typing import Any
+
+from ..fileio import atomic_write
 
 
 class JournalError(RuntimeError):
@@ -28,7 +29,7 @@ class Journal:
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
-        for tmp in self.folder.glob("*.tmp"):  # a write that a kill interrupted
+        for tmp in self.folder.glob("*.pkl.tmp"):  # a write that a kill interrupted
             tmp.unlink()
         files = sorted(self.folder.glob("*.pkl"))
         for i, f in enumerate(files):
@@ -54,9 +55,6 @@ class Journal:
     def append(self, kind: str, payload: dict[str, Any]) -> None:
         if self.replaying:
             raise JournalError("appending to the journal while entries remain to be replayed")
-        path = self.folder / f"{len(self.entries):05d}_{kind}.pkl"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_bytes(pickle.dumps(payload))
-        os.replace(tmp, path)
+        atomic_write(self.folder / f"{len(self.entries):05d}_{kind}.pkl", pickle.dumps(payload))
         self.entries.append((kind, payload))
         self.cursor += 1

@@ -26,7 +26,6 @@ A killed run resumes from its directory bit-identically: nothing captured is re-
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -37,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from ..dataset import DatasetWriter, as_stored
 from ..eval.images import average_contribution_rate
+from ..fileio import atomic_write, write_jsonl
 from ..geometry import farthest_point_order, inverse, look_at, sphere_poses
 from ..perception import RGBD, estimate_object, observed_points, register, voxel_downsample
 from ..planners import ManipulationAction, PlanContext, ViewAction, make_planner
@@ -56,12 +56,6 @@ BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profil
 
 class EpisodeError(RuntimeError):
     """The episode cannot go on (the object is not found, too few reachable views)."""
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def candidate_poses(center: np.ndarray, radii, n_per_radius: int, elev_deg: tuple[float, float], seed: int) -> np.ndarray:
@@ -227,9 +221,7 @@ class Episode:
             self.trainer.train(self.p.iters_per_view * len(new))
         self.views.extend(new)
         train_s = time.perf_counter() - t0
-        tmp = self._model_path(self.units).with_suffix(".pt.tmp")
-        torch.save(self.trainer.state_dict(), tmp)
-        os.replace(tmp, self._model_path(self.units))
+        atomic_write(self._model_path(self.units), lambda f: torch.save(self.trainer.state_dict(), f))
         rec = {**rec, "n_views": len(self.views), "train_s": train_s, "grown": grown, "n_gaussians": len(self.trainer.gaussians), **self.eval.curve_quality(self._render)}
         self.journal.append("step", {"result": rec, **self._snapshot()})
         self.units += 1
@@ -237,7 +229,7 @@ class Episode:
 
     def _add_step(self, rec: dict) -> None:
         self.steps.append(rec)
-        _atomic_write(self.out / "steps.jsonl", "".join(json.dumps(s) + "\n" for s in self.steps).encode())
+        write_jsonl(self.out / "steps.jsonl", self.steps)
 
     def _commit(self, obs: Observation, kind: str, candidate: int | None = None) -> View:
         """Write a capture to the dataset with its object-frame pose (unless a resumed run
@@ -278,7 +270,7 @@ class Episode:
 
     def _record_estimate(self, kind: str, **extra) -> None:
         self.estimates.append({"kind": kind, "n_views": len(self.views), "T_world_object": self.T_wo.tolist(), "object": self.estimate.summary(), **extra})
-        _atomic_write(self.out / "estimates.jsonl", "".join(json.dumps(e) + "\n" for e in self.estimates).encode())
+        write_jsonl(self.out / "estimates.jsonl", self.estimates)
 
     def _perceive(self) -> None:
         """Estimate the object (object frame) from every view so far."""
@@ -488,7 +480,7 @@ class Episode:
         save_ply(self.trainer.gaussians, self.out / "gaussians.ply")
         if len(mesh.faces):
             mesh.export(self.out / "mesh.ply")
-        _atomic_write(self.out / "metrics.json", json.dumps(metrics, indent=1).encode())
+        atomic_write(self.out / "metrics.json", json.dumps(metrics, indent=1).encode())
         self.eval.plots(renders, metrics, self.out)
         return metrics
 

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from plyfile import PlyData, PlyElement
 
+from ..fileio import atomic_write
 from .gaussians import Gaussians
 
 
@@ -35,10 +36,7 @@ def save_ply(g: Gaussians, path: str | Path) -> Path:
     arr = np.empty(n, dtype=[(name, "f4") for name, _ in cols])
     for name, v in cols:
         arr[name] = v
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    PlyData([PlyElement.describe(arr, "vertex")]).write(str(tmp))
-    tmp.replace(path)  # atomic: a crash never leaves a half-written model
-    return path
+    return atomic_write(path, PlyData([PlyElement.describe(arr, "vertex")]).write)  # a crash never leaves a half-written model
 
 
 def load_ply(path: str | Path, dtype=torch.float32) -> Gaussians:

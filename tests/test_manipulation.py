@@ -54,7 +54,7 @@ def test_frames_after_the_knock_are_stored_in_the_object_frame(knock_runs):
     import trimesh
 
     from air_embodied.dataset import load_frames
-    from air_embodied.geometry import backproject, make_pose
+    from air_embodied.geometry import backproject
 
     d, m, _ = knock_runs
     frames, K = load_frames(d / "knock/capture")

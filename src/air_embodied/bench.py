@@ -204,20 +204,19 @@ def plot_curves(results: list[dict], out: Path) -> None:
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    named = resolve_objects(cfg.objects)
-    jobs = [(o, p, s, cfg.views, cfg.profile, cfg.manipulations, str(out / n / p / f"seed{s}")) for n, o in named for p in cfg.planners for s in cfg.seeds]
-    names = {j: n for j, (n, _) in zip(range(len(jobs)), [(n, o) for n, o in named for p in cfg.planners for s in cfg.seeds])}
+    named = [(n, (o, p, s, cfg.views, cfg.profile, cfg.manipulations, str(out / n / p / f"seed{s}"))) for n, o in resolve_objects(cfg.objects) for p in cfg.planners for s in cfg.seeds]
+    jobs = [job for _, job in named]
     from tqdm import tqdm
 
-    results = []
+    def collect(it) -> list[dict]:
+        return [dict(r, object_name=n) for (n, _), r in zip(named, tqdm(it, total=len(jobs), desc="bench", unit="episode"))]
+
     if cfg.workers > 1:
         os.environ["AIR_BENCH_WORKERS"] = str(cfg.workers)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
-            for i, r in enumerate(tqdm(pool.imap(_one, jobs), total=len(jobs), desc="bench", unit="episode")):
-                results.append(dict(r, object_name=names[i]))
+            results = collect(pool.imap(_one, jobs))
     else:
-        for i, job in enumerate(tqdm(jobs, desc="bench", unit="episode")):
-            results.append(dict(_one(job), object_name=names[i]))
+        results = collect(map(_one, jobs))
     print(summarise(results, out))
     plot_curves(results, out)
     print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'curves.png'}")

@@ -55,6 +55,12 @@ def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(math.acos(max(-1.0, min(1.0, c))))
 
 
+def tilt_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle in radians between the z axes of two rotations (how far an object's up axis
+    turned: above ~45 deg it toppled)."""
+    return float(math.acos(max(-1.0, min(1.0, float(Ra[:, 2] @ Rb[:, 2])))))
+
+
 def pose_error(T_est: np.ndarray, T_true: np.ndarray, at=None) -> tuple[float, float]:
     """(translation m, rotation rad) of the error E = T_est^-1 T_true.
 

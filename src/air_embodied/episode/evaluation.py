@@ -69,10 +69,10 @@ class Evaluation:
         e_t, e_r = pose_error(T_world_object_est, T_true, at=self.center)
         return e_t * 1000, float(np.degrees(e_r))
 
-    def true_motion(self, before: np.ndarray, after: np.ndarray) -> dict:
-        """Ground-truth tilt (deg) and displacement (m) of a manipulation, for the log."""
-        c = float(np.clip(before[:3, 2] @ after[:3, 2], -1, 1))
-        return {"true_tilt_deg": float(np.degrees(np.arccos(c))), "true_displacement_m": float(np.linalg.norm(after[:3, 3] - before[:3, 3]))}
+    @staticmethod
+    def true_motion(result) -> dict:
+        """Ground-truth tilt (deg) and displacement (m) of a ``ManipulationResult``, for the log."""
+        return {"true_tilt_deg": result.tilt_deg, "true_displacement_m": result.displacement}
 
     def curve_quality(self, render) -> dict:
         """Mean PSNR over the curve subset of the test views; ``render(c2w) -> (rgb, depth, alpha)``."""
@@ -128,8 +128,8 @@ class Evaluation:
         fig.savefig(out / "curve.png")
         plt.close(fig)
         # three views from above the centre and three from below, when there are such
-        up, down = np.flatnonzero(~self.below), np.flatnonzero(self.below)
-        idx = np.concatenate([up[np.linspace(0, len(up) - 1, min(3, len(up))).round().astype(int)] if len(up) else [], down[np.linspace(0, len(down) - 1, min(3, len(down))).round().astype(int)] if len(down) else []]).astype(int)
+        spread = lambda ix: ix[np.linspace(0, len(ix) - 1, min(3, len(ix))).round().astype(int)] if len(ix) else ix
+        idx = np.concatenate([spread(np.flatnonzero(~self.below)), spread(np.flatnonzero(self.below))])
         top = np.concatenate([renders.rgb[i] for i in idx], 1)
         bottom = np.concatenate([self.gt[i][0] for i in idx], 1)
         Image.fromarray((np.clip(np.concatenate([top, bottom], 0), 0, 1) * 255).astype(np.uint8)).save(out / "renders.png")

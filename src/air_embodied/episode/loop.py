@@ -66,8 +66,8 @@ def candidate_poses(center: np.ndarray, radii, n_per_radius: int, elev_deg: tupl
     return np.concatenate([sphere_poses(center, r, n, elev_deg[0], elev_deg[1], seed=seed + i) for i, r in enumerate(radii)])
 
 
-def _rgbd(obs: Observation, c2w: np.ndarray | None = None) -> RGBD:
-    return RGBD(obs.rgb, obs.depth, obs.mask, obs.K, obs.c2w if c2w is None else c2w)
+def _rgbd(obs: Observation) -> RGBD:
+    return RGBD(obs.rgb, obs.depth, obs.mask, obs.K, obs.c2w)
 
 
 def _view_rgbd(v: View) -> RGBD:
@@ -272,9 +272,10 @@ class Episode:
         self.estimates.append({"kind": kind, "n_views": len(self.views), "T_world_object": self.T_wo.tolist(), "object": self.estimate.summary(), **extra})
         write_jsonl(self.out / "estimates.jsonl", self.estimates)
 
-    def _perceive(self) -> None:
-        """Estimate the object (object frame) from every view so far."""
-        self.estimate = estimate_object([_view_rgbd(v) for v in self.views], support_z=self.world.table_z)
+    def _perceive(self, views: list[View]) -> None:
+        """Estimate the object (object frame) from ``views``; it rested on the table when
+        first seen, so the table height bounds it below in the object frame too."""
+        self.estimate = estimate_object([_view_rgbd(v) for v in views], support_z=self.world.table_z)
 
     # ---------------------------------------------------------------- the loop
     def initial_views(self) -> None:
@@ -301,7 +302,7 @@ class Episode:
         if len(obs) < cfg.n_initial:
             raise EpisodeError(f"only {len(obs)} of the {cfg.n_initial} initial views could be captured around the object")
         views = [self._commit(o, "initial") for o in obs]
-        self.estimate = estimate_object([_view_rgbd(v) for v in views], support_z=z0)
+        self._perceive(views)
         self.candidates = candidate_poses(self.estimate.center, cfg.candidate_radii, self.p.n_candidates, cfg.candidate_elev_deg, cfg.seed)
         self.used = np.zeros(len(self.candidates), bool)
         self.failed = np.zeros(len(self.candidates), bool)
@@ -386,7 +387,7 @@ class Episode:
         res = self._journaled("manipulation", lambda: self.world.execute_trajectory(a.waypoints))
         self.cost = self.cost + res.cost
         rec.update(success=res.success, failure=res.failure.value if res.failure else None, detail=res.detail, waypoints_done=res.waypoints_done,
-                   settled=res.settled, settle_s=res.settle_s, cost=res.cost.as_dict(), **self.eval.true_motion(res.object_before, res.object_after))
+                   settled=res.settled, settle_s=res.settle_s, cost=res.cost.as_dict(), **self.eval.true_motion(res))
         summary = {"kind": a.kind, "at_view": len(self.views), "executed": res.waypoints_done > 0}
         if res.waypoints_done == 0:
             summary["outcome"] = "not_executed"
@@ -407,9 +408,7 @@ class Episode:
         src, src_col = observed_points([_rgbd(o) for o in found])
         tgt, tgt_col = observed_points([_view_rgbd(v) for v in self.views])
         tgt, tgt_col = voxel_downsample(tgt, 0.002, tgt_col)
-        up = None  # after a topple the object's up axis should point along the push
-        if a.direction is not None and a.expected_tilt_deg > rp.TOPPLE_DEG:
-            up = np.array([a.direction[0], a.direction[1], 0.0])
+        up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
         reg = self._journaled("registration", lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed, expected_up=up))
         self.T_wo = inverse(reg.T)
         label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
@@ -424,7 +423,7 @@ class Episode:
         self._add_step({**rec, **{k: v for k, v in summary.items() if k != "kind"}, "registration": reg.summary()})
         for o in found:
             self._integrate([self._commit(o, "reperception")], {"kind": "reperception", "select_s": 0.0, "cost": o.cost.as_dict(), "achieved": o.c2w.tolist()})
-        self._perceive()
+        self._perceive(self.views)
         self._record_estimate("registration", registration=reg.summary(), outcome=label)
         self._journaled("replan", lambda: self.planner.object_moved(self._context()))
 
@@ -435,18 +434,16 @@ class Episode:
         ws = np.array([*self.cfg.workspace_xy, self.world.table_z])
         pred = rp.predicted_center(est_w.center, est_w.height, a.direction)
         found: list[Observation] = []
-        for pose in rp.search_poses(pred, est_w.center, ws):
-            if len(found) or len(self.views) + 1 > self.cfg.views:
-                break
+        for pose in rp.search_poses(pred, est_w.center, ws):  # the caller leaves budget >= 1
             o = self._move(pose)
             if _sees_object(o):
                 found.append(o)
+                break
         if not found:
             return []
         seen = estimate_object([_rgbd(found[0])], support_z=self.world.table_z)
         long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
-        toppling = a.direction is not None and a.expected_tilt_deg > rp.TOPPLE_DEG
-        ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, towards=a.direction if toppling else None))
+        ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, towards=rp.fall_direction(a.direction, a.expected_tilt_deg)))
         ok = self.world.reachable(ring)
         for pose in ring[ok]:
             if len(found) >= budget:

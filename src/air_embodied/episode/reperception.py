@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from ..geometry import look_at
+from ..geometry import look_at, rotation_angle, tilt_angle, transform_points
 
 SEARCH_HEIGHT = 0.45  # m above the table for a search view looking straight down
 MIN_OBJECT_PIXELS = 20  # fewer object pixels than this: the object is not in view
@@ -58,6 +58,16 @@ def ring_poses(center: np.ndarray, radius: float, long_axis_deg: float, base_xy=
     return out
 
 
+def fall_direction(direction, expected_tilt_deg: float) -> np.ndarray | None:
+    """The horizontal unit direction the object should fall along when the action expects
+    a topple (after it, its up axis points that way), else None."""
+    if direction is None or expected_tilt_deg <= TOPPLE_DEG:
+        return None
+    d = np.array([direction[0], direction[1], 0.0])
+    n = float(np.linalg.norm(d))
+    return d / n if n > 1e-9 else None
+
+
 def predicted_center(center_world: np.ndarray, height: float, direction: np.ndarray | None) -> np.ndarray:
     """Where a knocked-over object's centre should land: about half its height further
     along the push (it turns about its far bottom edge)."""
@@ -70,13 +80,9 @@ def predicted_center(center_world: np.ndarray, height: float, direction: np.ndar
 def outcome(T_before: np.ndarray, T_after: np.ndarray, center_obj: np.ndarray) -> tuple[str, float, float]:
     """(label, tilt deg, displacement m) of an estimated object motion. Labels: "toppled"
     (its up axis turned by more than TOPPLE_DEG), "slid", "not_moved"."""
-    c = float(np.clip(T_before[:3, 2] @ T_after[:3, 2], -1, 1))
-    tilt = math.degrees(math.acos(c))
-    p0 = T_before[:3, :3] @ center_obj + T_before[:3, 3]
-    p1 = T_after[:3, :3] @ center_obj + T_after[:3, 3]
-    disp = float(np.linalg.norm(p1 - p0))
-    R = T_before[:3, :3].T @ T_after[:3, :3]
-    spin = math.degrees(math.acos(float(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    tilt = math.degrees(tilt_angle(T_before[:3, :3], T_after[:3, :3]))
+    disp = float(np.linalg.norm(transform_points(T_after, center_obj[None]) - transform_points(T_before, center_obj[None])))
+    spin = math.degrees(rotation_angle(T_before[:3, :3], T_after[:3, :3]))
     if tilt > TOPPLE_DEG:
         return "toppled", tilt, disp
     if disp > SLID_M or spin > SLID_DEG:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .gaussians import Gaussians
+from .gaussians import Gaussians, rotmat_to_quat
 from .sh import eval_sh, num_sh_bases
 
 
@@ -28,8 +28,6 @@ def quat_left_matrix(q: np.ndarray) -> np.ndarray:
 
 def rotmat_to_quat_np(R: np.ndarray) -> np.ndarray:
     """[3,3] rotation -> unit quaternion (w,x,y,z), w >= 0."""
-    from .gaussians import rotmat_to_quat
-
     return rotmat_to_quat(torch.as_tensor(R, dtype=torch.float64)[None])[0].numpy()
 
 

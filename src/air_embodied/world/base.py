@@ -101,8 +101,9 @@ class ManipulationResult:
     @property
     def tilt_deg(self) -> float:
         """Angle between the object's z axis before and after, degrees (> 45: toppled)."""
-        c = float(np.clip(self.object_before[:3, 2] @ self.object_after[:3, 2], -1, 1))
-        return float(np.degrees(np.arccos(c)))
+        from ..geometry import tilt_angle
+
+        return float(np.degrees(tilt_angle(self.object_before[:3, :3], self.object_after[:3, :3])))
 
     @property
     def displacement(self) -> float:

@@ -70,6 +70,13 @@ def _renderer(m: mujoco.MjModel, cam: CameraConfig) -> mujoco.Renderer:
 
 
 
+def _request_rng(*arrays: np.ndarray) -> np.random.Generator:
+    """A generator seeded by the request itself (poses, joints; rounded to 1e-6), so that
+    the same query draws the same IK restarts wherever and whenever it is asked."""
+    flat = np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in arrays])
+    return np.random.default_rng(np.frombuffer(np.round(flat, 6).tobytes(), dtype=np.uint32))
+
+
 class SimWorld:
     """A MuJoCo tabletop with a UR5e and a wrist RGB-D camera (see module docstring)."""
 
@@ -84,7 +91,9 @@ class SimWorld:
     def reset(self, obj: str | TexturedMesh = "tall_box", pose: np.ndarray | None = None, seed: int = 0) -> None:
         """Build the scene around ``obj`` (a built-in name, a path or a mesh), put the arm
         at home and the object at ``pose`` (4x4 world; default: on the table at
-        ``scene.object_xy``), and let it settle."""
+        ``scene.object_xy``), and let it settle. ``seed`` is accepted for the ``World``
+        interface; the simulation draws nothing from it (IK restarts are seeded by each
+        request, so the same scene always behaves the same)."""
         c = self.cfg
         if self.m is not None:
             self.close()  # a previous scene's renderers hold GL contexts
@@ -97,7 +106,6 @@ class SimWorld:
         self.m = compile_spec(build_scene(self.obj, c.camera, scene_cfg))
         self.d = mujoco.MjData(self.m)
         self.dc = mujoco.MjData(self.m)  # scratch data for collision queries
-        self.rng = np.random.default_rng(seed)
         m = self.m
         self.arm_q = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
         self.arm_act = np.array([m.actuator(j).id for j in ARM_JOINTS])
@@ -230,7 +238,7 @@ class SimWorld:
         if np.linalg.norm(T_site[:3, 3] - shoulder) > REACH:
             return [], Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
         if rng is None:
-            rng = np.random.default_rng(np.frombuffer(np.round(T_site, 6).tobytes(), dtype=np.uint32))
+            rng = _request_rng(T_site)
         sols, ep, er = self.ik.solve_all(T_site, q_from, self.d.qpos, rng, extra_seeds=[HOME_Q], restarts=restarts, seed_current=seed_current)
         if not sols:
             return [], Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
@@ -304,7 +312,7 @@ class SimWorld:
             self._via = [HOME_Q] + ([q] if q is not None else [])
         return self._via
 
-    def _camera_path(self, q_now: np.ndarray, sols: list[np.ndarray]) -> tuple[list[np.ndarray] | None, str | None]:
+    def _free_path(self, q_now: np.ndarray, sols: list[np.ndarray]) -> tuple[list[np.ndarray] | None, str | None]:
         """Configurations to drive through to the first solution reachable from ``q_now``
         by a collision-free joint path: directly, else through home or a pose high above
         the object. (None, the first collision) when every one collides."""
@@ -339,7 +347,7 @@ class SimWorld:
         if not sols:
             return Observation(success=False, c2w_commanded=c2w, failure=fail, detail=detail)
         t_ik = time.perf_counter()
-        path, hit = self._camera_path(q_now, sols)
+        path, hit = self._free_path(q_now, sols)
         if path is None:
             return Observation(success=False, c2w_commanded=c2w, failure=Failure.COLLISION, detail=f"every path collides ({hit})")
         obj_before = self._object_pose()
@@ -367,12 +375,11 @@ class SimWorld:
         tcp[2, 3] = TCP_OFFSET
         inv_tcp = np.linalg.inv(tcp)
         q_prev = self.joints()
-        wps = np.asarray(waypoints, dtype=np.float64)
-        # IK restarts seeded by the request itself: the check and the execution agree
-        rng = np.random.default_rng(np.frombuffer(np.round(np.concatenate([wps.ravel(), q_prev]), 6).tobytes(), dtype=np.uint32))
+        wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 4, 4)
+        rng = _request_rng(wps, q_prev)  # the check and the execution agree
         qs: list[np.ndarray] = []
         detour = 0
-        for i, T in enumerate(np.asarray(waypoints, dtype=np.float64).reshape(-1, 4, 4)):
+        for i, T in enumerate(wps):
             err = check_rigid(T, f"waypoint {i}")
             if err:
                 return qs, detour, Failure.INVALID, err
@@ -380,15 +387,17 @@ class SimWorld:
             q, fail, detail = self._solve(T @ inv_tcp, q_prev, ignore_object=not free, rng=rng)
             if q is None:
                 return qs, detour, fail, f"waypoint {i}: {detail}"
-            hit = self._path_collision(q_prev, q, ignore_object=not free)
-            if hit and free:
-                via = next((w for w in self._via_points() if not self._path_collision(q_prev, w) and not self._path_collision(w, q)), None)
-                if via is not None:
-                    qs.append(via)
-                    detour, hit = 1, None
-            if hit:
-                return qs, detour, Failure.COLLISION, f"waypoint {i}: {hit}"
-            qs.append(q)
+            if free:  # to the stand-off as the camera moves: directly or by a detour
+                path, hit = self._free_path(q_prev, [q])
+                if path is None:
+                    return qs, detour, Failure.COLLISION, f"waypoint {i}: {hit}"
+                qs += path
+                detour = len(path) - 1
+            else:
+                hit = self._path_collision(q_prev, q, ignore_object=True)
+                if hit:
+                    return qs, detour, Failure.COLLISION, f"waypoint {i}: {hit}"
+                qs.append(q)
             q_prev = q
         return qs, detour, None, ""
 
@@ -452,13 +461,12 @@ class SimWorld:
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         st = np.zeros(mujoco.mj_stateSize(self.m, spec))
         mujoco.mj_getState(self.m, self.d, st, spec)
-        return {"mj_state": st, "rng": self.rng.bit_generator.state, "via": None if self._via is None else [q.copy() for q in self._via]}
+        return {"mj_state": st, "via": None if self._via is None else [q.copy() for q in self._via]}
 
     def set_state(self, state: dict) -> None:
         self._require()
         mujoco.mj_setState(self.m, self.d, np.asarray(state["mj_state"], dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(self.m, self.d)
-        self.rng.bit_generator.state = state["rng"]
         self._via = None if state.get("via") is None else [np.array(q) for q in state["via"]]
 
     def step_physics(self, seconds: float) -> None:

@@ -82,3 +82,5 @@ def test_paired_differences_with_a_bootstrap_interval(tmp_path):
     assert "| knock | 3 | +1.00 [" in table and "]*" in table  # the interval excludes 0
     rs.append(_result("box", "knock", 0, 30.0, 0.002))  # no uniform partner: not paired
     assert paired_differences(rs, "knock", "psnr")[3] == 3
+    one = [_result("cup", "uniform", 0, 20.0, 0.002), _result("cup", "knock", 0, 21.0, 0.002)]
+    assert "| knock | 1 | +1.00 [n/a] |" in paired_table(one)  # a single pair proves nothing

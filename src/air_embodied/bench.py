@@ -159,7 +159,8 @@ def paired_differences(results: list[dict], planner: str, key: str, baseline: st
 
 def paired_table(results: list[dict], baseline: str = "uniform") -> str:
     """Markdown: every planner's mean paired difference from ``baseline`` (same object and
-    seed) with its bootstrap 95% interval; * where the interval excludes 0."""
+    seed) with its bootstrap 95% interval (n/a with a single pair); * where the interval
+    excludes 0."""
     planners = [p for p in dict.fromkeys(r["planner"] for r in results) if p != baseline]
     if not planners or not any(r["planner"] == baseline for r in results):
         return ""
@@ -175,6 +176,9 @@ def paired_table(results: list[dict], baseline: str = "uniform") -> str:
             m, lo, hi, n = r
             sc = 1000.0 if k in MM else 1.0
             nd = 3 if k == "fscore" else 2
+            if n < 2:  # one pair has no spread to resample: no interval, no verdict
+                cells.append(f"{m * sc:+.{nd}f} [n/a]")
+                continue
             cells.append(f"{m * sc:+.{nd}f} [{lo * sc:+.{nd}f}, {hi * sc:+.{nd}f}]{'*' if lo > 0 or hi < 0 else ''}")
         lines.append(f"| {pl} | {n} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

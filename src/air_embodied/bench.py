@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "n_views", "wall_s", "select_s_mean")
-HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "views", "wall (s)", "select (s/step)")
+METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "n_views", "wall_s", "select_s_mean", "corrective_moves", "camera_error_mm_mean", "train_pose_error_mm_mean")
+HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "views", "wall (s)", "decision (s/step)", "corrective moves", "camera err (mm)", "trained-pose err (mm)")
 MM = ("accuracy", "completeness", "chamfer", "completeness_bottom")
 
 
@@ -31,6 +31,7 @@ class BenchConfig:
     profile: str = "default"
     workers: int = 1
     manipulations: int = 2
+    hand_eye_error: tuple[float, float] = (0.0, 0.0)  # m, deg: hidden camera calibration error, for every planner alike
 
 
 GENERIC = {"textured", "model", "models", "scan", "scene", "mesh", "meshes", "google_16k", "google_64k", "poisson", "tsdf", "untitled"}
@@ -82,12 +83,12 @@ def _check_reuse(out: Path, expected: dict) -> None:
 
 
 def _one(job: tuple) -> dict:
-    obj, planner, seed, views, profile, manipulations, out = job
+    obj, planner, seed, views, profile, manipulations, hand_eye, out = job
     from dataclasses import asdict
 
     from .episode import EpisodeConfig
 
-    cfg = EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile, manipulations=manipulations)
+    cfg = EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile, manipulations=manipulations, hand_eye_error=hand_eye)
     metrics_path = Path(out) / "metrics.json"
     if metrics_path.exists():
         _check_reuse(Path(out), json.loads(json.dumps(asdict(cfg))))
@@ -135,7 +136,8 @@ def summarise(results: list[dict], out: Path) -> str:
     (out / "results.md").write_text(
         f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; PSNR below: test views below the object's centre; "
         "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration error after a manipulation; motion: robot time; "
-        "failed views: picks that could not be executed (they cost no budget); views: views captured (the budget unless an episode stopped short). "
+        "failed views: picks that could not be executed (they cost no budget); views: views captured (the budget unless an episode stopped short); decision: planner time per pick; "
+        "camera err: true camera position against the commanded pose, trained-pose err: the pose a view is trained with against the truth (ground truth, mean over the planner's views). "
         "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
         f"{table}\n\n{paired}\n"
     )
@@ -208,7 +210,7 @@ def plot_curves(results: list[dict], out: Path) -> None:
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    named = [(n, (o, p, s, cfg.views, cfg.profile, cfg.manipulations, str(out / n / p / f"seed{s}"))) for n, o in resolve_objects(cfg.objects) for p in cfg.planners for s in cfg.seeds]
+    named = [(n, (o, p, s, cfg.views, cfg.profile, cfg.manipulations, tuple(cfg.hand_eye_error), str(out / n / p / f"seed{s}"))) for n, o in resolve_objects(cfg.objects) for p in cfg.planners for s in cfg.seeds]
     jobs = [job for _, job in named]
     from tqdm import tqdm
 

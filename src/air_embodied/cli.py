@@ -51,10 +51,14 @@ def cmd_capture(args: argparse.Namespace) -> int:
     return 0 if len(writer) else 1
 
 
+CALIBRATION_ERROR = (0.005, 1.0)  # m, deg: the hidden hand-eye error of --calibration-error
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, run_episode
 
-    cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations)
+    cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations,
+                        hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0))
     m = run_episode(cfg, args.out, progress=not args.quiet)
     lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
     print(
@@ -75,7 +79,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import BenchConfig, run_bench
 
-    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, manipulations=args.manipulations), args.out)
+    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, manipulations=args.manipulations,
+                         hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0)), args.out)
     return 0
 
 
@@ -100,13 +105,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_capture)
     r = sub.add_parser("run", help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation")
     r.add_argument("--object", default="tall_box", help="built-in object name or path to a textured mesh / dataset folder")
-    r.add_argument("--planner", default="uniform-knock", help="random | uniform | uniform-knock | uncertainty | fisherrf (default uniform-knock: views, and a knock-over half-way when the object can topple)")
+    r.add_argument("--planner", default="air", help="air | air-no-manip | air-no-loop | random | uniform | uniform-knock | uncertainty | uncertainty-footprint | fisherrf (default air: the agent)")
     r.add_argument("--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views")
     r.add_argument("--manipulations", type=int, default=2, help="manipulation budget (separate from the views)")
     r.add_argument("--out", default="runs/demo", help="run directory (an interrupted run here is resumed)")
     r.add_argument("--profile", choices=["smoke", "default"], default="smoke")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
+    r.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg in the world")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("bench", help="episodes over objects x planners x seeds; a results table and curves")
@@ -117,6 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--manipulations", type=int, default=2)
     b.add_argument("--profile", choices=["smoke", "default"], default="default")
     b.add_argument("--workers", type=int, default=1, help="episodes in parallel processes")
+    b.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike")
     b.add_argument("--out", required=True)
     b.set_defaults(func=cmd_bench)
     o = sub.add_parser("objects", help="list the built-in procedural objects")

@@ -60,6 +60,7 @@ class EpisodeConfig:
     candidate_radii: tuple[float, float] = (0.25, 0.35)  # m
     candidate_elev_deg: tuple[float, float] = (-75.0, 75.0)
     fscore_tau: float = 0.005  # m
+    hand_eye_error: tuple[float, float] = (0.0, 0.0)  # hidden camera calibration error (m, deg); see world/sim.py
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -73,3 +74,4 @@ class EpisodeConfig:
         self.workspace_xy = tuple(float(v) for v in self.workspace_xy)
         self.candidate_radii = tuple(float(v) for v in self.candidate_radii)
         self.candidate_elev_deg = tuple(float(v) for v in self.candidate_elev_deg)
+        self.hand_eye_error = tuple(float(v) for v in self.hand_eye_error)

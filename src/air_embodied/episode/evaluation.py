@@ -69,6 +69,15 @@ class Evaluation:
         e_t, e_r = pose_error(T_world_object_est, T_true, at=self.center)
         return e_t * 1000, float(np.degrees(e_r))
 
+    def camera_error(self, desired_world: np.ndarray, trained_object: np.ndarray) -> dict:
+        """Where the camera truly is against where it was sent (``desired_world`` [4,4]),
+        and the pose a view is trained with (object frame) against the truth, mm and deg."""
+        true = self.world.true_camera_pose()
+        T_true_wo = self.world.object_pose() @ inverse(self.T_world_object0)
+        e = pose_error(desired_world, true)
+        f = pose_error(T_true_wo @ trained_object, true)
+        return {"camera_error_mm": e[0] * 1000, "camera_error_deg": float(np.degrees(e[1])), "train_pose_error_mm": f[0] * 1000, "train_pose_error_deg": float(np.degrees(f[1]))}
+
     @staticmethod
     def true_motion(result) -> dict:
         """Ground-truth tilt (deg) and displacement (m) of a ``ManipulationResult``, for the log."""

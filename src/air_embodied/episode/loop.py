@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from .. import agent  # noqa: F401  (registers the agent's planners)
 from ..dataset import DatasetWriter, as_stored
 from ..eval.images import average_contribution_rate
 from ..fileio import atomic_write, write_jsonl
@@ -54,6 +55,10 @@ SURVEY_HEIGHT = 0.45  # m: the first view looks straight down from this high abo
 BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profile's n_candidates
 
 
+OBSERVED_OUTCOME = ("kind", "at_view", "executed", "outcome", "tilt_deg", "displacement_m", "registration_fitness")  # what planners may see of a manipulation
+MAX_CORRECTIONS = 2  # corrective moves per view, whatever a planner asks
+
+
 class EpisodeError(RuntimeError):
     """The episode cannot go on (the object is not found, too few reachable views)."""
 
@@ -64,14 +69,6 @@ def candidate_poses(center: np.ndarray, radii, n_per_radius: int, elev_deg: tupl
     s = lambda a: np.sin(np.radians(a))
     n = int(round(n_per_radius * (s(elev_deg[1]) - s(elev_deg[0])) / (s(BAND_DEG[1]) - s(BAND_DEG[0]))))
     return np.concatenate([sphere_poses(center, r, n, elev_deg[0], elev_deg[1], seed=seed + i) for i, r in enumerate(radii)])
-
-
-def _rgbd(obs: Observation) -> RGBD:
-    return RGBD(obs.rgb, obs.depth, obs.mask, obs.K, obs.c2w)
-
-
-def _view_rgbd(v: View) -> RGBD:
-    return RGBD(v.rgb.numpy(), v.depth.numpy(), v.mask.numpy(), v.K.numpy().astype(np.float64), v.c2w.numpy())
 
 
 def _sees_object(obs: Observation) -> bool:
@@ -101,7 +98,7 @@ class Episode:
         else:
             cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
         res = self.p.resolution
-        self.world = world or SimWorld(WorldConfig(camera=CameraConfig(res, res), pose_error=cfg.pose_error))
+        self.world = world or SimWorld(WorldConfig(camera=CameraConfig(res, res), pose_error=cfg.pose_error, hand_eye_error=cfg.hand_eye_error, hand_eye_seed=cfg.seed))
         self.world.reset(cfg.object, seed=cfg.seed)
         self.K = self.world.cfg.camera.K
         self.eval = Evaluation(self.world, cfg, self.p)  # ground truth, for evaluation only
@@ -109,6 +106,7 @@ class Episode:
         self.writer = DatasetWriter(self.out / "capture", self.K, res, res, meta={"object": self.world.obj.name, "planner": cfg.planner, "frame": "object (the world as the object was first seen); world poses in world_transform_matrix"})
         (self.out / "capture" / "object.json").write_text(json.dumps(self.world.object_record(self.out / "capture"), indent=1))
         self.planner = make_planner(cfg.planner, **({"seed": cfg.seed, "n_samples": self.p.fisher_samples} if cfg.planner == "fisherrf" else {}))
+        self.planner.run_dir = self.out
         self.rng = np.random.default_rng(cfg.seed)
         # what the robot knows (object frame unless named otherwise)
         self.T_wo = np.eye(4)
@@ -153,7 +151,7 @@ class Episode:
 
     # ---------------------------------------------------------------- model
     def _new_trainer(self, views: list[View]) -> Trainer:
-        pts, cols = observed_points([_view_rgbd(v) for v in views])
+        pts, cols = observed_points([RGBD.of(v) for v in views])
         sel = np.random.default_rng(self.cfg.seed).permutation(len(pts))[: self.p.init_points]
         g = from_points(pts[sel], cols[sel], sh_degree=self.p.sh_degree, opacity=0.3)
         return Trainer(g, TrainConfig(seed=self.cfg.seed, sh_degree_interval=200), scene_scale=self.radius)
@@ -178,7 +176,7 @@ class Episode:
 
     def _grow(self, v: View) -> int:
         """Seed Gaussians from the view's depth where the model has none within grow_dist."""
-        p, cols = observed_points([_view_rgbd(v)])
+        p, cols = observed_points([RGBD.of(v)])
         if len(p) == 0:
             return 0
         d, _ = cKDTree(self.trainer.gaussians.means.detach().numpy()).query(p)
@@ -231,14 +229,17 @@ class Episode:
         self.steps.append(rec)
         write_jsonl(self.out / "steps.jsonl", self.steps)
 
-    def _commit(self, obs: Observation, kind: str, candidate: int | None = None) -> View:
+    def _commit(self, obs: Observation, kind: str, candidate: int | None = None, c2w_train: np.ndarray | None = None) -> View:
         """Write a capture to the dataset with its object-frame pose (unless a resumed run
-        already did) and return it as a training view."""
+        already did) and return it as a training view. ``c2w_train``: a pose the closed loop
+        estimated for it (object frame), used instead of the reported one."""
         T_ow = inverse(self.T_wo)
-        c2w = T_ow @ obs.c2w
+        c2w = T_ow @ obs.c2w if c2w_train is None else np.asarray(c2w_train, np.float64)
         if self.committed >= len(self.writer):
-            self.writer.add(obs.rgb, obs.depth, obs.mask, c2w, T_ow @ obs.c2w_commanded, world_c2w=obs.c2w,
-                            extra={"kind": kind, "joints": obs.joints.tolist(), "candidate": candidate, "T_world_object": self.T_wo.tolist()})
+            extra = {"kind": kind, "joints": obs.joints.tolist(), "candidate": candidate, "T_world_object": self.T_wo.tolist()}
+            if c2w_train is not None:
+                extra["reported_transform_matrix"] = (T_ow @ obs.c2w).tolist()  # OpenCV, object frame
+            self.writer.add(obs.rgb, obs.depth, obs.mask, c2w, T_ow @ obs.c2w_commanded, world_c2w=obs.c2w, extra=extra)
         self.committed += 1
         rgb, depth = as_stored(obs.rgb, obs.depth)
         return View(
@@ -266,6 +267,8 @@ class Episode:
             self.candidates, self.available, self._ensure_trainer(), K, s, s, self.estimate.center, self.radius, self.cfg.views - len(self.views), self.rng, len(self.steps),
             estimate=self.estimate, T_world_object=self.T_wo.copy(), manipulations_left=self.manip_left, views_total=self.cfg.views,
             can_execute=self.world.tcp_reachable, table_z=self.world.table_z, manipulations_done=len(self.manipulations),
+            reachable=self.world.reachable, joint_distance=self.world.joint_distance,
+            last_manipulation={k: v for k, v in self.manipulations[-1].items() if k in OBSERVED_OUTCOME} if self.manipulations else None,
         )
 
     def _record_estimate(self, kind: str, **extra) -> None:
@@ -275,7 +278,7 @@ class Episode:
     def _perceive(self, views: list[View]) -> None:
         """Estimate the object (object frame) from ``views``; it rested on the table when
         first seen, so the table height bounds it below in the object frame too."""
-        self.estimate = estimate_object([_view_rgbd(v) for v in views], support_z=self.world.table_z)
+        self.estimate = estimate_object([RGBD.of(v) for v in views], support_z=self.world.table_z)
 
     # ---------------------------------------------------------------- the loop
     def initial_views(self) -> None:
@@ -287,7 +290,7 @@ class Episode:
         survey = self._move(look_at(prior + [0.0, 0.0, SURVEY_HEIGHT], prior, up=(1.0, 0.0, 0.0)))
         if not _sees_object(survey):
             raise EpisodeError(f"the survey view from {SURVEY_HEIGHT} m above the workspace point {cfg.workspace_xy} does not see the object ({survey.detail or 'no object pixels'}); put the object there or set workspace_xy")
-        rough = estimate_object([_rgbd(survey)], support_z=z0)
+        rough = estimate_object([RGBD.of(survey)], support_z=z0)
         prov = candidate_poses(rough.center, cfg.candidate_radii, self.p.n_candidates, BAND_DEG, cfg.seed)
         prov = prov[self.world.reachable(prov)]
         # spread from the survey view; the seed turns the candidate spheres
@@ -332,7 +335,7 @@ class Episode:
             if res["note"]:
                 self.log(f"  {cfg.planner}: {res['note']}")
             if not res["actions"]:
-                self.stop_reason = "the planner chose no action"
+                self.stop_reason = f"the planner stopped: {res['note']}" if res["note"] else "the planner chose no action"
                 break
             a = res["actions"][0]
             n0 = len(self.views)
@@ -368,12 +371,41 @@ class Episode:
             return
         if a.candidate is not None:
             self.used[a.candidate] = True
+        obs, c2w_train, checks = self._closed_loop(a, obs)
         rec["achieved"] = obs.c2w.tolist()
         rec["pose_error_m"], rec["pose_error_rad"] = obs.pose_error
         rec["object_moved_m"] = obs.object_moved
+        if checks:
+            rec["loop"] = checks
+            rec["corrective_moves"] = sum(1 for c in checks if c.get("moved"))
+        rec.update(self.eval.camera_error(c2w_world, c2w_train if c2w_train is not None else inverse(self.T_wo) @ obs.c2w))
         if obs.object_moved:
             self.log(f"  warning: {obs.detail}")
-        self._integrate([self._commit(obs, "view", a.candidate)], rec)
+        self._integrate([self._commit(obs, "view", a.candidate, c2w_train)], rec)
+
+    def _closed_loop(self, a: ViewAction, obs: Observation) -> tuple[Observation, np.ndarray | None, list[dict]]:
+        """The planner's checks of a view and its corrective moves (at most
+        ``MAX_CORRECTIONS``): the capture to keep, the pose to train it with (object frame,
+        None: as reported) and the checks' records."""
+        checks: list[dict] = []
+        commanded = a.c2w
+        T_ow = inverse(self.T_wo)
+        for moves in range(MAX_CORRECTIONS + 1):
+            cap = RGBD(obs.rgb, obs.depth, obs.mask, obs.K, T_ow @ obs.c2w)
+            chk = self._journaled("verify", lambda: self.planner.verify_view(self._context(), a, cap, commanded, moves))
+            if chk is None:
+                return obs, None, checks
+            checks.append(dict(chk.record))
+            if chk.move is None or moves == MAX_CORRECTIONS:
+                return obs, chk.c2w_train, checks
+            o2 = self._move(self.T_wo @ chk.move)
+            if not o2.success:
+                checks[-1]["moved"] = False
+                checks[-1]["verdict"] += f"; the corrective move failed ({o2.detail}), the capture is kept"
+                return obs, chk.c2w_train, checks
+            checks[-1]["moved"] = True
+            obs, commanded = o2, chk.move
+        return obs, None, checks
 
     # ---------------------------------------------------------------- manipulation
     def _manipulate(self, a: ManipulationAction, plan: dict) -> None:
@@ -405,8 +437,8 @@ class Episode:
             self.manipulations.append(summary)
             self._add_step({**rec, "outcome": summary["outcome"]})
             return
-        src, src_col = observed_points([_rgbd(o) for o in found])
-        tgt, tgt_col = observed_points([_view_rgbd(v) for v in self.views])
+        src, src_col = observed_points([RGBD.of(o) for o in found])
+        tgt, tgt_col = observed_points([RGBD.of(v) for v in self.views])
         tgt, tgt_col = voxel_downsample(tgt, 0.002, tgt_col)
         up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
         reg = self._journaled("registration", lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed, expected_up=up))
@@ -427,6 +459,13 @@ class Episode:
         self._record_estimate("registration", registration=reg.summary(), outcome=label)
         self._journaled("replan", lambda: self.planner.object_moved(self._context()))
 
+    def _pose_error_summary(self) -> dict:
+        """Mean true camera errors over the planner's views (ground truth, mm / deg): where
+        the camera was against where it was sent, and the pose trained with against the truth."""
+        v = [s for s in self.steps if s.get("kind") == "view" and "camera_error_mm" in s]
+        mean = lambda k: float(np.mean([s[k] for s in v])) if v else None
+        return {k + "_mean": mean(k) for k in ("camera_error_mm", "camera_error_deg", "train_pose_error_mm", "train_pose_error_deg")}
+
     def _reperceive(self, a: ManipulationAction, T_prev: np.ndarray, budget: int) -> list[Observation]:
         """Captures that see the object after a manipulation: the first search view that
         finds it, then views on a ring around where it was found (at most ``budget``)."""
@@ -441,7 +480,7 @@ class Episode:
                 break
         if not found:
             return []
-        seen = estimate_object([_rgbd(found[0])], support_z=self.world.table_z)
+        seen = estimate_object([RGBD.of(found[0])], support_z=self.world.table_z)
         long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
         ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, towards=rp.fall_direction(a.direction, a.expected_tilt_deg)))
         ok = self.world.reachable(ring)
@@ -471,6 +510,9 @@ class Episode:
             "motion_cost": self.cost.as_dict(),
             "wall_s": time.perf_counter() - self.t_start,
             "select_s_mean": float(np.mean([s["select_s"] for s in self.steps if s.get("kind") in ("view", "manipulation")] or [0.0])),
+            "views_unspent": cfg.views - len(self.views),
+            "corrective_moves": sum(s.get("corrective_moves", 0) for s in self.steps),
+            **self._pose_error_summary(),
             "curve": [{"n_views": s["n_views"], "psnr": s["psnr"]} for s in curve],
             "renders_png": "top row: the model, bottom row: ground truth; left: test views above the object's centre, right: below",
         }

@@ -26,6 +26,13 @@ class RGBD:
     K: np.ndarray
     c2w: np.ndarray
 
+    @classmethod
+    def of(cls, capture) -> "RGBD":
+        """From anything with these fields as arrays or CPU tensors (an ``Observation``,
+        a trainer ``View``)."""
+        a = lambda x: np.asarray(x)
+        return cls(a(capture.rgb), a(capture.depth), a(capture.mask), a(capture.K).astype(np.float64), a(capture.c2w).astype(np.float64))
+
 
 def observed_points(frames: list[RGBD]) -> tuple[np.ndarray, np.ndarray]:
     """Object points [N,3] (frame of the poses) and their colours [N,3] from masked depth."""

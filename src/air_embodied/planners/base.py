@@ -58,6 +58,10 @@ class PlanContext:
     manipulations_left: manipulation budget; views_total: the whole view budget;
     can_execute(waypoints_world) -> bool: the robot's own kinematic check of a TCP path;
     table_z: the support height in the world; manipulations_done: how many were executed.
+    reachable(world_poses [N,4,4]) -> [N] bool and joint_distance(world_poses) -> [N] rad
+    (inf: unreachable): the robot's own IK from its current joints. last_manipulation: the
+    observed outcome of the last manipulation (kind, outcome, tilt_deg, displacement_m,
+    registration_fitness; estimates, no ground truth) or None.
     """
 
     candidates: np.ndarray
@@ -78,14 +82,30 @@ class PlanContext:
     can_execute: Callable[[np.ndarray], bool] | None = None
     table_z: float = 0.0
     manipulations_done: int = 0
+    reachable: Callable[[np.ndarray], np.ndarray] | None = None
+    joint_distance: Callable[[np.ndarray], np.ndarray] | None = None
+    last_manipulation: dict | None = None
+
+
+@dataclass
+class ViewCheck:
+    """A planner's verdict on an executed view (closed loop). move: a corrective command
+    [4,4] (object frame) or None to accept; c2w_train: the pose to train the view with
+    (object frame) or None for the reported one; record: what was compared (for the log)."""
+
+    move: np.ndarray | None = None
+    c2w_train: np.ndarray | None = None
+    record: dict = field(default_factory=dict)
 
 
 class Planner(ABC):
     """``note``: a line the planner leaves for the run log after a call (why it did or did
-    not do something); the episode records and clears it."""
+    not do something); the episode records and clears it. ``run_dir``: the episode's
+    directory, set by the episode, for planners that keep their own files (or None)."""
 
     name: ClassVar[str] = ""
     note: str = ""
+    run_dir = None
 
     def reset(self, ctx: PlanContext) -> None:
         """Called once, after the initial views, before the first ``select``."""
@@ -97,6 +117,12 @@ class Planner(ABC):
     def object_moved(self, ctx: PlanContext) -> None:
         """Called after a manipulation was executed and the object re-perceived; ``ctx``
         holds the new availability of the candidates."""
+
+    def verify_view(self, ctx: PlanContext, action: ViewAction, capture, commanded: np.ndarray, moves_done: int) -> ViewCheck | None:
+        """Closed loop: check an executed view. ``capture``: the ``RGBD`` with its reported
+        pose in the object frame; ``commanded`` [4,4]: the last command (object frame).
+        None: no check (the baselines)."""
+        return None
 
     def state_dict(self) -> dict:
         return {}

@@ -3,6 +3,11 @@
 Pose error: by default the arm's position servos hold their targets against gravity
 without compensation, so the achieved camera pose sags by millimetres, as on a real arm;
 ``pose_error="exact"`` turns gravity compensation on and snaps joints to their targets.
+
+Hand-eye calibration error: ``hand_eye_error=(t, deg)`` gives the robot a wrong belief of
+where the camera sits on the flange, off by ``t`` m and ``deg`` degrees (a fixed, hidden
+offset, as every arm-mounted camera has after calibration). The robot plans with its
+belief and reports poses by it; the images come from where the camera truly is.
 """
 
 from __future__ import annotations
@@ -43,10 +48,27 @@ class WorldConfig:
     settle_angular: float = 0.05
     settle_hold: float = 0.2
     settle_timeout: float = 3.0
+    # hidden hand-eye calibration error (m, degrees); its axes are drawn from hand_eye_seed
+    hand_eye_error: tuple[float, float] = (0.0, 0.0)
+    hand_eye_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.pose_error not in ("realistic", "exact"):
             raise ValueError(f"pose_error must be 'realistic' or 'exact', got {self.pose_error!r}")
+        t, deg = self.hand_eye_error
+        if not (0.0 <= t <= 0.1 and 0.0 <= deg <= 20.0):
+            raise ValueError(f"hand_eye_error must be (0..0.1 m, 0..20 deg), got {self.hand_eye_error}")
+
+
+def hand_eye_offset(error: tuple[float, float], seed: int) -> np.ndarray:
+    """The believed-from-true camera offset [4,4] in the camera frame: a rotation of
+    ``error[1]`` degrees about a random axis and a translation of ``error[0]`` m in a
+    random direction (both drawn from ``seed``)."""
+    from ..geometry import axis_angle, make_pose
+
+    rng = np.random.default_rng(seed)
+    ax, tr = rng.normal(size=3), rng.normal(size=3)
+    return make_pose(axis_angle(ax / np.linalg.norm(ax), np.radians(error[1])), error[0] * tr / np.linalg.norm(tr))
 
 
 def _pose(pos: np.ndarray, mat: np.ndarray) -> np.ndarray:
@@ -134,8 +156,12 @@ class SimWorld:
             raise ValueError(err)
         self._set_object_pose(pose, lift=0.002)
         mujoco.mj_forward(m, self.d)
-        # the fixed wrist-camera offset relative to the flange site
-        self.T_site_cam = np.linalg.inv(self._site_pose(self.d)) @ self._cam_pose(self.d)
+        # the fixed wrist-camera offset relative to the flange site: as it truly is, and as
+        # the robot believes it is (they differ by the hand-eye calibration error)
+        self.T_site_cam_true = np.linalg.inv(self._site_pose(self.d)) @ self._cam_pose(self.d)
+        self.T_site_cam = self.T_site_cam_true
+        if any(c.hand_eye_error):
+            self.T_site_cam = self.T_site_cam_true @ hand_eye_offset(c.hand_eye_error, c.hand_eye_seed)
         self._step(0.5)  # object settles on the table, arm holds home
         self._renderer = _renderer(m, c.camera)
         self._obj_scene = None
@@ -182,14 +208,23 @@ class SimWorld:
         return self.d.qpos[self.arm_q].copy()
 
     def camera_pose(self) -> np.ndarray:
-        """Achieved camera pose: forward kinematics of the measured joints."""
+        """Achieved camera pose as the robot knows it: forward kinematics of the measured
+        joints and its (possibly wrong) hand-eye calibration."""
         self._require()
         d = self.ik.d
         d.qpos[:] = self.d.qpos
         mujoco.mj_kinematics(self.m, d)
+        if self.T_site_cam is not self.T_site_cam_true:
+            return self._site_pose(d) @ self.T_site_cam
         mujoco.mj_comPos(self.m, d)
         mujoco.mj_camlight(self.m, d)  # camera poses are not part of mj_kinematics
         return self._cam_pose(d)
+
+    def true_camera_pose(self) -> np.ndarray:
+        """Ground truth: where the camera really is (evaluation and tests only)."""
+        self._require()
+        mujoco.mj_forward(self.m, self.d)
+        return self._cam_pose(self.d)
 
     def _collides(self, q: np.ndarray, ignore_object: bool = False) -> str | None:
         """None if configuration q is free, else a description of the first contact."""
@@ -261,15 +296,22 @@ class SimWorld:
         no rendering; cheaper IK than ``move_camera``, whose starts include these, so a
         pose found here has a collision-free configuration there too; its path is checked
         only when the pose is asked for)."""
+        return np.isfinite(self.joint_distance(poses, restarts))
+
+    def joint_distance(self, poses: np.ndarray, restarts: int = 2) -> np.ndarray:
+        """[N] joint-space distance (rad, L2) from the current joints to the nearest
+        collision-free IK solution of each camera pose [N,4,4]; inf where ``reachable``
+        would say no (same solutions)."""
         self._require()
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-        out = np.zeros(len(poses), bool)
+        out = np.full(len(poses), np.inf)
         inv = np.linalg.inv(self.T_site_cam)
         q_now = self.joints()
         for i, c2w in enumerate(poses):
             if check_rigid(c2w) is None and c2w[2, 3] > 0.02:
                 sols, _, _ = self._solutions(c2w @ inv, q_now, restarts=restarts, seed_current=False)
-                out[i] = bool(sols)
+                if sols:
+                    out[i] = min(float(np.linalg.norm(q - q_now)) for q in sols)
         return out
 
     # ------------------------------------------------------------------ motion

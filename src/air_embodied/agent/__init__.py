@@ -1,0 +1,19 @@
+"""The AIR agent (paper §III-D), one module per stage:
+
+- ``voxelmap``: the voxel map gamma, a mapping object with read/write and a rigid move;
+- ``mapping``: Omega sampled around the object into the map, summarised by direction;
+- ``schema``: the reasoner's answer L_H, validated;
+- ``reasoner``: the reasoner protocol, the situation it is told, the ``rule`` backend;
+- ``viewpoints``: free-space viewpoint synthesis (eqs. 8-11 and eq. 1's path cost);
+- ``manipulation``: contact-point scoring (phi_a) and the executable push;
+- ``closed_loop``: checks of executed views against the model, corrective moves;
+- ``planner``: the planners ``air``, ``air-no-manip`` and ``air-no-loop``.
+"""
+
+from . import planner  # noqa: F401  (registers the planners)
+from .config import AgentConfig
+from .reasoner import REASONERS, Reasoner, RuleReasoner, Situation, make_reasoner
+from .schema import Understanding
+from .voxelmap import VoxelMap
+
+__all__ = ["REASONERS", "AgentConfig", "Reasoner", "RuleReasoner", "Situation", "Understanding", "VoxelMap", "make_reasoner"]

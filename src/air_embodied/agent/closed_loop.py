@@ -1,0 +1,98 @@
+"""Stage III, closed-loop checks: compare what an action achieved with what was desired.
+
+A view (object frame throughout):
+    1. the pose the robot reports (forward kinematics and its hand-eye calibration) against
+       the desired one;
+    2. the captured object mask against the model's render at the desired pose: centroid
+       offset (px) and area ratio;
+    3. the captured depth aligned to the model's surface by point-to-plane ICP (the model's
+       surface: the back-projected depth of the views it was trained on). ICP's motion T maps
+       the capture onto the model, so the camera truly was at A = T @ reported.
+If ICP is trusted (enough points, enough of them within ``inlier_m`` of the model) the
+view is trained with A. If A is off the desired pose D by more than the tolerance, a
+corrective move is commanded: with the execution error E = C^-1 A of the command C, the
+new command C' = D E^-1 puts the camera at D if E repeats (a hand-eye offset or a sag
+does, nearly). At most ``max_moves`` of them.
+
+A manipulation: the observed outcome (tilt, displacement) against the expected one; a
+knock-over that did not topple is re-planned once (``reasoner``, rule 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..geometry import backproject, inverse, pose_error
+from ..perception import RGBD, estimate_normals, icp_point_to_plane, observed_points, voxel_downsample
+from ..planners.base import ViewCheck
+from .config import LoopConfig
+
+
+@dataclass
+class ModelSurface:
+    """The model's surface points [N,3] (object frame) with normals and a KD-tree."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+
+    @classmethod
+    def from_views(cls, frames: list[RGBD], voxel: float = 0.002) -> "ModelSurface":
+        p, _ = observed_points(frames)
+        p = voxel_downsample(p, voxel)[0]
+        tree = cKDTree(p)
+        return cls(p, estimate_normals(p, tree=tree), tree)
+
+
+def mask_stats(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """(centroid [2] px (u, v), area px) of a mask."""
+    v, u = np.nonzero(mask)
+    if len(u) == 0:
+        return np.array([np.nan, np.nan]), 0
+    return np.array([u.mean() + 0.5, v.mean() + 0.5]), int(len(u))
+
+
+def align_capture(capture: RGBD, surface: ModelSurface, cfg: LoopConfig) -> tuple[np.ndarray | None, float, int]:
+    """ICP of the capture's object points (at its reported pose) to the model surface:
+    (T [4,4] or None when untrusted, fitness, points)."""
+    src = backproject(capture.depth, capture.K, capture.c2w, capture.mask & (capture.depth > 0))
+    if len(src) < cfg.min_points or len(surface.points) < cfg.min_points:
+        return None, 0.0, len(src)
+    if len(src) > 3000:
+        src = src[np.linspace(0, len(src) - 1, 3000).astype(int)]
+    T = icp_point_to_plane(src, surface.points, surface.normals, np.eye(4), cfg.icp_iters, cfg.icp_max_dist, tree=surface.tree)
+    d, _ = surface.tree.query(src @ T[:3, :3].T + T[:3, 3])
+    fit = float((d < cfg.inlier_m).mean())
+    return (T if fit >= cfg.min_fitness else None), fit, len(src)
+
+
+def check_view(desired: np.ndarray, commanded: np.ndarray, capture: RGBD, surface: ModelSurface, render_alpha: Callable[[np.ndarray], np.ndarray],
+               moves_done: int, cfg: LoopConfig) -> ViewCheck:
+    """Compare a capture with the desired view (module docstring). Poses [4,4] object
+    frame: ``desired`` D, ``commanded`` C (the last command), ``capture.c2w`` the reported
+    pose; render_alpha(c2w) -> [H,W] the model's alpha at the capture's resolution."""
+    rep = capture.c2w
+    e_t, e_r = pose_error(rep, desired)
+    rec = {"reported_error_m": e_t, "reported_error_deg": float(np.degrees(e_r)), "moves_done": moves_done}
+    c_cap, a_cap = mask_stats(capture.mask)
+    c_mod, a_mod = mask_stats(render_alpha(desired) > 0.5)
+    rec.update(mask_centroid_offset_px=float(np.linalg.norm(c_cap - c_mod)) if a_cap and a_mod else None, mask_area_ratio=a_cap / a_mod if a_mod else None)
+    T, fit, n = align_capture(capture, surface, cfg)
+    rec.update(icp_fitness=fit, icp_points=n)
+    if T is None:
+        rec["verdict"] = "not verifiable (too little of the capture matches the model); kept as reported"
+        return ViewCheck(record=rec)
+    A = T @ rep
+    t, r = pose_error(A, desired)
+    rec.update(estimated_error_m=t, estimated_error_deg=float(np.degrees(r)), correction_m=float(np.linalg.norm(T[:3, 3])))
+    if (t > cfg.tol_m or np.degrees(r) > cfg.tol_deg) and moves_done < cfg.max_moves:
+        E = inverse(commanded) @ A
+        rec["verdict"] = f"off by {t * 1000:.1f} mm / {np.degrees(r):.2f} deg: corrective move {moves_done + 1}"
+        return ViewCheck(move=desired @ inverse(E), c2w_train=A, record=rec)
+    rec["verdict"] = "within tolerance" if t <= cfg.tol_m and np.degrees(r) <= cfg.tol_deg else "out of tolerance, no corrective move left"
+    rec["verdict"] += "; trained with the aligned pose"
+    return ViewCheck(c2w_train=A, record=rec)

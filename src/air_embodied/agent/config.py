@@ -1,0 +1,115 @@
+"""Every constant of the AIR agent, in one place (docs/agent.md explains each)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """The voxel map gamma (paper eq. 7), in the object frame.
+
+    voxel: edge length (m). The grid is a cube of half-size ``r_max`` about the estimated
+    centre. Views are sampled on voxel centres in the viewing shell r_min <= |p - c| <= r_max,
+    ``n_samples`` of them spread by farthest-point order; each renders Omega at
+    ``resolution`` px looking at the centre. Omega is normalised by the object's projected
+    footprint (not the paper's all-pixels M): the map compares directions from different
+    distances, and distance is W_kappa's job, not Omega's.
+    """
+
+    voxel: float = 0.05
+    r_min: float = 0.20
+    r_max: float = 0.40
+    n_samples: int = 36
+    resolution: int = 32
+    cone_deg: float = 30.0  # a region's Omega: the samples within this of its direction
+
+
+@dataclass(frozen=True)
+class RuleConfig:
+    """Thresholds of the ``rule`` reasoner (Omega is the uncertain share of the object's
+    projected pixels, 0..1).
+
+    omega_stop: every region below this -> stop, the remaining views are not spent.
+    omega_contact: the contact face counts as unseen above this.
+    max_views: views planned per decision (the reasoner then looks again).
+    supplement_views: views kept for the newly exposed face after a knock-over.
+    """
+
+    omega_stop: float = 0.03
+    omega_contact: float = 0.15
+    max_views: int = 2
+    supplement_views: int = 3
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """Viewpoint synthesis (paper eqs. 8-11 and eq. 1's path cost).
+
+    fill: the share of the image width the object's bounding sphere should span; with the
+    camera's field of view it sets kappa_r = R / (fill tan(fov/2)), clipped to the map's
+    shell. lambda_kappa = 1 / (2 sigma_kappa^2). kappa_m: views closer than this to a view
+    already taken are penalised by W_varkappa, with lambda_varkappa = 1/(2 sigma_m^2).
+    cone_deg: the option set W_Phi holds shell voxels within this of a target direction
+    (widened to each of ``cone_wide_deg`` in turn when none is reachable). path_lambda: eq. 1's lambda per
+    rad of joint motion. shortlist: this many best-scored voxels get an IK check.
+    """
+
+    fill: float = 0.6
+    sigma_kappa: float = 0.05
+    kappa_m: float = 0.10
+    sigma_m: float = 0.05
+    cone_deg: float = 15.0
+    cone_wide_deg: tuple[float, ...] = (35.0, 60.0)
+    path_lambda: float = 0.01
+    shortlist: int = 12
+    min_camera_z: float = 0.05  # m above the table
+
+    @property
+    def lambda_kappa(self) -> float:
+        return 1.0 / (2 * self.sigma_kappa**2)
+
+    @property
+    def lambda_m(self) -> float:
+        return 1.0 / (2 * self.sigma_m**2)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Closed-loop checks of an executed view.
+
+    A view is accepted when the camera pose estimated by aligning its depth to the model
+    is within ``tol_m`` and ``tol_deg`` of the desired pose; otherwise up to
+    ``max_moves`` corrective moves. ICP is trusted when at least ``min_fitness`` of the
+    view's object points land within ``inlier_m`` of the model and ``min_points`` are
+    there; the view is then trained with the estimated pose.
+    """
+
+    tol_m: float = 0.005
+    tol_deg: float = 1.0
+    max_moves: int = 2
+    min_fitness: float = 0.5
+    inlier_m: float = 0.003
+    min_points: int = 150
+    icp_iters: int = 30
+    icp_max_dist: tuple[float, float] = (0.04, 0.004)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    map: MapConfig = MapConfig()
+    rules: RuleConfig = RuleConfig()
+    views: ViewConfig = ViewConfig()
+    loop: LoopConfig = LoopConfig()
+    manipulate: bool = True
+    closed_loop: bool = True
+    reasoner: str = "rule"
+
+
+def kappa_r(radius: float, fovx_rad: float, fill: float, lo: float, hi: float) -> float:
+    """The viewing distance kappa at which a sphere of ``radius`` spans ``fill`` of the
+    image width, clipped to [lo, hi]: its silhouette's half-angle asin(R / kappa) has
+    tangent fill x tan(fov/2), so kappa = R sqrt(1 + 1 / (fill tan(fov/2))^2)."""
+    a = fill * math.tan(fovx_rad / 2)
+    return float(min(max(radius * math.sqrt(1.0 + 1.0 / a**2), lo), hi))

@@ -1,0 +1,128 @@
+"""Stage I, mapping: sample Omega around the object into the voxel map and summarise it by
+direction (the regions the reasoner talks about).
+
+Everything is in the object frame. The samples are virtual views of the *model* (any
+pose can be rendered, also from below the table); whether the robot could take the view is
+a separate attribute (phi_o), from its own IK.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..geometry import farthest_point_order, look_at
+from ..splat.gaussians import Gaussians
+from ..uncertainty import UncertaintyConfig, entropy_map
+from .config import MapConfig
+from .voxelmap import VoxelMap
+
+
+def region_directions() -> tuple[list[str], np.ndarray]:
+    """The 26 directions of a cube's faces, edges and corners (object frame): names such as
+    "+z" or "+x-y" and unit vectors [26,3]."""
+    names, dirs = [], []
+    for v in itertools.product((-1, 0, 1), repeat=3):
+        if any(v):
+            names.append("".join(f"{'+' if c > 0 else '-'}{a}" for a, c in zip("xyz", v) if c))
+            dirs.append(np.array(v, float) / np.linalg.norm(v))
+    return names, np.stack(dirs)
+
+
+@dataclass
+class Region:
+    """A direction from the object's centre (object frame) with what the map says about it:
+    omega: mean Omega of the samples within the cone; observable: some sample in the cone
+    is a view the robot can take; n_samples: how many samples the cone holds; contact:
+    the direction of the face resting on the table."""
+
+    name: str
+    direction: np.ndarray
+    omega: float
+    observable: bool
+    n_samples: int
+    contact: bool = False
+
+    def summary(self) -> dict:
+        return {"name": self.name, "direction": [round(float(v), 3) for v in self.direction], "omega": round(self.omega, 4), "observable": self.observable, "n_samples": self.n_samples, "contact": self.contact}
+
+
+@dataclass
+class MapState:
+    """The sampled map and its summary. samples [S,3] view positions, sample_poses [S,4,4],
+    sample_omega [S], sample_observable [S] bool; regions: the 26 cube directions, then the
+    contact direction; down [3]: the world's down in the object frame."""
+
+    map: VoxelMap
+    center: np.ndarray
+    radius: float
+    samples: np.ndarray
+    sample_poses: np.ndarray
+    sample_omega: np.ndarray
+    sample_observable: np.ndarray
+    regions: list[Region]
+    down: np.ndarray
+
+    def region(self, name: str) -> Region:
+        return next(r for r in self.regions if r.name == name)
+
+
+def shell_samples(center: np.ndarray, cfg: MapConfig, start_dir: np.ndarray) -> tuple[VoxelMap, np.ndarray]:
+    """The empty map around ``center`` and ``cfg.n_samples`` voxel centres of its viewing
+    shell spread by farthest-point order, the first nearest ``start_dir``."""
+    vm = VoxelMap.around(center, cfg.r_max, cfg.voxel)
+    c = vm.centers()
+    r = np.linalg.norm(c - center, axis=1)
+    shell = c[(r >= cfg.r_min) & (r <= cfg.r_max)]
+    first = int(np.argmax((shell - center) @ start_dir))
+    return vm, shell[farthest_point_order(shell, min(cfg.n_samples, len(shell)), start=first)]
+
+
+def build_map(
+    g: Gaussians, center: np.ndarray, radius: float, K: np.ndarray, T_world_object: np.ndarray, reachable: Callable[[np.ndarray], np.ndarray] | None,
+    table_z: float, cfg: MapConfig, min_camera_z: float = 0.05,
+) -> MapState:
+    """Sample Omega and observability in the shell around the object and fill the map.
+
+    Args:
+        g: the model (object frame). center [3], radius: the estimated object's bounding
+            sphere (object frame, m). K [3,3]: intrinsics at ``cfg.resolution`` px.
+        T_world_object [4,4]: the estimated object pose; reachable(world_poses [N,4,4]) ->
+            [N] bool: the robot's own check (None: everything above the table is).
+    """
+    R_ow = T_world_object[:3, :3].T
+    up = R_ow @ np.array([0.0, 0.0, 1.0])  # world up, object frame
+    vm, pts = shell_samples(center, cfg, up)
+    poses = np.stack([look_at(p, center, up=up) for p in pts])
+    ucfg = UncertaintyConfig(normalise="footprint")
+    omega = np.array([entropy_map(g, P, K, cfg.resolution, cfg.resolution, center, radius, ucfg).omega for P in poses])
+    world = np.einsum("ij,njk->nik", T_world_object, poses)
+    above = world[:, 2, 3] > table_z + min_camera_z
+    obs = above.copy()
+    if reachable is not None and above.any():
+        obs[above] = reachable(world[above])
+    vm.fill_nearest("omega", pts, omega)
+    vm.fill_nearest("observable", pts, obs.astype(np.float32))
+    vm.attrs["sampled"] = np.zeros(vm.shape, np.float32)
+    vm.write("sampled", pts, 1.0)
+    names, dirs = region_directions()
+    down = -up
+    regions = _regions(names + ["contact"], np.concatenate([dirs, down[None]]), pts - center, omega, obs, cfg.cone_deg)
+    regions[-1].contact = True
+    return MapState(vm, np.asarray(center, float), float(radius), pts, poses, omega, obs, regions, down)
+
+
+def _regions(names: list[str], dirs: np.ndarray, rel: np.ndarray, omega: np.ndarray, obs: np.ndarray, cone_deg: float) -> list[Region]:
+    u = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    cos = math.cos(math.radians(cone_deg))
+    out = []
+    for n, d in zip(names, dirs):
+        inside = u @ d >= cos
+        if not inside.any():  # the nearest sample stands in for an empty cone
+            inside = u @ d >= (u @ d).max()
+        out.append(Region(n, d, float(omega[inside].mean()), bool(obs[inside].any()), int(inside.sum())))
+    return out

@@ -1,0 +1,252 @@
+"""The AIR agent as a planner: map -> reason -> synthesise, and the closed loop.
+
+Registered as ``air`` (everything), ``air-no-manip`` (never manipulates) and
+``air-no-loop`` (no closed-loop correction). Each decision builds the voxel map from the
+current model, asks the reasoner for L_H, and turns it into a batch of views or one
+manipulation; the views are then handed out one per ``select``. Decisions are logged in
+``agent/log.jsonl`` and the map of each in ``agent/map_NNN.npz``; on resume the episode's
+journal replays the decisions, so the reasoner is not asked again.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from ..fileio import write_jsonl
+from ..geometry import inverse, transform_points
+from ..perception import RGBD
+from ..planners.base import ManipulationAction, PlanContext, Planner, ViewAction, ViewCheck, register
+from ..planners.knock import can_topple
+from .closed_loop import ModelSurface, check_view
+from .config import AgentConfig, kappa_r
+from .manipulation import synthesize_manipulation
+from .mapping import MapState, _regions, build_map
+from .reasoner import Reasoner, Situation, make_reasoner
+from .schema import Understanding
+from .viewpoints import synthesize_views
+
+_STATE = ("queue", "pending", "failed", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome")
+
+
+@register
+class AirPlanner(Planner):
+    """The AIR agent (module docstring; docs/agent.md)."""
+
+    name = "air"
+    variant: dict = {}
+
+    def __init__(self, config: AgentConfig | None = None, reasoner: Reasoner | None = None) -> None:
+        self.cfg = replace(config or AgentConfig(), **self.variant)
+        self.reasoner = reasoner or make_reasoner(self.cfg.reasoner, cfg=self.cfg.rules)
+        self.queue: list[dict] = []  # planned views: c2w (object frame), target, terms
+        self.pending = None  # (position, views then, manipulations then) of the last view handed out
+        self.failed: list[np.ndarray] = []  # positions of views that could not be executed
+        self.records: list[dict] = []
+        self.exposed: dict | None = None
+        self.supplement_left = 0
+        self.last_plan: dict | None = None
+        self.replan_left = False
+        self.tried_dirs: list[np.ndarray] = []
+        self.seen_manips = 0
+        self.stopped: str | None = None
+        self.no_manip = False
+        self.last_outcome: dict | None = None
+        self._surface: tuple[int, ModelSurface] | None = None
+
+    # ------------------------------------------------------------------ select
+    def select(self, ctx: PlanContext, k: int = 1) -> list:
+        n = len(ctx.trainer.views)
+        if self.pending is not None and (n, ctx.manipulations_done) == tuple(self.pending[1:]):
+            self.failed.append(np.asarray(self.pending[0]))
+        self.pending = None
+        if ctx.manipulations_done > self.seen_manips:
+            self._manipulated(ctx)
+        if self.stopped:
+            return []
+        if not self.queue:
+            act = self._decide(ctx)
+            if act is not None:
+                return [act]
+        if not self.queue:
+            return []
+        v = self.queue.pop(0)
+        self.pending = (v["c2w"][:3, 3].copy(), n, ctx.manipulations_done)
+        return [ViewAction(v["c2w"], None, v["terms"]["score"])]
+
+    def _manipulated(self, ctx: PlanContext) -> None:
+        """Take in the outcome of the manipulation the episode executed (closed loop)."""
+        self.seen_manips = ctx.manipulations_done
+        lm = dict(ctx.last_manipulation or {"kind": "knock_over", "outcome": "not_executed"})
+        plan = self.last_plan or {}
+        lm.update(contact_height=plan.get("contact_height", 2 / 3), direction=plan.get("direction"))
+        self.last_outcome = lm
+        self.queue.clear()
+        if lm["outcome"] == "toppled" and plan.get("down") is not None:
+            self.exposed = {"name": "exposed", "direction": plan["down"]}
+            self.supplement_left = self.cfg.rules.supplement_views
+            self.replan_left = False
+        else:
+            self.replan_left = not plan.get("replanned", False)
+        self._log({"event": "outcome", "n_views": len(ctx.trainer.views), "outcome": lm, "expected_tilt_deg": plan.get("expected_tilt_deg")})
+
+    # ------------------------------------------------------------------ decide
+    def _decide(self, ctx: PlanContext, depth: int = 0) -> ManipulationAction | None:
+        t0 = time.perf_counter()
+        mc = self.cfg.map
+        s = mc.resolution / ctx.width
+        K = ctx.K * s
+        K[2, 2] = 1.0
+        state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, K, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z)
+        t_map = time.perf_counter() - t0
+        sit = self._situation(ctx, state)
+        und = self.reasoner.decide(sit)
+        und = Understanding.model_validate(und.model_dump())  # whatever the backend, the schema holds
+        t_reason = time.perf_counter() - t0 - t_map
+        rec = {"event": "decision", "decision_index": sum(r["event"] == "decision" for r in self.records), "n_views": len(ctx.trainer.views),
+               "reasoner": self.reasoner.name, "situation": sit.text(), "understanding": und.model_dump()}
+        action, notes = None, []
+        if und.decision == "views":
+            notes += self._plan_views(ctx, state, und, rec)
+        elif und.decision == "manipulation":
+            action, why = self._plan_manipulation(ctx, state, und, rec)
+            if action is None:
+                notes.append(why)
+                self.no_manip = True
+                if depth == 0:  # decide again without manipulation
+                    self._finish_record(rec, state, und, notes, t0, t_map, t_reason)
+                    return self._decide(ctx, depth + 1)
+        else:
+            self.stopped = und.reason
+        self._finish_record(rec, state, und, notes, t0, t_map, t_reason)
+        return action
+
+    def _finish_record(self, rec, state: MapState, und: Understanding, notes: list[str], t0: float, t_map: float, t_reason: float) -> None:
+        rec.update(notes=notes, map_s=t_map, reason_s=t_reason, decision_s=time.perf_counter() - t0, regions=[r.summary() for r in state.regions])
+        if self.run_dir is not None:
+            (self.run_dir / "agent").mkdir(exist_ok=True)
+            state.map.save(self.run_dir / "agent" / f"map_{rec['decision_index']:03d}.npz", samples=state.samples, sample_omega=state.sample_omega, sample_observable=state.sample_observable)
+        self._log(rec)
+        self.note = und.line() + ("" if not notes else " [" + "; ".join(notes) + "]")
+
+    def _situation(self, ctx: PlanContext, state: MapState) -> Situation:
+        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)
+        ok, why = can_topple(world)
+        fovx = 2 * math.atan(ctx.width / 2 / ctx.K[0, 0])
+        kr = kappa_r(ctx.radius, fovx, self.cfg.views.fill, self.cfg.map.r_min, self.cfg.map.r_max)
+        exposed = None
+        if self.exposed is not None:
+            r = _regions([self.exposed["name"]], np.asarray([self.exposed["direction"]]), state.samples - state.center, state.sample_omega, state.sample_observable, self.cfg.map.cone_deg)[0]
+            exposed = r.summary()
+        regions = [r.summary() for r in state.regions] + ([exposed] if exposed else [])
+        return Situation(
+            regions=regions, height=world.height, footprint=world.footprint, can_topple=ok, topple_why=why, views_taken=len(ctx.trainer.views), views_total=ctx.views_total,
+            manipulations_left=ctx.manipulations_left, manipulation_allowed=self.cfg.manipulate and not self.no_manip, reperception_views=3, kappa_r=kr,
+            kappa_m=self.cfg.views.kappa_m, n_taken=len(ctx.trainer.views), last_manipulation=self.last_outcome, replan_left=self.replan_left, exposed=exposed,
+            supplement_left=self.supplement_left,
+        )
+
+    def _taken(self, ctx: PlanContext) -> np.ndarray:
+        pos = [v.c2w[:3, 3].numpy() for v in ctx.trainer.views] + [np.asarray(p) for p in self.failed]
+        return np.stack(pos) if pos else np.zeros((0, 3))
+
+    def _plan_views(self, ctx: PlanContext, state: MapState, und: Understanding, rec: dict) -> list[str]:
+        c = und.constraints
+        vc = replace(self.cfg.views, kappa_m=c.min_spacing_m)
+        n = min(c.n_views, ctx.budget_left)
+        targets = [(t.region, np.asarray(t.direction)) for t in und.targets]
+        vps, notes = synthesize_views(state, targets, n, c.distance_m, self._taken(ctx), ctx.T_world_object, ctx.joint_distance, ctx.table_z, vc, (self.cfg.map.r_min, self.cfg.map.r_max))
+        self.queue = [{"c2w": v.c2w, "target": v.target, "terms": v.terms} for v in vps]
+        if self.exposed is not None and any(t.region == self.exposed["name"] for t in und.targets):
+            self.supplement_left = max(0, self.supplement_left - len(vps))
+            if not vps:
+                self.supplement_left = 0
+        if not vps:  # nothing reachable toward the targets: the best reachable candidate by the map
+            avail = np.flatnonzero(ctx.available)
+            if len(avail):
+                phi = state.map.read("omega", ctx.candidates[avail, :3, 3])
+                i = int(avail[int(np.argmax(phi))])
+                self.queue = [{"c2w": ctx.candidates[i], "target": "fallback", "terms": {"score": float(phi.max()), "candidate": i}}]
+                notes.append(f"fallback to candidate {i} (the map's highest Omega among reachable candidates)")
+            else:
+                self.stopped = "no reachable viewpoint is left"
+        rec["viewpoints"] = [{"target": q["target"], "position": q["c2w"][:3, 3].tolist(), **q["terms"]} for q in self.queue]
+        return notes
+
+    def _plan_manipulation(self, ctx: PlanContext, state: MapState, und: Understanding, rec: dict) -> tuple[ManipulationAction | None, str]:
+        plan = und.manipulation
+        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)
+        T_ow = inverse(ctx.T_world_object)
+        u = (state.samples - state.center) / np.linalg.norm(state.samples - state.center, axis=1, keepdims=True)
+
+        def seen(d_world: np.ndarray) -> float:  # reachable share of the samples within 45 deg of a world direction
+            cone = u @ (T_ow[:3, :3] @ d_world) >= math.cos(math.radians(45))
+            return float(state.sample_observable[cone].mean()) if cone.any() else 0.0
+
+        m, cands = synthesize_manipulation(world, plan, ctx.table_z, ctx.can_execute, tried=self.tried_dirs, seen=seen)
+        if cands:
+            state.map.write("action", transform_points(T_ow, np.stack([c.contact_world for c in cands])), np.array([max(c.phi_a, 1e-3) for c in cands]))
+        rec["manipulation_candidates"] = [{"direction": c.direction.tolist(), "height_fraction": c.height_fraction, "phi_a": c.phi_a} for c in cands[:8]]
+        if m is None:
+            return None, f"no executable {plan.kind} among {len(cands)} scored contact points"
+        self.tried_dirs.append(m.direction)
+        replanned = self.last_outcome is not None and self.last_outcome.get("outcome") != "toppled" and self.replan_left
+        expected = 90.0 if plan.kind == "knock_over" else 0.0
+        self.last_plan = {"kind": plan.kind, "contact_height": m.height_fraction, "direction": m.direction.tolist(), "down": state.down.tolist(), "replanned": replanned, "expected_tilt_deg": expected}
+        self.replan_left = False
+        rec["manipulation"] = {"direction": m.direction.tolist(), "height_fraction": m.height_fraction, "phi_a": m.phi_a, "contact_world": m.contact_world.tolist()}
+        return ManipulationAction(m.waypoints, kind=plan.kind, reason=und.reason, expected_tilt_deg=expected, direction=m.direction), ""
+
+    # ------------------------------------------------------------------ closed loop
+    def verify_view(self, ctx: PlanContext, action: ViewAction, capture: RGBD, commanded: np.ndarray, moves_done: int) -> ViewCheck | None:
+        if not self.cfg.closed_loop:
+            return None
+        n = len(ctx.trainer.views)
+        if self._surface is None or self._surface[0] != n:
+            self._surface = (n, ModelSurface.from_views([RGBD.of(v) for v in ctx.trainer.views]))
+        H, W = capture.depth.shape
+        Kt = torch.as_tensor(capture.K, dtype=torch.float32)
+
+        def alpha(c2w):
+            with torch.no_grad():
+                return ctx.trainer.render(torch.as_tensor(c2w), Kt, W, H, depth=False).alphas[0, ..., 0].numpy()
+
+        chk = check_view(action.c2w, commanded, capture, self._surface[1], alpha, moves_done, self.cfg.loop)
+        self._log({"event": "view_check", "n_views": n, **chk.record})
+        return chk
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _log(self, rec: dict) -> None:
+        self.records.append(rec)
+        if self.run_dir is not None:
+            (self.run_dir / "agent").mkdir(exist_ok=True)
+            write_jsonl(self.run_dir / "agent" / "log.jsonl", self.records)
+
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k) for k in _STATE}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in _STATE:
+            if k in state:
+                setattr(self, k, state[k])
+        self._surface = None
+
+
+@register
+class AirNoManipPlanner(AirPlanner):
+    """The agent without manipulation."""
+
+    name = "air-no-manip"
+    variant = {"manipulate": False}
+
+
+@register
+class AirNoLoopPlanner(AirPlanner):
+    """The agent without closed-loop correction (views are trained with the reported pose)."""
+
+    name = "air-no-loop"
+    variant = {"closed_loop": False}

@@ -1,0 +1,180 @@
+"""Stage I, reasoning: from the map's summary and the object's box to L_H.
+
+A reasoner is anything with ``decide(situation, images) -> Understanding`` (``Reasoner``).
+The ``rule`` reasoner is the offline, deterministic default: the paper's logic as explicit
+rules, in the order they are tried (docs/agent.md):
+
+1. re-plan once: a knock-over that did not topple the object is tried again, higher;
+2. supplement: views of the face a knock-over exposed;
+3. knock over: the contact face is uncertain, no reachable view sees it, the object can
+   topple, a manipulation is left and enough views remain to use it (once half the view
+   budget is spent, or when only the views it needs are left);
+   (a squat object, or no manipulation left: no manipulation, and the reason is kept);
+4. views: the most uncertain observable regions, spread apart;
+5. stop: every region below ``omega_stop``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Protocol
+
+import numpy as np
+
+from .config import RuleConfig
+from .schema import Constraints, ManipulationPlan, Target, Understanding
+
+
+def prompt(name: str) -> str:
+    """A prompt shipped with the package (``agent/prompts/<name>.md``)."""
+    return (resources.files(__package__) / "prompts" / f"{name}.md").read_text()
+
+
+@dataclass
+class Situation:
+    """What a reasoner is told (all JSON-ready).
+
+    regions: ``Region.summary()`` dicts (object frame). height, footprint (long, short):
+    the estimated object in the world (m); can_topple, topple_why: the static tipping test.
+    kappa_r: the framing distance (m); kappa_m: the view spacing (m).
+    last_manipulation: the observed outcome of the last one (kind, outcome, tilt_deg,
+    displacement_m, contact_height, direction) or None; replan_left: a failed knock-over
+    may be retried. exposed: the region a knock-over exposed and supplement_left: views
+    still meant for it.
+    """
+
+    regions: list[dict]
+    height: float
+    footprint: tuple[float, float]
+    can_topple: bool
+    topple_why: str
+    views_taken: int
+    views_total: int
+    manipulations_left: int
+    manipulation_allowed: bool
+    reperception_views: int
+    kappa_r: float
+    kappa_m: float
+    n_taken: int
+    last_manipulation: dict | None = None
+    replan_left: bool = False
+    exposed: dict | None = None
+    supplement_left: int = 0
+
+    @property
+    def views_left(self) -> int:
+        return self.views_total - self.views_taken
+
+    def text(self) -> str:
+        """The situation as the prompt template ``situation.md`` words it."""
+        lm = ""
+        if self.last_manipulation:
+            m = self.last_manipulation
+            lm = f"Last manipulation: {m['kind']} -> {m['outcome']} (tilt {m.get('tilt_deg', 0):.0f} deg, moved {1000 * m.get('displacement_m', 0):.0f} mm); {'one re-plan left' if self.replan_left else 'no re-plan left'}.\n"
+        ex = f"Exposed by the last knock-over: region {self.exposed['name']} {self.exposed['direction']}, {self.supplement_left} supplement view(s) planned.\n" if self.exposed else ""
+        rows = "\n".join(f"  {r['name']:>8} {r['direction']}: omega {r['omega']:.3f}, {'observable' if r['observable'] else 'NOT observable'}{' (contact face)' if r['contact'] else ''}" for r in self.regions)
+        return prompt("situation").format(
+            height_mm=1000 * self.height, long_mm=1000 * self.footprint[0], short_mm=1000 * self.footprint[1], topple=self.topple_why, views_taken=self.views_taken,
+            views_total=self.views_total, views_left=self.views_left, manipulations_left=self.manipulations_left,
+            manipulation_allowed="" if self.manipulation_allowed else " (manipulation is disabled)", kappa_r=self.kappa_r, n_taken=self.n_taken,
+            last_manipulation=lm, exposed=ex, regions=rows,
+        )
+
+
+class Reasoner(Protocol):
+    """A backend that turns a situation (and, for multimodal ones, images: [H,W,3] float
+    renders of the model and uncertainty maps) into L_H."""
+
+    name: str
+
+    def decide(self, situation: Situation, images: list[np.ndarray] | None = None) -> Understanding: ...
+
+
+def _cause(omega: float) -> str:
+    return "unseen" if omega >= 0.5 else "under-sampled" if omega >= 0.15 else "blurry"
+
+
+@dataclass
+class RuleReasoner:
+    """The offline, deterministic reasoner (module docstring)."""
+
+    cfg: RuleConfig = field(default_factory=RuleConfig)
+    name: str = "rule"
+
+    def decide(self, s: Situation, images: list[np.ndarray] | None = None) -> Understanding:
+        c = self.cfg
+        contact = next(r for r in s.regions if r["contact"])
+        notes = []
+        # 1. re-plan once
+        lm = s.last_manipulation
+        if lm and lm["kind"] == "knock_over" and lm["outcome"] not in ("toppled",) and s.replan_left:
+            if s.manipulations_left > 0 and s.views_left > s.reperception_views and lm["outcome"] in ("slid", "not_moved", "not_executed"):
+                h = min(0.9, lm.get("contact_height", 2 / 3) + 0.15) if lm["outcome"] != "not_executed" else lm.get("contact_height", 2 / 3)
+                d = lm.get("direction") if lm["outcome"] != "not_executed" else None
+                return Understanding(
+                    targets=[self._target(contact, "contact face", "the last knock-over did not turn the object")], decision="manipulation",
+                    reason=f"re-plan once: the knock-over {lm['outcome']}; contact moved to {h:.2f} of the height" + ("" if d else ", another direction"),
+                    manipulation=ManipulationPlan(kind="knock_over", direction=d, contact_height=h),
+                )
+            notes.append(f"the knock-over {lm['outcome']} and cannot be re-planned (no manipulation or views left)")
+        # 2. supplement views of the exposed face
+        if s.exposed and s.supplement_left > 0:
+            r = next((x for x in s.regions if x["name"] == s.exposed["name"]), s.exposed)
+            t = Target(region=r["name"], direction=r["direction"], cause="contact face", omega=min(max(r.get("omega", 1.0), 0.0), 1.0), observable=True,
+                       evidence="the face rested on the table until the knock-over")
+            return Understanding(targets=[t], decision="views", reason="supplement views of the face the knock-over exposed",
+                                 constraints=Constraints(n_views=min(c.max_views, s.supplement_left, s.views_left), distance_m=s.kappa_r, min_spacing_m=s.kappa_m))
+        # 3. knock over to expose the contact face
+        hidden = contact["omega"] >= c.omega_contact and not contact["observable"]
+        if hidden:
+            needed = s.reperception_views + c.supplement_views
+            why_not = None
+            if not s.manipulation_allowed:
+                why_not = "manipulation is disabled"
+            elif s.manipulations_left <= 0:
+                why_not = "no manipulation left"
+            elif not s.can_topple:
+                why_not = f"the object is squat ({s.topple_why})"
+            elif s.views_left < needed:
+                why_not = f"only {s.views_left} views left, {needed} needed to re-perceive and view the exposed face"
+            # the standing object first; knock once half the budget is left, or when only
+            # the views the knock-over needs remain
+            if why_not is None and s.views_left <= max(needed, s.views_total // 2):
+                return Understanding(
+                    targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")], decision="manipulation",
+                    reason=f"knock over to expose the contact face (omega {contact['omega']:.2f}, no reachable view)",
+                    manipulation=ManipulationPlan(kind="knock_over", direction=None, contact_height=2 / 3),
+                )
+            if why_not is not None:
+                notes.append(f"hidden contact face left hidden: {why_not}")
+        # 4. views of the most uncertain observable regions, spread apart
+        cand = sorted((r for r in s.regions if r["observable"] and not r["contact"] and r["omega"] >= c.omega_stop), key=lambda r: -r["omega"])
+        picked: list[dict] = []
+        for r in cand:
+            if all(np.dot(r["direction"], p["direction"]) < np.cos(np.radians(45)) for p in picked):
+                picked.append(r)
+            if len(picked) >= min(c.max_views, s.views_left):
+                break
+        note = ("; " + "; ".join(notes)) if notes else ""
+        if picked:
+            return Understanding(
+                targets=[self._target(r, _cause(r["omega"]), f"{r['n_samples']} map samples, mean omega {r['omega']:.2f}") for r in picked], decision="views",
+                reason=f"most uncertain reachable region{'s' if len(picked) > 1 else ''}{note}",
+                constraints=Constraints(n_views=len(picked), distance_m=s.kappa_r, min_spacing_m=s.kappa_m),
+            )
+        # 5. stop
+        return Understanding(decision="stop", reason=f"every observable region is below omega {c.omega_stop}{note}", targets=[])
+
+    @staticmethod
+    def _target(r: dict, cause: str, evidence: str) -> Target:
+        return Target(region=r["name"], direction=r["direction"], cause=cause, omega=min(max(r["omega"], 0.0), 1.0), observable=r["observable"], evidence=evidence)
+
+
+REASONERS = {"rule": RuleReasoner}
+
+
+def make_reasoner(name: str, **kwargs) -> Reasoner:
+    if name not in REASONERS:
+        raise ValueError(f"unknown reasoner {name!r}; available: {', '.join(sorted(REASONERS))}")
+    return REASONERS[name](**kwargs)

@@ -1,0 +1,109 @@
+"""Stage II, viewpoint synthesis in free space (paper eqs. 8-11, and eq. 1's path cost).
+
+For a target direction u (object frame) and every voxel centre p of the map:
+
+    W_Phi(p)  = 1 if p lies in the option set (the viewing shell, within cone_deg of u,
+                the camera above the table), else 0                         (eq. 8)
+    W_kappa(p) = exp(-lambda_kappa (kappa_p - kappa_r)^2), kappa_p = |p - c|   (eq. 9)
+    W_varkappa(p) = exp(-lambda_m (min(d_p, kappa_m) - kappa_m)^2),           (eq. 10)
+                d_p = distance to the nearest view taken, planned or failed
+    phi(p) = phi_Omega(p) W_Phi(p) W_kappa(p) W_varkappa(p)                  (eq. 11)
+    score(p) = phi(p) - lambda zeta(p), zeta = joint-space distance (rad) from
+                the arm's current joints to the view (inf: unreachable)       (eq. 1)
+
+Eq. 10 in the paper reuses kappa_p; we read it as the density term its text describes, a
+penalty on closeness to views already taken (d_p), saturating at kappa_m. The camera at
+p looks at the object's centre (up: the world's up), so the target region faces it.
+The ``shortlist`` best phi get the IK check; batches are picked greedily (each pick
+counts as taken for the next).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..geometry import look_at
+from .config import ViewConfig
+from .mapping import MapState
+
+
+def w_kappa(kappa_p: np.ndarray, kappa_r: float, lam: float) -> np.ndarray:
+    """Eq. 9: the distance weight."""
+    return np.exp(-lam * (np.asarray(kappa_p) - kappa_r) ** 2)
+
+
+def w_density(d_near: np.ndarray, kappa_m: float, lam: float) -> np.ndarray:
+    """Eq. 10 as a closeness penalty: 1 at or beyond ``kappa_m`` from every taken view,
+    exp(-lam kappa_m^2) on top of one."""
+    return np.exp(-lam * (np.minimum(np.asarray(d_near), kappa_m) - kappa_m) ** 2)
+
+
+def option_set(points: np.ndarray, center: np.ndarray, direction: np.ndarray, cone_deg: float, r_lo: float, r_hi: float) -> np.ndarray:
+    """Eq. 8's W_Phi as a mask [N]: within the distance band and the cone about ``direction``."""
+    rel = points - center
+    r = np.linalg.norm(rel, axis=1)
+    cos = (rel @ direction) / np.maximum(r, 1e-9)
+    return (r >= r_lo) & (r <= r_hi) & (cos >= math.cos(math.radians(cone_deg)))
+
+
+@dataclass
+class Viewpoint:
+    """c2w [4,4] object frame; target: the region's name; terms: phi_Omega, W_kappa,
+    W_varkappa, zeta (rad), score."""
+
+    c2w: np.ndarray
+    target: str
+    terms: dict
+
+
+def synthesize_views(
+    state: MapState, targets: list[tuple[str, np.ndarray]], n_views: int, distance: float, taken: np.ndarray, T_world_object: np.ndarray,
+    joint_distance: Callable[[np.ndarray], np.ndarray] | None, table_z: float, cfg: ViewConfig, r_band: tuple[float, float],
+) -> tuple[list[Viewpoint], list[str]]:
+    """Up to ``n_views`` viewpoints for ``targets`` [(name, unit direction)] taken in turn.
+
+    taken [T,3]: camera positions already used, planned or failed (object frame).
+    Returns the viewpoints and notes on targets that got none.
+    """
+    centers = state.map.centers()
+    phi_omega = state.map.read("omega", centers)
+    up = T_world_object[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    z_world = centers @ T_world_object[2, :3] + T_world_object[2, 3]
+    above = z_world > table_z + cfg.min_camera_z
+    kappa_p = np.linalg.norm(centers - state.center, axis=1)
+    wk = w_kappa(kappa_p, distance, cfg.lambda_kappa)
+    taken = np.asarray(taken, float).reshape(-1, 3)
+    out: list[Viewpoint] = []
+    notes: list[str] = []
+    for i in range(n_views):
+        name, u = targets[i % len(targets)]
+        picked = None
+        for cone in (cfg.cone_deg, *cfg.cone_wide_deg):
+            W_phi = option_set(centers, state.center, u, cone, *r_band) & above
+            if not W_phi.any():
+                continue
+            d_near = np.linalg.norm(centers[:, None] - taken[None], axis=2).min(1) if len(taken) else np.full(len(centers), np.inf)
+            wm = w_density(d_near, cfg.kappa_m, cfg.lambda_m)
+            phi = np.where(W_phi, phi_omega * wk * wm, -np.inf)
+            # ties in phi (a flat map) go to the voxel closest to the direction
+            align = (centers - state.center) @ u / np.maximum(kappa_p, 1e-9)
+            order = np.lexsort((-align, -phi))[: min(cfg.shortlist, int(W_phi.sum()))]
+            poses = np.stack([look_at(centers[j], state.center, up=up) for j in order])
+            zeta = joint_distance(np.einsum("ij,njk->nik", T_world_object, poses)) if joint_distance is not None else np.zeros(len(order))
+            score = phi[order] - cfg.path_lambda * zeta
+            if np.isfinite(score).any():
+                b = int(np.nanargmax(np.where(np.isfinite(score), score, -np.inf)))
+                j = order[b]
+                picked = Viewpoint(poses[b], name, {"phi_omega": float(phi_omega[j]), "w_kappa": float(wk[j]), "w_varkappa": float(wm[j]), "zeta_rad": float(zeta[b]),
+                                                    "score": float(score[b]), "cone_deg": cone, "kappa_p": float(kappa_p[j])})
+                break
+        if picked is None:
+            notes.append(f"no reachable viewpoint toward {name} within {max(cfg.cone_wide_deg, default=cfg.cone_deg):.0f} deg")
+            continue
+        out.append(picked)
+        taken = np.concatenate([taken, picked.c2w[None, :3, 3]])
+    return out, notes

@@ -1,0 +1,286 @@
+"""The AIR agent, stage by stage: the voxel map, the weights of eqs. 9-10, the rule
+reasoner in crafted situations, viewpoint synthesis, the closed loop against a real
+camera error, the schema against bad replies, and a smoke episode."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from air_embodied.agent.closed_loop import ModelSurface, check_view
+from air_embodied.agent.config import LoopConfig, MapConfig, ViewConfig, kappa_r
+from air_embodied.agent.mapping import build_map
+from air_embodied.agent.planner import AirNoLoopPlanner
+from air_embodied.agent.reasoner import RuleReasoner, Situation
+from air_embodied.agent.schema import Understanding
+from air_embodied.agent.viewpoints import synthesize_views, w_density, w_kappa
+from air_embodied.agent.voxelmap import VoxelMap
+from air_embodied.geometry import axis_angle, look_at, make_pose, pose_error
+from air_embodied.perception import RGBD, estimate_from_points
+from air_embodied.planners.knock import can_topple
+
+QUIET = dict(progress=False, log=lambda *a: None)
+
+
+# ------------------------------------------------------------------ the map
+def test_nearest_fill_gives_every_voxel_its_nearest_sample():
+    vm = VoxelMap.around(np.zeros(3), 0.2, 0.05)
+    rng = np.random.default_rng(0)
+    pts, vals = rng.uniform(-0.2, 0.2, (7, 3)), rng.uniform(size=7)
+    vm.fill_nearest("omega", pts, vals)
+    c = vm.centers()
+    nearest = np.argmin(np.linalg.norm(c[:, None] - pts[None], axis=2), axis=1)  # brute force
+    np.testing.assert_allclose(vm.read("omega", c), vals[nearest].astype(np.float32))
+    assert vm.read("omega", np.array([[5.0, 0, 0]]), default=-1.0)[0] == -1.0  # outside
+
+
+def test_the_map_moves_rigidly_with_the_object(tmp_path):
+    vm = VoxelMap.around(np.array([0.1, 0.0, 0.05]), 0.3, 0.05)
+    c = vm.centers()
+    vm.attrs["omega"] = np.arange(vm.size, dtype=np.float32).reshape(vm.shape)
+    T = make_pose(axis_angle([1.0, 2.0, 0.5], 1.1), [0.3, -0.2, 0.1])
+    moved = vm.transformed(T)
+    Tc = c @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_array_equal(moved.read("omega", Tc), vm.read("omega", c))  # what was at p is at T p
+    moved.write("target", Tc[:5], 3.0)
+    assert (moved.read("target", Tc[:5]) == 3.0).all() and moved.read("target", Tc[5:6])[0] == 0.0
+    moved.save(tmp_path / "m.npz")
+    back = VoxelMap.load(tmp_path / "m.npz")
+    np.testing.assert_array_equal(back.read("omega", Tc), moved.read("omega", Tc))
+
+
+# ------------------------------------------------------------------ the weights
+def test_w_kappa_and_w_varkappa_match_their_formulas():
+    lam = 200.0
+    assert w_kappa(0.35, 0.30, lam) == pytest.approx(math.exp(-200 * 0.05**2))
+    assert w_kappa(0.30, 0.30, lam) == 1.0
+    # the density weight penalises closeness to a taken view and saturates at kappa_m
+    assert w_density(0.05, 0.10, lam) == pytest.approx(math.exp(-200 * 0.05**2))
+    assert w_density(0.0, 0.10, lam) == pytest.approx(math.exp(-200 * 0.10**2))
+    assert w_density(0.25, 0.10, lam) == 1.0 and w_density(np.inf, 0.10, lam) == 1.0
+    # kappa_r: the sphere's silhouette spans the stated share of the image width
+    R, fov, fill = 0.08, math.radians(58), 0.6
+    k = kappa_r(R, fov, fill, 0.0, 10.0)
+    assert math.tan(math.asin(R / k)) == pytest.approx(fill * math.tan(fov / 2))
+    assert kappa_r(R, fov, fill, 0.2, 0.25) == 0.25 or k <= 0.25
+
+
+# ------------------------------------------------------------------ the rule reasoner
+def _estimate(name: str):
+    from air_embodied.world.objects import get_object
+
+    mesh = get_object(name).trimesh()
+    pts = np.asarray(mesh.vertices)
+    pts = pts - [0, 0, pts[:, 2].min()]
+    return estimate_from_points(pts, np.full_like(pts, 0.5), support_z=0.0)
+
+
+def _situation(est, omega: dict[str, float], observable=lambda d: d[2] > -0.5, **kw) -> Situation:
+    from air_embodied.agent.mapping import region_directions
+
+    names, dirs = region_directions()
+    regions = [{"name": n, "direction": d.tolist(), "omega": omega.get(n, 0.05), "observable": bool(observable(d)), "n_samples": 2, "contact": False} for n, d in zip(names, dirs)]
+    regions.append({"name": "contact", "direction": [0.0, 0.0, -1.0], "omega": omega.get("contact", 0.05), "observable": False, "n_samples": 2, "contact": True})
+    ok, why = can_topple(est)
+    base = dict(regions=regions, height=est.height, footprint=est.footprint, can_topple=ok, topple_why=why, views_taken=10, views_total=20, manipulations_left=2,
+                manipulation_allowed=True, reperception_views=3, kappa_r=0.3, kappa_m=0.1, n_taken=10)
+    return Situation(**{**base, **kw})
+
+
+def test_a_hidden_bottom_on_tall_box_is_knocked_over():
+    u = RuleReasoner().decide(_situation(_estimate("tall_box"), {"contact": 0.8, "+x": 0.2}))
+    assert u.decision == "manipulation" and u.manipulation.kind == "knock_over"
+    assert u.targets[0].cause == "contact face" and not u.targets[0].observable
+
+
+def test_a_hidden_bottom_on_block_is_not_manipulated_and_says_why():
+    u = RuleReasoner().decide(_situation(_estimate("block"), {"contact": 0.8, "+x": 0.2}))
+    assert u.decision == "views" and u.manipulation is None
+    assert "squat" in u.reason
+
+
+def test_an_unseen_side_gets_views_toward_it():
+    u = RuleReasoner().decide(_situation(_estimate("tall_box"), {"+y": 0.9, "-x+y": 0.3}, views_taken=6))
+    assert u.decision == "views" and u.targets[0].region == "+y" and u.targets[0].cause == "unseen"
+    np.testing.assert_allclose(u.targets[0].direction, [0, 1, 0], atol=1e-9)
+
+
+def test_low_uncertainty_everywhere_stops_early_and_early_knock_waits():
+    est = _estimate("tall_box")
+    low = _situation(est, {}, observable=lambda d: True)
+    for r in low.regions:
+        r["omega"] = 0.01
+    u = RuleReasoner().decide(low)
+    assert u.decision == "stop" and "below" in u.reason
+    # before half the budget is spent the standing object is viewed first
+    u = RuleReasoner().decide(_situation(est, {"contact": 0.8, "+x": 0.4}, views_taken=5))
+    assert u.decision == "views"
+
+
+def test_a_knock_over_that_slid_is_replanned_once_higher():
+    lm = {"kind": "knock_over", "outcome": "slid", "tilt_deg": 3.0, "displacement_m": 0.05, "contact_height": 0.6, "direction": [1.0, 0.0, 0.0]}
+    u = RuleReasoner().decide(_situation(_estimate("tall_box"), {"contact": 0.8}, last_manipulation=lm, replan_left=True, manipulations_left=1))
+    assert u.decision == "manipulation" and u.manipulation.contact_height == pytest.approx(0.75)
+    u2 = RuleReasoner().decide(_situation(_estimate("tall_box"), {"contact": 0.8, "+x": 0.3}, last_manipulation=lm, replan_left=False, manipulations_left=1))
+    assert "re-plan" not in u2.reason
+
+
+# ------------------------------------------------------------------ the schema
+def test_the_schema_rejects_bad_replies():
+    ok = {"targets": [{"region": "+x", "direction": [2.0, 0.0, 0.0], "cause": "unseen", "omega": 0.5, "observable": True}], "decision": "views", "reason": "r",
+          "constraints": {"n_views": 2, "distance_m": 0.3, "min_spacing_m": 0.1}}
+    assert Understanding.model_validate(ok).targets[0].direction == [1.0, 0.0, 0.0]  # normalised
+    bad = [
+        {**ok, "decision": "fly"},
+        {**ok, "constraints": {"n_views": 40, "distance_m": 0.3, "min_spacing_m": 0.1}},  # too many views
+        {**ok, "constraints": {"n_views": 2, "distance_m": 3.0, "min_spacing_m": 0.1}},  # too far
+        {**ok, "targets": [{**ok["targets"][0], "direction": [0.0, 0.0, 0.0]}]},
+        {**ok, "targets": [{**ok["targets"][0], "direction": [float("nan"), 0.0, 1.0]}]},
+        {**ok, "targets": []},  # views without a target
+        {**ok, "exec": "import os"},  # no extra fields
+        {"decision": "manipulation", "reason": "r", "manipulation": {"kind": "knock_over", "contact_height": 1.5}},
+        {"decision": "manipulation", "reason": "r", "manipulation": {"kind": "knock_over", "direction": [0.0, 0.0, 1.0], "contact_height": 0.6}},  # no horizontal part
+        {"decision": "manipulation", "reason": "r"},
+    ]
+    for b in bad:
+        with pytest.raises(ValidationError):
+            Understanding.model_validate(b)
+
+
+# ------------------------------------------------------------------ viewpoints and the closed loop
+@pytest.fixture(scope="module")
+def world():
+    from air_embodied.world import SimWorld, WorldConfig
+
+    w = SimWorld(WorldConfig(pose_error="exact"))
+    w.reset("tall_box")
+    yield w
+    w.close()
+
+
+def _object_views(w, n=6):
+    c = w.object_pose()[:3, 3] + [0, 0, 0.06]
+    out = []
+    for az in np.linspace(0, 2 * np.pi, n, endpoint=False) + 0.3:
+        p = c + 0.3 * np.array([np.cos(az) * np.cos(0.7), np.sin(az) * np.cos(0.7), np.sin(0.7)])
+        o = w.move_camera(look_at(p, c))
+        if o.success:
+            out.append(o)
+    return c, out
+
+
+def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
+    from air_embodied.splat.gaussians import from_points
+
+    c = world.object_pose()[:3, 3] + [0, 0, 0.06]
+    pts = np.random.default_rng(0).normal(size=(2000, 3)) * 0.03 + c
+    g = from_points(pts, np.full_like(pts, 0.5), sh_degree=0, opacity=0.3)
+    K = world.cfg.camera.K * (32 / world.cfg.camera.width)
+    K[2, 2] = 1
+    state = build_map(g, c, 0.1, K, np.eye(4), world.reachable, 0.0, MapConfig())
+    for d in ([0.0, -0.6, 0.8], [-0.7, 0.0, 0.7], [0.5, 0.7, 0.5]):
+        u = np.asarray(d) / np.linalg.norm(d)
+        vps, notes = synthesize_views(state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), world.joint_distance, 0.0, ViewConfig(), (0.2, 0.4))
+        assert vps, notes
+        p = vps[0].c2w[:3, 3] - c
+        assert np.degrees(np.arccos(p @ u / np.linalg.norm(p))) < 15.0
+        assert np.isfinite(vps[0].terms["zeta_rad"]) and world.reachable(vps[0].c2w[None])[0]
+        # the camera looks at the object
+        np.testing.assert_allclose(vps[0].c2w[:3, 2], -p / np.linalg.norm(p), atol=1e-6)
+
+
+def test_the_closed_loop_cuts_a_2cm_3deg_camera_error_within_two_moves(world):
+    from air_embodied.world import SimWorld, WorldConfig
+
+    c, obs = _object_views(world, 6)
+    surface = ModelSurface.from_views([RGBD.of(o) for o in obs])
+    bad = SimWorld(WorldConfig(pose_error="exact", hand_eye_error=(0.02, 3.0), hand_eye_seed=1))
+    bad.reset("tall_box")
+    cfg = LoopConfig()
+    try:
+        D = look_at(c + 0.3 * np.array([0.5, -0.6, 0.62]) / np.linalg.norm([0.5, -0.6, 0.62]), c)
+        o = bad.move_camera(D)
+        e0 = pose_error(D, bad.true_camera_pose())
+        assert e0[0] > 0.015 or np.degrees(e0[1]) > 2.5  # the error is real: the robot believes it is at D
+        assert pose_error(D, o.c2w)[0] < 1e-3
+        alpha = lambda P: world.render_from(P)[2].astype(float)
+        commanded, moves = D, 0
+        while True:
+            chk = check_view(D, commanded, RGBD.of(o), surface, alpha, moves, cfg)
+            if chk.move is None:
+                break
+            o, commanded, moves = bad.move_camera(chk.move), chk.move, moves + 1
+            assert o.success
+        t, r = pose_error(D, bad.true_camera_pose())
+        assert moves <= 2 and t < cfg.tol_m and np.degrees(r) < cfg.tol_deg, (moves, t, np.degrees(r), chk.record)
+        # the pose it trains with is the true one, to well within the tolerance
+        tt, rr = pose_error(chk.c2w_train, bad.true_camera_pose())
+        assert tt < cfg.tol_m and np.degrees(rr) < cfg.tol_deg
+    finally:
+        bad.close()
+    # air-no-loop does not check, so its camera stays where the error put it
+    assert AirNoLoopPlanner().verify_view(None, None, None, None, 0) is None
+
+
+def test_the_hand_eye_error_is_hidden_from_the_robot(world):
+    from air_embodied.world import SimWorld, WorldConfig
+
+    bad = SimWorld(WorldConfig(pose_error="exact", hand_eye_error=(0.005, 1.0)))
+    bad.reset("tall_box")
+    try:
+        D = look_at([0.45, 0.25, 0.3], [0.45, 0.0, 0.06])
+        a, b = world.move_camera(D), bad.move_camera(D)
+        assert pose_error(D, a.c2w)[0] < 1e-3 and pose_error(D, b.c2w)[0] < 1e-3  # both believe they are at D
+        t, r = pose_error(D, bad.true_camera_pose())
+        assert 0.003 < t < 0.012 and 0.5 < np.degrees(r) < 1.5
+        assert pose_error(D, world.true_camera_pose())[0] < 1e-3
+        assert not np.array_equal(a.depth, b.depth)
+    finally:
+        bad.close()
+
+
+# ------------------------------------------------------------------ episodes
+def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
+    from air_embodied.episode import EpisodeConfig, run_episode
+
+    cfg = dict(object="tall_box", views=12, profile="smoke", seed=0)
+    m = run_episode(EpisodeConfig(planner="air", **cfg), tmp_path / "air", **QUIET)
+    u = run_episode(EpisodeConfig(planner="uniform", **cfg), tmp_path / "uniform", **QUIET)
+    assert [mv["outcome"] for mv in m["manipulations"]] == ["toppled"]
+    assert m["registration_error_mm"] < 3 and m["n_views"] == 12
+    assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
+    log = [json.loads(line) for line in (tmp_path / "air/agent/log.jsonl").read_text().splitlines()]
+    decisions = [r for r in log if r["event"] == "decision"]
+    assert any(r["understanding"]["decision"] == "manipulation" for r in decisions)
+    assert all(r["decision_s"] < 10 for r in decisions)
+    assert any(r["event"] == "view_check" for r in log)
+    assert (tmp_path / "air/agent/map_000.npz").exists()
+    # the exposed face is viewed after the knock-over
+    assert any("exposed" in r["understanding"]["reason"] for r in decisions)
+
+
+def test_a_killed_air_run_resumes_without_asking_the_reasoner_again(tmp_path, monkeypatch):
+    from test_episode import _kill_once, _Killed, assert_same_run, count_calls
+
+    from air_embodied.agent.planner import AirPlanner
+    from air_embodied.agent.reasoner import RuleReasoner
+    from air_embodied.episode import EpisodeConfig, run_episode
+
+    cfg = EpisodeConfig(object="tall_box", planner="air", views=9, profile="smoke", seed=2)
+    ref = run_episode(cfg, tmp_path / "ref", **QUIET)
+    n_ref = sum(json.loads(x)["event"] == "decision" for x in (tmp_path / "ref/agent/log.jsonl").read_text().splitlines())
+    restore = _kill_once(monkeypatch, AirPlanner, "verify_view", lambda self, ctx, *a: len(ctx.trainer.views) == 7)
+    with pytest.raises(_Killed):
+        run_episode(cfg, tmp_path / "run", **QUIET)
+    restore()
+    before = sum(json.loads(x)["event"] == "decision" for x in (tmp_path / "run/agent/log.jsonl").read_text().splitlines())
+    calls = count_calls(monkeypatch, RuleReasoner, "decide")
+    again = run_episode(cfg, tmp_path / "run", **QUIET)
+    assert calls["n"] == n_ref - before  # the decisions made before the kill are replayed, not recomputed
+    assert_same_run(ref, again, tmp_path / "ref", tmp_path / "run")
+    log = [json.loads(x) for x in (tmp_path / "run/agent/log.jsonl").read_text().splitlines()]
+    assert [r for r in log if r["event"] == "decision"][-1]["decision_index"] == n_ref - 1

@@ -66,7 +66,7 @@ def test_a_finished_episode_of_another_config_is_not_reused(tmp_path):
     (out / "metrics.json").write_text(json.dumps({"psnr": 30.0}))
     (out / "config.json").write_text(json.dumps({"object": "scans/mug/textured.obj", "planner": "uniform", "seed": 0, "views": 20, "profile": "default"}))
     with pytest.raises(ValueError, match="holds a different episode.*object"):
-        _one(("scans/box/textured.obj", "uniform", 0, 20, "default", 2, str(out)))
+        _one(("scans/box/textured.obj", "uniform", 0, 20, "default", 2, (0.0, 0.0), str(out)))
 
 
 def test_paired_differences_with_a_bootstrap_interval(tmp_path):

@@ -217,13 +217,28 @@ def test_the_closed_loop_cuts_a_2cm_3deg_camera_error_within_two_moves(world):
             assert o.success
         t, r = pose_error(D, bad.true_camera_pose())
         assert moves <= 2 and t < cfg.tol_m and np.degrees(r) < cfg.tol_deg, (moves, t, np.degrees(r), chk.record)
-        # the pose it trains with is the true one, to well within the tolerance
-        tt, rr = pose_error(chk.c2w_train, bad.true_camera_pose())
+        # the aligned pose is the true one, to well within the tolerance
+        tt, rr = pose_error(chk.aligned, bad.true_camera_pose())
         assert tt < cfg.tol_m and np.degrees(rr) < cfg.tol_deg
     finally:
         bad.close()
     # air-no-loop does not check, so its camera stays where the error put it
     assert AirNoLoopPlanner().verify_view(None, None, None, None, 0) is None
+
+
+def test_a_persistent_hand_eye_offset_is_estimated_and_noise_is_not():
+    from air_embodied.agent.closed_loop import offset_estimate
+    from air_embodied.geometry import so3_log
+
+    rng = np.random.default_rng(3)
+    cfg = LoopConfig()
+    noise = lambda n: np.concatenate([rng.normal(0, 0.001, (n, 3)), rng.normal(0, np.radians(0.2), (n, 3))], 1)  # ICP noise per view
+    assert offset_estimate(list(noise(12)), cfg) is None  # no offset: the reported poses are kept
+    true = np.array([0.004, -0.003, 0.001, *(np.radians(1.0) * np.array([0.6, 0.8, 0.0]))])
+    assert offset_estimate(list(true + noise(2)), cfg) is None  # too few views to tell
+    E = offset_estimate(list(true + noise(10)), cfg)
+    assert E is not None
+    assert np.linalg.norm(E[:3, 3] - true[:3]) < 0.001 and np.degrees(np.linalg.norm(so3_log(E[:3, :3]) - true[3:])) < 0.2
 
 
 def test_the_hand_eye_error_is_hidden_from_the_robot(world):

@@ -49,6 +49,13 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     return np.eye(3) if th < 1e-12 else axis_angle(w / th, th)
 
 
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector [3] (axis x angle, rad) of a rotation matrix (inverse of ``so3_exp``)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
+
+
 def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Angle in radians of the relative rotation Ra^T Rb."""
     c = (np.trace(Ra.T @ Rb) - 1) / 2

@@ -8,8 +8,12 @@ A view (object frame throughout):
     3. the captured depth aligned to the model's surface by point-to-plane ICP (the model's
        surface: the back-projected depth of the views it was trained on). ICP's motion T maps
        the capture onto the model, so the camera truly was at A = T @ reported.
-If ICP is trusted (enough points, enough of them within ``inlier_m`` of the model) the
-view is trained with A. If A is off the desired pose D by more than the tolerance, a
+ICP is trusted with enough points, enough of them within ``inlier_m`` of the model. Its
+camera-frame correction E_i = reported^-1 A of every view is collected: one view's ICP is
+noisy (~1 mm, measured: BENCHMARKS.md), but a hand-eye calibration error is the same in
+every view, so the views are trained with reported x mean(E) once the mean is clearly
+non-zero (``offset_estimate``), and with the reported pose (exact forward kinematics)
+otherwise. If A is off the desired pose D by more than the tolerance, a
 corrective move is commanded: with the execution error E = C^-1 A of the command C, the
 new command C' = D E^-1 puts the camera at D if E repeats (a hand-eye offset or a sag
 does, nearly). At most ``max_moves`` of them.
@@ -26,7 +30,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry import backproject, inverse, pose_error
+from ..geometry import backproject, inverse, make_pose, pose_error, so3_exp, so3_log
 from ..perception import RGBD, estimate_normals, icp_point_to_plane, observed_points, voxel_downsample
 from ..planners.base import ViewCheck
 from .config import LoopConfig
@@ -70,29 +74,46 @@ def align_capture(capture: RGBD, surface: ModelSurface, cfg: LoopConfig) -> tupl
     return (T if fit >= cfg.min_fitness else None), fit, len(src)
 
 
+def offset_estimate(corrections: list[np.ndarray], cfg: LoopConfig) -> np.ndarray | None:
+    """The persistent camera-frame offset [4,4] from per-view corrections (6-vectors:
+    translation m, rotation vector rad), or None while it is not clearly there: at least
+    ``offset_min_views`` of them, and the mean translation (rotation) above
+    ``offset_min_m`` (``offset_min_deg``) and ``offset_z`` standard errors."""
+    if len(corrections) < cfg.offset_min_views:
+        return None
+    x = np.asarray(corrections, float)
+    mean, se = x.mean(0), x.std(0, ddof=1) / np.sqrt(len(x))
+    t, r = np.linalg.norm(mean[:3]), np.linalg.norm(mean[3:])
+    clear_t = t > cfg.offset_min_m and t > cfg.offset_z * np.linalg.norm(se[:3])
+    clear_r = r > np.radians(cfg.offset_min_deg) and r > cfg.offset_z * np.linalg.norm(se[3:])
+    return make_pose(so3_exp(mean[3:]), mean[:3]) if clear_t or clear_r else None
+
+
 def check_view(desired: np.ndarray, commanded: np.ndarray, capture: RGBD, surface: ModelSurface, render_alpha: Callable[[np.ndarray], np.ndarray],
-               moves_done: int, cfg: LoopConfig) -> ViewCheck:
+               moves_done: int, cfg: LoopConfig, offset: np.ndarray | None = None) -> ViewCheck:
     """Compare a capture with the desired view (module docstring). Poses [4,4] object
     frame: ``desired`` D, ``commanded`` C (the last command), ``capture.c2w`` the reported
-    pose; render_alpha(c2w) -> [H,W] the model's alpha at the capture's resolution."""
+    pose; render_alpha(c2w) -> [H,W] the model's alpha at the capture's resolution;
+    offset: the estimated hand-eye offset (camera frame) to train with, or None."""
     rep = capture.c2w
     e_t, e_r = pose_error(rep, desired)
     rec = {"reported_error_m": e_t, "reported_error_deg": float(np.degrees(e_r)), "moves_done": moves_done}
     c_cap, a_cap = mask_stats(capture.mask)
     c_mod, a_mod = mask_stats(render_alpha(desired) > 0.5)
     rec.update(mask_centroid_offset_px=float(np.linalg.norm(c_cap - c_mod)) if a_cap and a_mod else None, mask_area_ratio=a_cap / a_mod if a_mod else None)
+    train = None if offset is None else rep @ offset
     T, fit, n = align_capture(capture, surface, cfg)
-    rec.update(icp_fitness=fit, icp_points=n)
+    rec.update(icp_fitness=fit, icp_points=n, trained_with="reported" if offset is None else "reported x estimated hand-eye offset")
     if T is None:
-        rec["verdict"] = "not verifiable (too little of the capture matches the model); kept as reported"
-        return ViewCheck(record=rec)
+        rec["verdict"] = "not verifiable (too little of the capture matches the model)"
+        return ViewCheck(c2w_train=train, record=rec)
     A = T @ rep
+    Ec = inverse(rep) @ A
     t, r = pose_error(A, desired)
-    rec.update(estimated_error_m=t, estimated_error_deg=float(np.degrees(r)), correction_m=float(np.linalg.norm(T[:3, 3])))
+    rec.update(estimated_error_m=t, estimated_error_deg=float(np.degrees(r)), camera_correction=[*Ec[:3, 3].tolist(), *so3_log(Ec[:3, :3]).tolist()])
     if (t > cfg.tol_m or np.degrees(r) > cfg.tol_deg) and moves_done < cfg.max_moves:
         E = inverse(commanded) @ A
         rec["verdict"] = f"off by {t * 1000:.1f} mm / {np.degrees(r):.2f} deg: corrective move {moves_done + 1}"
-        return ViewCheck(move=desired @ inverse(E), c2w_train=A, record=rec)
+        return ViewCheck(move=desired @ inverse(E), c2w_train=train, record=rec, aligned=A)
     rec["verdict"] = "within tolerance" if t <= cfg.tol_m and np.degrees(r) <= cfg.tol_deg else "out of tolerance, no corrective move left"
-    rec["verdict"] += "; trained with the aligned pose"
-    return ViewCheck(c2w_train=A, record=rec)
+    return ViewCheck(c2w_train=train, record=rec, aligned=A)

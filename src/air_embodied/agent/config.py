@@ -83,7 +83,9 @@ class LoopConfig:
     is within ``tol_m`` and ``tol_deg`` of the desired pose; otherwise up to
     ``max_moves`` corrective moves. ICP is trusted when at least ``min_fitness`` of the
     view's object points land within ``inlier_m`` of the model and ``min_points`` are
-    there; the view is then trained with the estimated pose.
+    there. The per-view corrections estimate a persistent hand-eye offset once there are
+    ``offset_min_views`` of them and their mean exceeds ``offset_min_m`` / ``offset_min_deg``
+    and ``offset_z`` standard errors; views are then trained with it.
     """
 
     tol_m: float = 0.005
@@ -94,6 +96,10 @@ class LoopConfig:
     min_points: int = 150
     icp_iters: int = 30
     icp_max_dist: tuple[float, float] = (0.04, 0.004)
+    offset_min_views: int = 3
+    offset_min_m: float = 0.002
+    offset_min_deg: float = 0.3
+    offset_z: float = 3.0
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from ..geometry import inverse, transform_points
 from ..perception import RGBD
 from ..planners.base import ManipulationAction, PlanContext, Planner, ViewAction, ViewCheck, register
 from ..planners.knock import can_topple
-from .closed_loop import ModelSurface, check_view
+from .closed_loop import ModelSurface, check_view, offset_estimate
 from .config import AgentConfig, kappa_r
 from .manipulation import synthesize_manipulation
 from .mapping import MapState, _regions, build_map
@@ -30,7 +30,7 @@ from .reasoner import Reasoner, Situation, make_reasoner
 from .schema import Understanding
 from .viewpoints import synthesize_views
 
-_STATE = ("queue", "pending", "failed", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome")
+_STATE = ("queue", "pending", "failed", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
 
 
 @register
@@ -56,6 +56,7 @@ class AirPlanner(Planner):
         self.stopped: str | None = None
         self.no_manip = False
         self.last_outcome: dict | None = None
+        self.corrections: list[np.ndarray] = []  # camera-frame ICP corrections of the views (t m, rotvec rad)
         self._surface: tuple[int, ModelSurface] | None = None
 
     # ------------------------------------------------------------------ select
@@ -215,7 +216,10 @@ class AirPlanner(Planner):
             with torch.no_grad():
                 return ctx.trainer.render(torch.as_tensor(c2w), Kt, W, H, depth=False).alphas[0, ..., 0].numpy()
 
-        chk = check_view(action.c2w, commanded, capture, self._surface[1], alpha, moves_done, self.cfg.loop)
+        offset = offset_estimate(self.corrections, self.cfg.loop)
+        chk = check_view(action.c2w, commanded, capture, self._surface[1], alpha, moves_done, self.cfg.loop, offset)
+        if "camera_correction" in chk.record:
+            self.corrections.append(np.asarray(chk.record["camera_correction"]))
         self._log({"event": "view_check", "n_views": n, **chk.record})
         return chk
 

@@ -91,11 +91,13 @@ class PlanContext:
 class ViewCheck:
     """A planner's verdict on an executed view (closed loop). move: a corrective command
     [4,4] (object frame) or None to accept; c2w_train: the pose to train the view with
-    (object frame) or None for the reported one; record: what was compared (for the log)."""
+    (object frame) or None for the reported one; aligned: where the check estimates the
+    camera truly was (object frame) or None; record: what was compared (for the log)."""
 
     move: np.ndarray | None = None
     c2w_train: np.ndarray | None = None
     record: dict = field(default_factory=dict)
+    aligned: np.ndarray | None = None
 
 
 class Planner(ABC):

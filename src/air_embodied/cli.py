@@ -57,8 +57,18 @@ CALIBRATION_ERROR = (0.005, 1.0)  # m, deg: the hidden hand-eye error of --calib
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, run_episode
 
-    cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations,
-                        hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0))
+    if args.api_key:
+        os.environ["OPENAI_API_KEY"] = args.api_key  # the client reads it there; it is never written to the run directory
+    if args.replay:
+        src = Path(args.replay) / "config.json"
+        if not src.exists():
+            raise ValueError(f"--replay {args.replay}: no config.json there; give the directory of a finished or running air episode")
+        old = json.loads(src.read_text())
+        cfg = EpisodeConfig(**{**old, "reasoner": "replay", "llm": {"replay": str(args.replay)}})
+    else:
+        llm = {k: v for k, v in {"model": args.model, "base_url": args.base_url, "vision": args.vision}.items() if v}
+        cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations,
+                            hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), reasoner=args.reasoner, llm=llm)
     m = run_episode(cfg, args.out, progress=not args.quiet)
     lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
     print(
@@ -113,6 +123,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
     r.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg in the world")
+    r.add_argument("--reasoner", choices=["rule", "openai"], default="rule", help="the agent's reasoner: rule (offline) or an OpenAI-compatible endpoint")
+    r.add_argument("--model", default="", help="model name on the endpoint (--reasoner openai)")
+    r.add_argument("--base-url", default="", help="endpoint, e.g. http://127.0.0.1:8080/v1 (default: OPENAI_BASE_URL)")
+    r.add_argument("--api-key", default="", help="API key (default: OPENAI_API_KEY; never written to the run directory)")
+    r.add_argument("--vision", action="store_true", help="send renders of the model as images")
+    r.add_argument("--replay", default="", metavar="RUN_DIR", help="rerun an air episode from its agent/log.jsonl, without a server")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("bench", help="episodes over objects x planners x seeds; a results table and curves")

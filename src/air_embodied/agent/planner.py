@@ -28,6 +28,7 @@ from .manipulation import synthesize_manipulation
 from .mapping import MapState, _regions, build_map
 from .reasoner import Reasoner, Situation, make_reasoner
 from .schema import Understanding
+from .tools import Toolbox
 from .viewpoints import synthesize_views
 
 _STATE = ("queue", "pending", "failed", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
@@ -42,7 +43,7 @@ class AirPlanner(Planner):
 
     def __init__(self, config: AgentConfig | None = None, reasoner: Reasoner | None = None) -> None:
         self.cfg = replace(config or AgentConfig(), **self.variant)
-        self.reasoner = reasoner or make_reasoner(self.cfg.reasoner, cfg=self.cfg.rules)
+        self.reasoner = reasoner or make_reasoner(self.cfg.reasoner, rules=self.cfg.rules)
         self.queue: list[dict] = []  # planned views: c2w (object frame), target, terms
         self.pending = None  # (position, views then, manipulations then) of the last view handed out
         self.failed: list[np.ndarray] = []  # positions of views that could not be executed
@@ -105,11 +106,16 @@ class AirPlanner(Planner):
         state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, K, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z)
         t_map = time.perf_counter() - t0
         sit = self._situation(ctx, state)
-        und = self.reasoner.decide(sit)
+        images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None
+        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)
+        last_mask = ctx.trainer.views[-1].mask.numpy() if ctx.trainer.views and ctx.trainer.views[-1].mask is not None else None
+        und = self.reasoner.decide(sit, images, Toolbox(state, ctx.estimate, world, last_mask))
         und = Understanding.model_validate(und.model_dump())  # whatever the backend, the schema holds
         t_reason = time.perf_counter() - t0 - t_map
-        rec = {"event": "decision", "decision_index": sum(r["event"] == "decision" for r in self.records), "n_views": len(ctx.trainer.views),
+        rec = {"event": "decision", "decision_index": sit.decision_index, "n_views": len(ctx.trainer.views),
                "reasoner": self.reasoner.name, "situation": sit.text(), "understanding": und.model_dump()}
+        if getattr(self.reasoner, "transcript", None) is not None:
+            rec["llm"], self.reasoner.transcript = self.reasoner.transcript, []
         action, notes = None, []
         if und.decision == "views":
             notes += self._plan_views(ctx, state, und, rec)
@@ -148,8 +154,18 @@ class AirPlanner(Planner):
             regions=regions, height=world.height, footprint=world.footprint, can_topple=ok, topple_why=why, views_taken=len(ctx.trainer.views), views_total=ctx.views_total,
             manipulations_left=ctx.manipulations_left, manipulation_allowed=self.cfg.manipulate and not self.no_manip, reperception_views=3, kappa_r=kr,
             kappa_m=self.cfg.views.kappa_m, n_taken=len(ctx.trainer.views), last_manipulation=self.last_outcome, replan_left=self.replan_left, exposed=exposed,
-            supplement_left=self.supplement_left,
+            supplement_left=self.supplement_left, decision_index=sum(r["event"] == "decision" for r in self.records),
         )
+
+    def _images(self, ctx: PlanContext, state: MapState) -> list[np.ndarray]:
+        """Renders of the model from the 3 map samples with the highest Omega (64 px)."""
+        K = ctx.K * (64 / ctx.width)
+        K[2, 2] = 1.0
+        out = []
+        for i in np.argsort(-state.sample_omega, kind="stable")[:3]:
+            with torch.no_grad():
+                out.append(ctx.trainer.render(torch.as_tensor(state.sample_poses[i]), torch.as_tensor(K, dtype=torch.float32), 64, 64, depth=False).colors[0].numpy())
+        return out
 
     def _taken(self, ctx: PlanContext) -> np.ndarray:
         pos = [v.c2w[:3, 3].numpy() for v in ctx.trainer.views] + [np.asarray(p) for p in self.failed]

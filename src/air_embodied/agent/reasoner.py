@@ -61,6 +61,7 @@ class Situation:
     replan_left: bool = False
     exposed: dict | None = None
     supplement_left: int = 0
+    decision_index: int = 0
 
     @property
     def views_left(self) -> int:
@@ -84,11 +85,12 @@ class Situation:
 
 class Reasoner(Protocol):
     """A backend that turns a situation (and, for multimodal ones, images: [H,W,3] float
-    renders of the model and uncertainty maps) into L_H."""
+    renders of the model and uncertainty maps) into L_H; ``tools``: a ``tools.Toolbox`` the
+    backend may call (the rule reasoner does not need it)."""
 
     name: str
 
-    def decide(self, situation: Situation, images: list[np.ndarray] | None = None) -> Understanding: ...
+    def decide(self, situation: Situation, images: list[np.ndarray] | None = None, tools=None) -> Understanding: ...
 
 
 def _cause(omega: float) -> str:
@@ -102,7 +104,7 @@ class RuleReasoner:
     cfg: RuleConfig = field(default_factory=RuleConfig)
     name: str = "rule"
 
-    def decide(self, s: Situation, images: list[np.ndarray] | None = None) -> Understanding:
+    def decide(self, s: Situation, images: list[np.ndarray] | None = None, tools=None) -> Understanding:
         c = self.cfg
         contact = next(r for r in s.regions if r["contact"])
         notes = []
@@ -171,10 +173,21 @@ class RuleReasoner:
         return Target(region=r["name"], direction=r["direction"], cause=cause, omega=min(max(r["omega"], 0.0), 1.0), observable=r["observable"], evidence=evidence)
 
 
-REASONERS = {"rule": RuleReasoner}
+REASONERS = ("rule", "openai", "replay")
 
 
-def make_reasoner(name: str, **kwargs) -> Reasoner:
-    if name not in REASONERS:
-        raise ValueError(f"unknown reasoner {name!r}; available: {', '.join(sorted(REASONERS))}")
-    return REASONERS[name](**kwargs)
+def make_reasoner(name: str, options: dict | None = None, rules: RuleConfig | None = None) -> Reasoner:
+    """A reasoner by name: ``rule``; ``openai`` with ``options`` the ``llm.LLMConfig``
+    fields; ``replay`` with ``options["replay"]`` a run directory."""
+    options = dict(options or {})
+    if name == "rule":
+        return RuleReasoner(rules or RuleConfig())
+    if name == "openai":
+        from .llm import LLMConfig, OpenAIReasoner
+
+        return OpenAIReasoner(LLMConfig(**options), fallback=RuleReasoner(rules or RuleConfig()))
+    if name == "replay":
+        from .llm import ReplayReasoner
+
+        return ReplayReasoner(options.get("replay", ""))
+    raise ValueError(f"unknown reasoner {name!r}; available: {', '.join(REASONERS)}")

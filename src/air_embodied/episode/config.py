@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,8 @@ class EpisodeConfig:
     candidate_elev_deg: tuple[float, float] = (-75.0, 75.0)
     fscore_tau: float = 0.005  # m
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # hidden camera calibration error (m, deg); see world/sim.py
+    reasoner: str = "rule"  # the agent's reasoner: rule | openai | replay (air planners only)
+    llm: dict = field(default_factory=dict)  # agent.llm.LLMConfig fields (never the API key), or {"replay": RUN_DIR}
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -75,3 +77,5 @@ class EpisodeConfig:
         self.candidate_radii = tuple(float(v) for v in self.candidate_radii)
         self.candidate_elev_deg = tuple(float(v) for v in self.candidate_elev_deg)
         self.hand_eye_error = tuple(float(v) for v in self.hand_eye_error)
+        if "api_key" in self.llm:
+            raise ValueError("EpisodeConfig.llm must not hold the API key (it would be written to config.json); set OPENAI_API_KEY")

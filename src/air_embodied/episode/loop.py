@@ -105,7 +105,10 @@ class Episode:
         self.journal = Journal(self.out / "journal")
         self.writer = DatasetWriter(self.out / "capture", self.K, res, res, meta={"object": self.world.obj.name, "planner": cfg.planner, "frame": "object (the world as the object was first seen); world poses in world_transform_matrix"})
         (self.out / "capture" / "object.json").write_text(json.dumps(self.world.object_record(self.out / "capture"), indent=1))
-        self.planner = make_planner(cfg.planner, **({"seed": cfg.seed, "n_samples": self.p.fisher_samples} if cfg.planner == "fisherrf" else {}))
+        kw = {"seed": cfg.seed, "n_samples": self.p.fisher_samples} if cfg.planner == "fisherrf" else {}
+        if cfg.reasoner != "rule":
+            kw["reasoner"] = agent.make_reasoner(cfg.reasoner, cfg.llm)
+        self.planner = make_planner(cfg.planner, **kw)
         self.planner.run_dir = self.out
         self.rng = np.random.default_rng(cfg.seed)
         # what the robot knows (object frame unless named otherwise)

@@ -1,0 +1,240 @@
+"""The reasoner on any OpenAI-compatible endpoint (a hosted model, vLLM, Ollama, a
+llama.cpp server), through the official ``openai`` client.
+
+One decision is a short conversation: the system prompt (``prompts/system.md``) with the
+answer's JSON schema, the situation (``prompts/situation.md``), and, with ``vision``,
+renders of the model as base64 PNG data URLs. The model answers either with L_H or with a
+tool request (``tools.ToolRequest``; servers that return native ``tool_calls`` are served
+too); tool results go back as messages, at most ``max_tool_calls`` per decision. The
+answer is parsed and validated (``schema.Understanding``); a failure is explained to the
+model up to ``max_fixes`` times, then the decision falls back to the ``rule`` reasoner
+with the reason recorded. Timeouts and connection errors are retried with exponential
+backoff. Every request, reply and tool call is recorded (``transcript``) with SHA-256
+hashes and timings; the API key is never recorded. Nothing the model writes is executed.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import io
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import ValidationError
+
+from .reasoner import Reasoner, RuleReasoner, Situation, prompt
+from .schema import Understanding
+from .tools import ToolRequest, Toolbox, openai_tools, tool_request_schema
+
+
+class LLMError(RuntimeError):
+    """The endpoint cannot be used (no ``openai`` package, no model name, unreachable)."""
+
+
+@dataclass
+class LLMConfig:
+    """model / base_url: the endpoint (``OPENAI_BASE_URL`` when empty); the API key comes from
+    ``api_key`` or ``OPENAI_API_KEY`` and is never stored in a run directory. vision: send
+    images. timeout_s per request; retries with backoff_s x 2^k between them. max_tokens
+    per reply (the answer is ~150 tokens; pretty-printed JSON cut short fails the schema).
+    require_tool_first: the first reply must be a tool request (a server-independent way
+    to make the model look before it answers)."""
+
+    model: str = ""
+    base_url: str = ""
+    api_key: str = field(default="", repr=False)
+    vision: bool = False
+    timeout_s: float = 60.0
+    retries: int = 2
+    backoff_s: float = 1.0
+    max_tokens: int = 400
+    max_tool_calls: int = 4
+    max_fixes: int = 2
+    temperature: float = 0.0
+    seed: int = 0
+    require_tool_first: bool = False
+
+
+def _sha(x) -> str:
+    return hashlib.sha256(json.dumps(x, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def image_url(img: np.ndarray) -> str:
+    """An [H,W,3] float image in [0,1] as a PNG data URL."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8)).save(buf, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def parse_json(text: str):
+    """The JSON object in a reply (bare, or in a ``` fence); raises ValueError."""
+    if text is None:
+        raise ValueError("empty reply")
+    m = re.search(r"```(?:json)?\s*(.*?)```", text, re.S)
+    s = (m.group(1) if m else text).strip()
+    if not s.startswith("{"):
+        i = s.find("{")
+        if i < 0:
+            raise ValueError("no JSON object in the reply")
+        s = s[i:]
+    obj, _ = json.JSONDecoder().raw_decode(s)
+    if not isinstance(obj, dict):
+        raise ValueError("the reply is not a JSON object")
+    return obj
+
+
+def _schema(allow_tool: bool, tool_only: bool) -> dict:
+    if tool_only:
+        return tool_request_schema()
+    u = Understanding.model_json_schema()
+    if not allow_tool:
+        return u
+    defs = u.pop("$defs", {})
+    return {"anyOf": [u, *tool_request_schema()["anyOf"]], "$defs": defs}
+
+
+class OpenAIReasoner:
+    """``Reasoner`` on an OpenAI-compatible endpoint (module docstring)."""
+
+    name = "openai"
+
+    def __init__(self, cfg: LLMConfig, fallback: Reasoner | None = None, client=None) -> None:
+        self.cfg = cfg
+        self.fallback = fallback or RuleReasoner()
+        self.transcript: list[dict] = []  # the planner takes and logs it after each decision
+        self.structured = True  # use response_format until the server refuses it
+        self._client = client
+        if not cfg.model:
+            raise LLMError("--reasoner openai needs --model (the model name the server serves)")
+
+    @property
+    def wants_images(self) -> bool:
+        return self.cfg.vision
+
+    def client(self):
+        if self._client is None:
+            try:
+                from openai import OpenAI
+            except ImportError as e:
+                raise LLMError("the openai reasoner needs the `openai` package: pip install -e '.[llm]'") from e
+            base = self.cfg.base_url or os.environ.get("OPENAI_BASE_URL") or None
+            key = self.cfg.api_key or os.environ.get("OPENAI_API_KEY") or "none"
+            self._client = OpenAI(base_url=base, api_key=key, timeout=self.cfg.timeout_s, max_retries=0)
+        return self._client
+
+    def _record(self, **ev) -> None:
+        self.transcript.append({"t": time.time(), **ev})
+
+    def _request(self, messages: list[dict], schema: dict | None, tools: bool):
+        """One chat completion with retries; returns (message, seconds)."""
+        import openai
+
+        kw = dict(model=self.cfg.model, messages=messages, max_tokens=self.cfg.max_tokens, temperature=self.cfg.temperature, seed=self.cfg.seed)
+        if schema is not None and self.structured:
+            kw["response_format"] = {"type": "json_schema", "json_schema": {"name": "answer", "schema": schema}}
+        if tools:
+            kw["tools"] = openai_tools()
+        for attempt in range(self.cfg.retries + 1):
+            t0 = time.perf_counter()
+            try:
+                r = self.client().chat.completions.create(**kw)
+                return r.choices[0].message, time.perf_counter() - t0
+            except openai.BadRequestError as e:
+                if "response_format" in kw:  # a server without structured output: JSON in text
+                    self.structured = False
+                    kw.pop("response_format")
+                    self._record(event="structured_output_refused", detail=str(e)[:300])
+                    continue
+                raise
+            except (openai.APITimeoutError, openai.APIConnectionError, openai.InternalServerError, openai.RateLimitError) as e:
+                self._record(event="retry", attempt=attempt, error=type(e).__name__, detail=str(e)[:200])
+                if attempt == self.cfg.retries:
+                    raise
+                time.sleep(self.cfg.backoff_s * 2**attempt)
+
+    def decide(self, situation: Situation, images: list[np.ndarray] | None = None, tools: Toolbox | None = None) -> Understanding:
+        system = prompt("system")
+        if not self.structured:  # the server does not enforce the schema: show it
+            system += "\n\nAnswer schema (JSON):\n" + json.dumps(Understanding.model_json_schema(), separators=(",", ":"))
+        if tools is not None:
+            system += "\n\nTo call a tool instead, answer {\"tool\": NAME, \"arguments\": {...}}. Tools: " + "; ".join(f"{t['function']['name']}: {t['function']['description']}" for t in openai_tools())
+        content: list | str = situation.text()
+        if self.cfg.vision and images:
+            content = [{"type": "text", "text": situation.text()}] + [{"type": "image_url", "image_url": {"url": image_url(im)}} for im in images]
+        messages = [{"role": "system", "content": system}, {"role": "user", "content": content}]
+        calls = fixes = 0
+        try:
+            while True:
+                tool_only = tools is not None and self.cfg.require_tool_first and calls == 0
+                allow_tool = tools is not None and calls < self.cfg.max_tool_calls
+                logged = [m if not isinstance(m["content"], list) else {**m, "content": [p if p["type"] == "text" else {"type": "image_url", "sha256": _sha(p)} for p in m["content"]]} for m in messages]
+                msg, dt = self._request(messages, _schema(allow_tool, tool_only), allow_tool and not self.structured)
+                reply = msg.content or ""
+                native = [{"name": c.function.name, "arguments": c.function.arguments, "id": c.id} for c in (msg.tool_calls or [])]
+                self._record(event="request", messages_sha256=_sha(logged), messages=logged[-1:] if len(messages) > 2 else logged, reply=reply[:4000],
+                             reply_sha256=_sha(reply), native_tool_calls=native, seconds=dt)
+                if native and tools is not None and allow_tool:
+                    messages.append({"role": "assistant", "content": reply, "tool_calls": [{"id": c["id"], "type": "function", "function": {"name": c["name"], "arguments": c["arguments"]}} for c in native]})
+                    for c in native:
+                        calls += 1
+                        res = tools.call(c["name"], c["arguments"])
+                        self._record(event="tool_call", tool=c["name"], arguments=str(c["arguments"])[:500], result=res)
+                        messages.append({"role": "tool", "tool_call_id": c["id"], "content": json.dumps(res)})
+                    continue
+                try:
+                    obj = parse_json(reply)
+                    if "tool" in obj and tools is not None and allow_tool:
+                        req = ToolRequest.model_validate(obj)
+                        calls += 1
+                        res = tools.call(req.tool, req.arguments)
+                        self._record(event="tool_call", tool=req.tool, arguments=req.arguments, result=res)
+                        messages += [{"role": "assistant", "content": reply}, {"role": "user", "content": f"Result of {req.tool}: {json.dumps(res)}"}]
+                        continue
+                    u = Understanding.model_validate(obj)
+                    self._record(event="validated", decision=u.decision)
+                    return u
+                except (ValueError, ValidationError) as e:  # pydantic's ValidationError is a ValueError too
+                    fixes += 1
+                    err = str(e)[:600]
+                    self._record(event="invalid", attempt=fixes, error=err)
+                    if fixes > self.cfg.max_fixes:
+                        return self._fall_back(situation, f"{fixes} invalid replies, the last: {err[:200]}")
+                    messages += [{"role": "assistant", "content": reply[:2000]}, {"role": "user", "content": f"Your reply was not valid: {err}. Answer again with JSON in the schema only."}]
+        except LLMError:
+            raise
+        except Exception as e:  # the endpoint failed after its retries: decide offline, say why
+            return self._fall_back(situation, f"the endpoint failed: {type(e).__name__}: {str(e)[:200]}")
+
+    def _fall_back(self, situation: Situation, why: str) -> Understanding:
+        why = " ".join(why.split())
+        u = self.fallback.decide(situation)
+        self._record(event="fallback", reason=why, decision=u.decision)
+        return u.model_copy(update={"reason": f"[rule fallback: {why[:150]}] {u.reason}"[:500]})
+
+
+class ReplayReasoner:
+    """Answers with the decisions recorded in a run's ``agent/log.jsonl``, in order, so an
+    episode is rerun without a server (``--replay RUN_DIR``)."""
+
+    name = "replay"
+
+    def __init__(self, run_dir: str) -> None:
+        from pathlib import Path
+
+        path = Path(run_dir) / "agent" / "log.jsonl"
+        if not path.exists():
+            raise LLMError(f"--replay {run_dir}: no agent/log.jsonl there (is it an air run directory?)")
+        self.answers = {r["decision_index"]: Understanding.model_validate(r["understanding"]) for r in map(json.loads, path.read_text().splitlines()) if r.get("event") == "decision"}
+
+    def decide(self, situation: Situation, images=None, tools=None) -> Understanding:
+        i = situation.decision_index
+        if i not in self.answers:
+            raise LLMError(f"the replayed run has no decision {i} (it has {len(self.answers)}); this episode differs from the recorded one")
+        return self.answers[i]

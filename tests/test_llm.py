@@ -1,0 +1,115 @@
+"""The reasoner on a real OpenAI-compatible server (llama.cpp via xllamacpp, SmolLM2-135M):
+replies validated or fallen back with a reason, a tool call round trip, an episode that
+completes and replays bit for bit. SmolLM2 tests the plumbing, not reasoning."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from air_embodied.agent.llm import LLMConfig, OpenAIReasoner, parse_json
+from air_embodied.agent.reasoner import RuleReasoner
+from air_embodied.agent.schema import Understanding
+
+QUIET = dict(progress=False, log=lambda *a: None)
+
+
+def _situation():
+    from test_agent import _estimate, _situation
+
+    return _situation(_estimate("tall_box"), {"+y": 0.9, "contact": 0.7}, views_taken=6)
+
+
+def _toolbox():
+    from air_embodied.agent.mapping import MapState, Region, region_directions
+    from air_embodied.agent.tools import Toolbox
+    from air_embodied.agent.voxelmap import VoxelMap
+    from test_agent import _estimate
+
+    est = _estimate("tall_box")
+    names, dirs = region_directions()
+    regions = [Region(n, d, 0.5, True, 2) for n, d in zip(names, dirs)]
+    vm = VoxelMap.around(est.center, 0.4, 0.05)
+    vm.attrs["omega"] = np.full(vm.shape, 0.5, np.float32)
+    vm.attrs["observable"] = np.ones(vm.shape, np.float32)
+    st = MapState(vm, est.center, 0.1, np.zeros((1, 3)), np.eye(4)[None], np.array([0.5]), np.array([True]), regions, np.array([0, 0, -1.0]))
+    return Toolbox(st, est, est, None)
+
+
+@pytest.mark.llm
+def test_a_real_reply_is_validated_or_falls_back_with_a_reason(llm_server):
+    r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server, max_tokens=300))
+    u = r.decide(_situation())
+    assert isinstance(u, Understanding)
+    events = [e["event"] for e in r.transcript]
+    assert events[0] == "request" and r.transcript[0]["reply"]
+    assert events[-1] in ("validated", "fallback")
+    if events[-1] == "fallback":
+        assert r.transcript[-1]["reason"] and "rule fallback" in u.reason
+    assert all("api_key" not in json.dumps(e) for e in r.transcript)
+
+
+@pytest.mark.llm
+def test_a_tool_call_round_trip(llm_server):
+    r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server, max_tokens=200, require_tool_first=True, max_tool_calls=1))
+    tb = _toolbox()
+    r.decide(_situation(), tools=tb)
+    calls = [e for e in r.transcript if e["event"] == "tool_call"]
+    assert calls, r.transcript
+    assert "error" in calls[0]["result"] or calls[0]["result"]  # our function answered (or said why not)
+    # the result went back to the model: a second request followed the call
+    assert [e["event"] for e in r.transcript].count("request") >= 2
+
+
+def test_an_unreachable_endpoint_falls_back_to_the_rule_reasoner():
+    pytest.importorskip("openai", reason="pip install -e '.[llm]'")
+    r = OpenAIReasoner(LLMConfig(model="m", base_url="http://127.0.0.1:9/v1", timeout_s=2, retries=1, backoff_s=0.01))
+    u = r.decide(_situation())
+    assert u.decision == RuleReasoner().decide(_situation()).decision
+    assert [e["event"] for e in r.transcript].count("retry") == 2 and r.transcript[-1]["event"] == "fallback"
+
+
+def test_parse_json_takes_fenced_or_bare_objects_only():
+    assert parse_json('```json\n{"a": 1}\n```') == {"a": 1}
+    assert parse_json('sure: {"a": [1, 2]} trailing') == {"a": [1, 2]}
+    for bad in ("", "no json", "[1, 2]", '{"a": '):
+        with pytest.raises(ValueError):
+            parse_json(bad)
+
+
+@pytest.mark.llm
+def test_an_air_episode_on_the_server_completes_and_replays_bit_for_bit(llm_server, tmp_path):
+    from test_episode import assert_same_run
+
+    from air_embodied.episode import EpisodeConfig, run_episode
+
+    cfg = dict(object="tall_box", planner="air", views=7, profile="smoke", seed=1)
+    m = run_episode(EpisodeConfig(**cfg, reasoner="openai", llm={"model": "smollm2", "base_url": llm_server, "max_tokens": 300}), tmp_path / "llm", **QUIET)
+    assert m["n_views"] <= 7
+    log = [json.loads(x) for x in (tmp_path / "llm/agent/log.jsonl").read_text().splitlines()]
+    dec = [r for r in log if r["event"] == "decision"]
+    assert dec and all(r["llm"] and r["llm"][-1]["event"] in ("validated", "fallback") for r in dec)
+    again = run_episode(EpisodeConfig(**cfg, reasoner="replay", llm={"replay": str(tmp_path / "llm")}), tmp_path / "replay", **QUIET)
+    assert_same_run(m, again, tmp_path / "llm", tmp_path / "replay")
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_fuzzed_replies_never_crash_execute_or_move_out_of_bounds(seed):
+    pytest.importorskip("openai", reason="pip install -e '.[llm]'")
+    import subprocess
+
+    from air_embodied.agent import fuzz
+
+    out = fuzz.run_fuzz(300, seed, _situation(), _toolbox())
+    assert out["crashes"] == 0, out["crash_examples"]
+    assert out["executed"] == 0 and out["unvalidated_motions"] == 0
+    assert out["fallbacks"] > 0 and all(v["n"] == 30 for v in out["by_category"].values())
+    # the detector itself works: a process started while a decision runs is caught
+    fuzz._AUDIT.update(active=True, hits=[], replies=[])
+    try:
+        subprocess.run(["true"])
+    finally:
+        fuzz._AUDIT["active"] = False
+    assert fuzz._AUDIT["hits"]

@@ -299,3 +299,18 @@ def test_a_killed_air_run_resumes_without_asking_the_reasoner_again(tmp_path, mo
     assert_same_run(ref, again, tmp_path / "ref", tmp_path / "run")
     log = [json.loads(x) for x in (tmp_path / "run/agent/log.jsonl").read_text().splitlines()]
     assert [r for r in log if r["event"] == "decision"][-1]["decision_index"] == n_ref - 1
+
+
+def test_repetition_rate_follows_its_definition():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("repetition", Path(__file__).parents[1] / "benchmarks" / "repetition.py")
+    rep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rep)
+    u = lambda *v: np.array(v, float) / np.linalg.norm(v)
+    a = np.stack([u(1, 0, 0), u(0, 1, 0), u(0, 0, 1), u(1, 1, 1), u(-1, 0, 0)])
+    near = a @ make_pose(axis_angle([0, 0, 1], np.radians(10)))[:3, :3].T  # every view 10 deg off: a repeat
+    far = a @ make_pose(axis_angle([0, 0, 1], np.radians(40)))[:3, :3].T  # 40 deg: x, y, (1,1,1) and -x move out
+    assert rep.repeats(near, a) and not rep.repeats(far, a)
+    assert rep.repetition_rate([a, near, far]) == pytest.approx(2 / 3)

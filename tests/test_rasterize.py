@@ -168,6 +168,10 @@ def test_bad_gaussians_are_ignored_not_crashing():
     c0 = colors.clone(); c0[1, 0] = float("nan")
     out = rasterization(means, q0, scales, opac, c0, viewmats, Ks, W, H, backend="cpu")
     assert torch.isfinite(out.colors).all()
+    # ... and they are dropped: the render is the one without them, exactly
+    keep = torch.arange(len(means)) >= 2
+    ref = rasterization(means[keep], quats[keep], scales[keep], opac[keep], colors[keep], viewmats, Ks, W, H, backend="cpu")
+    assert torch.equal(out.colors, ref.colors) and torch.equal(out.alphas, ref.alphas)
 
 
 def test_behind_camera_and_empty_render_background():

@@ -120,8 +120,8 @@ def test_achieved_pose_error_follows_the_configured_model(mode):
     assert np.isfinite(t).all()
     if mode == "exact":
         assert t.max() < 1e-4 and r.max() < 0.01
-    else:  # servos sag under gravity: millimetres, about a degree
-        assert 0.5e-3 < t.mean() < 30e-3 and r.max() < 4.0, (t, r)
+    else:  # servos sag under gravity: about a centimetre and 1-2 degrees at these poses (measured 10-18 mm, 1.4-2.0 deg)
+        assert 5e-3 < t.min() and t.max() < 25e-3 and 0.7 < r.min() and r.max() < 3.0, (t, r)
 
 
 def test_unreachable_and_invalid_poses_fail_cleanly(world):

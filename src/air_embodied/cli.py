@@ -57,8 +57,12 @@ CALIBRATION_ERROR = (0.005, 1.0)  # m, deg: the hidden hand-eye error of --calib
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, run_episode
 
+    from .agent.planner import AGENT_PLANNERS
+
     if args.api_key:
         os.environ["OPENAI_API_KEY"] = args.api_key  # the client reads it there; it is never written to the run directory
+    if (args.reasoner != "rule" or args.model or args.base_url or args.vision) and args.planner not in AGENT_PLANNERS:
+        raise ValueError(f"--reasoner, --model, --base-url and --vision configure the agent; planner {args.planner!r} does not use a reasoner (use --planner air)")
     if args.replay:
         src = Path(args.replay) / "config.json"
         if not src.exists():

@@ -110,6 +110,7 @@ class AgentConfig:
     loop: LoopConfig = LoopConfig()
     manipulate: bool = True
     closed_loop: bool = True
+    use_map: bool = True  # False: the reasoner decides without the uncertainty map (llm-only)
     reasoner: str = "rule"
 
 

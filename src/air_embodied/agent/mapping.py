@@ -84,7 +84,7 @@ def shell_samples(center: np.ndarray, cfg: MapConfig, start_dir: np.ndarray) -> 
 
 def build_map(
     g: Gaussians, center: np.ndarray, radius: float, K: np.ndarray, T_world_object: np.ndarray, reachable: Callable[[np.ndarray], np.ndarray] | None,
-    table_z: float, cfg: MapConfig, min_camera_z: float = 0.05,
+    table_z: float, cfg: MapConfig, min_camera_z: float = 0.05, uncertainty: bool = True,
 ) -> MapState:
     """Sample Omega and observability in the shell around the object and fill the map.
 
@@ -93,13 +93,15 @@ def build_map(
             sphere (object frame, m). K [3,3]: intrinsics at ``cfg.resolution`` px.
         T_world_object [4,4]: the estimated object pose; reachable(world_poses [N,4,4]) ->
             [N] bool: the robot's own check (None: everything above the table is).
+        uncertainty: False leaves Omega out (1 everywhere: nothing known), for the
+            ``llm-only`` control that decides without the map.
     """
     R_ow = T_world_object[:3, :3].T
     up = R_ow @ np.array([0.0, 0.0, 1.0])  # world up, object frame
     vm, pts = shell_samples(center, cfg, up)
     poses = np.stack([look_at(p, center, up=up) for p in pts])
     ucfg = UncertaintyConfig(normalise="footprint")
-    omega = np.array([entropy_map(g, P, K, cfg.resolution, cfg.resolution, center, radius, ucfg).omega for P in poses])
+    omega = np.array([entropy_map(g, P, K, cfg.resolution, cfg.resolution, center, radius, ucfg).omega for P in poses]) if uncertainty else np.ones(len(poses))
     world = np.einsum("ij,njk->nik", T_world_object, poses)
     above = world[:, 2, 3] > table_z + min_camera_z
     obs = above.copy()

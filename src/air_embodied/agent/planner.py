@@ -1,7 +1,8 @@
 """The AIR agent as a planner: map -> reason -> synthesise, and the closed loop.
 
-Registered as ``air`` (everything), ``air-no-manip`` (never manipulates) and
-``air-no-loop`` (no closed-loop correction). Each decision builds the voxel map from the
+Registered as ``air`` (everything), ``air-no-manip`` (never manipulates),
+``air-no-loop`` (no closed-loop correction) and ``llm-only`` (no uncertainty map, no
+manipulation: the reasoner alone). Each decision builds the voxel map from the
 current model, asks the reasoner for L_H, and turns it into a batch of views or one
 manipulation; the views are then handed out one per ``select``. Decisions are logged in
 ``agent/log.jsonl`` and the map of each in ``agent/map_NNN.npz``; on resume the episode's
@@ -103,7 +104,7 @@ class AirPlanner(Planner):
         s = mc.resolution / ctx.width
         K = ctx.K * s
         K[2, 2] = 1.0
-        state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, K, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z)
+        state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, K, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z, uncertainty=self.cfg.use_map)
         t_map = time.perf_counter() - t0
         sit = self._situation(ctx, state)
         images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None
@@ -265,8 +266,22 @@ class AirNoManipPlanner(AirPlanner):
 
 
 @register
+class LLMOnlyPlanner(AirPlanner):
+    """The paper's "GPT-4o only" control: the reasoner chooses from the object's box and
+    images (with ``--vision``) without the uncertainty map (every region reads Omega = 1),
+    and never manipulates. With the ``rule`` reasoner it spreads views over the reachable
+    directions."""
+
+    name = "llm-only"
+    variant = {"use_map": False, "manipulate": False}
+
+
+@register
 class AirNoLoopPlanner(AirPlanner):
     """The agent without closed-loop correction (views are trained with the reported pose)."""
 
     name = "air-no-loop"
     variant = {"closed_loop": False}
+
+
+AGENT_PLANNERS = ("air", "air-no-manip", "air-no-loop", "llm-only")  # the planners that take a reasoner

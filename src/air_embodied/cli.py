@@ -119,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_capture)
     r = sub.add_parser("run", help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation")
     r.add_argument("--object", default="tall_box", help="built-in object name or path to a textured mesh / dataset folder")
-    r.add_argument("--planner", default="air", help="air | air-no-manip | air-no-loop | random | uniform | uniform-knock | uncertainty | uncertainty-footprint | fisherrf (default air: the agent)")
+    r.add_argument("--planner", default="air", help="air | air-no-manip | air-no-loop | llm-only | random | uniform | uniform-knock | uncertainty | uncertainty-footprint | fisherrf (default air: the agent)")
     r.add_argument("--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views")
     r.add_argument("--manipulations", type=int, default=2, help="manipulation budget (separate from the views)")
     r.add_argument("--out", default="runs/demo", help="run directory (an interrupted run here is resumed)")

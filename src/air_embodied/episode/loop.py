@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from .. import agent  # noqa: F401  (registers the agent's planners)
 from ..dataset import DatasetWriter, as_stored
@@ -41,15 +40,15 @@ from ..fileio import atomic_write, write_jsonl
 from ..geometry import farthest_point_order, inverse, look_at, sphere_poses
 from ..perception import RGBD, estimate_object, observed_points, register, voxel_downsample
 from ..planners import ManipulationAction, PlanContext, ViewAction, make_planner
-from ..splat.gaussians import from_points
 from ..splat.ply import save_ply
-from ..splat.trainer import TrainConfig, Trainer, View
+from ..splat.trainer import Trainer, View
 from ..world import CameraConfig, SimWorld, WorldConfig
 from ..world.base import MotionCost, Observation
 from . import reperception as rp
 from .config import PROFILES, EpisodeConfig
 from .evaluation import Evaluation
 from .journal import Journal
+from .model import Reconstruction
 
 SURVEY_HEIGHT = 0.45  # m: the first view looks straight down from this high above the workspace point
 BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profile's n_candidates
@@ -89,7 +88,6 @@ class Episode:
         self.progress = progress
         self.log = log
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "checkpoints").mkdir(exist_ok=True)
         cfg_path = self.out / "config.json"
         if cfg_path.exists():
             old = json.loads(cfg_path.read_text())
@@ -114,11 +112,8 @@ class Episode:
         # what the robot knows (object frame unless named otherwise)
         self.T_wo = np.eye(4)
         self.estimate = None
-        self.views: list[View] = []
+        self.model = Reconstruction(self.p, cfg.seed, self.K, self.out / "checkpoints", cfg.n_initial)
         self.committed = 0
-        self.trainer: Trainer | None = None
-        self.units = 0  # integration units done (= model checkpoints)
-        self._stale = False  # True after replayed units: the trainer must be loaded from the last checkpoint
         self.steps: list[dict] = []
         self.estimates: list[dict] = []
         self.manipulations: list[dict] = []
@@ -153,79 +148,30 @@ class Episode:
         return obs
 
     # ---------------------------------------------------------------- model
-    def _new_trainer(self, views: list[View]) -> Trainer:
-        pts, cols = observed_points([RGBD.of(v) for v in views])
-        sel = np.random.default_rng(self.cfg.seed).permutation(len(pts))[: self.p.init_points]
-        g = from_points(pts[sel], cols[sel], sh_degree=self.p.sh_degree, opacity=0.3)
-        return Trainer(g, TrainConfig(seed=self.cfg.seed, sh_degree_interval=200), scene_scale=self.radius)
-
     @property
     def radius(self) -> float:
         """The perceived object's bounding-sphere radius with a 10% margin, m."""
         return self.estimate.radius * 1.1
 
-    def _model_path(self, unit: int) -> Path:
-        return self.out / "checkpoints" / f"model_{unit:03d}.pt"
+    @property
+    def views(self) -> list[View]:
+        return self.model.views
 
     def _ensure_trainer(self) -> Trainer:
-        """The trainer as of the last integration unit (loaded from its checkpoint when the
-        units were replayed rather than trained)."""
-        if self.trainer is None or self._stale:
-            tr = self._new_trainer(self.views[: self.cfg.n_initial])
-            tr.load_state_dict(torch.load(self._model_path(self.units - 1), weights_only=False))
-            tr.views = list(self.views)
-            self.trainer, self._stale = tr, False
-        return self.trainer
-
-    def _grow(self, v: View) -> int:
-        """Seed Gaussians from the view's depth where the model has none within grow_dist."""
-        p, cols = observed_points([RGBD.of(v)])
-        if len(p) == 0:
-            return 0
-        d, _ = cKDTree(self.trainer.gaussians.means.detach().numpy()).query(p)
-        far = np.flatnonzero(d > self.p.grow_dist)
-        if len(far) == 0:
-            return 0
-        far = np.random.default_rng(self.cfg.seed + len(self.trainer.views)).permutation(far)[: self.p.grow_points]
-        self.trainer.add_gaussians(from_points(p[far], cols[far], sh_degree=self.p.sh_degree, opacity=0.3))
-        return len(far)
-
-    def _render(self, c2w: np.ndarray):
-        res = self.p.resolution
-        with torch.no_grad():
-            out = self.trainer.render(torch.as_tensor(c2w), torch.as_tensor(self.K, dtype=torch.float32), res, res, depth=True)
-        return out.colors[0].numpy(), out.depths[0, ..., 0].numpy(), out.alphas[0, ..., 0].numpy()
+        return self.model.current(self.radius)
 
     def _integrate(self, new: list[View], rec: dict) -> None:
         """Train on new views (one unit: the initial views, or one view), checkpoint, and
         record the step with the curve quality."""
         e = self.journal.next("step")
         if e is not None:  # replayed: trained before the kill
-            self.views.extend(new)
-            self.units += 1
-            self._stale = True
+            self.model.replayed(new)
             self._restore(e)
             self._add_step(e["result"])
             return
-        if self.units:
-            self._ensure_trainer()
-        t0 = time.perf_counter()
-        grown = 0
-        if self.units == 0:
-            self.trainer = self._new_trainer(new)
-            self.trainer.add_views(new)
-            self.trainer.train(self.p.init_iters, progress=self.progress)
-        else:
-            for v in new:
-                grown += self._grow(v)
-            self.trainer.add_views(new)
-            self.trainer.train(self.p.iters_per_view * len(new))
-        self.views.extend(new)
-        train_s = time.perf_counter() - t0
-        atomic_write(self._model_path(self.units), lambda f: torch.save(self.trainer.state_dict(), f))
-        rec = {**rec, "n_views": len(self.views), "train_s": train_s, "grown": grown, "n_gaussians": len(self.trainer.gaussians), **self.eval.curve_quality(self._render)}
+        trained = self.model.train(new, self.radius, progress=self.progress)
+        rec = {**rec, "n_views": len(self.views), **trained, **self.eval.curve_quality(self.model.render)}
         self.journal.append("step", {"result": rec, **self._snapshot()})
-        self.units += 1
         self._add_step(rec)
 
     def _add_step(self, rec: dict) -> None:
@@ -498,14 +444,14 @@ class Episode:
     # ---------------------------------------------------------------- evaluation
     def finish(self) -> dict:
         cfg = self.cfg
-        self._ensure_trainer()
-        m, renders, mesh = self.eval.final(self._render, self.K, self.log)
+        trainer = self._ensure_trainer()
+        m, renders, mesh = self.eval.final(self.model.render, self.K, self.log)
         curve = [s for s in self.steps if "psnr" in s]
         reg = [mv for mv in self.manipulations if "registration_error_mm" in mv]
         metrics = {
             "object": cfg.object, "planner": cfg.planner, "seed": cfg.seed, "profile": cfg.profile, **m,
             "acr": average_contribution_rate([s["psnr"] for s in curve]), "acr_measure": "psnr on the curve test views",
-            "n_views": len(self.views), "n_gaussians": len(self.trainer.gaussians), "failed_views": self.failed_views,
+            "n_views": len(self.views), "n_gaussians": len(trainer.gaussians), "failed_views": self.failed_views,
             "stop_reason": self.stop_reason,
             "manipulations": self.manipulations,
             "registration_error_mm": max((mv["registration_error_mm"] for mv in reg), default=None),
@@ -519,7 +465,7 @@ class Episode:
             "curve": [{"n_views": s["n_views"], "psnr": s["psnr"]} for s in curve],
             "renders_png": "top row: the model, bottom row: ground truth; left: test views above the object's centre, right: below",
         }
-        save_ply(self.trainer.gaussians, self.out / "gaussians.ply")
+        save_ply(trainer.gaussians, self.out / "gaussians.ply")
         if len(mesh.faces):
             mesh.export(self.out / "mesh.ply")
         atomic_write(self.out / "metrics.json", json.dumps(metrics, indent=1).encode())

@@ -1,0 +1,102 @@
+"""The model side of an episode: the training views, the trainer and its checkpoints.
+
+One integration unit is the initial views, then each added view; the trainer's state is
+checkpointed after every unit (``checkpoints/model_NNN.pt``), so a resumed episode that
+replays units loads the last checkpoint instead of training again. Object frame
+throughout.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from ..fileio import atomic_write
+from ..perception import RGBD, observed_points
+from ..splat.gaussians import from_points
+from ..splat.trainer import TrainConfig, Trainer, View
+from .config import Profile
+
+
+class Reconstruction:
+    """views: every training view so far; trainer: the model (None before the first unit,
+    or stale after replayed units until ``current`` loads the last checkpoint)."""
+
+    def __init__(self, profile: Profile, seed: int, K: np.ndarray, folder: Path, n_initial: int) -> None:
+        self.p, self.seed, self.K, self.folder, self.n_initial = profile, seed, K, Path(folder), n_initial
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.views: list[View] = []
+        self.trainer: Trainer | None = None
+        self.units = 0  # integration units done (= checkpoints)
+        self._stale = False
+
+    def checkpoint(self, unit: int) -> Path:
+        return self.folder / f"model_{unit:03d}.pt"
+
+    def _new_trainer(self, views: list[View], radius: float) -> Trainer:
+        """Gaussians seeded from the back-projected depth of ``views`` (a seeded subset);
+        ``radius``: the object's bounding radius, the trainer's scene scale."""
+        pts, cols = observed_points([RGBD.of(v) for v in views])
+        sel = np.random.default_rng(self.seed).permutation(len(pts))[: self.p.init_points]
+        g = from_points(pts[sel], cols[sel], sh_degree=self.p.sh_degree, opacity=0.3)
+        return Trainer(g, TrainConfig(seed=self.seed, sh_degree_interval=200), scene_scale=radius)
+
+    def current(self, radius: float) -> Trainer:
+        """The trainer as of the last unit (loaded from its checkpoint after replayed units)."""
+        if self.trainer is None or self._stale:
+            tr = self._new_trainer(self.views[: self.n_initial], radius)
+            tr.load_state_dict(torch.load(self.checkpoint(self.units - 1), weights_only=False))
+            tr.views = list(self.views)
+            self.trainer, self._stale = tr, False
+        return self.trainer
+
+    def _grow(self, v: View) -> int:
+        """Seed Gaussians from the view's depth where the model has none within grow_dist."""
+        p, cols = observed_points([RGBD.of(v)])
+        if len(p) == 0:
+            return 0
+        d, _ = cKDTree(self.trainer.gaussians.means.detach().numpy()).query(p)
+        far = np.flatnonzero(d > self.p.grow_dist)
+        if len(far) == 0:
+            return 0
+        far = np.random.default_rng(self.seed + len(self.trainer.views)).permutation(far)[: self.p.grow_points]
+        self.trainer.add_gaussians(from_points(p[far], cols[far], sh_degree=self.p.sh_degree, opacity=0.3))
+        return len(far)
+
+    def train(self, new: list[View], radius: float, progress: bool = False) -> dict:
+        """Train one unit on ``new`` and checkpoint it; returns train_s, grown, n_gaussians."""
+        if self.units:
+            self.current(radius)
+        t0 = time.perf_counter()
+        grown = 0
+        if self.units == 0:
+            self.trainer = self._new_trainer(new, radius)
+            self.trainer.add_views(new)
+            self.trainer.train(self.p.init_iters, progress=progress)
+        else:
+            for v in new:
+                grown += self._grow(v)
+            self.trainer.add_views(new)
+            self.trainer.train(self.p.iters_per_view * len(new))
+        self.views.extend(new)
+        train_s = time.perf_counter() - t0
+        atomic_write(self.checkpoint(self.units), lambda f: torch.save(self.trainer.state_dict(), f))
+        self.units += 1
+        return {"train_s": train_s, "grown": grown, "n_gaussians": len(self.trainer.gaussians)}
+
+    def replayed(self, new: list[View]) -> None:
+        """A unit trained before a kill: its views count, its checkpoint is on disk."""
+        self.views.extend(new)
+        self.units += 1
+        self._stale = True
+
+    def render(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb [H,W,3], depth [H,W], alpha [H,W]) of the current model at the capture resolution."""
+        res = self.p.resolution
+        with torch.no_grad():
+            out = self.trainer.render(torch.as_tensor(c2w), torch.as_tensor(self.K, dtype=torch.float32), res, res, depth=True)
+        return out.colors[0].numpy(), out.depths[0, ..., 0].numpy(), out.alphas[0, ..., 0].numpy()

@@ -119,8 +119,9 @@ def project(
     means2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], dim=-1)
 
     with torch.no_grad():
-        # Per-axis extent of the Mahalanobis-3.33 ellipse: beyond it alpha <= o e^-5.5 < 1/255
-        # for any opacity, so this cull removes nothing the compositing would keep.
+        # Per-axis extent of the Mahalanobis-3.33 ellipse: beyond it alpha <= o e^(-3.33^2/2)
+        # = o e^-5.544 <= 0.00391 < 1/255 = 0.00392 for any opacity o <= 1 (e^-5.5 would not
+        # do: 0.00409), so this cull removes nothing the compositing would keep.
         rx = torch.ceil(3.33 * torch.sqrt(a.clamp_min(0)))
         ry = torch.ceil(3.33 * torch.sqrt(c.clamp_min(0)))
         mx, my = means2d[:, 0], means2d[:, 1]

@@ -183,11 +183,27 @@ def test_procedural_objects_have_distinct_bottoms_and_a_cup():
         o = procedural_object(name)
         assert o.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
         assert o.texture.std() > 20  # textured, not flat
+        # distinct: the texture under the bottom faces differs from the one under the top faces
+        # (colour histograms 8 bins per channel, total-variation distance; measured 0.66-0.93)
+        b, t = _face_texels(o, up=False), _face_texels(o, up=True)
+        hist = lambda px: np.stack([np.histogram(px[:, c], 8, (0, 1))[0] / len(px) for c in range(3)])
+        assert 0.5 * np.abs(hist(b) - hist(t)).sum(1).mean() > 0.4, name
     cup = procedural_object("cup")
     # concave: the cup's volume is far below its convex hull's
     assert cup.trimesh().convex_hull.volume > 2 * abs(_volume(cup))
     tall = procedural_object("tall_box")
     assert tall.extents[2] > 2 * tall.extents[:2].max()
+
+
+def _face_texels(o, up: bool) -> np.ndarray:
+    """[N,3] texture pixels (0..1) inside the UV box of the faces pointing straight up (down)."""
+    tri = o.vertices[o.faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    uv = o.uv[o.faces[n[:, 2] > 0.9 if up else n[:, 2] < -0.9]].reshape(-1, 2)
+    H, W = o.texture.shape[:2]
+    (u0, v0), (u1, v1) = uv.min(0), uv.max(0)
+    return o.texture[int((1 - v1) * H) : int((1 - v0) * H), int(u0 * W) : int(u1 * W)].reshape(-1, 3) / 255.0
 
 
 def _volume(m):
@@ -264,3 +280,21 @@ def test_reachable_candidates_execute(world):
     assert ok.sum() >= 20
     results = [world.move_camera(p).success for p in cands[ok]]
     assert np.mean(results) >= 0.9, f"{sum(results)} of {len(results)} executed"
+
+
+def test_an_unreachable_trajectory_fails_cleanly_and_moves_nothing(world):
+    q0, obj0 = world.joints(), world.object_pose()
+    far = np.stack([np.eye(4)] * 3)
+    far[:, :3, 3] = [[2.0, 0.0, 0.3], [2.1, 0.0, 0.3], [2.2, 0.0, 0.3]]  # 2 m out: beyond the arm's reach
+    r = world.execute_trajectory(far)
+    assert not r.success and r.waypoints_done == 0 and r.failure in (Failure.UNREACHABLE, Failure.IK_FAILED)
+    assert r.detail and r.cost.joint_rad == 0.0
+    np.testing.assert_allclose(world.joints(), q0, atol=1e-9)
+    np.testing.assert_allclose(world.object_pose(), obj0, atol=1e-9)
+    # a reachable stand-off followed by an unreachable waypoint: the arm goes as far as it can
+    # and says where it stopped
+    pose = world.object_pose()
+    wps = knock_over_waypoints(pose, np.array([0.04, 0.04, 0.16]), [-1.0, 0.0, 0.0])
+    wps[-1, :3, 3] = [2.0, 0.0, 0.3]
+    r2 = world.execute_trajectory(wps)
+    assert not r2.success and 0 < r2.waypoints_done < len(wps) and r2.failure is not None

@@ -6,6 +6,7 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 
@@ -73,7 +74,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         llm = {k: v for k, v in {"model": args.model, "base_url": args.base_url, "vision": args.vision}.items() if v}
         cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations,
                             hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), reasoner=args.reasoner, llm=llm)
-    m = run_episode(cfg, args.out, progress=not args.quiet)
+    viewer = None
+    if args.viewer:
+        from .viewer import Viewer
+
+        viewer = Viewer(args.out, port=args.port, live=True, cfg=json.loads(json.dumps(asdict(cfg))))
+        print(f"viewer on http://127.0.0.1:{viewer.port} (over SSH: ssh -L {viewer.port}:127.0.0.1:{viewer.port} HOST)", flush=True)
+    try:
+        m = run_episode(cfg, args.out, progress=not args.quiet)
+    finally:
+        if viewer is not None:
+            viewer.refresh()
     lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
     print(
         f"{m['planner']} on {m['object']} ({m['n_views']} views, {m['wall_s']:.0f} s): PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, LPIPS {lp}, "
@@ -87,6 +98,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     if m["stop_reason"]:
         print(f"stopped early: {m['stop_reason']}")
     print(f"results in {args.out}: metrics.json, steps.jsonl, estimates.jsonl, gaussians.ply, mesh.ply, curve.png, renders.png")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from .viewer import Viewer, serve_forever
+
+    serve_forever(Viewer(args.run_dir, port=args.port, live=True))
     return 0
 
 
@@ -133,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--api-key", default="", help="API key (default: OPENAI_API_KEY; never written to the run directory)")
     r.add_argument("--vision", action="store_true", help="send renders of the model as images")
     r.add_argument("--replay", default="", metavar="RUN_DIR", help="rerun an air episode from its agent/log.jsonl, without a server")
+    r.add_argument("--viewer", action="store_true", help="watch the episode live in the browser (pip install -e '.[viewer]')")
+    r.add_argument("--port", type=int, default=8080, help="the viewer's port")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("bench", help="episodes over objects x planners x seeds; a results table and curves")
@@ -146,6 +166,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike")
     b.add_argument("--out", required=True)
     b.set_defaults(func=cmd_bench)
+    v = sub.add_parser("view", help="replay a finished or running episode in the browser (viser)")
+    v.add_argument("run_dir", help="the --out of `air-embodied run`")
+    v.add_argument("--port", type=int, default=8080)
+    v.set_defaults(func=cmd_view)
     o = sub.add_parser("objects", help="list the built-in procedural objects")
     o.set_defaults(func=cmd_objects)
     return p

@@ -32,6 +32,7 @@ class RunState:
     """What a run directory holds now (world frame unless named otherwise)."""
 
     frames: list[dict] = field(default_factory=list)
+    camera: dict = field(default_factory=dict)  # transforms.json's intrinsics: fl_y, w, h
     steps: list[dict] = field(default_factory=list)
     checkpoints: list[Path] = field(default_factory=list)
     decisions: list[dict] = field(default_factory=list)
@@ -43,9 +44,10 @@ class RunState:
             return [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
 
         tf = run / "capture" / "transforms.json"
-        frames = json.loads(tf.read_text())["frames"] if tf.exists() else []
+        data = json.loads(tf.read_text()) if tf.exists() else {"frames": []}
+        camera = {k: data[k] for k in ("fl_y", "w", "h") if k in data}
         log = jsonl(run / "agent" / "log.jsonl")
-        return cls(frames, jsonl(run / "steps.jsonl"), sorted((run / "checkpoints").glob("model_*.pt")), [r for r in log if r.get("event") == "decision"], sorted((run / "agent").glob("map_*.npz")))
+        return cls(data["frames"], camera, jsonl(run / "steps.jsonl"), sorted((run / "checkpoints").glob("model_*.pt")), [r for r in log if r.get("event") == "decision"], sorted((run / "agent").glob("map_*.npz")))
 
     @property
     def units(self) -> list[dict]:
@@ -172,7 +174,7 @@ class Viewer:
             self.slider.max = max(n - 1, 1)
             for i, fr in enumerate(st.frames):
                 if i not in self.frustums:
-                    self.frustums[i] = self._frustum(i, fr, len(st.frames))
+                    self.frustums[i] = self._frustum(i, fr, len(st.frames), st.camera)
             self.curve.content = "**PSNR vs views**  \n" + "  \n".join(f"{u['n_views']} views: {u['psnr']:.2f} dB" for u in st.units)
         if n and (self.follow.value or self._shown_step < 0):
             self.slider.value = n - 1
@@ -190,7 +192,7 @@ class Viewer:
                 pass
             self._stop.wait(1.0)
 
-    def _frustum(self, i: int, fr: dict, n: int):
+    def _frustum(self, i: int, fr: dict, n: int, camera: dict):
         from PIL import Image
 
         c2w = np.asarray(fr.get("world_transform_matrix", fr["transform_matrix"])) @ _GL  # OpenCV, world
@@ -199,9 +201,8 @@ class Viewer:
             img = np.asarray(Image.open(self.run / "capture" / fr["file_path"]).convert("RGB").resize((64, 64)))
         except OSError:
             pass
-        K = json.loads((self.run / "capture" / "transforms.json").read_text())
-        fov = 2 * np.arctan(K["h"] / 2 / K["fl_y"])
-        return self.server.scene.add_camera_frustum(f"/views/{i:03d}", fov=float(fov), aspect=K["w"] / K["h"], scale=0.04, thickness=0.004, color=_step_colour(i, n), image=img,
+        fov = 2 * np.arctan(camera["h"] / 2 / camera["fl_y"])
+        return self.server.scene.add_camera_frustum(f"/views/{i:03d}", fov=float(fov), aspect=camera["w"] / camera["h"], scale=0.04, thickness=0.004, color=_step_colour(i, n), image=img,
                                                     wxyz=_wxyz(c2w[:3, :3]), position=c2w[:3, 3])
 
     # ------------------------------------------------------------------ one step

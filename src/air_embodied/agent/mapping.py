@@ -70,6 +70,10 @@ class MapState:
     def region(self, name: str) -> Region:
         return next(r for r in self.regions if r.name == name)
 
+    def region_along(self, name: str, direction: np.ndarray, cone_deg: float) -> Region:
+        """A region for any direction (object frame) from the same samples."""
+        return _regions([name], np.asarray(direction, float)[None], self.samples - self.center, self.sample_omega, self.sample_observable, cone_deg)[0]
+
 
 def shell_samples(center: np.ndarray, cfg: MapConfig, start_dir: np.ndarray) -> tuple[VoxelMap, np.ndarray]:
     """The empty map around ``center`` and ``cfg.n_samples`` voxel centres of its viewing

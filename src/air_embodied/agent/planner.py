@@ -26,7 +26,7 @@ from ..planners.knock import can_topple
 from .closed_loop import ModelSurface, check_view, offset_estimate
 from .config import AgentConfig, kappa_r
 from .manipulation import synthesize_manipulation
-from .mapping import MapState, _regions, build_map
+from .mapping import MapState, build_map
 from .reasoner import Reasoner, Situation, make_reasoner
 from .schema import Understanding
 from .tools import Toolbox
@@ -98,7 +98,9 @@ class AirPlanner(Planner):
         self._log({"event": "outcome", "n_views": len(ctx.trainer.views), "outcome": lm, "expected_tilt_deg": plan.get("expected_tilt_deg")})
 
     # ------------------------------------------------------------------ decide
-    def _decide(self, ctx: PlanContext, depth: int = 0) -> ManipulationAction | None:
+    def _decide(self, ctx: PlanContext) -> ManipulationAction | None:
+        """Map once, then reason and synthesise; a manipulation that cannot be executed is
+        ruled out and the reasoner asked once more, on the same map."""
         t0 = time.perf_counter()
         mc = self.cfg.map
         s = mc.resolution / ctx.width
@@ -106,31 +108,32 @@ class AirPlanner(Planner):
         K[2, 2] = 1.0
         state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, K, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z, uncertainty=self.cfg.use_map)
         t_map = time.perf_counter() - t0
-        sit = self._situation(ctx, state)
+        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)  # the estimate in the world, once per decision
         images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None
-        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)
         last_mask = ctx.trainer.views[-1].mask.numpy() if ctx.trainer.views and ctx.trainer.views[-1].mask is not None else None
-        und = self.reasoner.decide(sit, images, Toolbox(state, ctx.estimate, world, last_mask))
-        und = Understanding.model_validate(und.model_dump())  # whatever the backend, the schema holds
-        t_reason = time.perf_counter() - t0 - t_map
-        rec = {"event": "decision", "decision_index": sit.decision_index, "n_views": len(ctx.trainer.views),
-               "reasoner": self.reasoner.name, "situation": sit.text(), "understanding": und.model_dump()}
-        if getattr(self.reasoner, "transcript", None) is not None:
-            rec["llm"], self.reasoner.transcript = self.reasoner.transcript, []
-        action, notes = None, []
-        if und.decision == "views":
-            notes += self._plan_views(ctx, state, und, rec)
-        elif und.decision == "manipulation":
-            action, why = self._plan_manipulation(ctx, state, und, rec)
-            if action is None:
-                notes.append(why)
-                self.no_manip = True
-                if depth == 0:  # decide again without manipulation
-                    self._finish_record(rec, state, und, notes, t0, t_map, t_reason)
-                    return self._decide(ctx, depth + 1)
-        else:
-            self.stopped = und.reason
-        self._finish_record(rec, state, und, notes, t0, t_map, t_reason)
+        for attempt in range(2):
+            t1 = time.perf_counter()
+            sit = self._situation(ctx, state, world)
+            und = self.reasoner.decide(sit, images, Toolbox(state, ctx.estimate, world, last_mask))
+            und = Understanding.model_validate(und.model_dump())  # whatever the backend, the schema holds
+            t_reason = time.perf_counter() - t1
+            rec = {"event": "decision", "decision_index": sit.decision_index, "n_views": len(ctx.trainer.views),
+                   "reasoner": self.reasoner.name, "situation": sit.text(), "understanding": und.model_dump(), "map_reused": attempt > 0}
+            if getattr(self.reasoner, "transcript", None) is not None:
+                rec["llm"], self.reasoner.transcript = self.reasoner.transcript, []
+            action, notes = None, []
+            if und.decision == "views":
+                notes += self._plan_views(ctx, state, und, rec)
+            elif und.decision == "manipulation":
+                action, why = self._plan_manipulation(ctx, state, world, und, rec)
+                if action is None:
+                    notes.append(why)
+                    self.no_manip = True
+            else:
+                self.stopped = und.reason
+            self._finish_record(rec, state, und, notes, t0 if attempt == 0 else t1, t_map if attempt == 0 else 0.0, t_reason)  # decision_s includes the map on the first
+            if not (und.decision == "manipulation" and action is None):
+                break
         return action
 
     def _finish_record(self, rec, state: MapState, und: Understanding, notes: list[str], t0: float, t_map: float, t_reason: float) -> None:
@@ -141,19 +144,18 @@ class AirPlanner(Planner):
         self._log(rec)
         self.note = und.line() + ("" if not notes else " [" + "; ".join(notes) + "]")
 
-    def _situation(self, ctx: PlanContext, state: MapState) -> Situation:
-        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)
+    def _situation(self, ctx: PlanContext, state: MapState, world) -> Situation:
+        """What the reasoner is told; ``world``: the object estimate in the world frame."""
         ok, why = can_topple(world)
         fovx = 2 * math.atan(ctx.width / 2 / ctx.K[0, 0])
         kr = kappa_r(ctx.radius, fovx, self.cfg.views.fill, self.cfg.map.r_min, self.cfg.map.r_max)
         exposed = None
         if self.exposed is not None:
-            r = _regions([self.exposed["name"]], np.asarray([self.exposed["direction"]]), state.samples - state.center, state.sample_omega, state.sample_observable, self.cfg.map.cone_deg)[0]
-            exposed = r.summary()
+            exposed = state.region_along(self.exposed["name"], np.asarray(self.exposed["direction"]), self.cfg.map.cone_deg).summary()
         regions = [r.summary() for r in state.regions] + ([exposed] if exposed else [])
         return Situation(
             regions=regions, height=world.height, footprint=world.footprint, can_topple=ok, topple_why=why, views_taken=len(ctx.trainer.views), views_total=ctx.views_total,
-            manipulations_left=ctx.manipulations_left, manipulation_allowed=self.cfg.manipulate and not self.no_manip, reperception_views=3, kappa_r=kr,
+            manipulations_left=ctx.manipulations_left, manipulation_allowed=self.cfg.manipulate and not self.no_manip, reperception_views=ctx.reperception_views, kappa_r=kr,
             kappa_m=self.cfg.views.kappa_m, n_taken=len(ctx.trainer.views), last_manipulation=self.last_outcome, replan_left=self.replan_left, exposed=exposed,
             supplement_left=self.supplement_left, decision_index=sum(r["event"] == "decision" for r in self.records),
         )
@@ -195,9 +197,8 @@ class AirPlanner(Planner):
         rec["viewpoints"] = [{"target": q["target"], "position": q["c2w"][:3, 3].tolist(), **q["terms"]} for q in self.queue]
         return notes
 
-    def _plan_manipulation(self, ctx: PlanContext, state: MapState, und: Understanding, rec: dict) -> tuple[ManipulationAction | None, str]:
+    def _plan_manipulation(self, ctx: PlanContext, state: MapState, world, und: Understanding, rec: dict) -> tuple[ManipulationAction | None, str]:
         plan = und.manipulation
-        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)
         T_ow = inverse(ctx.T_world_object)
         u = (state.samples - state.center) / np.linalg.norm(state.samples - state.center, axis=1, keepdims=True)
 

@@ -218,6 +218,7 @@ class Episode:
             can_execute=self.world.tcp_reachable, table_z=self.world.table_z, manipulations_done=len(self.manipulations),
             reachable=self.world.reachable, joint_distance=self.world.joint_distance,
             last_manipulation={k: v for k, v in self.manipulations[-1].items() if k in OBSERVED_OUTCOME} if self.manipulations else None,
+            reperception_views=self.cfg.reperception_views,
         )
 
     def _record_estimate(self, kind: str, **extra) -> None:

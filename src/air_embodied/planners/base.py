@@ -61,7 +61,8 @@ class PlanContext:
     reachable(world_poses [N,4,4]) -> [N] bool and joint_distance(world_poses) -> [N] rad
     (inf: unreachable): the robot's own IK from its current joints. last_manipulation: the
     observed outcome of the last manipulation (kind, outcome, tilt_deg, displacement_m,
-    registration_fitness; estimates, no ground truth) or None.
+    registration_fitness; estimates, no ground truth) or None. reperception_views: the
+    captures the episode makes after each manipulation (they count as views).
     """
 
     candidates: np.ndarray
@@ -85,6 +86,7 @@ class PlanContext:
     reachable: Callable[[np.ndarray], np.ndarray] | None = None
     joint_distance: Callable[[np.ndarray], np.ndarray] | None = None
     last_manipulation: dict | None = None
+    reperception_views: int = 3
 
 
 @dataclass

@@ -96,3 +96,22 @@ def perturbed(gt, seed: int = 5):
     p.opacities = torch.zeros(n)
     p.quats = p.quats + torch.randn(n, 4, generator=g) * 0.3
     return p
+
+
+def assert_same_run(a: dict, b: dict, dir_a, dir_b) -> None:
+    """Two episodes' metrics, final model and captured poses are identical (timings aside)."""
+    import json
+
+    import numpy as np
+
+    from air_embodied.splat.ply import load_ply
+
+    for k in ("psnr", "ssim", "psnr_below", "chamfer", "fscore", "completeness_bottom", "acr", "n_views", "registration_error_mm", "motion_cost"):
+        assert a[k] == b[k], k
+    assert [c["psnr"] for c in a["curve"]] == [c["psnr"] for c in b["curve"]]
+    pa, pb = load_ply(dir_a / "gaussians.ply"), load_ply(dir_b / "gaussians.ply")
+    for k, v in pa.params().items():
+        assert torch.equal(v, getattr(pb, k)), k
+    fa = json.loads((dir_a / "capture/transforms.json").read_text())["frames"]
+    fb = json.loads((dir_b / "capture/transforms.json").read_text())["frames"]
+    assert len(fa) == len(fb) and all(np.array_equal(x["transform_matrix"], y["transform_matrix"]) for x, y in zip(fa, fb))

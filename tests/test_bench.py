@@ -59,14 +59,17 @@ def test_objects_are_named_unambiguously():
 def test_a_finished_episode_of_another_config_is_not_reused(tmp_path):
     import json
 
-    from air_embodied.bench import _one
+    from dataclasses import asdict
+
+    from air_embodied.bench import EpisodeJob, _one
+    from air_embodied.episode import EpisodeConfig
 
     out = tmp_path / "box" / "uniform" / "seed0"
     out.mkdir(parents=True)
     (out / "metrics.json").write_text(json.dumps({"psnr": 30.0}))
     (out / "config.json").write_text(json.dumps({"object": "scans/mug/textured.obj", "planner": "uniform", "seed": 0, "views": 20, "profile": "default"}))
     with pytest.raises(ValueError, match="holds a different episode.*object"):
-        _one(("scans/box/textured.obj", "uniform", 0, 20, "default", 2, (0.0, 0.0), str(out)))
+        _one(EpisodeJob("box", asdict(EpisodeConfig(object="scans/box/textured.obj", planner="uniform", views=20, profile="default")), str(out)))
 
 
 def test_paired_differences_with_a_bootstrap_interval(tmp_path):

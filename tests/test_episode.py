@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from air_embodied.episode import Episode, EpisodeConfig, run_episode
-from air_embodied.splat.ply import load_ply
+from helpers import assert_same_run
 
 KEYS = ("psnr", "ssim", "lpips", "psnr_below", "ssim_below", "accuracy", "completeness", "completeness_bottom", "chamfer", "fscore", "acr", "n_views", "wall_s", "curve",
         "manipulations", "motion_cost", "registration_error_mm", "registration_error_deg", "failed_views", "stop_reason")
@@ -76,18 +76,6 @@ def count_calls(monkeypatch, owner, name: str) -> dict:
 
     monkeypatch.setattr(owner, name, counted)
     return calls
-
-
-def assert_same_run(a: dict, b: dict, dir_a, dir_b) -> None:
-    for k in ("psnr", "ssim", "psnr_below", "chamfer", "fscore", "completeness_bottom", "acr", "n_views", "registration_error_mm", "motion_cost"):
-        assert a[k] == b[k], k
-    assert [c["psnr"] for c in a["curve"]] == [c["psnr"] for c in b["curve"]]
-    pa, pb = load_ply(dir_a / "gaussians.ply"), load_ply(dir_b / "gaussians.ply")
-    for k, v in pa.params().items():
-        assert torch.equal(v, getattr(pb, k)), k
-    fa = json.loads((dir_a / "capture/transforms.json").read_text())["frames"]
-    fb = json.loads((dir_b / "capture/transforms.json").read_text())["frames"]
-    assert len(fa) == len(fb) and all(np.array_equal(x["transform_matrix"], y["transform_matrix"]) for x, y in zip(fa, fb))
 
 
 @pytest.mark.parametrize("kill_in", ["train", "window", "initial"])

@@ -2,17 +2,20 @@
 
 Writes ``results.md`` and ``results.csv`` (mean ± std over seeds per object and planner,
 plus an all-objects row per planner), ``curves.png`` (quality vs views per planner) and
-one run directory per episode (``<object>/<planner>/seed<k>``). Episodes already finished
-are read back, unfinished ones resume.
+one run directory per episode (``<object>/<planner>/seed<k>``) and ``bench.json`` (the
+config, how the episodes ran: workers and threads or the Ray cluster, and any failures).
+Episodes already finished are read back, unfinished ones resume. Episodes run in this
+process, in local worker processes or as tasks on a Ray cluster (``parallel``).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import multiprocessing as mp
 import os
-from dataclasses import dataclass, field
+import platform
+import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +32,16 @@ class BenchConfig:
     seeds: list[int] = field(default_factory=lambda: [0])
     views: int = 20
     profile: str = "default"
-    workers: int = 1
+    workers: int = 1  # local episodes in parallel processes
+    threads: int = 0  # numba and torch threads per local episode; 0 = cores / workers
     manipulations: int = 2
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # m, deg: hidden camera calibration error, for every planner alike
+    ray: str = ""  # a Ray cluster's address (or "auto"): every episode a task there instead of local processes
+    cpus_per_episode: int = 1  # a Ray task's CPUs, and its threads
+
+
+class BenchError(RuntimeError):
+    """Some episodes of a bench failed; the others' results were written."""
 
 
 GENERIC = {"textured", "model", "models", "scan", "scene", "mesh", "meshes", "google_16k", "google_64k", "poisson", "tsdf", "untitled"}
@@ -82,23 +92,30 @@ def _check_reuse(out: Path, expected: dict) -> None:
         raise ValueError(f"{out}: holds a different episode ({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, (a, b) in diff.items())}); use another --out")
 
 
-def _one(job: tuple) -> dict:
-    obj, planner, seed, views, profile, manipulations, hand_eye, out = job
-    from dataclasses import asdict
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode of a bench: its config (``EpisodeConfig`` fields) and run directory."""
 
+    name: str  # the object's name in the tables
+    config: dict
+    out: str
+    bench_root: str = ""  # the bench's --out; a worker that cannot see it is on a node without the shared directory
+
+
+def _one(job: EpisodeJob) -> dict:
+    """Run (or resume, or read back) one episode; its metrics."""
     from .episode import EpisodeConfig
 
-    cfg = EpisodeConfig(object=obj, planner=planner, views=views, seed=seed, profile=profile, manipulations=manipulations, hand_eye_error=hand_eye)
-    metrics_path = Path(out) / "metrics.json"
+    if job.bench_root and not (Path(job.bench_root) / "bench.json").exists():
+        raise RuntimeError(f"{job.bench_root}/bench.json is not visible on {platform.node()}: the bench's --out must be a directory shared by every node (NFS or similar), at the same path")
+    cfg = EpisodeConfig(**job.config)
+    metrics_path = Path(job.out) / "metrics.json"
     if metrics_path.exists():
-        _check_reuse(Path(out), json.loads(json.dumps(asdict(cfg))))
+        _check_reuse(Path(job.out), json.loads(json.dumps(asdict(cfg))))
         return json.loads(metrics_path.read_text())
-    import torch
-
-    torch.set_num_threads(1 if int(os.environ.get("AIR_BENCH_WORKERS", "1")) > 1 else torch.get_num_threads())
     from .episode import run_episode
 
-    return run_episode(cfg, out, progress=False)
+    return run_episode(cfg, job.out, progress=False)
 
 
 def _fmt(vals: list, key: str) -> str:
@@ -110,8 +127,9 @@ def _fmt(vals: list, key: str) -> str:
     return f"{m:.{nd}f} ± {s:.{nd}f}" if len(v) > 1 else f"{m:.{nd}f}"
 
 
-def summarise(results: list[dict], out: Path) -> str:
-    """Markdown table + CSV; distances in mm, ACR in %."""
+def summarise(results: list[dict], out: Path, execution: dict | None = None) -> str:
+    """Markdown table + CSV; distances in mm, ACR in %. ``execution``: how the episodes
+    ran (workers, threads), stated in results.md."""
     rows = []
     results = [dict(r, object=r.get("object_name") or _slug(r["object"]), motion_time_s=(r.get("motion_cost") or {}).get("time_s")) for r in results]
     objects = sorted({r["object"] for r in results})
@@ -139,7 +157,8 @@ def summarise(results: list[dict], out: Path) -> str:
         "failed views: picks that could not be executed (they cost no budget); views: views captured (the budget unless an episode stopped short); decision: planner time per pick; "
         "camera err: true camera position against the commanded pose, trained-pose err: the pose a view is trained with against the truth (ground truth, mean over the planner's views). "
         "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
-        f"{table}\n\n{paired}\n"
+        + (f"Ran as: {', '.join(f'{k} {v}' for k, v in execution.items())}.\n\n" if execution else "")
+        + f"{table}\n\n{paired}\n"
     )
     return table + "\n\n" + paired
 
@@ -207,23 +226,63 @@ def plot_curves(results: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
+def jobs_of(cfg: BenchConfig, out: Path) -> list[EpisodeJob]:
+    """Every episode of the bench, objects x planners x seeds, in table order."""
+    from .episode import EpisodeConfig
+
+    return [
+        EpisodeJob(n, asdict(EpisodeConfig(object=o, planner=p, views=cfg.views, seed=s, profile=cfg.profile, manipulations=cfg.manipulations, hand_eye_error=tuple(cfg.hand_eye_error))),
+                   str(out / n / p / f"seed{s}"), str(out) if cfg.ray else "")
+        for n, o in resolve_objects(cfg.objects) for p in cfg.planners for s in cfg.seeds
+    ]
+
+
+def _execution(cfg: BenchConfig) -> dict:
+    """How the episodes run, for bench.json and results.md."""
+    from . import parallel
+
+    if cfg.ray:
+        return {"runner": "ray", "address": cfg.ray, "cpus_per_episode": cfg.cpus_per_episode, "threads_per_episode": cfg.cpus_per_episode, "retries": parallel.RAY_RETRIES}
+    import numba
+
+    return {"runner": "local", "workers": cfg.workers, "threads_per_episode": parallel.threads_per_job(cfg.workers, cfg.threads), "cores": parallel.cores(),
+            "numba_threading_layer": numba.config.THREADING_LAYER, **parallel.thread_env(parallel.threads_per_job(cfg.workers, cfg.threads)), "host": platform.node()}
+
+
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    named = [(n, (o, p, s, cfg.views, cfg.profile, cfg.manipulations, tuple(cfg.hand_eye_error), str(out / n / p / f"seed{s}"))) for n, o in resolve_objects(cfg.objects) for p in cfg.planners for s in cfg.seeds]
-    jobs = [job for _, job in named]
+    """Run every episode (resuming unfinished ones), then write the tables and curves.
+    Raises BenchError after writing them if some episodes failed."""
     from tqdm import tqdm
 
-    def collect(it) -> list[dict]:
-        return [dict(r, object_name=n) for (n, _), r in zip(named, tqdm(it, total=len(jobs), desc="bench", unit="episode"))]
+    from . import parallel
 
-    if cfg.workers > 1:
-        os.environ["AIR_BENCH_WORKERS"] = str(cfg.workers)
-        with mp.get_context("spawn").Pool(cfg.workers) as pool:
-            results = collect(pool.imap(_one, jobs))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = jobs_of(cfg, out)
+    execution = _execution(cfg)
+    record = {"config": asdict(cfg), "execution": execution, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "failed": {}}
+    (out / "bench.json").write_text(json.dumps(record, indent=1))
+    if cfg.ray:
+        env = {k: os.environ[k] for k in ("MENAGERIE_ROOT", "MUJOCO_GL") if k in os.environ}
+        runs = parallel.run_ray(_one, jobs, cfg.ray, cfg.cpus_per_episode, env)
+        print(f"bench: {len(jobs)} episodes as Ray tasks on {cfg.ray}, {cfg.cpus_per_episode} CPU(s) each")
     else:
-        results = collect(map(_one, jobs))
-    print(summarise(results, out))
-    plot_curves(results, out)
-    print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'curves.png'}")
-    return results
+        runs = parallel.run_local(_one, jobs, cfg.workers, cfg.threads)
+        print(f"bench: {len(jobs)} episodes, {cfg.workers} at a time, {execution['threads_per_episode']} thread(s) each")
+    results: dict[int, dict] = {}
+    for i, ok, payload in tqdm(runs, total=len(jobs), desc="bench", unit="episode"):
+        if ok:
+            results[i] = dict(payload, object_name=jobs[i].name)
+        else:
+            record["failed"][jobs[i].out] = payload
+            tqdm.write(f"episode {jobs[i].out} failed:\n{payload}")
+    record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    (out / "bench.json").write_text(json.dumps(record, indent=1))
+    done = [results[i] for i in sorted(results)]
+    if done:
+        print(summarise(done, out, execution))
+        plot_curves(done, out)
+        print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'curves.png'}, {out / 'bench.json'}")
+    if record["failed"]:
+        raise BenchError(f"{len(record['failed'])} of {len(jobs)} episodes failed (tracebacks in {out / 'bench.json'}): {', '.join(record['failed'])}; run the same command again to retry them")
+    return done

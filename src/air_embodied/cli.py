@@ -14,6 +14,9 @@ def _setup_env() -> None:
     # Offscreen rendering on CPU unless the user chose a backend; a checkout next to the
     # shared models works offline.
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # before torch is imported (OpenMP reads it once): idle OpenMP threads sleep instead of
+    # spinning, so that a process competing for a core does not stall them (docs/sweeps.md)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     if "MENAGERIE_ROOT" not in os.environ:
         for cand in (Path.cwd() / "../shared/menagerie", Path(__file__).resolve().parents[3] / "shared" / "menagerie"):
             if (cand / "universal_robots_ur5e").is_dir():
@@ -111,8 +114,12 @@ def cmd_view(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import BenchConfig, run_bench
 
-    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, manipulations=args.manipulations,
-                         hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0)), args.out)
+    if args.ray and (args.workers != 1 or args.threads):
+        raise ValueError("--ray runs every episode as a Ray task: give --cpus-per-episode, not --workers or --threads")
+    if args.cpus_per_episode != 1 and not args.ray:
+        raise ValueError("--cpus-per-episode is for --ray; local episodes take --workers and --threads")
+    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, threads=args.threads,
+                          manipulations=args.manipulations, hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), ray=args.ray, cpus_per_episode=args.cpus_per_episode), args.out)
     return 0
 
 
@@ -162,7 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--views", type=int, default=20)
     b.add_argument("--manipulations", type=int, default=2)
     b.add_argument("--profile", choices=["smoke", "default"], default="default")
-    b.add_argument("--workers", type=int, default=1, help="episodes in parallel processes")
+    b.add_argument("--workers", type=int, default=1, help="episodes in parallel local processes")
+    b.add_argument("--threads", type=int, default=0, help="numba and torch threads per local episode (default: cores / workers)")
+    b.add_argument("--ray", default="", metavar="ADDRESS", help="run every episode as a task on this Ray cluster (host:port, or auto); the --out must be shared by all nodes (docs/sweeps.md)")
+    b.add_argument("--cpus-per-episode", type=int, default=1, help="CPUs (and threads) of each Ray task")
     b.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike")
     b.add_argument("--out", required=True)
     b.set_defaults(func=cmd_bench)

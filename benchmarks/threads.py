@@ -1,0 +1,78 @@
+"""Thread settings under load: the CPU rasterizer's forward+backward (128x128, 20k Gaussians,
+23 channels) for each numba threading layer, thread count and OpenMP waiting setting, on a
+quiet machine and beside one busy process.
+
+    python benchmarks/threads.py [--runs 15] [--layers omp workqueue] [--json FILE]
+
+Waiting settings: OpenMP's default (threads spin a while before sleeping),
+``OMP_WAIT_POLICY=PASSIVE`` (they sleep at once) and ``GOMP_SPINCOUNT=N`` (spin N times).
+
+Every setting runs in a fresh process (a threading layer is fixed at the first parallel
+call); the busy process is a pure-Python loop started before and killed after each
+measurement. Prints the median fwd+bwd time of each setting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+CHILD = (
+    "import sys; sys.path.insert(0, %r); import raster, torch, numba;"
+    "torch.set_num_threads(%d); numba.set_num_threads(%d);"
+    "fn = raster._fwd_bwd('cpu', 128, 128, 20000, 'cpu'); t = raster._time(fn, %d);"
+    "print(numba.threading_layer(), t)"
+)
+
+
+WAITS = ("default", "OMP_WAIT_POLICY=PASSIVE", "GOMP_SPINCOUNT=10000", "GOMP_SPINCOUNT=1000000")
+
+
+def measure(layer: str, threads: int, wait: str, busy: bool, runs: int) -> tuple[str, float]:
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    env.update(NUMBA_THREADING_LAYER=layer, NUMBA_NUM_THREADS="2", OMP_NUM_THREADS=str(threads))
+    if wait != "default":
+        k, v = wait.split("=")
+        env[k] = v
+    load = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+    try:
+        out = subprocess.run([sys.executable, "-c", CHILD % (HERE, threads, threads, runs)], env=env, capture_output=True, text=True, check=True)
+    finally:
+        if load is not None:
+            load.kill()
+            load.wait()
+    got, ms = out.stdout.split()[-2:]
+    return got, float(ms)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=15)
+    ap.add_argument("--layers", nargs="+", default=["omp", "workqueue"])
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    recs = []
+    print(f"{'layer':10s} {'threads':>7s} {'waiting':>24s} {'quiet ms':>9s} {'busy ms':>8s}")
+    for layer, threads, wait in itertools.product(args.layers, (1, 2), WAITS):
+        if (layer == "workqueue" or threads == 1) and wait != "default":
+            continue  # waiting only concerns OpenMP's threads (torch's, numba's omp layer) when there are several
+        row = {"layer": layer, "threads": threads, "waiting": wait}
+        for busy in (False, True):
+            got, ms = measure(layer, threads, wait, busy, args.runs)
+            row["got_layer"], row["busy_ms" if busy else "quiet_ms"] = got, ms
+        recs.append(row)
+        print(f"{layer:10s} {threads:7d} {wait:>24s} {row['quiet_ms']:9.1f} {row['busy_ms']:8.1f}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(recs, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    sys.exit(main())

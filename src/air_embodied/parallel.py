@@ -1,0 +1,161 @@
+"""Running independent jobs (benchmark episodes) in parallel: local processes or Ray tasks.
+
+Both runners take a picklable function and a list of arguments and yield
+``(index, ok, payload)`` as jobs finish: ``payload`` is the function's result, or the
+error's text when ``ok`` is False. A failed job never stops the others.
+
+Threads: every job runs with an explicit thread count for numba's and torch's pools
+(``set_threads``), so that K parallel jobs on C cores use C threads in all, not K x C.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import socket
+import traceback
+from collections.abc import Callable, Iterator
+from typing import Any
+
+RAY_RETRIES = 3  # a job whose worker process or node dies is run again (and resumes) this often
+
+
+def cores() -> int:
+    """CPU cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def threads_per_job(workers: int, threads: int = 0) -> int:
+    """``threads`` if given, else this process's cores shared among ``workers`` (at least 1)."""
+    if threads < 0 or workers < 1:
+        raise ValueError(f"workers must be >= 1 and threads >= 0 (0 = cores / workers), got workers={workers}, threads={threads}")
+    return threads or max(1, cores() // workers)
+
+
+def set_threads(n: int) -> dict:
+    """Use ``n`` threads in numba's and torch's pools in this process; returns what is in
+    effect (numba's pool cannot grow past its size at import, ``NUMBA_NUM_THREADS``)."""
+    import numba
+    import torch
+
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
+    torch.set_num_threads(n)
+    return {"threads": n, "numba_threads": numba.get_num_threads(), "torch_threads": torch.get_num_threads()}
+
+
+def thread_env(n: int) -> dict[str, str]:
+    """Environment for a child process that runs with ``n`` threads, set before its
+    imports: OpenMP's team size (torch, and numba's omp layer) and a passive OpenMP wait
+    policy. Spinning OpenMP threads collapse when another process takes a core
+    (benchmarks/threads.py: 2 threads beside a busy process ran 2.5x slower than 1 thread,
+    passive waiting removed the cliff)."""
+    return {"OMP_NUM_THREADS": str(n), "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+
+
+def _guarded(fn: Callable[[Any], Any], arg: Any) -> tuple[bool, Any]:
+    try:
+        return True, fn(arg)
+    except Exception:  # a job's failure is reported with the others, never lost
+        return False, traceback.format_exc()
+
+
+def _local_job(packed: tuple) -> tuple[int, bool, Any]:
+    fn, i, arg, threads = packed
+    set_threads(threads)
+    return (i, *_guarded(fn, arg))
+
+
+def _init_worker(env: dict[str, str]) -> None:
+    os.environ.update(env)
+
+
+def run_local(fn: Callable[[Any], Any], args: list, workers: int = 1, threads: int = 0) -> Iterator[tuple[int, bool, Any]]:
+    """Jobs in this process (``workers`` = 1) or in ``workers`` spawned processes, each
+    with ``threads`` threads (default: cores / workers); in order of completion."""
+    n = threads_per_job(workers, threads)
+    packed = [(fn, i, a, n) for i, a in enumerate(args)]
+    if workers == 1:  # OpenMP read its environment when torch was imported (cli sets the wait policy first)
+        yield from map(_local_job, packed)
+        return
+    env = thread_env(n)
+    # spawn: a fresh interpreter per worker (no forked numba / OpenMP / EGL state); the
+    # environment is in place before the worker imports torch
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(env,)) as pool:
+            yield from pool.imap_unordered(_local_job, packed)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def ray_available() -> str | None:
+    """None if Ray can be used, else why not."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return "Ray is not installed: pip install -e '.[ray]'"
+    return None
+
+
+def _reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast when nothing listens at ``host:port`` (ray.init would retry for minutes)."""
+    if address in ("auto", "local") or address.startswith("ray://"):
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ValueError(f"--ray {address!r}: give host:port (the head's GCS port, 6379 unless `ray start --port` said otherwise) or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise RuntimeError(f"--ray {address}: nothing answers there ({e}); start the head with `ray start --head --port {port}` (docs/sweeps.md)") from e
+
+
+def run_ray(fn: Callable[[Any], Any], args: list, address: str, cpus_per_job: int = 1, env: dict[str, str] | None = None) -> Iterator[tuple[int, bool, Any]]:
+    """Each job as a Ray task on the cluster at ``address`` (``auto``: the one this machine
+    belongs to) with ``cpus_per_job`` CPUs and as many threads; in order of completion.
+
+    A task whose worker process or node dies is retried (``RAY_RETRIES`` times); an
+    exception raised by ``fn`` is not (it would fail again), it is reported. ``env`` is
+    set in every worker (e.g. ``MENAGERIE_ROOT``)."""
+    why = ray_available()
+    if why:
+        raise RuntimeError(f"--ray: {why}")
+    import ray
+
+    if cpus_per_job < 1:
+        raise ValueError(f"--cpus-per-episode must be >= 1, got {cpus_per_job}")
+    _reachable(address)
+    env = {**(env or {}), **thread_env(cpus_per_job)}
+    try:
+        ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False)
+    except ConnectionError as e:
+        raise RuntimeError(f"--ray {address}: could not connect to a Ray cluster there ({e}); start one with `ray start --head` (docs/sweeps.md)") from e
+    total = ray.cluster_resources().get("CPU", 0)
+    if total < cpus_per_job:
+        ray.shutdown()
+        raise RuntimeError(f"--ray {address}: the cluster has {total:g} CPUs, fewer than --cpus-per-episode {cpus_per_job}; no episode could be scheduled")
+    return _ray_results(ray, fn, args, cpus_per_job)
+
+
+def _ray_results(ray, fn: Callable[[Any], Any], args: list, cpus_per_job: int) -> Iterator[tuple[int, bool, Any]]:
+    try:
+        task = ray.remote(num_cpus=cpus_per_job, max_retries=RAY_RETRIES, retry_exceptions=False)(_local_job)
+        pending = {task.remote((fn, i, a, cpus_per_job)): i for i, a in enumerate(args)}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                i = pending.pop(ref)
+                try:
+                    yield ray.get(ref)
+                except Exception as e:  # the task's retries are spent (its worker or node kept dying)
+                    yield i, False, f"Ray task failed after {RAY_RETRIES} retries: {e}"
+    finally:
+        ray.shutdown()

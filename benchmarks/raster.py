@@ -1,10 +1,12 @@
 """Rasterizer benchmark: compiled CPU backend vs the pure-torch reference (and gsplat on CUDA).
 
-    python benchmarks/raster.py [--quick] [--json FILE] [--runs 20] [--threads 2]
+    python benchmarks/raster.py [--quick] [--json FILE] [--runs 20] [--threads 2] [--projection both]
 
 Renders RGB + depth + normals + 16 feature channels of random Gaussians filling the view
 and times forward and forward+backward; prints medians after warm-up and the
-pixel-Gaussian evaluations per second of the CPU kernel.
+pixel-Gaussian evaluations per second of the CPU kernel. ``--projection both`` also times
+the CPU backend with the pure-torch projection (autograd) in place of the compiled one,
+interleaved in the same run, and prints the ratio.
 """
 
 from __future__ import annotations
@@ -100,6 +102,33 @@ def _fwd_bwd(backend: str, width: int, height: int, n: int, device: str):
     return fn
 
 
+def _with_torch_projection(fn):
+    """``fn`` run with the CPU backend's compiled projection swapped for the torch one."""
+    from air_embodied.splat import rasterize
+    from air_embodied.splat.projection import project
+
+    def wrapped(*a, **k):
+        saved = rasterize.project_compiled
+        rasterize.project_compiled = project
+        try:
+            return fn(*a, **k)
+        finally:
+            rasterize.project_compiled = saved
+
+    return wrapped
+
+
+def compare_projection(width: int, height: int, n: int, runs: int) -> dict:
+    """Medians of fwd+bwd with the compiled and the torch projection, alternating blocks of 5."""
+    fast = _fwd_bwd("cpu", width, height, n, "cpu")
+    slow = _with_torch_projection(_fwd_bwd("cpu", width, height, n, "cpu"))
+    a, b = [], []
+    for _ in range(max(1, runs // 5)):
+        a.append(_time(fast, 5))
+        b.append(_time(slow, 5))
+    return {"width": width, "height": height, "n_gaussians": n, "compiled_ms": statistics.median(a), "torch_projection_ms": statistics.median(b)}
+
+
 def bench(backend: str, width: int, height: int, n: int, runs: int, device: str) -> dict:
     from air_embodied.splat import rasterization
 
@@ -139,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--threads", type=int, default=int(os.environ.get("NUMBA_NUM_THREADS", "2")))
     ap.add_argument("--no-reference", action="store_true", help="skip the slow pure-torch reference")
+    ap.add_argument("--projection", choices=["compiled", "both"], default="compiled", help="both: also time the CPU backend with the torch projection")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     import numba
@@ -160,6 +190,10 @@ def main(argv: list[str] | None = None) -> int:
         byb = {r["backend"]: r for r in records if (r["width"], r["n_gaussians"]) == (w, n)}
         if "cpu" in byb and "torch" in byb:
             print(f"  speed-up cpu vs torch reference, fwd+bwd: {byb['torch']['fwd_bwd_ms'] / byb['cpu']['fwd_bwd_ms']:.1f}x")
+        if args.projection == "both" and device == "cpu":
+            c = compare_projection(w, h, n, args.runs)
+            records.append(c)
+            print(f"  fwd+bwd with the compiled projection {c['compiled_ms']:.1f} ms, with the torch projection {c['torch_projection_ms']:.1f} ms: {c['torch_projection_ms'] / c['compiled_ms']:.2f}x", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(records, f, indent=2)

@@ -199,3 +199,43 @@ def test_clear_errors_on_bad_shapes_and_sizes():
         rasterization(means, quats, scales, opac, colors, viewmats, Ks[:, :2], W, H, backend="cpu")
     with pytest.raises(ValueError, match="unknown backend"):
         rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend="vulkan")
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compiled_projection_matches_autograd_of_the_torch_projection(dtype):
+    """The compiled EWA projection and its analytic backward against autograd through the
+    pure-torch projection, on Gaussians in view, beyond the frustum clamp (off to the
+    side, in front), behind the camera and flagged non-finite, with random upstream
+    gradients on every differentiable output."""
+    from air_embodied.splat.projection import project, quat_to_rotmat
+    from air_embodied.splat.projection_kernel import project_compiled
+
+    n = 80
+    means, quats, scales, _, _ = random_gaussians(n, seed=9, dtype=dtype, spread=0.4, scale=0.05)
+    viewmats, Ks = _cams(1, dtype)
+    c2w = torch.linalg.inv(viewmats[0])
+    # some far off-axis (the Jacobian's clamp), some behind the camera, some culled as non-finite
+    side = c2w[:3, 0] * 1.5
+    means = means.clone()
+    means[:10] += side
+    means[10:15] = c2w[:3, 3] - c2w[:3, 2] * 0.3 + means[10:15] * 0.1
+    finite = torch.ones(n, dtype=torch.bool)
+    finite[15:18] = False
+    g = torch.Generator().manual_seed(4)
+    w2d, wcon, wdep = torch.randn(n, 2, generator=g, dtype=dtype), torch.randn(n, 3, generator=g, dtype=dtype), torch.randn(n, generator=g, dtype=dtype)
+    res = {}
+    for name, fn in (("torch", project), ("compiled", project_compiled)):
+        leaves = [t.clone().requires_grad_() for t in (means, quats, scales)]
+        p = fn(leaves[0], quat_to_rotmat(leaves[1]), leaves[2], finite, viewmats[0], Ks[0], W, H, 0.01, 1e10, 0.3)
+        loss = (p.means2d * w2d).sum() + (p.conics * wcon * 1e-3).sum() + (p.depths * wdep).sum() + p.normals.sum()
+        res[name] = (p, torch.autograd.grad(loss, leaves))
+    (pt, gt), (pc, gc) = res["torch"], res["compiled"]
+    assert (pt.radii[:10] == 0).any() and (pt.radii[10:15] == 0).all() and (pt.radii[15:18] == 0).all() and (pt.radii > 0).sum() > 40
+    assert torch.equal(pc.radii, pt.radii)
+    tol = dict(rtol=1e-10, atol=1e-12) if dtype == torch.float64 else dict(rtol=2e-5, atol=1e-5)
+    for k in ("means2d", "conics", "depths", "normals", "points_cam"):
+        torch.testing.assert_close(getattr(pc, k), getattr(pt, k), **tol)
+    gtol = dict(rtol=1e-9, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-3, atol=1e-3)
+    for a, b in zip(gc, gt):
+        assert b.abs().sum() > 0
+        torch.testing.assert_close(a, b, **gtol)

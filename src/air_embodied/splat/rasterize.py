@@ -1,10 +1,11 @@
 """``rasterization``: one function, several backends, the semantics of ``gsplat.rasterization``.
 
 Backends:
-    ``"cpu"``    differentiable torch projection + tile binning + the compiled numba
-                 compositing kernel (``kernel.py``). The default without CUDA.
-    ``"torch"``  the same projection and binning with pure-torch compositing
-                 (``reference.py``); the test reference.
+    ``"cpu"``    the compiled numba projection with its analytic backward
+                 (``projection_kernel.py``) + tile binning + the compiled compositing
+                 kernel (``kernel.py``). The default without CUDA.
+    ``"torch"``  the pure-torch projection (``projection.py``, autograd) and the same
+                 binning with pure-torch compositing (``reference.py``); the test reference.
     ``"gsplat"`` gsplat's CUDA rasterizer (``gsplat_backend.py``); the default when the
                  inputs live on a CUDA device and gsplat is installed.
 
@@ -25,6 +26,7 @@ from torch import Tensor
 from .binning import TileBins, bin_gaussians
 from .kernel import composite_backward, composite_forward
 from .projection import Projected, project, quat_to_rotmat
+from .projection_kernel import project_compiled
 from .reference import composite_reference
 from .sh import eval_sh, num_sh_bases
 
@@ -214,8 +216,10 @@ def rasterization(
     C = viewmats.shape[0]
     outs_c, outs_a, outs_d, outs_n, outs_f = [], [], [], [], []
     meta: dict = {"means2d": [], "radii": [], "depths": []}
+    # the compiled projection gives the camera no gradient: camera-pose optimisation goes through autograd
+    project_fn = project_compiled if impl == "cpu" and not (viewmats.requires_grad and torch.is_grad_enabled()) else project
     for ci in range(C):
-        proj: Projected = project(means_s, rotmats, scales_s, finite, viewmats[ci], Ks[ci], width, height, near_plane, far_plane, eps2d)
+        proj: Projected = project_fn(means_s, rotmats, scales_s, finite, viewmats[ci], Ks[ci], width, height, near_plane, far_plane, eps2d)
         if sh_degree is None:
             col = colors if colors.ndim == 2 else colors[ci]
         else:

@@ -1,0 +1,234 @@
+"""EWA projection compiled with numba: forward and its analytic backward (CPU).
+
+The same numerics as ``projection.project`` (the pure-torch version, kept as the
+reference and for the ``torch`` backend), as one pass over the Gaussians instead of ~60
+small torch ops and their autograd graph. ``ProjectFn`` is the autograd Function:
+inputs means [N,3], rotmats [N,3,3], scales [N,3] (and the camera); differentiable outputs
+means2d [N,2], conics [N,3], depths [N]; radii [N,2] int32 and camera-frame points [N,3]
+carry no gradient.
+
+Backward, per Gaussian (p = R m + t, z_s = z or 1 when culled by depth, M = R rot diag(s),
+T_0 = (fx/z_s) M_0 - (fx t_x / z_s^2) M_2, T_1 likewise, a = |T_0|^2 + eps, b = T_0.T_1,
+c = |T_1|^2 + eps, conic = (c, -b, a) / det): the conic's gradient to (a, b, c), to T_0 and
+T_1, to M (hence scales and rotmats) and to the clamped point (t_x, t_y, z_s), then the
+means2d and depth terms; the gradient of p goes to the means through R^T.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+from numba import prange
+from torch import Tensor
+
+from .projection import Projected, flat_normals
+
+
+@numba.njit(cache=True, inline="always")
+def _clamp(v, lo, hi):
+    return min(max(v, lo), hi)
+
+
+@numba.njit(parallel=True, cache=True)
+def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d):
+    """means [N,3], rotmats [N,3,3], scales [N,3], finite [N] bool, R [3,3], t [3] ->
+    means2d [N,2], conics [N,3], depths [N], radii [N,2] int32, points_cam [N,3]."""
+    N = means.shape[0]
+    dtype = means.dtype
+    means2d = np.empty((N, 2), dtype)
+    conics = np.empty((N, 3), dtype)
+    depths = np.empty(N, dtype)
+    radii = np.zeros((N, 2), np.int32)
+    pts = np.empty((N, 3), dtype)
+    tan_x = 0.5 * width / fx
+    tan_y = 0.5 * height / fy
+    lim_xp = (width - cx) / fx + 0.3 * tan_x
+    lim_xn = cx / fx + 0.3 * tan_x
+    lim_yp = (height - cy) / fy + 0.3 * tan_y
+    lim_yn = cy / fy + 0.3 * tan_y
+    for i in prange(N):
+        p = np.empty(3, dtype)
+        for r in range(3):
+            p[r] = R[r, 0] * means[i, 0] + R[r, 1] * means[i, 1] + R[r, 2] * means[i, 2] + t[r]
+            pts[i, r] = p[r]
+        x, y, z = p[0], p[1], p[2]
+        depths[i] = z
+        in_depth = z > near and z < far and finite[i]
+        zs = z if in_depth else 1.0
+        inv_z = 1.0 / zs
+        tx = zs * _clamp(x * inv_z, -lim_xn, lim_xp)
+        ty = zs * _clamp(y * inv_z, -lim_yn, lim_yp)
+        a0 = fx * inv_z
+        b0 = fx * tx * inv_z * inv_z
+        a1 = fy * inv_z
+        b1 = fy * ty * inv_z * inv_z
+        a = eps2d
+        b = 0.0
+        c = eps2d
+        for k in range(3):  # column k of M = R rot_i diag(s)
+            m0 = (R[0, 0] * rotmats[i, 0, k] + R[0, 1] * rotmats[i, 1, k] + R[0, 2] * rotmats[i, 2, k]) * scales[i, k]
+            m1 = (R[1, 0] * rotmats[i, 0, k] + R[1, 1] * rotmats[i, 1, k] + R[1, 2] * rotmats[i, 2, k]) * scales[i, k]
+            m2 = (R[2, 0] * rotmats[i, 0, k] + R[2, 1] * rotmats[i, 1, k] + R[2, 2] * rotmats[i, 2, k]) * scales[i, k]
+            T0 = a0 * m0 - b0 * m2
+            T1 = a1 * m1 - b1 * m2
+            a += T0 * T0
+            b += T0 * T1
+            c += T1 * T1
+        det = a * c - b * b
+        ok = in_depth and det > 0.0
+        ds = det if ok else 1.0
+        conics[i, 0] = c / ds
+        conics[i, 1] = -b / ds
+        conics[i, 2] = a / ds
+        u = fx * x * inv_z + cx
+        v = fy * y * inv_z + cy
+        means2d[i, 0] = u
+        means2d[i, 1] = v
+        # the per-axis extent of the Mahalanobis-3.33 ellipse (see projection.project)
+        rx = np.ceil(3.33 * np.sqrt(max(a, 0.0)))
+        ry = np.ceil(3.33 * np.sqrt(max(c, 0.0)))
+        on_screen = u + rx > 0 and u - rx < width and v + ry > 0 and v - ry < height
+        fin = np.isfinite(rx) and np.isfinite(ry) and np.isfinite(u) and np.isfinite(v) and np.isfinite(conics[i, 0]) and np.isfinite(conics[i, 1]) and np.isfinite(conics[i, 2])
+        if ok and on_screen and fin:
+            radii[i, 0] = np.int32(rx)
+            radii[i, 1] = np.int32(ry)
+    return means2d, conics, depths, radii, pts
+
+
+@numba.njit(parallel=True, cache=True)
+def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d, g_means2d, g_conics, g_depths):
+    """Gradients of the means [N,3], rotmats [N,3,3] and scales [N,3] from those of
+    means2d [N,2], conics [N,3] and depths [N]."""
+    N = means.shape[0]
+    dtype = means.dtype
+    g_means = np.zeros((N, 3), dtype)
+    g_rot = np.zeros((N, 3, 3), dtype)
+    g_scales = np.zeros((N, 3), dtype)
+    tan_x = 0.5 * width / fx
+    tan_y = 0.5 * height / fy
+    lim_xp = (width - cx) / fx + 0.3 * tan_x
+    lim_xn = cx / fx + 0.3 * tan_x
+    lim_yp = (height - cy) / fy + 0.3 * tan_y
+    lim_yn = cy / fy + 0.3 * tan_y
+    for i in prange(N):
+        p = np.empty(3, dtype)
+        for r in range(3):
+            p[r] = R[r, 0] * means[i, 0] + R[r, 1] * means[i, 1] + R[r, 2] * means[i, 2] + t[r]
+        x, y, z = p[0], p[1], p[2]
+        in_depth = z > near and z < far and finite[i]
+        zs = z if in_depth else 1.0
+        inv_z = 1.0 / zs
+        rx_ = x * inv_z
+        ry_ = y * inv_z
+        cl_x = rx_ < -lim_xn or rx_ > lim_xp
+        cl_y = ry_ < -lim_yn or ry_ > lim_yp
+        tx = zs * _clamp(rx_, -lim_xn, lim_xp)
+        ty = zs * _clamp(ry_, -lim_yn, lim_yp)
+        a0 = fx * inv_z
+        b0 = fx * tx * inv_z * inv_z
+        a1 = fy * inv_z
+        b1 = fy * ty * inv_z * inv_z
+        M = np.empty((3, 3), dtype)  # M[r, k]
+        W = np.empty((3, 3), dtype)  # R rot_i
+        for k in range(3):
+            for r in range(3):
+                W[r, k] = R[r, 0] * rotmats[i, 0, k] + R[r, 1] * rotmats[i, 1, k] + R[r, 2] * rotmats[i, 2, k]
+                M[r, k] = W[r, k] * scales[i, k]
+        T0 = np.empty(3, dtype)
+        T1 = np.empty(3, dtype)
+        a = eps2d
+        b = 0.0
+        c = eps2d
+        for k in range(3):
+            T0[k] = a0 * M[0, k] - b0 * M[2, k]
+            T1[k] = a1 * M[1, k] - b1 * M[2, k]
+            a += T0[k] * T0[k]
+            b += T0[k] * T1[k]
+            c += T1[k] * T1[k]
+        det = a * c - b * b
+        ok = in_depth and det > 0.0
+        gA, gB, gC = g_conics[i, 0], g_conics[i, 1], g_conics[i, 2]
+        if ok:  # conic = (c, -b, a) / det
+            d2 = det * det
+            ga = (-c * c * gA + b * c * gB - b * b * gC) / d2
+            gb = (2.0 * b * c * gA - (det + 2.0 * b * b) * gB + 2.0 * a * b * gC) / d2
+            gc = (-b * b * gA + a * b * gB - a * a * gC) / d2
+        else:  # conic = (c, -b, a)
+            ga, gb, gc = gC, -gB, gA
+        g_a0 = 0.0
+        g_b0 = 0.0
+        g_a1 = 0.0
+        g_b1 = 0.0
+        for k in range(3):
+            gT0 = 2.0 * ga * T0[k] + gb * T1[k]
+            gT1 = 2.0 * gc * T1[k] + gb * T0[k]
+            gM0 = a0 * gT0
+            gM1 = a1 * gT1
+            gM2 = -b0 * gT0 - b1 * gT1
+            g_a0 += gT0 * M[0, k]
+            g_b0 -= gT0 * M[2, k]
+            g_a1 += gT1 * M[1, k]
+            g_b1 -= gT1 * M[2, k]
+            s = scales[i, k]
+            g_scales[i, k] = gM0 * W[0, k] + gM1 * W[1, k] + gM2 * W[2, k]
+            # W = R rot_i: d rot_i[j, k] = sum_r R[r, j] dW[r, k], with dW = dM s
+            for j in range(3):
+                g_rot[i, j, k] = (R[0, j] * gM0 + R[1, j] * gM1 + R[2, j] * gM2) * s
+        # the Jacobian's entries to the clamped point and depth
+        g_tx = g_b0 * fx * inv_z * inv_z
+        g_ty = g_b1 * fy * inv_z * inv_z
+        g_zs = -g_a0 * fx * inv_z * inv_z - 2.0 * g_b0 * fx * tx * inv_z * inv_z * inv_z - g_a1 * fy * inv_z * inv_z - 2.0 * g_b1 * fy * ty * inv_z * inv_z * inv_z
+        gx = 0.0
+        gy = 0.0
+        if cl_x:  # t_x = z_s * limit
+            g_zs += g_tx * tx * inv_z
+        else:  # t_x = x
+            gx += g_tx
+        if cl_y:
+            g_zs += g_ty * ty * inv_z
+        else:
+            gy += g_ty
+        # means2d = (fx x / z_s + cx, fy y / z_s + cy)
+        gu, gv = g_means2d[i, 0], g_means2d[i, 1]
+        gx += gu * fx * inv_z
+        gy += gv * fy * inv_z
+        g_zs -= (gu * fx * x + gv * fy * y) * inv_z * inv_z
+        gz = g_depths[i] + (g_zs if in_depth else 0.0)
+        for j in range(3):
+            g_means[i, j] = R[0, j] * gx + R[1, j] * gy + R[2, j] * gz
+    return g_means, g_rot, g_scales
+
+
+class ProjectFn(torch.autograd.Function):
+    """Autograd wrapper of the compiled projection (one camera, CPU tensors)."""
+
+    @staticmethod
+    def forward(ctx, means, rotmats, scales, finite, viewmat, K, width: int, height: int, near: float, far: float, eps2d: float):
+        arrs = [np.ascontiguousarray(x.detach().numpy()) for x in (means, rotmats, scales)]
+        fin = np.ascontiguousarray(finite.numpy())
+        R = np.ascontiguousarray(viewmat[:3, :3].detach().numpy().astype(arrs[0].dtype))
+        t = np.ascontiguousarray(viewmat[:3, 3].detach().numpy().astype(arrs[0].dtype))
+        Kn = K.detach().double().numpy()
+        cam = (float(Kn[0, 0]), float(Kn[1, 1]), float(Kn[0, 2]), float(Kn[1, 2]), float(width), float(height), float(near), float(far), float(eps2d))
+        m2d, con, dep, radii, pts = project_forward(*arrs, fin, R, t, *cam)
+        ctx.saved = (arrs, fin, R, t, cam)
+        out = (torch.from_numpy(m2d), torch.from_numpy(con), torch.from_numpy(dep), torch.from_numpy(radii), torch.from_numpy(pts))
+        ctx.mark_non_differentiable(out[3], out[4])
+        return out
+
+    @staticmethod
+    def backward(ctx, g_m2d, g_con, g_dep, _g_radii, _g_pts):
+        arrs, fin, R, t, cam = ctx.saved
+        dt = arrs[0].dtype
+        N = arrs[0].shape[0]
+        g = [np.zeros(s, dt) if x is None else np.ascontiguousarray(x.numpy(), dtype=dt) for x, s in ((g_m2d, (N, 2)), (g_con, (N, 3)), (g_dep, (N,)))]
+        gm, gr, gs = project_backward(*arrs, fin, R, t, *cam, *g)
+        return torch.from_numpy(gm), torch.from_numpy(gr), torch.from_numpy(gs), None, None, None, None, None, None, None, None
+
+
+def project_compiled(means: Tensor, rotmats: Tensor, scales: Tensor, finite: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int, near_plane: float, far_plane: float, eps2d: float) -> Projected:
+    """``projection.project`` through the compiled kernels (same arguments and result);
+    the camera (viewmat, K) gets no gradient."""
+    m2d, conics, depths, radii, pts = ProjectFn.apply(means, rotmats, scales, finite, viewmat, K, width, height, near_plane, far_plane, eps2d)
+    return Projected(means2d=m2d, conics=conics, depths=depths, radii=radii, normals=flat_normals(rotmats, scales, viewmat[:3, :3], pts), points_cam=pts)

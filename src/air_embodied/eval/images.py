@@ -58,8 +58,11 @@ class LPIPS:
 def average_contribution_rate(curve: list[float]) -> float:
     """ACR in %: the mean over added views of each view's relative improvement of the
     quality measure, (q_i - q_{i-1}) / q_{i-1} * 100, where ``curve`` is the measure after
-    the initial views (first entry) and after each added view. 0 with no added views."""
+    the initial views (first entry) and after each added view. 0 with no added views;
+    NaN (not a number that looks like one) if any entry is not finite."""
     q = np.asarray(curve, dtype=np.float64)
     if len(q) < 2:
         return 0.0
+    if not np.isfinite(q).all():
+        return float("nan")
     return float(np.mean((q[1:] - q[:-1]) / np.abs(q[:-1])) * 100)

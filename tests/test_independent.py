@@ -109,3 +109,25 @@ def test_ssim_known_values():
     assert full == pytest.approx(_ssim_twin(a, b), abs=1e-10)
     assert abs(full - inner) < 0.1  # the zero-padded border pulls the mean (measured 0.06)
     assert float(ssim(x, 1 - x)) < 0  # anti-correlated structure
+
+
+def test_ssim_gradient_against_finite_differences_of_the_scipy_twin():
+    """The analytic SSIM gradient (to the rendered image) against central differences of
+    the independent scipy implementation, and against autograd (the path a reference that
+    requires grad takes)."""
+    g = torch.Generator().manual_seed(2)
+    x = torch.rand(20, 18, 3, generator=g, dtype=torch.float64)
+    y = (x + 0.2 * torch.randn(20, 18, 3, generator=g, dtype=torch.float64)).clamp(0, 1)
+    xr = x.clone().requires_grad_()
+    analytic = torch.autograd.grad(ssim(xr, y), xr)[0]
+    xa, ya = x.clone().requires_grad_(), y.clone().requires_grad_()
+    autograd = torch.autograd.grad(ssim(xa, ya), xa)[0]
+    torch.testing.assert_close(analytic, autograd, rtol=1e-9, atol=1e-12)
+    eps = 1e-6
+    idx = torch.randperm(x.numel(), generator=g)[:12].tolist() + [0, x.numel() - 1]  # corners: the zero padding
+    for i in idx:
+        xp, xm = x.numpy().copy(), x.numpy().copy()
+        xp.reshape(-1)[i] += eps
+        xm.reshape(-1)[i] -= eps
+        fd = (_ssim_twin(xp, y.numpy()) - _ssim_twin(xm, y.numpy())) / (2 * eps)
+        assert analytic.reshape(-1)[i].item() == pytest.approx(fd, rel=1e-5, abs=1e-9), i

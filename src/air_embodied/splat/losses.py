@@ -9,35 +9,79 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
-def _gauss_window(size: int, sigma: float, channels: int, dtype, device) -> Tensor:
+def _gauss_1d(size: int, sigma: float, dtype, device) -> Tensor:
     x = torch.arange(size, dtype=dtype, device=device) - size // 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    w = g[:, None] * g[None, :]
-    return w.expand(channels, 1, size, size).contiguous()
+    return g / g.sum()
+
+
+def _blur(t: Tensor, g: Tensor) -> Tensor:
+    """Gaussian blur of every channel of t [B,C,H,W], zero padding, same size. The 2D window
+    is the outer product of the 1D one ``g``, and zero padding commutes with that: two 1D
+    passes (2 x 11 taps) equal the 11x11 convolution. Symmetric, so it is its own adjoint."""
+    C, k = t.shape[1], g.shape[0]
+    t = F.conv2d(t, g.view(1, 1, 1, k).expand(C, 1, 1, k), padding=(0, k // 2), groups=C)
+    return F.conv2d(t, g.view(1, 1, k, 1).expand(C, 1, k, 1), padding=(k // 2, 0), groups=C)
+
+
+_C1, _C2 = 0.01**2, 0.03**2
+
+
+def _ssim_terms(x: Tensor, y: Tensor, g: Tensor) -> tuple[Tensor, ...]:
+    """Local moments (one blur of the five maps stacked) and the SSIM map's factors:
+    mu_x, mu_y, A1 = 2 mu_x mu_y + C1, A2 = 2 s_xy + C2, D1, D2 (the denominators)."""
+    C = x.shape[1]
+    mu_x, mu_y, exx, eyy, exy = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), g).split(C, dim=1)
+    a1 = 2 * mu_x * mu_y + _C1
+    a2 = 2 * (exy - mu_x * mu_y) + _C2
+    d1 = mu_x**2 + mu_y**2 + _C1
+    d2 = (exx - mu_x**2) + (eyy - mu_y**2) + _C2
+    return mu_x, mu_y, a1, a2, d1, d2
+
+
+class _SSIM(torch.autograd.Function):
+    """Mean SSIM with the analytic gradient to the first image only: with s = A1 A2 / (D1 D2)
+    and the moments mu_x = B x, e_xx = B x^2, e_xy = B xy (B the blur), dS/dx = B(G_mu) +
+    2x B(G_xx) + y B(G_xy), where G_* are the per-pixel derivatives of s / N with respect to
+    each moment; three blurs instead of autograd through five."""
+
+    @staticmethod
+    def forward(ctx, x, y, g):
+        mu_x, mu_y, a1, a2, d1, d2 = _ssim_terms(x, y, g)
+        smap = a1 * a2 / (d1 * d2)
+        ctx.save_for_backward(x, y, g, mu_x, mu_y, a1, a2, d1, d2, smap)
+        return smap.mean()
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y, g, mu_x, mu_y, a1, a2, d1, d2, smap = ctx.saved_tensors
+        w = grad / smap.numel()
+        ds_a1, ds_a2 = a2 / (d1 * d2), a1 / (d1 * d2)
+        ds_d1, ds_d2 = -smap / d1, -smap / d2
+        g_mu = w * (2 * mu_y * (ds_a1 - ds_a2) + 2 * mu_x * (ds_d1 - ds_d2))
+        g_xx = w * ds_d2
+        g_xy = w * 2 * ds_a2
+        C = x.shape[1]
+        b_mu, b_xx, b_xy = _blur(torch.cat([g_mu, g_xx, g_xy], dim=1), g).split(C, dim=1)
+        return b_mu + 2 * x * b_xx + y * b_xy, None, None
 
 
 def ssim(img: Tensor, ref: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM as in 3DGS: Gaussian 11x11 window (sigma 1.5), zero padding, C1=0.01^2, C2=0.03^2.
 
-    Args: img, ref [H,W,C] or [B,H,W,C] in [0,1]. Returns a scalar.
+    Args: img, ref [H,W,C] or [B,H,W,C] in [0,1]. Returns a scalar. The gradient to ``img``
+    is analytic (``_SSIM``); a ``ref`` that requires grad goes through autograd instead.
     """
     if img.shape != ref.shape:
         raise ValueError(f"ssim: shapes differ, {tuple(img.shape)} vs {tuple(ref.shape)}")
     x = img if img.ndim == 4 else img[None]
     y = ref if ref.ndim == 4 else ref[None]
     x, y = x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2)
-    C = x.shape[1]
-    w = _gauss_window(window, sigma, C, x.dtype, x.device)
-    pad = window // 2
-    conv = lambda t: F.conv2d(t, w, padding=pad, groups=C)
-    mu_x, mu_y = conv(x), conv(y)
-    sxx = conv(x * x) - mu_x**2
-    syy = conv(y * y) - mu_y**2
-    sxy = conv(x * y) - mu_x * mu_y
-    c1, c2 = 0.01**2, 0.03**2
-    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
-    return s.mean()
+    g = _gauss_1d(window, sigma, x.dtype, x.device)
+    if not (y.requires_grad and torch.is_grad_enabled()):
+        return _SSIM.apply(x, y, g)
+    _, _, a1, a2, d1, d2 = _ssim_terms(x, y, g)
+    return (a1 * a2 / (d1 * d2)).mean()
 
 
 def psnr(img: Tensor, ref: Tensor, mask: Tensor | None = None) -> float:

@@ -59,6 +59,33 @@ def test_tsdf_fusion_recovers_a_sphere():
     assert m.fscore > 0.95
 
 
+def test_tsdf_fusion_matches_a_voxel_by_voxel_definition():
+    """The compiled fusion against the definition written out per voxel in Python: the
+    running average of clip((d - z) / trunc, -1, 1) over the views whose pixel has depth
+    and where the voxel is not more than trunc behind the surface."""
+    K = np.array([[40.0, 0, 20], [0, 40, 20], [0, 0, 1]])
+    poses = [look_at(0.3 * np.array(p) / np.linalg.norm(p), [0, 0, 0]) for p in [(1, 0, 0.2), (0, 1, -0.2), (0.1, 0.2, 1)]]
+    depths = [_sphere_depth(c, K, 40, 40, 0.05) for c in poses]
+    depths[1][:, :10] = 0.0  # a strip without data
+    tsdf, w, origin = tsdf_fusion(depths, poses, K, np.zeros(3), 0.07, 0.01)
+    n, trunc = tsdf.shape[0], 0.04
+    for i in range(n):
+        for j in range(n):
+            for k in range(n):
+                p = origin + (np.array([i, j, k]) + 0.5) * 0.01
+                vals = []
+                for d, c2w in zip(depths, poses):
+                    pc = np.linalg.inv(c2w) @ np.append(p, 1.0)
+                    if pc[2] <= 1e-6:
+                        continue
+                    u, v = int(np.floor(40 * pc[0] / pc[2] + 20)), int(np.floor(40 * pc[1] / pc[2] + 20))
+                    if 0 <= u < 40 and 0 <= v < 40 and d[v, u] > 0 and d[v, u] - pc[2] > -trunc:
+                        vals.append(np.clip((d[v, u] - pc[2]) / trunc, -1, 1))
+                assert w[i, j, k] == len(vals)
+                assert tsdf[i, j, k] == pytest.approx(np.mean(vals) if vals else 1.0, abs=1e-5)
+    assert 0 < (w > 0).mean() < 1 and (tsdf < 0).any()
+
+
 def test_acr_on_a_synthetic_curve():
     assert average_contribution_rate([20.0, 22.0, 22.0, 23.1]) == pytest.approx((10.0 + 0.0 + 5.0) / 3)
     assert average_contribution_rate([20.0]) == 0.0

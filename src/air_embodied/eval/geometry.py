@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -37,8 +38,44 @@ def point_metrics(rec: np.ndarray, gt: np.ndarray, tau: float = 0.005) -> Geomet
     return GeometryMetrics(acc, comp, (acc + comp) / 2, f, p, r, tau)
 
 
+@numba.njit(parallel=True, cache=True)
+def _fuse(origin, voxel, n, depths, w2cs, K, trunc):
+    """Running-average TSDF per voxel over the views in order (one thread per x slab)."""
+    tsdf = np.ones((n, n, n), np.float32)
+    wsum = np.zeros((n, n, n), np.float32)
+    H, W = depths.shape[1], depths.shape[2]
+    for i in numba.prange(n):
+        px = origin[0] + (i + 0.5) * voxel
+        for j in range(n):
+            py = origin[1] + (j + 0.5) * voxel
+            for k in range(n):
+                pz = origin[2] + (k + 0.5) * voxel
+                for c in range(depths.shape[0]):
+                    R = w2cs[c]
+                    x = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + R[0, 3]
+                    y = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + R[1, 3]
+                    z = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + R[2, 3]
+                    if z <= 1e-6:
+                        continue
+                    u = int(np.floor(K[0, 0] * x / z + K[0, 2]))
+                    v = int(np.floor(K[1, 1] * y / z + K[1, 2]))
+                    if u < 0 or u >= W or v < 0 or v >= H:
+                        continue
+                    d = depths[c, v, u]
+                    sdf = d - z
+                    # pixels without depth carve nothing: at silhouette rims a nearest-pixel
+                    # lookup can miss the surface and would otherwise mark the inside empty
+                    if d <= 0 or sdf <= -trunc:
+                        continue
+                    val = min(max(sdf / trunc, -1.0), 1.0)
+                    tsdf[i, j, k] = (tsdf[i, j, k] * wsum[i, j, k] + val) / (wsum[i, j, k] + 1.0)
+                    wsum[i, j, k] += 1.0
+    return tsdf, wsum
+
+
 def tsdf_fusion(depths, c2ws, K: np.ndarray, center: np.ndarray, half_size: float, voxel: float, trunc_vox: float = 4.0):
-    """Fuse planar-z depth maps into a TSDF on a cube around ``center``.
+    """Fuse planar-z depth maps into a TSDF on a cube around ``center`` (compiled; each
+    voxel takes the depth of the pixel its centre projects into).
 
     Args: depths: list of [H,W] (0 = no data); c2ws: list of [4,4] OpenCV poses; K [3,3];
     half_size: half the cube edge (m); voxel: edge length (m). Returns (tsdf [n,n,n] in
@@ -46,33 +83,10 @@ def tsdf_fusion(depths, c2ws, K: np.ndarray, center: np.ndarray, half_size: floa
     """
     n = int(np.ceil(2 * half_size / voxel))
     origin = np.asarray(center, float) - half_size
-    ii = (np.arange(n) + 0.5) * voxel
-    X, Y, Z = np.meshgrid(origin[0] + ii, origin[1] + ii, origin[2] + ii, indexing="ij")
-    P = np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
-    tsdf = np.ones(len(P), np.float32)
-    wsum = np.zeros(len(P), np.float32)
-    trunc = trunc_vox * voxel
-    for depth, c2w in zip(depths, c2ws):
-        H, W = depth.shape
-        w2c = np.linalg.inv(c2w)
-        pc = P @ w2c[:3, :3].T + w2c[:3, 3]
-        z = pc[:, 2]
-        ok = z > 1e-6
-        u = np.full(len(P), -1, np.int64)
-        v = np.full(len(P), -1, np.int64)
-        u[ok] = np.floor(K[0, 0] * pc[ok, 0] / z[ok] + K[0, 2]).astype(np.int64)
-        v[ok] = np.floor(K[1, 1] * pc[ok, 1] / z[ok] + K[1, 2]).astype(np.int64)
-        ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        d = np.zeros(len(P), np.float32)
-        d[ok] = depth[v[ok], u[ok]]
-        sdf = d - z
-        # pixels without depth carve nothing: at silhouette rims a nearest-pixel lookup
-        # can miss the surface and would otherwise mark the object's inside as empty
-        upd = ok & (d > 0) & (sdf > -trunc)
-        val = np.clip(sdf / trunc, -1, 1)
-        tsdf[upd] = (tsdf[upd] * wsum[upd] + val[upd]) / (wsum[upd] + 1)
-        wsum[upd] += 1
-    return tsdf.reshape(n, n, n), wsum.reshape(n, n, n), origin
+    D = np.ascontiguousarray(np.stack([np.asarray(d, np.float32) for d in depths])) if len(depths) else np.zeros((0, 1, 1), np.float32)
+    w2c = np.ascontiguousarray(np.stack([np.linalg.inv(np.asarray(c, float)) for c in c2ws])) if len(c2ws) else np.zeros((0, 4, 4))
+    tsdf, wsum = _fuse(origin, float(voxel), n, D, w2c, np.asarray(K, float), float(trunc_vox * voxel))
+    return tsdf, wsum, origin
 
 
 def tsdf_mesh(tsdf: np.ndarray, weight: np.ndarray, origin: np.ndarray, voxel: float):

@@ -9,10 +9,15 @@ watcher thread polls the files once a second. The scene is in the world frame:
 
 - the model of the chosen step as Gaussian splats, placed by the step's T_world_object;
 - every captured view as a camera frustum with its thumbnail, coloured by step (blue →
-  yellow); the pose error between commanded and achieved in its label;
+  yellow); the commanded pose as a small grey frustum joined to the achieved one by a
+  line, the error in the step's text; failed attempts as red frustums at their commanded
+  poses;
 - the robot (UR5e and gripper, the menagerie model) at the joints of the step's view;
-- for the agent: the voxel map of the last decision as points coloured by φ_Ω, and the
-  decision's line;
+- the planner: a scoring baseline's candidates (points at the candidate camera centres,
+  coloured by score, dark blue → red; grey: not scored) at the step's last pick; every
+  manipulation's TCP path (orange); for the agent: the voxel map of the last decision as
+  points coloured by φ_Ω, and the decision's line;
+- the final TSDF mesh in place of the splats (a toggle, once the run has finished);
 - a step slider and the PSNR-vs-views curve.
 """
 
@@ -37,6 +42,7 @@ class RunState:
     checkpoints: list[Path] = field(default_factory=list)
     decisions: list[dict] = field(default_factory=list)
     maps: list[Path] = field(default_factory=list)
+    candidates: np.ndarray | None = None  # [M,4,4] candidate camera poses, object frame
 
     @classmethod
     def read(cls, run: Path) -> "RunState":
@@ -47,12 +53,24 @@ class RunState:
         data = json.loads(tf.read_text()) if tf.exists() else {"frames": []}
         camera = {k: data[k] for k in ("fl_y", "w", "h") if k in data}
         log = jsonl(run / "agent" / "log.jsonl")
-        return cls(data["frames"], camera, jsonl(run / "steps.jsonl"), sorted((run / "checkpoints").glob("model_*.pt")), [r for r in log if r.get("event") == "decision"], sorted((run / "agent").glob("map_*.npz")))
+        cand = run / "candidates.json"
+        candidates = np.asarray(json.loads(cand.read_text())["c2w"]) if cand.exists() else None
+        return cls(data["frames"], camera, jsonl(run / "steps.jsonl"), sorted((run / "checkpoints").glob("model_*.pt")), [r for r in log if r.get("event") == "decision"], sorted((run / "agent").glob("map_*.npz")), candidates)
 
     @property
     def units(self) -> list[dict]:
         """The steps that trained the model (one per checkpoint), with their n_views."""
         return [s for s in self.steps if "n_views" in s and "psnr" in s]
+
+    def steps_until(self, n_views: int) -> list[dict]:
+        """The steps (views, failed attempts, manipulations) up to the one that brought the
+        run to ``n_views`` views."""
+        out = []
+        for s in self.steps:
+            out.append(s)
+            if s.get("n_views", 0) >= n_views:
+                break
+        return out
 
 
 def splat_arrays(params: dict) -> dict:
@@ -145,16 +163,19 @@ class Viewer:
         self.frustums: dict[int, object] = {}
         self.robot = Robot(self.cfg["object"]) if robot else None
         self.robot_nodes: list = []
+        self.layers: dict[str, list] = {}  # scene handles redrawn per step, by layer
         self._lock = threading.Lock()
         self._shown_step = -1
         g = self.server.gui
         self.slider = g.add_slider("step", min=0, max=1, step=1, initial_value=0)
         self.follow = g.add_checkbox("follow the latest step", initial_value=True)
         self.show_map = g.add_checkbox("voxel map (phi_Omega > 0.5)", initial_value=False)
+        self.show_mesh = g.add_checkbox("final TSDF mesh instead of splats", initial_value=False)
         self.text = g.add_markdown("")
         self.curve = g.add_markdown("")
         self.slider.on_update(lambda _: self.show(int(self.slider.value)))
         self.show_map.on_update(lambda _: self.show(int(self.slider.value), force=True))
+        self.show_mesh.on_update(lambda _: self.show(int(self.slider.value), force=True))
         self.refresh()
         self._stop = threading.Event()
         if live:
@@ -192,6 +213,9 @@ class Viewer:
                 pass
             self._stop.wait(1.0)
 
+    def _fov_aspect(self, camera: dict) -> tuple[float, float]:
+        return float(2 * np.arctan(camera["h"] / 2 / camera["fl_y"])), camera["w"] / camera["h"]
+
     def _frustum(self, i: int, fr: dict, n: int, camera: dict):
         from PIL import Image
 
@@ -201,8 +225,8 @@ class Viewer:
             img = np.asarray(Image.open(self.run / "capture" / fr["file_path"]).convert("RGB").resize((64, 64)))
         except OSError:
             pass
-        fov = 2 * np.arctan(camera["h"] / 2 / camera["fl_y"])
-        return self.server.scene.add_camera_frustum(f"/views/{i:03d}", fov=float(fov), aspect=camera["w"] / camera["h"], scale=0.04, thickness=0.004, color=_step_colour(i, n), image=img,
+        fov, aspect = self._fov_aspect(camera)
+        return self.server.scene.add_camera_frustum(f"/views/{i:03d}", fov=fov, aspect=aspect, scale=0.04, thickness=0.004, color=_step_colour(i, n), image=img,
                                                     wxyz=_wxyz(c2w[:3, :3]), position=c2w[:3, 3])
 
     # ------------------------------------------------------------------ one step
@@ -220,6 +244,11 @@ class Viewer:
             n_views = units[k]["n_views"] if k < len(units) else len(st.frames)
             T_wo = np.asarray(st.frames[n_views - 1].get("extra", {}).get("T_world_object", np.eye(4))) if st.frames else np.eye(4)
             self.server.scene.add_gaussian_splats("/model", **splat_arrays(params), wxyz=_wxyz(T_wo[:3, :3]), position=T_wo[:3, 3])
+            self._show_mesh(st)
+            steps = st.steps_until(n_views)
+            self._show_commands(steps, st.camera)
+            self._show_candidates(steps, st.candidates, T_wo)
+            self._show_paths(steps)
             for i, h in self.frustums.items():
                 h.visible = i < n_views
             if self.robot is not None and st.frames:
@@ -238,11 +267,80 @@ class Viewer:
                 self.server.scene.add_point_cloud("/agent/map", points=pts[keep].astype(np.float32), colors=(col * 255).astype(np.uint8), point_size=0.006)
             u = units[k] if k < len(units) else {}
             line = f"**step {k}**: {n_views} views, PSNR {u.get('psnr', float('nan')):.2f} dB"
+            last = next((s for s in reversed(steps) if s.get("kind") == "view" and "achieved" in s), None)
+            if last is not None and "pose_error_m" in last:
+                line += f"  \nlast view: achieved {last['pose_error_m'] * 1000:.1f} mm / {np.degrees(last['pose_error_rad']):.2f} deg from the commanded pose"
+            n_failed = sum(1 for s in steps if s.get("kind") == "view" and not s.get("success", True))
+            if n_failed:
+                line += f"  \n{n_failed} failed attempt(s) (red)"
             if dec:
                 d = dec[-1]["understanding"]
                 line += f"  \n**agent**: {d['decision']}: {d['reason']}  \ntargets: " + ", ".join(t["region"] for t in d["targets"])
             self.text.content = line
             self._shown_step = k
+
+    def _layer(self, name: str) -> list:
+        """The handles of layer ``name``, after removing what it showed before."""
+        for h in self.layers.pop(name, []):
+            h.remove()
+        return self.layers.setdefault(name, [])
+
+    def _show_mesh(self, st: RunState) -> None:
+        """The final TSDF mesh (object frame, placed by the last T_world_object) instead of
+        the splats, when the toggle is on and the run has finished."""
+        layer = self._layer("mesh")
+        mesh_path = self.run / "mesh.ply"
+        on = self.show_mesh.value and mesh_path.exists() and bool(st.frames)
+        self.server.scene.get_handle_by_name("/model").visible = not on
+        if on:
+            import trimesh
+
+            mesh = trimesh.load(mesh_path, process=False)
+            T = np.asarray(st.frames[-1].get("extra", {}).get("T_world_object", np.eye(4)))
+            layer.append(self.server.scene.add_mesh_simple("/mesh", vertices=np.asarray(mesh.vertices, np.float32), faces=np.asarray(mesh.faces, np.uint32), color=(200, 200, 210), wxyz=_wxyz(T[:3, :3]), position=T[:3, 3]))
+
+    def _show_commands(self, steps: list[dict], camera: dict) -> None:
+        """Commanded poses (grey frustums, a line to the achieved camera) of the views so
+        far, and failed attempts (red frustums at their commanded poses); world frame."""
+        layer = self._layer("commands")
+        fov, aspect = self._fov_aspect(camera) if camera else (1.0, 1.0)
+        segs = []
+        for j, s in enumerate(steps):
+            if s.get("kind") != "view" or "requested" not in s:
+                continue
+            req = np.asarray(s["requested"])
+            if not s.get("success", True):
+                layer.append(self.server.scene.add_camera_frustum(f"/failed/{j:03d}", fov=fov, aspect=aspect, scale=0.03, thickness=0.004, color=(230, 30, 30), wxyz=_wxyz(req[:3, :3]), position=req[:3, 3]))
+            elif "achieved" in s:
+                layer.append(self.server.scene.add_camera_frustum(f"/commanded/{j:03d}", fov=fov, aspect=aspect, scale=0.02, thickness=0.002, color=(150, 150, 150), wxyz=_wxyz(req[:3, :3]), position=req[:3, 3]))
+                segs.append([req[:3, 3], np.asarray(s["achieved"])[:3, 3]])
+        if segs:
+            layer.append(self.server.scene.add_line_segments("/commanded/error", points=np.asarray(segs, np.float32), colors=(150, 150, 150), thickness=0.002))
+
+    def _show_candidates(self, steps: list[dict], candidates: np.ndarray | None, T_wo: np.ndarray) -> None:
+        """A scoring planner's candidates at its last pick so far: camera centres (world),
+        coloured by normalised score; grey where not scored (used, unreachable)."""
+        layer = self._layer("candidates")
+        pick = next((s for s in reversed(steps) if "candidate_scores" in s), None)
+        if pick is None or candidates is None or len(candidates) != len(pick["candidate_scores"]):
+            return
+        sc = np.array([np.nan if x is None else x for x in pick["candidate_scores"]], np.float64)
+        pts = candidates[:, :3, 3] @ T_wo[:3, :3].T + T_wo[:3, 3]
+        col = np.full((len(sc), 3), 110.0)
+        ok = np.isfinite(sc)
+        if ok.any():
+            t = (sc[ok] - sc[ok].min()) / max(np.ptp(sc[ok]), 1e-12)
+            col[ok] = np.stack([40 + 215 * t, 40 + 40 * t, 200 - 170 * t], 1)
+        layer.append(self.server.scene.add_point_cloud("/planner/candidates", points=pts.astype(np.float32), colors=col.astype(np.uint8), point_size=0.008))
+
+    def _show_paths(self, steps: list[dict]) -> None:
+        """Every manipulation's TCP waypoints so far as an orange polyline (world)."""
+        layer = self._layer("paths")
+        for j, s in enumerate(steps):
+            if s.get("kind") == "manipulation" and s.get("waypoints"):
+                p = np.asarray(s["waypoints"])[:, :3, 3]
+                if len(p) >= 2:
+                    layer.append(self.server.scene.add_line_segments(f"/manipulation/{j:03d}", points=np.stack([p[:-1], p[1:]], 1).astype(np.float32), colors=(255, 140, 0), thickness=0.004))
 
     def _pose_robot(self, joints: np.ndarray) -> None:
         poses = self.robot.poses(joints)

@@ -16,7 +16,9 @@ Run directory::
     checkpoints/model_NNN.pt trainer state after integration unit NNN
     capture/                 the dataset (transforms.json: object-frame poses, world poses beside)
     capture/object.json      ground-truth mesh path and pose (for other tools)
-    steps.jsonl              one record per view, failed view and manipulation
+    candidates.json          the candidate camera poses (object frame), for the viewer
+    steps.jsonl              one record per view, failed view and manipulation (its TCP
+                             waypoints; a scoring planner's score of every candidate)
     estimates.jsonl          every object estimate and T_world_object
     gaussians.ply  mesh.ply  metrics.json  curve.png  renders.png   (at the end)
 
@@ -257,6 +259,7 @@ class Episode:
         views = [self._commit(o, "initial") for o in obs]
         self._perceive(views)
         self.candidates = candidate_poses(self.estimate.center, cfg.candidate_radii, self.p.n_candidates, cfg.candidate_elev_deg, cfg.seed)
+        atomic_write(self.out / "candidates.json", json.dumps({"frame": "object", "c2w": self.candidates.tolist()}).encode())  # for the viewer
         self.used = np.zeros(len(self.candidates), bool)
         self.failed = np.zeros(len(self.candidates), bool)
         self._refresh_reach()
@@ -305,13 +308,16 @@ class Episode:
         t0 = time.perf_counter()
         actions = self.planner.select(self._context(), k=1)
         note, self.planner.note = self.planner.note, ""
-        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": note}
+        scores, self.planner.scores = self.planner.scores, None
+        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": note, "scores": scores}
 
     def _take_view(self, a: ViewAction, plan: dict) -> None:
         c2w_world = self.T_wo @ a.c2w
         obs = self._move(c2w_world)
         rec = {"kind": "view", "candidate": a.candidate, "score": a.score, "select_s": plan["select_s"], "note": plan["note"], "requested": c2w_world.tolist(),
                "success": obs.success, "failure": obs.failure.value if obs.failure else None, "detail": obs.detail, "cost": obs.cost.as_dict()}
+        if plan.get("scores") is not None:  # every candidate's score (None: not scored), for the viewer
+            rec["candidate_scores"] = [float(x) if np.isfinite(x) else None for x in plan["scores"]]
         if not obs.success:
             if a.candidate is not None:
                 self.failed[a.candidate] = True
@@ -360,7 +366,7 @@ class Episode:
     # ---------------------------------------------------------------- manipulation
     def _manipulate(self, a: ManipulationAction, plan: dict) -> None:
         cfg = self.cfg
-        rec = {"kind": "manipulation", "manipulation": a.kind, "reason": a.reason, "select_s": plan["select_s"], "at_view": len(self.views)}
+        rec = {"kind": "manipulation", "manipulation": a.kind, "reason": a.reason, "select_s": plan["select_s"], "at_view": len(self.views), "waypoints": np.asarray(a.waypoints).tolist()}
         if self.manip_left <= 0:
             self._add_step({**rec, "success": False, "detail": "refused: the manipulation budget is spent"})
             return

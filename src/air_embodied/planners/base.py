@@ -104,11 +104,15 @@ class ViewCheck:
 
 class Planner(ABC):
     """``note``: a line the planner leaves for the run log after a call (why it did or did
-    not do something); the episode records and clears it. ``run_dir``: the episode's
-    directory, set by the episode, for planners that keep their own files (or None)."""
+    not do something); the episode records and clears it. ``scores``: [M] the score of
+    every candidate at the last ``select`` (-inf: not scored), for the log and the viewer;
+    the episode records and clears it; None for planners that do not score candidates.
+    ``run_dir``: the episode's directory, set by the episode, for planners that keep their
+    own files (or None)."""
 
     name: ClassVar[str] = ""
     note: str = ""
+    scores: np.ndarray | None = None
     run_dir = None
 
     def reset(self, ctx: PlanContext) -> None:

@@ -26,6 +26,7 @@ class UncertaintyPlanner(Planner):
         scores = np.full(len(ctx.candidates), -np.inf)
         for i in np.flatnonzero(ctx.available):
             scores[i] = entropy_map(g, ctx.candidates[i], ctx.K, ctx.width, ctx.height, ctx.center, ctx.radius, self.cfg).omega
+        self.scores = scores
         return best_available(scores, ctx, k)
 
 
@@ -99,6 +100,8 @@ class FisherRFPlanner(Planner):
             for i, h in H_cand.items():
                 if all(a.candidate != i for a in out):
                     scores[i] = float((h * inv).sum())
+            if not out:
+                self.scores = scores
             i = int(np.argmax(scores))
             out.append(ViewAction(ctx.candidates[i], i, float(scores[i])))
             H_train = H_train + H_cand[i]

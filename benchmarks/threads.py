@@ -3,11 +3,16 @@
 quiet machine and beside one busy process.
 
     python benchmarks/threads.py [--runs 15] [--layers omp workqueue] [--json FILE]
+    python benchmarks/threads.py --chunks [--size 128 --gaussians 20000]
 
 Waiting settings: OpenMP's default (threads spin a while before sleeping),
 ``OMP_WAIT_POLICY=PASSIVE`` (they sleep at once) and ``GOMP_SPINCOUNT=N`` (spin N times).
 
-Every setting runs in a fresh process (a threading layer is fixed at the first parallel
+``--chunks``: in one process, 1 and 2 threads with static tiles (numba's default) and
+with dynamic chunks of 1, 2 and 4 tiles (``numba.set_parallel_chunksize``), interleaved
+over 3 rounds of 8 calls; the ratio 1 thread / 2 threads is the parallel efficiency.
+
+Every setting of the main table runs in a fresh process (a threading layer is fixed at the first parallel
 call); the busy process is a pure-Python loop started before and killed after each
 measurement. Prints the median fwd+bwd time of each setting.
 """
@@ -50,12 +55,46 @@ def measure(layer: str, threads: int, wait: str, busy: bool, runs: int) -> tuple
     return got, float(ms)
 
 
+def chunks(size: int, n: int) -> list[dict]:
+    import statistics
+
+    import numba
+    import raster
+    import torch
+
+    fn = raster._fwd_bwd("cpu", size, size, n, "cpu")
+    settings = ((1, 0), (2, 0), (2, 1), (2, 2), (2, 4))
+    times: dict = {s: [] for s in settings}
+    for _ in range(3):
+        for th, cs in settings:
+            numba.set_num_threads(th)
+            torch.set_num_threads(th)
+            numba.set_parallel_chunksize(cs)
+            times[(th, cs)].append(raster._time(fn, 8))
+    numba.set_parallel_chunksize(0)
+    recs = [{"size": size, "n_gaussians": n, "threads": th, "chunksize": cs, "fwd_bwd_ms": statistics.median(v)} for (th, cs), v in times.items()]
+    for r in recs:
+        how = f"dynamic chunks of {r['chunksize']}" if r["chunksize"] else "static tiles"
+        print(f"{size}x{size}/{n}: {r['threads']} thread(s), {how}: {r['fwd_bwd_ms']:.1f} ms", flush=True)
+    return recs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=15)
+    ap.add_argument("--chunks", action="store_true", help="static tiles against dynamic chunks, 1 and 2 threads, in one process")
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--gaussians", type=int, default=20000)
     ap.add_argument("--layers", nargs="+", default=["omp", "workqueue"])
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    if args.chunks:
+        sys.path.insert(0, HERE)
+        recs = chunks(args.size, args.gaussians)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(recs, f, indent=1)
+        return 0
     recs = []
     print(f"{'layer':10s} {'threads':>7s} {'waiting':>24s} {'quiet ms':>9s} {'busy ms':>8s}")
     for layer, threads, wait in itertools.product(args.layers, (1, 2), WAITS):

@@ -243,10 +243,8 @@ def _execution(cfg: BenchConfig) -> dict:
 
     if cfg.ray:
         return {"runner": "ray", "address": cfg.ray, "cpus_per_episode": cfg.cpus_per_episode, "threads_per_episode": cfg.cpus_per_episode, "retries": parallel.RAY_RETRIES}
-    import numba
-
-    return {"runner": "local", "workers": cfg.workers, "threads_per_episode": parallel.threads_per_job(cfg.workers, cfg.threads), "cores": parallel.cores(),
-            "numba_threading_layer": numba.config.THREADING_LAYER, **parallel.thread_env(parallel.threads_per_job(cfg.workers, cfg.threads)), "host": platform.node()}
+    n = parallel.threads_per_job(cfg.workers, cfg.threads)
+    return {"runner": "local", "workers": cfg.workers, "threads_per_episode": n, "cores": parallel.cores(), "numba_threading_layer": parallel.threading_layer(), **parallel.thread_env(n), "host": platform.node()}
 
 
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:

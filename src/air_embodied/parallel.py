@@ -17,6 +17,9 @@ import traceback
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import numba
+import numpy as np
+
 RAY_RETRIES = 3  # a job whose worker process or node dies is run again (and resumes) this often
 
 
@@ -38,12 +41,27 @@ def threads_per_job(workers: int, threads: int = 0) -> int:
 def set_threads(n: int) -> dict:
     """Use ``n`` threads in numba's and torch's pools in this process; returns what is in
     effect (numba's pool cannot grow past its size at import, ``NUMBA_NUM_THREADS``)."""
-    import numba
     import torch
 
     numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
     torch.set_num_threads(n)
     return {"threads": n, "numba_threads": numba.get_num_threads(), "torch_threads": torch.get_num_threads()}
+
+
+@numba.njit(parallel=True, cache=True)
+def _touch(a):
+    for i in numba.prange(a.shape[0]):
+        a[i] += 1.0
+
+
+def threading_layer() -> str:
+    """The threading layer numba's parallel kernels use in this process (``omp``,
+    ``tbb`` or ``workqueue``; fixed at the first parallel call, made here if needed)."""
+    try:
+        return numba.threading_layer()
+    except ValueError:  # no parallel kernel has run yet
+        _touch(np.zeros(2))
+        return numba.threading_layer()
 
 
 def thread_env(n: int) -> dict[str, str]:

@@ -1,0 +1,77 @@
+"""Wall time of one episode, its top costs, and the compiled projection's share.
+
+    python benchmarks/episode.py [--planner uniform] [--views 20] [--profile default] [--projection both] [--top 15]
+
+Runs the episode (tall_box, seed 0) in a fresh temporary directory and prints its wall
+time; with ``--projection both`` the same episode runs again with the CPU backend's torch
+projection (before/after, one run). Then once more under cProfile, for the functions with
+the most internal time (``--top``; 0 skips it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import cProfile
+import io
+import json
+import os
+import pstats
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def episode(planner: str, views: int, profile: str, top: int = 0) -> dict:
+    from air_embodied.episode import EpisodeConfig, run_episode
+
+    pr = cProfile.Profile() if top else None
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        if pr:
+            pr.enable()
+        m = run_episode(EpisodeConfig(object="tall_box", planner=planner, views=views, profile=profile), out, progress=False, log=lambda *a: None)
+        if pr:
+            pr.disable()
+        wall = time.perf_counter() - t0
+    rec = {"wall_s": wall, "psnr": m["psnr"]}
+    if pr:
+        buf = io.StringIO()
+        pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(top)
+        rec["profile"] = buf.getvalue()
+    return rec
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--planner", default="uniform")
+    ap.add_argument("--views", type=int, default=20)
+    ap.add_argument("--profile", default="default", choices=["smoke", "default"])
+    ap.add_argument("--projection", choices=["compiled", "both"], default="compiled")
+    ap.add_argument("--top", type=int, default=15)
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    sys.path.insert(0, HERE)
+    if importlib.util.find_spec("air_embodied") is None:  # a checkout without an install
+        sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from raster import _with_torch_projection
+
+    recs = {"compiled": episode(args.planner, args.views, args.profile)}
+    if args.projection == "both":
+        recs["torch"] = _with_torch_projection(episode)(args.planner, args.views, args.profile)
+    for k, r in recs.items():
+        print(f"{args.planner} on tall_box, {args.views} views, {args.profile}, {k} projection: {r['wall_s']:.1f} s, PSNR {r['psnr']:.2f} dB", flush=True)
+    if args.top:
+        recs["profiled"] = episode(args.planner, args.views, args.profile, args.top)
+        print(f"under cProfile: {recs['profiled']['wall_s']:.1f} s\n{recs['profiled']['profile']}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({k: {kk: vv for kk, vv in r.items()} for k, r in recs.items()}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

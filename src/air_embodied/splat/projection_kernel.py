@@ -30,6 +30,26 @@ def _clamp(v, lo, hi):
     return min(max(v, lo), hi)
 
 
+@numba.njit(cache=True, inline="always")
+def _frustum_limits(fx, fy, cx, cy, width, height):
+    """Tangents at which the Jacobian's point is clamped: 1.3x the field of view per side
+    (3DGS / gsplat): +x, -x, +y, -y."""
+    tan_x = 0.5 * width / fx
+    tan_y = 0.5 * height / fy
+    return (width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x, (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y
+
+
+@numba.njit(cache=True, inline="always")
+def _to_camera(means, i, R, t, near, far, finite):
+    """Gaussian i's camera-frame centre (x, y, z), whether it is inside the depth range,
+    and z_s: its z, or 1 for one culled by depth (a safe divisor, as the torch version)."""
+    x = R[0, 0] * means[i, 0] + R[0, 1] * means[i, 1] + R[0, 2] * means[i, 2] + t[0]
+    y = R[1, 0] * means[i, 0] + R[1, 1] * means[i, 1] + R[1, 2] * means[i, 2] + t[1]
+    z = R[2, 0] * means[i, 0] + R[2, 1] * means[i, 1] + R[2, 2] * means[i, 2] + t[2]
+    in_depth = z > near and z < far and finite
+    return x, y, z, in_depth, (z if in_depth else 1.0)
+
+
 @numba.njit(parallel=True, cache=True)
 def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d):
     """means [N,3], rotmats [N,3,3], scales [N,3], finite [N] bool, R [3,3], t [3] ->
@@ -41,21 +61,11 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
     depths = np.empty(N, dtype)
     radii = np.zeros((N, 2), np.int32)
     pts = np.empty((N, 3), dtype)
-    tan_x = 0.5 * width / fx
-    tan_y = 0.5 * height / fy
-    lim_xp = (width - cx) / fx + 0.3 * tan_x
-    lim_xn = cx / fx + 0.3 * tan_x
-    lim_yp = (height - cy) / fy + 0.3 * tan_y
-    lim_yn = cy / fy + 0.3 * tan_y
+    lim_xp, lim_xn, lim_yp, lim_yn = _frustum_limits(fx, fy, cx, cy, width, height)
     for i in prange(N):
-        p = np.empty(3, dtype)
-        for r in range(3):
-            p[r] = R[r, 0] * means[i, 0] + R[r, 1] * means[i, 1] + R[r, 2] * means[i, 2] + t[r]
-            pts[i, r] = p[r]
-        x, y, z = p[0], p[1], p[2]
+        x, y, z, in_depth, zs = _to_camera(means, i, R, t, near, far, finite[i])
+        pts[i, 0], pts[i, 1], pts[i, 2] = x, y, z
         depths[i] = z
-        in_depth = z > near and z < far and finite[i]
-        zs = z if in_depth else 1.0
         inv_z = 1.0 / zs
         tx = zs * _clamp(x * inv_z, -lim_xn, lim_xp)
         ty = zs * _clamp(y * inv_z, -lim_yn, lim_yp)
@@ -105,19 +115,9 @@ def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width
     g_means = np.zeros((N, 3), dtype)
     g_rot = np.zeros((N, 3, 3), dtype)
     g_scales = np.zeros((N, 3), dtype)
-    tan_x = 0.5 * width / fx
-    tan_y = 0.5 * height / fy
-    lim_xp = (width - cx) / fx + 0.3 * tan_x
-    lim_xn = cx / fx + 0.3 * tan_x
-    lim_yp = (height - cy) / fy + 0.3 * tan_y
-    lim_yn = cy / fy + 0.3 * tan_y
+    lim_xp, lim_xn, lim_yp, lim_yn = _frustum_limits(fx, fy, cx, cy, width, height)
     for i in prange(N):
-        p = np.empty(3, dtype)
-        for r in range(3):
-            p[r] = R[r, 0] * means[i, 0] + R[r, 1] * means[i, 1] + R[r, 2] * means[i, 2] + t[r]
-        x, y, z = p[0], p[1], p[2]
-        in_depth = z > near and z < far and finite[i]
-        zs = z if in_depth else 1.0
+        x, y, z, in_depth, zs = _to_camera(means, i, R, t, near, far, finite[i])
         inv_z = 1.0 / zs
         rx_ = x * inv_z
         ry_ = y * inv_z

@@ -45,6 +45,11 @@ def test_the_viewer_draws_the_episode_in_a_real_browser(run_dir, tmp_path):
         # one frustum per captured view, read through viser's scene
         assert all(v.server.scene.get_handle_by_name(f"/views/{i:03d}") is not None for i in range(n))
         assert v.server.scene.get_handle_by_name(f"/views/{n:03d}") is None
+        # the last decision's target regions: one ray each
+        log = [json.loads(x) for x in (run_dir / "agent/log.jsonl").read_text().splitlines()]
+        targets = [r for r in log if r.get("event") == "decision"][-1]["understanding"]["targets"]
+        rays = v.server.scene.get_handle_by_name("/agent/targets")
+        assert (rays is None) == (not targets) and (rays is None or len(rays.points) == len(targets))
         with sync.sync_playwright() as p:
             b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             page = b.new_page(viewport={"width": 800, "height": 600})

@@ -16,7 +16,8 @@ watcher thread polls the files once a second. The scene is in the world frame:
 - the planner: a scoring baseline's candidates (points at the candidate camera centres,
   coloured by score, dark blue → red; grey: not scored) at the step's last pick; every
   manipulation's TCP path (orange); for the agent: the voxel map of the last decision as
-  points coloured by φ_Ω, and the decision's line;
+  points coloured by φ_Ω, its target regions as labelled magenta rays from the object's
+  centre, and the decision's line;
 - the final TSDF mesh in place of the splats (a toggle, once the run has finished);
 - a step slider and the PSNR-vs-views curve.
 """
@@ -258,13 +259,24 @@ class Viewer:
             dec = [d for d in st.decisions if d["n_views"] <= n_views]
             maps = [m for m in st.maps if int(m.stem.split("_")[1]) < len(dec)]
             self.server.scene.remove_by_name("/agent/map")
-            if dec and maps and self.show_map.value:
+            targets = self._layer("targets")
+            if dec and maps:
                 z = np.load(maps[-1])
-                om = z["attr_omega"].reshape(-1)
                 pts = z["centers"] @ T_wo[:3, :3].T + T_wo[:3, 3]
-                keep = om > 0.5
-                col = np.stack([om, 0.2 * np.ones_like(om), 1 - om], 1)[keep]
-                self.server.scene.add_point_cloud("/agent/map", points=pts[keep].astype(np.float32), colors=(col * 255).astype(np.uint8), point_size=0.006)
+                if self.show_map.value:
+                    om = z["attr_omega"].reshape(-1)
+                    keep = om > 0.5
+                    col = np.stack([om, 0.2 * np.ones_like(om), 1 - om], 1)[keep]
+                    self.server.scene.add_point_cloud("/agent/map", points=pts[keep].astype(np.float32), colors=(col * 255).astype(np.uint8), point_size=0.006)
+                # the reasoner's target regions: magenta rays from the map's centre (the
+                # object's) along each target direction (object frame), labelled
+                c = pts.mean(0)
+                tg = dec[-1]["understanding"]["targets"]
+                if tg:
+                    ends = np.array([c + 0.12 * (T_wo[:3, :3] @ np.asarray(t["direction"], float)) for t in tg])
+                    targets.append(self.server.scene.add_line_segments("/agent/targets", points=np.stack([np.repeat(c[None], len(tg), 0), ends], 1).astype(np.float32), colors=(220, 0, 220), thickness=0.004))
+                    for j, (t, e) in enumerate(zip(tg, ends)):
+                        targets.append(self.server.scene.add_label(f"/agent/target_{j}", f"{t['region']} ({t['omega']:.2f})", position=e))
             u = units[k] if k < len(units) else {}
             line = f"**step {k}**: {n_views} views, PSNR {u.get('psnr', float('nan')):.2f} dB"
             last = next((s for s in reversed(steps) if s.get("kind") == "view" and "achieved" in s), None)

@@ -1,6 +1,7 @@
 """Rasterizer benchmark: compiled CPU backend vs the pure-torch reference (and gsplat on CUDA).
 
     python benchmarks/raster.py [--quick] [--json FILE] [--runs 20] [--threads 2] [--projection both]
+    python benchmarks/raster.py --profile 20     # cProfile of 20 CPU fwd+bwd calls at 128x128 / 20k
 
 Renders RGB + depth + normals + 16 feature channels of random Gaussians filling the view
 and times forward and forward+backward; prints medians after warm-up and the
@@ -169,11 +170,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=int(os.environ.get("NUMBA_NUM_THREADS", "2")))
     ap.add_argument("--no-reference", action="store_true", help="skip the slow pure-torch reference")
     ap.add_argument("--projection", choices=["compiled", "both"], default="compiled", help="both: also time the CPU backend with the torch projection")
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="only profile N CPU fwd+bwd calls at 128x128 / 20k (cProfile, internal time)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     import numba
 
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    if args.profile:
+        import cProfile
+        import pstats
+
+        fn = _fwd_bwd("cpu", 128, 128, 20000, "cpu")
+        for _ in range(3):
+            fn()
+        pr = cProfile.Profile()
+        pr.enable()
+        for _ in range(args.profile):
+            fn()
+        pr.disable()
+        pstats.Stats(pr).sort_stats("tottime").print_stats(12)
+        return 0
     configs = [(128, 128, 20000)] if args.quick else [(128, 128, 5000), (128, 128, 20000), (256, 256, 50000)]
     device = "cuda" if torch.cuda.is_available() else "cpu"
     backends = (["gsplat"] if device == "cuda" else []) + (["cpu"] if device == "cpu" else []) + ([] if args.no_reference or device == "cuda" else ["torch"])

@@ -50,6 +50,27 @@ def _to_camera(means, i, R, t, near, far, finite):
     return x, y, z, in_depth, (z if in_depth else 1.0)
 
 
+@numba.njit(cache=True, inline="always")
+def _jacobian(x, y, zs, fx, fy, lim_xp, lim_xn, lim_yp, lim_yn):
+    """The EWA Jacobian at the frustum-clamped point: 1/z_s, the clamped t_x, t_y, the
+    entries J = [[a0, 0, -b0], [0, a1, -b1]] (a0 = fx/z_s, b0 = fx t_x/z_s^2, ...) and
+    whether x and y were clamped."""
+    inv_z = 1.0 / zs
+    rx = x * inv_z
+    ry = y * inv_z
+    tx = zs * _clamp(rx, -lim_xn, lim_xp)
+    ty = zs * _clamp(ry, -lim_yn, lim_yp)
+    return inv_z, tx, ty, fx * inv_z, fx * tx * inv_z * inv_z, fy * inv_z, fy * ty * inv_z * inv_z, rx < -lim_xn or rx > lim_xp, ry < -lim_yn or ry > lim_yp
+
+
+@numba.njit(cache=True, inline="always")
+def _rot_column(R, rotmats, i, k):
+    """Column k of R rot_i (Gaussian i's axis k in the camera frame)."""
+    return (R[0, 0] * rotmats[i, 0, k] + R[0, 1] * rotmats[i, 1, k] + R[0, 2] * rotmats[i, 2, k],
+            R[1, 0] * rotmats[i, 0, k] + R[1, 1] * rotmats[i, 1, k] + R[1, 2] * rotmats[i, 2, k],
+            R[2, 0] * rotmats[i, 0, k] + R[2, 1] * rotmats[i, 1, k] + R[2, 2] * rotmats[i, 2, k])
+
+
 @numba.njit(parallel=True, cache=True)
 def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d):
     """means [N,3], rotmats [N,3,3], scales [N,3], finite [N] bool, R [3,3], t [3] ->
@@ -66,20 +87,15 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
         x, y, z, in_depth, zs = _to_camera(means, i, R, t, near, far, finite[i])
         pts[i, 0], pts[i, 1], pts[i, 2] = x, y, z
         depths[i] = z
-        inv_z = 1.0 / zs
-        tx = zs * _clamp(x * inv_z, -lim_xn, lim_xp)
-        ty = zs * _clamp(y * inv_z, -lim_yn, lim_yp)
-        a0 = fx * inv_z
-        b0 = fx * tx * inv_z * inv_z
-        a1 = fy * inv_z
-        b1 = fy * ty * inv_z * inv_z
+        inv_z, tx, ty, a0, b0, a1, b1, _, _ = _jacobian(x, y, zs, fx, fy, lim_xp, lim_xn, lim_yp, lim_yn)
         a = eps2d
         b = 0.0
         c = eps2d
         for k in range(3):  # column k of M = R rot_i diag(s)
-            m0 = (R[0, 0] * rotmats[i, 0, k] + R[0, 1] * rotmats[i, 1, k] + R[0, 2] * rotmats[i, 2, k]) * scales[i, k]
-            m1 = (R[1, 0] * rotmats[i, 0, k] + R[1, 1] * rotmats[i, 1, k] + R[1, 2] * rotmats[i, 2, k]) * scales[i, k]
-            m2 = (R[2, 0] * rotmats[i, 0, k] + R[2, 1] * rotmats[i, 1, k] + R[2, 2] * rotmats[i, 2, k]) * scales[i, k]
+            w0, w1, w2 = _rot_column(R, rotmats, i, k)
+            m0 = w0 * scales[i, k]
+            m1 = w1 * scales[i, k]
+            m2 = w2 * scales[i, k]
             T0 = a0 * m0 - b0 * m2
             T1 = a1 * m1 - b1 * m2
             a += T0 * T0
@@ -118,22 +134,12 @@ def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width
     lim_xp, lim_xn, lim_yp, lim_yn = _frustum_limits(fx, fy, cx, cy, width, height)
     for i in prange(N):
         x, y, z, in_depth, zs = _to_camera(means, i, R, t, near, far, finite[i])
-        inv_z = 1.0 / zs
-        rx_ = x * inv_z
-        ry_ = y * inv_z
-        cl_x = rx_ < -lim_xn or rx_ > lim_xp
-        cl_y = ry_ < -lim_yn or ry_ > lim_yp
-        tx = zs * _clamp(rx_, -lim_xn, lim_xp)
-        ty = zs * _clamp(ry_, -lim_yn, lim_yp)
-        a0 = fx * inv_z
-        b0 = fx * tx * inv_z * inv_z
-        a1 = fy * inv_z
-        b1 = fy * ty * inv_z * inv_z
+        inv_z, tx, ty, a0, b0, a1, b1, cl_x, cl_y = _jacobian(x, y, zs, fx, fy, lim_xp, lim_xn, lim_yp, lim_yn)
         M = np.empty((3, 3), dtype)  # M[r, k]
         W = np.empty((3, 3), dtype)  # R rot_i
         for k in range(3):
+            W[0, k], W[1, k], W[2, k] = _rot_column(R, rotmats, i, k)
             for r in range(3):
-                W[r, k] = R[r, 0] * rotmats[i, 0, k] + R[r, 1] * rotmats[i, 1, k] + R[r, 2] * rotmats[i, 2, k]
                 M[r, k] = W[r, k] * scales[i, k]
         T0 = np.empty(3, dtype)
         T1 = np.empty(3, dtype)

@@ -79,27 +79,24 @@ def splat_arrays(params: dict) -> dict:
     (R diag(s^2) R^T), rgbs [N,3] from the SH DC term, opacities [N,1]."""
     import torch
 
+    from .splat.projection import quat_to_rotmat
     from .splat.sh import C0
 
-    q = torch.nn.functional.normalize(params["quats"].double(), dim=-1).numpy()
-    w, x, y, z = q.T
-    R = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
-    s = np.exp(params["scales"].double().numpy())
+    R = quat_to_rotmat(params["quats"].double()).numpy()
+    s = torch.exp(params["scales"].double()).numpy()
     cov = np.einsum("nij,nj,nkj->nik", R, s**2, R)
     rgb = np.clip(0.5 + C0 * params["sh0"][:, 0].double().numpy(), 0, 1)
-    op = 1 / (1 + np.exp(-params["opacities"].double().numpy()))
+    op = torch.sigmoid(params["opacities"].double()).numpy()
     return {"centers": params["means"].double().numpy().astype(np.float32), "covariances": cov.astype(np.float32), "rgbs": rgb.astype(np.float32), "opacities": op[:, None].astype(np.float32)}
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    """A 3x3 rotation as viser's (w, x, y, z) quaternion."""
+    import torch
 
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return np.array([w, x, y, z])
+    from .splat.gaussians import rotmat_to_quat
+
+    return rotmat_to_quat(torch.as_tensor(np.asarray(R, np.float64))[None])[0].numpy()
 
 
 _GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL <-> OpenCV camera axes

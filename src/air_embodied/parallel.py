@@ -86,10 +86,6 @@ def _local_job(packed: tuple) -> tuple[int, bool, Any]:
     return (i, *_guarded(fn, arg))
 
 
-def _init_worker(env: dict[str, str]) -> None:
-    os.environ.update(env)
-
-
 def run_local(fn: Callable[[Any], Any], args: list, workers: int = 1, threads: int = 0) -> Iterator[tuple[int, bool, Any]]:
     """Jobs in this process (``workers`` = 1) or in ``workers`` spawned processes, each
     with ``threads`` threads (default: cores / workers); in order of completion."""
@@ -104,7 +100,7 @@ def run_local(fn: Callable[[Any], Any], args: list, workers: int = 1, threads: i
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
-        with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(env,)) as pool:
+        with mp.get_context("spawn").Pool(workers) as pool:
             yield from pool.imap_unordered(_local_job, packed)
     finally:
         for k, v in saved.items():

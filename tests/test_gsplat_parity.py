@@ -37,3 +37,21 @@ def test_gsplat_matches_cpu_backend_outputs_and_gradients(case):
         torch.testing.assert_close(a, b, rtol=1e-3, atol=2e-3)
     for a, b in zip(res["cpu"][1], res["gsplat"][1]):
         torch.testing.assert_close(a, b, rtol=1e-2, atol=1e-3)
+
+
+def test_hutchinson_on_gsplat_estimates_the_cpu_exact_fisher_diagonal():
+    from air_embodied.splat.fisher import fisher_diagonal
+    from air_embodied.splat.gaussians import Gaussians
+    from air_embodied.splat.sh import rgb_to_sh0
+
+    means, quats, scales, opac, colors = random_gaussians(300, seed=2, dtype=torch.float32)
+    g = Gaussians(means=means, quats=quats, scales=torch.log(scales), opacities=torch.logit(opac.clamp(1e-3, 1 - 1e-3)), sh0=rgb_to_sh0(colors)[:, None, :], shN=torch.zeros(300, 0, 3))
+    vm = torch.linalg.inv(look_at((0, -1.2, 0.4), dtype=torch.float32))
+    K = intrinsics(W, H, 60, dtype=torch.float32)
+    exact = fisher_diagonal(g, vm, K, W, H, params=("means", "sh0"), method="exact")
+    est = fisher_diagonal(g.to("cuda"), vm, K, W, H, params=("means", "sh0"), method="hutchinson", n_samples=2000)
+    for k in ("means", "sh0"):
+        e, h = exact[k], est[k].cpu()
+        big = e > 0.05 * e.max()
+        rel = ((h[big] - e[big]) / e[big]).abs()
+        assert float(rel.median()) < 0.05, (k, float(rel.median()))  # sqrt(2/2000) = 3% at most per entry

@@ -3,11 +3,12 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 import torch
 
-from ..splat.gaussians import Gaussians
-from ..splat.rasterize import rasterization
+from ..splat.fisher import FISHERRF_PARAMS, Activation, Method, fisher_diagonal, flatten
 from ..uncertainty import UncertaintyConfig, entropy_map
 from .base import PlanContext, Planner, ViewAction, best_available, register
 
@@ -41,61 +42,45 @@ class UncertaintyFootprintPlanner(UncertaintyPlanner):
         super().__init__(config or UncertaintyConfig(normalise="footprint"))
 
 
-FISHER_PARAMS = ("means", "quats", "scales", "opacities", "sh0")
-
-
-def fisher_diagonal(g: Gaussians, c2w: np.ndarray, K: np.ndarray, width: int, height: int, n_samples: int, gen: torch.Generator, background=(1.0, 1.0, 1.0)) -> torch.Tensor:
-    """Hutchinson estimate of diag(J^T J) for the rendered RGB image of one view.
-
-    J = d(image)/d(params) over ``FISHER_PARAMS``; E[(J^T v)^2] = diag(J^T J) for
-    Rademacher v. Returns a flat [P] tensor (concatenated parameters).
-    """
-    params = [getattr(g, k).detach().clone().requires_grad_(True) for k in FISHER_PARAMS]
-    means, quats, scales, opac, sh0 = params
-    colors = torch.cat([sh0, g.shN.detach()], 1)
-    dt = means.dtype
-    vm = torch.tensor(np.linalg.inv(c2w), dtype=dt)[None]
-    Kt = torch.tensor(K, dtype=dt)[None]
-    out = rasterization(means, quats, torch.exp(scales), torch.sigmoid(opac), colors, vm, Kt, width, height, sh_degree=g.sh_degree, backgrounds=torch.tensor([background], dtype=dt), render_depth=False, render_normals=False)
-    img = out.colors
-    acc = None
-    for s in range(n_samples):
-        v = torch.randint(0, 2, img.shape, generator=gen).to(dt) * 2 - 1
-        grads = torch.autograd.grad(img, params, grad_outputs=v, retain_graph=s < n_samples - 1)
-        sq = torch.cat([gr.reshape(-1) for gr in grads]) ** 2
-        acc = sq if acc is None else acc + sq
-    return acc / n_samples
-
-
 @register
 class FisherRFPlanner(Planner):
-    """Expected information gain sum(H_cand / (H_train + lambda)) with diagonal Fisher
-    information; greedy for batches (each pick is added to H_train).
+    """FisherRF's acquisition: the candidate maximising sum(H_cand / (H_train + lambda)),
+    H the diagonal Fisher information of a rendered view (``splat.fisher``); greedy for
+    batches (each pick is added to H_train).
 
-    lambda = ``lam`` x mean(H_train): relative, so that parameters no training view
-    constrains (H_train ~ 0) weigh in boundedly whatever the image size and model scale.
+    Defaults are FisherRF's: lambda = ``lam`` = 1e-6 absolute (``reg_lambda``), every
+    parameter but the rotations, all SH coefficients. ``relative=True`` makes lambda
+    ``lam`` x mean(H_train) instead. On CPU the diagonal is exact (the kernel's squared
+    per-pixel gradients); on CUDA it is Hutchinson's estimate with ``n_samples`` probes.
     """
 
     name = "fisherrf"
 
-    def __init__(self, lam: float = 0.1, n_samples: int = 2, seed: int = 0) -> None:
+    def __init__(self, lam: float = 1e-6, relative: bool = False, params: Sequence[str] = FISHERRF_PARAMS, method: Method | None = None, n_samples: int = 16, activation: Activation = "exact", seed: int = 0) -> None:
+        if lam < 0:
+            raise ValueError(f"fisherrf: lam must be >= 0, got {lam}")
         self.lam = lam
+        self.relative = relative
+        self.params = tuple(params)
+        self.method = method
         self.n_samples = n_samples
+        self.activation = activation
         self.seed = seed
 
+    def diagonal(self, ctx: PlanContext, c2w: np.ndarray, gen: torch.Generator) -> torch.Tensor:
+        """[P] Fisher diagonal of the model seen from camera-to-world ``c2w``."""
+        H = fisher_diagonal(ctx.trainer.gaussians, np.linalg.inv(c2w), ctx.K, ctx.width, ctx.height, params=self.params, method=self.method, n_samples=self.n_samples, generator=gen, activation=self.activation)
+        return flatten(H, self.params)
+
     def select(self, ctx: PlanContext, k: int = 1) -> list[ViewAction]:
-        g = ctx.trainer.gaussians
         gen = torch.Generator().manual_seed(self.seed * 100_003 + ctx.step)
-        H_train = None
-        for v in ctx.trainer.views:
-            c2w = v.c2w.numpy() if isinstance(v.c2w, torch.Tensor) else v.c2w
-            h = fisher_diagonal(g, c2w, ctx.K, ctx.width, ctx.height, self.n_samples, gen)
-            H_train = h if H_train is None else H_train + h
+        H_train = torch.stack([self.diagonal(ctx, v.c2w.numpy() if isinstance(v.c2w, torch.Tensor) else np.asarray(v.c2w), gen) for v in ctx.trainer.views]).sum(0)
         avail = np.flatnonzero(ctx.available)
-        H_cand = {int(i): fisher_diagonal(g, ctx.candidates[i], ctx.K, ctx.width, ctx.height, self.n_samples, gen) for i in avail}
+        H_cand = {int(i): self.diagonal(ctx, ctx.candidates[i], gen) for i in avail}
         out: list[ViewAction] = []
         for _ in range(min(k, len(avail))):
-            inv = 1.0 / (H_train + self.lam * float(H_train.mean()) + 1e-30)
+            lam = self.lam * float(H_train.mean()) if self.relative else self.lam
+            inv = 1.0 / (H_train + lam + 1e-30)
             scores = np.full(len(ctx.candidates), -np.inf)
             for i, h in H_cand.items():
                 if all(a.candidate != i for a in out):

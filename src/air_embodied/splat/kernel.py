@@ -122,8 +122,29 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
     return out_feat, out_alpha, n_used
 
 
+@numba.njit(cache=True, inline="always")
+def _add_row(buf, row, v):
+    """Sink of the gradient: buf[row] += v."""
+    for j in range(v.shape[0]):
+        buf[row, j] += v[j]
+
+
+@numba.njit(cache=True, inline="always")
+def _add_outer(buf, row, v):
+    """Sink of the Fisher diagonal: buf[row] += the upper triangle of v v^T (row-major)."""
+    i = 0
+    for a in range(v.shape[0]):
+        va = v[a]
+        for b in range(a, v.shape[0]):
+            buf[row, i] += va * v[b]
+            i += 1
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf):
+def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, sink):
+    """Walk every pixel's contributors back to front; hand each (pixel, Gaussian) pair's
+    gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c, opacity, feats) [6+K] to
+    ``sink(buf, row, v)``, row = the pair's entry in the intersection list."""
     K = feats.shape[1]
     dtype = feats.dtype
     n_tiles = offsets.shape[0] - 1
@@ -138,6 +159,7 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
         rec = np.zeros(K, dtype)
         gpix = np.zeros(K, dtype)
         sig = np.empty(n, dtype)
+        v = np.zeros(6 + K, dtype)
         for py in range(ty * tile, min((ty + 1) * tile, height)):
             fy = py + 0.5
             for px in range(tx * tile, min((tx + 1) * tile, width)):
@@ -168,29 +190,28 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
                     w = alpha * T
                     dx = lx[k] - fx
                     dy = ly[k] - fy
-                    ca = la[k]
-                    cb = lb[k]
-                    cc = lc[k]
                     d_alpha = 0.0
-                    row = start + k
                     # one pass: colour gradient, dC/dalpha (uses the Gaussians behind k) and
                     # the update of rec = sum over Gaussians behind of f_j alpha_j prod(1 - alpha)
                     for ch in range(K):
                         gc = gpix[ch]
                         f = lf[k, ch]
-                        buf[row, 6 + ch] += w * gc
+                        v[6 + ch] = w * gc
                         d_alpha += (f - rec[ch]) * gc
                         rec[ch] = alpha * f + (1.0 - alpha) * rec[ch]
                     d_alpha = d_alpha * T + ga_out * T_final / (1.0 - alpha)
-                    if raw > ALPHA_MAX:
-                        continue
-                    d_sigma = -raw * d_alpha
-                    buf[row, 5] += G * d_alpha
-                    buf[row, 0] += d_sigma * (ca * dx + cb * dy)
-                    buf[row, 1] += d_sigma * (cc * dy + cb * dx)
-                    buf[row, 2] += d_sigma * 0.5 * dx * dx
-                    buf[row, 3] += d_sigma * dx * dy
-                    buf[row, 4] += d_sigma * 0.5 * dy * dy
+                    if raw > ALPHA_MAX:  # clamped: alpha does not depend on the geometry
+                        for j in range(6):
+                            v[j] = 0.0
+                    else:
+                        d_sigma = -raw * d_alpha
+                        v[0] = d_sigma * (la[k] * dx + lb[k] * dy)
+                        v[1] = d_sigma * (lc[k] * dy + lb[k] * dx)
+                        v[2] = d_sigma * 0.5 * dx * dx
+                        v[3] = d_sigma * dx * dy
+                        v[4] = d_sigma * 0.5 * dy * dy
+                        v[5] = G * d_alpha
+                    sink(buf, start + k, v)
 
 
 @numba.njit(cache=True)
@@ -214,6 +235,30 @@ def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, h
     """
     K = feats.shape[1]
     buf = np.zeros((ids.shape[0], 6 + K), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, _add_row)
     red = _reduce(ids, buf, means2d.shape[0])
     return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]
+
+
+def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha):
+    """Per Gaussian, the sum over pixels of the outer products of the per-pixel gradients.
+
+    Where ``composite_backward`` returns sum_p v_p for each Gaussian, with v_p [6+K] the
+    gradient of pixel p's contraction with the incoming gradients (``g_feat`` [H,W,K],
+    ``g_alpha`` [H,W]) w.r.t. the Gaussian's (mean x, mean y, conic a, b, c, opacity,
+    feats), this returns sum_p v_p v_p^T: with J the Jacobian of those inputs w.r.t. any
+    per-Gaussian parameter theta, diag(J^T M J) is sum_p (d pixel_p / d theta)^2, the
+    squared per-pixel gradients that FisherRF accumulates (``fisher.py``).
+
+    Returns:
+        M [N, 6+K, 6+K], symmetric, in the dtype of ``feats``.
+    """
+    D = 6 + feats.shape[1]
+    buf = np.zeros((ids.shape[0], D * (D + 1) // 2), feats.dtype)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, _add_outer)
+    upper = _reduce(ids, buf, means2d.shape[0])
+    iu, ju = np.triu_indices(D)
+    M = np.zeros((means2d.shape[0], D, D), feats.dtype)
+    M[:, iu, ju] = upper
+    M[:, ju, iu] = upper
+    return M

@@ -144,6 +144,65 @@ def _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degr
     return ok
 
 
+
+@dataclass
+class _Sanitised:
+    """Inputs of ``rasterization`` with non-finite Gaussians replaced by harmless ones
+    that ``finite`` = False then culls (the tensors are the inputs themselves when all
+    are finite, so the autograd graph has no sanitising ops)."""
+
+    means: Tensor
+    rotmats: Tensor
+    scales: Tensor
+    opacities: Tensor  # clamped to [0, 1]
+    colors: Tensor
+    features: Tensor | None
+    sh_degree: int | None
+    finite: Tensor  # [N] bool
+    all_finite: bool
+
+
+def _sanitise(means, quats, scales, opacities, colors, features, sh_degree) -> _Sanitised:
+    finite = _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degree)
+    all_finite = bool(finite.all())
+    fin3 = finite[:, None]
+    if all_finite:
+        means_s, quats_s, scales_s, opac_s = means, quats, scales, opacities.clamp(0.0, 1.0)
+    else:
+        means_s = torch.where(fin3, means, torch.zeros_like(means))
+        quats_s = torch.where(fin3, quats, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype))
+        scales_s = torch.where(fin3, scales, torch.full_like(scales, 1e-3))
+        opac_s = torch.where(finite, opacities, torch.zeros_like(opacities)).clamp(0.0, 1.0)
+    return _Sanitised(means_s, quat_to_rotmat(quats_s), scales_s, opac_s, colors, features, sh_degree, finite, all_finite)
+
+
+def _camera_inputs(s: _Sanitised, viewmat, K, width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled):
+    """Everything the compositing kernel needs for camera ``ci``: the projection, the
+    colours [N,D], the blended channels [N,D(+1)(+3)(+F)] and the tile bins."""
+    fin3 = s.finite[:, None]
+    project_fn = project_compiled if compiled else project
+    proj: Projected = project_fn(s.means, s.rotmats, s.scales, s.finite, viewmat, K, width, height, near_plane, far_plane, eps2d)
+    if s.sh_degree is None:
+        col = s.colors if s.colors.ndim == 2 else s.colors[ci]
+    else:
+        campos = torch.linalg.inv(viewmat)[:3, 3]
+        col = torch.clamp_min(eval_sh(s.sh_degree, s.colors, s.means - campos) + 0.5, 0.0)
+    if not s.all_finite:
+        col = torch.where(fin3, col, torch.zeros_like(col))
+    parts = [col]
+    if render_depth:
+        parts.append(proj.depths[:, None])
+    if render_normals:
+        parts.append(proj.normals)
+    if s.features is not None:
+        f = s.features if s.features.ndim == 2 else s.features[ci]
+        parts.append(f if s.all_finite else torch.where(fin3, f, torch.zeros_like(f)))
+    feats = torch.cat(parts, dim=-1)
+    with torch.no_grad():
+        bins = bin_gaussians(proj.means2d.detach().cpu().double().numpy(), proj.depths.detach().cpu().double().numpy(), proj.radii.cpu().numpy(), width, height, tile_size)
+    return proj, col, feats, bins
+
+
 def rasterization(
     means: Tensor,
     quats: Tensor,
@@ -201,49 +260,20 @@ def rasterization(
             render_normals=render_normals, tile_size=tile_size,
         )
 
-    finite = _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degree)
-    all_finite = bool(finite.all())
-    fin3 = finite[:, None]
-    if all_finite:  # the common case: no sanitising ops in the autograd graph
-        means_s, quats_s, scales_s, opac_s = means, quats, scales, opacities.clamp(0.0, 1.0)
-    else:  # replace bad Gaussians by harmless ones that finite=False then culls
-        means_s = torch.where(fin3, means, torch.zeros_like(means))
-        quats_s = torch.where(fin3, quats, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype))
-        scales_s = torch.where(fin3, scales, torch.full_like(scales, 1e-3))
-        opac_s = torch.where(finite, opacities, torch.zeros_like(opacities)).clamp(0.0, 1.0)
-    rotmats = quat_to_rotmat(quats_s)
-
+    scene = _sanitise(means, quats, scales, opacities, colors, features, sh_degree)
     C = viewmats.shape[0]
     outs_c, outs_a, outs_d, outs_n, outs_f = [], [], [], [], []
     meta: dict = {"means2d": [], "radii": [], "depths": []}
     # the compiled projection gives the camera no gradient: camera-pose optimisation goes through autograd
-    project_fn = project_compiled if impl == "cpu" and not (viewmats.requires_grad and torch.is_grad_enabled()) else project
+    compiled = impl == "cpu" and not (viewmats.requires_grad and torch.is_grad_enabled())
     for ci in range(C):
-        proj: Projected = project_fn(means_s, rotmats, scales_s, finite, viewmats[ci], Ks[ci], width, height, near_plane, far_plane, eps2d)
-        if sh_degree is None:
-            col = colors if colors.ndim == 2 else colors[ci]
-        else:
-            campos = torch.linalg.inv(viewmats[ci])[:3, 3]
-            col = torch.clamp_min(eval_sh(sh_degree, colors, means_s - campos) + 0.5, 0.0)
-        if not all_finite:
-            col = torch.where(fin3, col, torch.zeros_like(col))
-        parts = [col]
-        if render_depth:
-            parts.append(proj.depths[:, None])
-        if render_normals:
-            parts.append(proj.normals)
-        if features is not None:
-            f = features if features.ndim == 2 else features[ci]
-            parts.append(f if all_finite else torch.where(fin3, f, torch.zeros_like(f)))
-        feats = torch.cat(parts, dim=-1)
-        with torch.no_grad():
-            bins = bin_gaussians(proj.means2d.detach().cpu().double().numpy(), proj.depths.detach().cpu().double().numpy(), proj.radii.cpu().numpy(), width, height, tile_size)
+        proj, col, feats, bins = _camera_inputs(scene, viewmats[ci], Ks[ci], width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled)
         if means.requires_grad and torch.is_grad_enabled():
             proj.means2d.retain_grad()
         if impl == "cpu":
-            out_f, out_a = _Composite.apply(proj.means2d, proj.conics, opac_s, feats, bins, width, height)
+            out_f, out_a = _Composite.apply(proj.means2d, proj.conics, scene.opacities, feats, bins, width, height)
         else:
-            out_f, out_a = composite_reference(proj.means2d, proj.conics, opac_s, feats, bins, width, height)
+            out_f, out_a = composite_reference(proj.means2d, proj.conics, scene.opacities, feats, bins, width, height)
         D = col.shape[-1]
         alpha = out_a[..., None]
         rgb = out_f[..., :D]

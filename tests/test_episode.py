@@ -133,3 +133,43 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
     assert sum(1 for s in steps if s.get("kind") == "view" and not s["success"]) == 24
     assert all(s["failure"] == "unreachable" for s in steps if s.get("kind") == "view")
     assert any("stopped with 4 of 6 views" in line for line in lines)
+
+
+def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path):
+    """A pick with no motion from where the arm is (the motion planner's answer) is set
+    aside before anything moves: no failed attempt, the planner picks again, the budget is
+    filled, and the count is reported."""
+    from air_embodied.world import CameraConfig, Failure, SimWorld, WorldConfig
+
+    class _Blocked(SimWorld):
+        """Turns down the first three picks after the initial views, as if every path
+        collided; records what it was asked to execute."""
+
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.turned_down, self.since_move, self.violations = [], [], 0
+
+        def plan_camera(self, c2w):
+            if len(self.turned_down) < 3:
+                self.turned_down.append(np.asarray(c2w).copy())
+                self.since_move.append(self.turned_down[-1])
+                return Failure.COLLISION, "every path collides (test)"
+            return super().plan_camera(c2w)
+
+        def move_camera(self, c2w):
+            self.violations += any(np.allclose(c2w, t) for t in self.since_move)  # asked to do what it turned down
+            self.since_move = []
+            return super().move_camera(c2w)
+
+    cfg = EpisodeConfig(object="tall_box", planner="uniform", views=7, profile="smoke")
+    world = _Blocked(WorldConfig(camera=CameraConfig(64, 64)))
+    ep = Episode(cfg, tmp_path, world=world, **QUIET)
+    try:
+        m = ep.run()
+    finally:
+        world.close()
+    assert m["n_views"] == 7 and m["failed_views"] == 0 and m["rejected_picks"] == 3
+    assert len(world.turned_down) == 3 and world.violations == 0
+    steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
+    rejected = [r for s in steps for r in s.get("rejected", [])]
+    assert len(rejected) == 3 and all(r["failure"] == "collision" for r in rejected)

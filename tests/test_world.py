@@ -298,3 +298,30 @@ def test_an_unreachable_trajectory_fails_cleanly_and_moves_nothing(world):
     wps[-1, :3, 3] = [2.0, 0.0, 0.3]
     r2 = world.execute_trajectory(wps)
     assert not r2.success and 0 < r2.waypoints_done < len(wps) and r2.failure is not None
+
+
+def test_plan_camera_answers_what_move_camera_does(world):
+    """The motion planner's query moves nothing and says what execution then does, from
+    more than one arm configuration."""
+    from air_embodied.geometry import sphere_poses
+
+    state = world.get_state()
+    c = world.object_pose()[:3, 3] + [0, 0, 0.08]
+    cands = np.concatenate([sphere_poses(c, r, 10, seed=5 + i) for i, r in enumerate((0.22, 0.35))])
+    outcomes = []
+    try:
+        for start in cands[world.reachable(cands)][:2]:
+            world.set_state(state)
+            assert world.move_camera(start).success
+            here = world.get_state()
+            for p in cands:
+                q = world.joints()
+                fail, detail = world.plan_camera(p)
+                np.testing.assert_array_equal(world.joints(), q)  # the query moves nothing
+                o = world.move_camera(p)
+                assert (fail is None) == o.success and fail == o.failure, (fail, detail, o.failure, o.detail)
+                outcomes.append(o.success)
+                world.set_state(here)
+    finally:
+        world.set_state(state)
+    assert any(outcomes) and not all(outcomes)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "n_views", "wall_s", "select_s_mean", "corrective_moves", "camera_error_mm_mean", "train_pose_error_mm_mean")
-HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "views", "wall (s)", "decision (s/step)", "corrective moves", "camera err (mm)", "trained-pose err (mm)")
+METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "rejected_picks", "n_views", "wall_s", "select_s_mean", "corrective_moves", "camera_error_mm_mean", "train_pose_error_mm_mean")
+HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "turned-down picks", "views", "wall (s)", "decision (s/step)", "corrective moves", "camera err (mm)", "trained-pose err (mm)")
 MM = ("accuracy", "completeness", "chamfer", "completeness_bottom")
 
 
@@ -154,7 +154,7 @@ def summarise(results: list[dict], out: Path, execution: dict | None = None) -> 
     (out / "results.md").write_text(
         f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; PSNR below: test views below the object's centre; "
         "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration error after a manipulation; motion: robot time; "
-        "failed views: picks that could not be executed (they cost no budget); views: views captured (the budget unless an episode stopped short); decision: planner time per pick; "
+        "failed views: picks whose execution failed (they cost no budget); turned-down picks: picks the motion planner found no path to from where the arm was, set aside before moving; views: views captured (the budget unless an episode stopped short); decision: planner time per pick; "
         "camera err: true camera position against the commanded pose, trained-pose err: the pose a view is trained with against the truth (ground truth, mean over the planner's views). "
         "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
         + (f"Ran as: {', '.join(f'{k} {v}' for k, v in execution.items())}.\n\n" if execution else "")

@@ -57,6 +57,7 @@ BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profil
 
 
 OBSERVED_OUTCOME = ("kind", "at_view", "executed", "outcome", "tilt_deg", "displacement_m", "registration_fitness")  # what planners may see of a manipulation
+MAX_REJECTED = 20  # picks per decision the motion planner may turn down before one is executed regardless
 MAX_CORRECTIONS = 2  # corrective moves per view, whatever a planner asks
 
 
@@ -122,6 +123,8 @@ class Episode:
         self.manip_left = cfg.manipulations
         self.cost = MotionCost()
         self.failed_views = 0
+        self.rejected_picks = 0
+        self.rejected = np.zeros(0, bool)  # per candidate, set with the candidates
         self.stop_reason: str | None = None
         self.t_start = time.perf_counter()
 
@@ -147,6 +150,8 @@ class Episode:
     def _move(self, c2w_world: np.ndarray) -> Observation:
         obs = self._journaled("capture", lambda: self.world.move_camera(c2w_world))
         self.cost = self.cost + obs.cost
+        if obs.success:
+            self.rejected[:] = False  # the arm has moved: what was out of reach may not be now
         return obs
 
     # ---------------------------------------------------------------- model
@@ -208,7 +213,7 @@ class Episode:
 
     @property
     def available(self) -> np.ndarray:
-        return self.reach & ~self.used & ~self.failed
+        return self.reach & ~self.used & ~self.failed & ~self.rejected
 
     def _context(self) -> PlanContext:
         s = self.p.score_resolution
@@ -262,6 +267,7 @@ class Episode:
         atomic_write(self.out / "candidates.json", json.dumps({"frame": "object", "c2w": self.candidates.tolist()}).encode())  # for the viewer
         self.used = np.zeros(len(self.candidates), bool)
         self.failed = np.zeros(len(self.candidates), bool)
+        self.rejected = np.zeros(len(self.candidates), bool)  # no motion from where the arm is now
         self._refresh_reach()
         if self.available.sum() < cfg.views - cfg.n_initial:
             raise EpisodeError(f"only {int(self.available.sum())} reachable candidate views for a budget of {cfg.views - cfg.n_initial} more")
@@ -285,6 +291,9 @@ class Episode:
                 break
             attempts += 1
             res = self._journaled("plan", self._select)
+            for r in res.get("rejected", []):  # also when the plan was replayed from the journal
+                self.rejected[r["candidate"]] = True
+            self.rejected_picks += len(res.get("rejected", []))
             if res["note"]:
                 self.log(f"  {cfg.planner}: {res['note']}")
             if not res["actions"]:
@@ -305,17 +314,36 @@ class Episode:
         return self.finish()
 
     def _select(self) -> dict:
+        """The planner's pick, checked by the motion planner from where the arm is now (what
+        execution checks): a candidate view with no collision-free motion from here is
+        set aside until the arm next moves, and the planner picks again."""
         t0 = time.perf_counter()
-        actions = self.planner.select(self._context(), k=1)
-        note, self.planner.note = self.planner.note, ""
-        scores, self.planner.scores = self.planner.scores, None
-        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": note, "scores": scores}
+        rejected: list[dict] = []
+        while True:
+            actions = self.planner.select(self._context(), k=1)
+            note, self.planner.note = self.planner.note, ""
+            scores, self.planner.scores = self.planner.scores, None
+            a = actions[0] if actions else None
+            if not isinstance(a, ViewAction) or a.candidate is None or len(rejected) >= MAX_REJECTED:
+                break
+            fail, detail = self.world.plan_camera(self.T_wo @ a.c2w)
+            if fail is None:
+                break
+            rejected.append({"candidate": a.candidate, "failure": fail.value, "detail": detail})
+            self.rejected[a.candidate] = True
+            self.log(f"  {self.cfg.planner}: candidate {a.candidate} has no motion from here ({fail.value}: {detail}); it picks again")
+            if not self.available.any():
+                actions, note = [], "no candidate view can be reached from where the arm is"
+                break
+        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": note, "scores": scores, "rejected": rejected}
 
     def _take_view(self, a: ViewAction, plan: dict) -> None:
         c2w_world = self.T_wo @ a.c2w
         obs = self._move(c2w_world)
         rec = {"kind": "view", "candidate": a.candidate, "score": a.score, "select_s": plan["select_s"], "note": plan["note"], "requested": c2w_world.tolist(),
                "success": obs.success, "failure": obs.failure.value if obs.failure else None, "detail": obs.detail, "cost": obs.cost.as_dict()}
+        if plan.get("rejected"):
+            rec["rejected"] = plan["rejected"]  # picks the motion planner turned down first (not executed)
         if plan.get("scores") is not None:  # every candidate's score (None: not scored), for the viewer
             rec["candidate_scores"] = [float(x) if np.isfinite(x) else None for x in plan["scores"]]
         if not obs.success:
@@ -367,6 +395,8 @@ class Episode:
     def _manipulate(self, a: ManipulationAction, plan: dict) -> None:
         cfg = self.cfg
         rec = {"kind": "manipulation", "manipulation": a.kind, "reason": a.reason, "select_s": plan["select_s"], "at_view": len(self.views), "waypoints": np.asarray(a.waypoints).tolist()}
+        if plan.get("rejected"):
+            rec["rejected"] = plan["rejected"]
         if self.manip_left <= 0:
             self._add_step({**rec, "success": False, "detail": "refused: the manipulation budget is spent"})
             return
@@ -458,7 +488,7 @@ class Episode:
         metrics = {
             "object": cfg.object, "planner": cfg.planner, "seed": cfg.seed, "profile": cfg.profile, **m,
             "acr": average_contribution_rate([s["psnr"] for s in curve]), "acr_measure": "psnr on the curve test views",
-            "n_views": len(self.views), "n_gaussians": len(trainer.gaussians), "failed_views": self.failed_views,
+            "n_views": len(self.views), "n_gaussians": len(trainer.gaussians), "failed_views": self.failed_views, "rejected_picks": self.rejected_picks,
             "stop_reason": self.stop_reason,
             "manipulations": self.manipulations,
             "registration_error_mm": max((mv["registration_error_mm"] for mv in reg), default=None),

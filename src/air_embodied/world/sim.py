@@ -369,6 +369,32 @@ class SimWorld:
                     return [w, q], None
         return None, first_hit
 
+    def _camera_path(self, c2w: np.ndarray) -> tuple[list[np.ndarray] | None, Failure | None, str]:
+        """The configurations ``move_camera`` would drive through to reach ``c2w`` from the
+        current joints, or (None, why not, detail)."""
+        err = check_rigid(c2w, "camera pose")
+        if err:
+            return None, Failure.INVALID, err
+        if c2w[2, 3] < 0.02:
+            return None, Failure.UNREACHABLE, f"camera height {c2w[2, 3]:.3f} m is at or below the table"
+        q_now = self.joints()
+        sols, fail, detail = self._solutions(c2w @ np.linalg.inv(self.T_site_cam), q_now)
+        if not sols:
+            return None, fail, detail
+        path, hit = self._free_path(q_now, sols)
+        if path is None:
+            return None, Failure.COLLISION, f"every path collides ({hit})"
+        return path, None, ""
+
+    def plan_camera(self, c2w: np.ndarray) -> tuple[Failure | None, str]:
+        """Would ``move_camera(c2w)`` find a collision-free motion from where the arm is
+        now? (None, "") if so, else (why not, detail). Moves nothing: the motion
+        planner's query a real robot makes before it moves (same IK starts and path
+        checks as ``move_camera``, so the answer is the one execution would give)."""
+        self._require()
+        _, fail, detail = self._camera_path(np.asarray(c2w, dtype=np.float64))
+        return fail, detail
+
     def move_camera(self, c2w: np.ndarray) -> Observation:
         """Move the wrist camera to ``c2w`` (OpenCV camera-to-world) and capture.
 
@@ -379,19 +405,10 @@ class SimWorld:
         self._require()
         t0 = time.perf_counter()
         c2w = np.asarray(c2w, dtype=np.float64)
-        err = check_rigid(c2w, "camera pose")
-        if err:
-            return Observation(success=False, c2w_commanded=c2w, failure=Failure.INVALID, detail=err)
-        if c2w[2, 3] < 0.02:
-            return Observation(success=False, c2w_commanded=c2w, failure=Failure.UNREACHABLE, detail=f"camera height {c2w[2, 3]:.3f} m is at or below the table")
-        q_now = self.joints()
-        sols, fail, detail = self._solutions(c2w @ np.linalg.inv(self.T_site_cam), q_now)
-        if not sols:
+        path, fail, detail = self._camera_path(c2w)
+        if path is None:
             return Observation(success=False, c2w_commanded=c2w, failure=fail, detail=detail)
         t_ik = time.perf_counter()
-        path, hit = self._free_path(q_now, sols)
-        if path is None:
-            return Observation(success=False, c2w_commanded=c2w, failure=Failure.COLLISION, detail=f"every path collides ({hit})")
         obj_before = self._object_pose()
         cost = MotionCost()
         for w in path:

@@ -325,3 +325,23 @@ def test_plan_camera_answers_what_move_camera_does(world):
     finally:
         world.set_state(state)
     assert any(outcomes) and not all(outcomes)
+
+
+def test_an_object_displaced_during_a_motion_is_reported():
+    """``object_moved`` is the object's true displacement over the motion (here it is set
+    sliding as the arm starts, and topples); an undisturbed motion reports 0."""
+    w = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))
+    try:
+        w.reset("tall_box")
+        c, poses = _views(w)
+        quiet = w.move_camera(poses[1])
+        assert quiet.success and quiet.object_moved == 0.0
+        before = w.object_pose()
+        dof = w.m.joint("object_joint").dofadr[0]
+        w.d.qvel[dof : dof + 3] = [0.6, 0.0, 0.0]
+        o = w.move_camera(poses[0])
+        moved = float(np.linalg.norm(w.object_pose()[:3, 3] - before[:3, 3]))
+        assert o.success and moved > 0.01
+        assert o.object_moved == pytest.approx(moved, abs=1e-9) and f"{moved * 1000:.0f} mm" in o.detail
+    finally:
+        w.close()

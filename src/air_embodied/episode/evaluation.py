@@ -52,6 +52,7 @@ class Evaluation:
         self.below = self.test_poses[:, 2, 3] < self.center[2]
         self.curve_idx = np.linspace(0, len(self.test_poses) - 1, profile.curve_views).round().astype(int)
         self.gt = world.render_object_only(self.test_poses)
+        self.background = tuple(world.cfg.background)  # of the ground-truth renders; the model is composited over it too
         down = self.gt_mesh.face_normals[:, 2] < BOTTOM_NORMAL_Z
         self.bottom_points = self._sample_faces(np.flatnonzero(down), 20_000)
 

@@ -177,7 +177,7 @@ class Episode:
             self._add_step(e["result"])
             return
         trained = self.model.train(new, self.radius, progress=self.progress)
-        rec = {**rec, "n_views": len(self.views), **trained, **self.eval.curve_quality(self.model.render)}
+        rec = {**rec, "n_views": len(self.views), **trained, **self.eval.curve_quality(self._render_for_evaluation)}
         self.journal.append("step", {"result": rec, **self._snapshot()})
         self._add_step(rec)
 
@@ -227,6 +227,10 @@ class Episode:
             last_manipulation={k: v for k, v in self.manipulations[-1].items() if k in OBSERVED_OUTCOME} if self.manipulations else None,
             reperception_views=self.cfg.reperception_views,
         )
+
+    def _render_for_evaluation(self, c2w: np.ndarray):
+        """The model over the ground-truth renders' background, whatever it was trained on."""
+        return self.model.render(c2w, background=self.eval.background)
 
     def _record_estimate(self, kind: str, **extra) -> None:
         self.estimates.append({"kind": kind, "n_views": len(self.views), "T_world_object": self.T_wo.tolist(), "object": self.estimate.summary(), **extra})
@@ -482,7 +486,7 @@ class Episode:
     def finish(self) -> dict:
         cfg = self.cfg
         trainer = self._ensure_trainer()
-        m, renders, mesh = self.eval.final(self.model.render, self.K, self.log)
+        m, renders, mesh = self.eval.final(self._render_for_evaluation, self.K, self.log)
         curve = [s for s in self.steps if "psnr" in s]
         reg = [mv for mv in self.manipulations if "registration_error_mm" in mv]
         metrics = {

@@ -94,9 +94,13 @@ class Reconstruction:
         self.units += 1
         self._stale = True
 
-    def render(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rgb [H,W,3], depth [H,W], alpha [H,W]) of the current model at the capture resolution."""
+    def render(self, c2w: np.ndarray, background: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb [H,W,3], depth [H,W], alpha [H,W]) of the current model at the capture
+        resolution; rgb over ``background`` (None: the training background)."""
         res = self.p.resolution
         with torch.no_grad():
             out = self.trainer.render(torch.as_tensor(c2w), torch.as_tensor(self.K, dtype=torch.float32), res, res, depth=True)
-        return out.colors[0].numpy(), out.depths[0, ..., 0].numpy(), out.alphas[0, ..., 0].numpy()
+        rgb, alpha = out.colors[0].numpy(), out.alphas[0].numpy()
+        if background is not None:
+            rgb = rgb + (1.0 - alpha) * (np.asarray(background, np.float32) - np.asarray(self.trainer.cfg.background, np.float32))
+        return rgb, out.depths[0, ..., 0].numpy(), alpha[..., 0]

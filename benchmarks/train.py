@@ -2,7 +2,7 @@
 captured dataset (the protocol of the OpenSplat comparison).
 
     python benchmarks/train.py [--size 128] [--gaussians 10000] [--iters 300] [--json FILE]
-    python benchmarks/train.py --dataset DIR --gaussians 5000 30000 [--iters 300]
+    python benchmarks/train.py --dataset DIR --gaussians 5000 30000 [--iters 300] [--densify 100]
 
 Synthetic: Gaussians on a 10 cm sphere with a smooth colour pattern, rendered from 20
 cameras (4 held out). The model starts from the ground truth perturbed (``tests/helpers.perturbed``:
@@ -37,6 +37,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset", help="an `air-embodied capture` folder instead of the synthetic sphere")
     ap.add_argument("--iters", type=int, default=300)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--densify", type=int, default=0, help="--dataset: run 3DGS density control every N iterations and report, per round, how many Gaussians pass the gradient threshold against the growth cap")
     ap.add_argument("--projection", choices=["compiled", "both"], default="compiled", help="both: also train with the torch projection in the CPU backend (before/after, one run)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -90,7 +91,8 @@ def _dataset(args, n_points: int) -> dict:
             cols.append(f.rgb[sel])
     pts, cols = np.concatenate(pts), np.concatenate(cols)
     pick = np.random.default_rng(0).choice(len(pts), n_points, replace=len(pts) < n_points)
-    tr = Trainer(from_points(pts[pick], cols[pick], sh_degree=3, opacity=0.1), TrainConfig(mask_weight=0.0, depth_weight=0.0, flatten_weight=0.0))
+    dens = {"densify_every": args.densify} if args.densify else {}
+    tr = Trainer(from_points(pts[pick], cols[pick], sh_degree=3, opacity=0.1), TrainConfig(mask_weight=0.0, depth_weight=0.0, flatten_weight=0.0, **dens))
     tr.add_views(train)
     tr.train(10)
     t0 = time.perf_counter()
@@ -102,6 +104,10 @@ def _dataset(args, n_points: int) -> dict:
     rec = {"dataset": args.dataset, "size": [W, H], "n_gaussians": len(tr.gaussians), "train_views": len(train), "iters": args.iters, "it_per_s": args.iters / dt,
            "held_out_psnr": float(p), "peak_rss_mb": _peak_mb(), "threads": args.threads}
     print(f"{W}x{H}, {rec['n_gaussians']} Gaussians, {len(train)} views: {rec['it_per_s']:.1f} it/s, peak RSS {rec['peak_rss_mb']:.0f} MB, held-out PSNR {p:.2f} dB", flush=True)
+    if tr.density_log:
+        rec["density"] = tr.density_log
+        for d in tr.density_log:
+            print(f"  step {d['step']}: {d['above_threshold']} of {d['n_before']} above the gradient threshold, room {d['room']}; cloned {d['cloned']}, split {d['split']}, pruned {d['pruned']} -> {d['n']}")
     return rec
 
 

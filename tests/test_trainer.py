@@ -78,6 +78,8 @@ def test_density_control_respects_caps_and_splits_sample_the_parent(scene):
     res = tr.densify_and_prune()
     assert res["cloned"] == 20  # the cap: max_gaussians - n
     assert res["pruned"] == 7
+    assert res["above_threshold"] == n - 1 and res["room"] == 20 and res["n_before"] == n  # gradient 0 is below 2e-4
+    assert tr.density_log == [res]
     assert len(tr.gaussians) == n + 20 - 7
     # a clone duplicates its parent exactly; the optimiser state follows the new tensors
     assert torch.equal(tr.gaussians.means[-20:], gt.means[n - 20 :])

@@ -106,6 +106,7 @@ class Trainer:
             scene_scale = float((means - means.mean(0)).norm(dim=-1).max()) if len(gaussians) > 1 else 1.0
         self.scene_scale = max(scene_scale, 1e-3)
         self.gen = torch.Generator().manual_seed(self.cfg.seed)
+        self.density_log: list[dict] = []  # one record per densify_and_prune round (not checkpointed)
         self.g = Gaussians(**{k: v.detach().clone().requires_grad_(True) for k, v in gaussians.params().items()})
         self._make_optimizer()
         self._reset_stats()
@@ -252,6 +253,7 @@ class Trainer:
         avg = self.grad_accum / self.grad_count.clamp_min(1)
         scales = torch.exp(g.scales).max(dim=-1).values
         grow = avg >= c.densify_grad
+        above = int(grow.sum())
         room = min(max(c.max_gaussians - n, 0), max(int(c.densify_max_growth * n), 1))
         if int(grow.sum()) > room:  # keep the highest-gradient candidates within the caps
             idx = torch.argsort(avg, descending=True, stable=True)[:room]
@@ -284,7 +286,9 @@ class Trainer:
         if int(keep.sum()) + len(new["means"]) == 0:  # never prune to nothing
             keep = ~split
         self._rebuild(keep, new)
-        return {"cloned": int(clone.sum()), "split": int(split.sum()), "pruned": int((prune & ~split).sum()), "n": len(self.g)}
+        rec = {"step": self.step, "n_before": n, "above_threshold": above, "room": room, "cloned": int(clone.sum()), "split": int(split.sum()), "pruned": int((prune & ~split).sum()), "n": len(self.g)}
+        self.density_log.append(rec)
+        return rec
 
     def _rebuild(self, keep: Tensor, new: dict[str, Tensor]) -> None:
         """Replace parameters by ``old[keep] ++ new`` and carry Adam's moments along."""

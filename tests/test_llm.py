@@ -113,3 +113,45 @@ def test_fuzzed_replies_never_crash_execute_or_move_out_of_bounds(seed):
     finally:
         fuzz._AUDIT["active"] = False
     assert fuzz._AUDIT["hits"]
+
+
+def _png_url(seed: int) -> str:
+    from air_embodied.agent.llm import image_url
+
+    return image_url(np.random.default_rng(seed).random((48, 48, 3)).astype(np.float32))
+
+
+@pytest.mark.llm
+def test_an_image_reaches_the_vision_model(vlm_server):
+    """The tiny random-weight VLM (tests/data/tiny_vlm) takes our data-URL images: the
+    request is accepted, the image adds its tokens to the prompt, and the reply depends on
+    the image's content (greedy decoding: the same image gives the same reply)."""
+    from openai import OpenAI
+
+    c = OpenAI(base_url=vlm_server, api_key="none")
+
+    def ask(content):
+        r = c.chat.completions.create(model="tiny-vlm", max_tokens=8, temperature=0, seed=0, messages=[{"role": "user", "content": content}])
+        return r.choices[0].message.content, r.usage.prompt_tokens
+
+    text, n_text = ask("describe the object")
+    replies = [ask([{"type": "text", "text": "describe the object"}, {"type": "image_url", "image_url": {"url": _png_url(s)}}]) for s in (0, 1, 2, 0)]
+    assert all(n > n_text for _, n in replies)  # the image's tokens are in the prompt
+    assert len({r for r, _ in replies[:3]}) > 1  # different images, different replies
+    assert replies[3][0] == replies[0][0]
+
+
+@pytest.mark.llm
+def test_the_reasoner_sends_images_and_validates_the_reply(vlm_server):
+    r = OpenAIReasoner(LLMConfig(model="tiny-vlm", base_url=vlm_server, max_tokens=200, vision=True, max_fixes=1))
+    imgs = [np.random.default_rng(s).random((48, 48, 3)).astype(np.float32) for s in (0, 1)]
+    u = r.decide(_situation(), images=imgs)
+    assert isinstance(u, Understanding)
+    first = r.transcript[0]
+    assert first["event"] == "request"
+    parts = first["messages"][-1]["content"]
+    assert [p["type"] for p in parts] == ["text", "image_url", "image_url"] and all("sha256" in p for p in parts[1:])  # logged by hash, not by pixels
+    assert not any(e["event"] == "fallback" and "endpoint failed" in e["reason"] for e in r.transcript)  # the server took the images
+    assert r.transcript[-1]["event"] in ("validated", "fallback")
+    if r.transcript[-1]["event"] == "fallback":  # noise from random weights: refused with the validation error as the reason
+        assert "invalid replies" in r.transcript[-1]["reason"]

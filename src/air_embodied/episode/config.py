@@ -23,12 +23,12 @@ class Profile:
     score_resolution: int  # image side for planner scoring renders
     tsdf_voxel: float  # m
     sh_degree: int = 1
-    fisher_samples: int = 2
+    fisher_samples: int = 64  # FisherRF's Hutchinson probes on CUDA (the CPU diagonal is exact): ~1% error per score, BENCHMARKS.md
 
 
 PROFILES = {
-    "smoke": Profile("smoke", resolution=64, init_iters=150, iters_per_view=25, n_candidates=24, init_points=1500, grow_points=300, grow_dist=0.004, n_test_views=24, curve_views=6, score_resolution=32, tsdf_voxel=0.004, sh_degree=0, fisher_samples=1),
-    "default": Profile("default", resolution=128, init_iters=600, iters_per_view=150, n_candidates=80, init_points=5000, grow_points=1500, grow_dist=0.003, n_test_views=120, curve_views=12, score_resolution=64, tsdf_voxel=0.002, sh_degree=1, fisher_samples=2),
+    "smoke": Profile("smoke", resolution=64, init_iters=150, iters_per_view=25, n_candidates=24, init_points=1500, grow_points=300, grow_dist=0.004, n_test_views=24, curve_views=6, score_resolution=32, tsdf_voxel=0.004, sh_degree=0, fisher_samples=16),
+    "default": Profile("default", resolution=128, init_iters=600, iters_per_view=150, n_candidates=80, init_points=5000, grow_points=1500, grow_dist=0.003, n_test_views=120, curve_views=12, score_resolution=64, tsdf_voxel=0.002, sh_degree=1, fisher_samples=64),
 }
 
 

@@ -38,7 +38,7 @@ from torch import Tensor
 
 from .gaussians import PARAM_NAMES, Gaussians
 from .kernel import composite_fisher, composite_forward
-from .rasterize import _camera_inputs, _sanitise, rasterization
+from .rasterize import camera_inputs, rasterization, sanitise
 
 FISHERRF_PARAMS = ("means", "scales", "opacities", "sh0", "shN")
 """FisherRF's default set: every parameter but the rotations (``--filter_out_grad rotation``)."""
@@ -72,8 +72,9 @@ def _chain_activation(H: dict[str, Tensor], leaves: dict[str, Tensor], activatio
 
 def _exact(leaves, params, sh_degree, vm: Tensor, K: Tensor, width: int, height: int, background: Tensor) -> dict[str, Tensor]:
     colors = torch.cat([leaves["sh0"], leaves["shN"]], 1)
-    s = _sanitise(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], colors, None, sh_degree)
-    proj, col, feats, bins = _camera_inputs(s, vm, K, width, height, 0, 0.01, 1e10, 0.3, False, False, 16, True)
+    s = sanitise(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], colors, None, sh_degree)
+    # rasterization's defaults (near 0.01 m, far 1e10, eps2d 0.3 px², 16 px tiles), RGB only
+    proj, col, _, bins = camera_inputs(s, vm, K, width, height, ci=0, near_plane=0.01, far_plane=1e10, eps2d=0.3, render_depth=False, render_normals=False, tile_size=16, compiled=True)
     y = torch.cat([proj.means2d, proj.conics, s.opacities[:, None], col], 1)  # [N, 9]: the kernel's inputs
     inputs = [leaves[k] for k in params]
     rows: list[list[Tensor]] = []  # rows[a][i]: d y[:, a] / d param_i, per Gaussian

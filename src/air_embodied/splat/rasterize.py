@@ -144,10 +144,9 @@ def _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degr
     return ok
 
 
-
 @dataclass
-class _Sanitised:
-    """Inputs of ``rasterization`` with non-finite Gaussians replaced by harmless ones
+class Sanitised:
+    """(Package-internal; ``fisher.py`` shares it.) Inputs of ``rasterization`` with non-finite Gaussians replaced by harmless ones
     that ``finite`` = False then culls (the tensors are the inputs themselves when all
     are finite, so the autograd graph has no sanitising ops)."""
 
@@ -162,21 +161,21 @@ class _Sanitised:
     all_finite: bool
 
 
-def _sanitise(means, quats, scales, opacities, colors, features, sh_degree) -> _Sanitised:
+def sanitise(means, quats, scales, opacities, colors, features, sh_degree) -> Sanitised:
     finite = _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degree)
     all_finite = bool(finite.all())
     fin3 = finite[:, None]
-    if all_finite:
+    if all_finite:  # the common case: no sanitising ops in the autograd graph
         means_s, quats_s, scales_s, opac_s = means, quats, scales, opacities.clamp(0.0, 1.0)
-    else:
+    else:  # replace bad Gaussians by harmless ones that finite=False then culls
         means_s = torch.where(fin3, means, torch.zeros_like(means))
         quats_s = torch.where(fin3, quats, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype))
         scales_s = torch.where(fin3, scales, torch.full_like(scales, 1e-3))
         opac_s = torch.where(finite, opacities, torch.zeros_like(opacities)).clamp(0.0, 1.0)
-    return _Sanitised(means_s, quat_to_rotmat(quats_s), scales_s, opac_s, colors, features, sh_degree, finite, all_finite)
+    return Sanitised(means_s, quat_to_rotmat(quats_s), scales_s, opac_s, colors, features, sh_degree, finite, all_finite)
 
 
-def _camera_inputs(s: _Sanitised, viewmat, K, width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled):
+def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled):
     """Everything the compositing kernel needs for camera ``ci``: the projection, the
     colours [N,D], the blended channels [N,D(+1)(+3)(+F)] and the tile bins."""
     fin3 = s.finite[:, None]
@@ -260,14 +259,14 @@ def rasterization(
             render_normals=render_normals, tile_size=tile_size,
         )
 
-    scene = _sanitise(means, quats, scales, opacities, colors, features, sh_degree)
+    scene = sanitise(means, quats, scales, opacities, colors, features, sh_degree)
     C = viewmats.shape[0]
     outs_c, outs_a, outs_d, outs_n, outs_f = [], [], [], [], []
     meta: dict = {"means2d": [], "radii": [], "depths": []}
     # the compiled projection gives the camera no gradient: camera-pose optimisation goes through autograd
     compiled = impl == "cpu" and not (viewmats.requires_grad and torch.is_grad_enabled())
     for ci in range(C):
-        proj, col, feats, bins = _camera_inputs(scene, viewmats[ci], Ks[ci], width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled)
+        proj, col, feats, bins = camera_inputs(scene, viewmats[ci], Ks[ci], width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled)
         if means.requires_grad and torch.is_grad_enabled():
             proj.means2d.retain_grad()
         if impl == "cpu":

@@ -318,6 +318,7 @@ def test_plan_camera_answers_what_move_camera_does(world):
                 q = world.joints()
                 fail, detail = world.plan_camera(p)
                 np.testing.assert_array_equal(world.joints(), q)  # the query moves nothing
+                world._last_plan = None  # solve again: the answer must not depend on the kept one
                 o = world.move_camera(p)
                 assert (fail is None) == o.success and fail == o.failure, (fail, detail, o.failure, o.detail)
                 outcomes.append(o.success)

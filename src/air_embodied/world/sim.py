@@ -166,6 +166,7 @@ class SimWorld:
         self._renderer = _renderer(m, c.camera)
         self._obj_scene = None
         self._via = None
+        self._last_plan = None  # (pose and state, answer) of the last motion query
 
     def _require(self) -> None:
         if self.m is None:
@@ -371,7 +372,16 @@ class SimWorld:
 
     def _camera_path(self, c2w: np.ndarray) -> tuple[list[np.ndarray] | None, Failure | None, str]:
         """The configurations ``move_camera`` would drive through to reach ``c2w`` from the
-        current joints, or (None, why not, detail)."""
+        current joints, or (None, why not, detail). The last answer is kept for the same
+        pose and state (``plan_camera`` then ``move_camera`` solve once)."""
+        key = (c2w.tobytes(), self.d.qpos.tobytes())
+        if self._last_plan is not None and self._last_plan[0] == key:
+            return self._last_plan[1]
+        ans = self._plan_path(c2w)
+        self._last_plan = (key, ans)
+        return ans
+
+    def _plan_path(self, c2w: np.ndarray) -> tuple[list[np.ndarray] | None, Failure | None, str]:
         err = check_rigid(c2w, "camera pose")
         if err:
             return None, Failure.INVALID, err

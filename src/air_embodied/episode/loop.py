@@ -323,9 +323,13 @@ class Episode:
         set aside until the arm next moves, and the planner picks again."""
         t0 = time.perf_counter()
         rejected: list[dict] = []
+        notes: list[str] = []
         while True:
             actions = self.planner.select(self._context(), k=1)
-            note, self.planner.note = self.planner.note, ""
+            if self.planner.note:  # every pick's note counts, a turned-down pick's too
+                notes.append(self.planner.note)
+            self.planner.note = ""
+            note = "; ".join(dict.fromkeys(notes))
             scores, self.planner.scores = self.planner.scores, None
             a = actions[0] if actions else None
             if not isinstance(a, ViewAction) or a.candidate is None or len(rejected) >= MAX_REJECTED:
@@ -337,7 +341,7 @@ class Episode:
             self.rejected[a.candidate] = True
             self.log(f"  {self.cfg.planner}: candidate {a.candidate} has no motion from here ({fail.value}: {detail}); it picks again")
             if not self.available.any():
-                actions, note = [], "no candidate view can be reached from where the arm is"
+                actions, note = [], "; ".join(dict.fromkeys(notes + ["no candidate view can be reached from where the arm is"]))
                 break
         return {"actions": actions, "select_s": time.perf_counter() - t0, "note": note, "scores": scores, "rejected": rejected}
 

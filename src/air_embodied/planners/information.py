@@ -56,7 +56,7 @@ class FisherRFPlanner(Planner):
 
     name = "fisherrf"
 
-    def __init__(self, lam: float = 1e-6, relative: bool = False, params: Sequence[str] = FISHERRF_PARAMS, method: Method | None = None, n_samples: int = 16, activation: Activation = "exact", seed: int = 0) -> None:
+    def __init__(self, lam: float = 1e-6, relative: bool = False, params: Sequence[str] = FISHERRF_PARAMS, method: Method | None = None, n_samples: int = 64, activation: Activation = "exact", seed: int = 0) -> None:
         if lam < 0:
             raise ValueError(f"fisherrf: lam must be >= 0, got {lam}")
         self.lam = lam

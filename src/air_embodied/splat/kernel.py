@@ -3,7 +3,9 @@
 One thread per 16x16 tile (``prange``); each tile first gathers its Gaussians into
 contiguous local arrays. The backward pass writes each tile's gradient into its own rows
 of a per-intersection buffer, reduced afterwards in a fixed order, so results are
-bit-identical run to run whatever the thread count.
+bit-identical run to run whatever the thread count. The backward walk hands each
+(pixel, Gaussian) gradient to a sink: its sum for training (``composite_backward``), the
+sum of its outer products for the Fisher diagonal (``composite_fisher``).
 
 Numerics (gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.999,
 o exp(-sigma)), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the

@@ -50,7 +50,7 @@ def _probe_planner(probes: list[int], records: list[dict]):
     import torch
 
     from air_embodied.planners.base import register
-    from air_embodied.planners.information import FisherRFPlanner
+    from air_embodied.planners.information import FisherRFPlanner, expected_information_gain
     from air_embodied.splat.fisher import fisher_diagonal
     from air_embodied.splat.gaussians import PARAM_NAMES
 
@@ -84,9 +84,7 @@ def _probe_planner(probes: list[int], records: list[dict]):
 
             def scores(diags, lam_rel=None, lam=1e-6):
                 tr = torch.stack(diags[:nv]).sum(0)
-                lam = lam_rel * float(tr.mean()) if lam_rel else lam
-                inv = 1.0 / (tr + lam + 1e-30)
-                return np.array([float((h * inv).sum()) for h in diags[nv:]])
+                return expected_information_gain(tr, diags[nv:], lam_rel * float(tr.mean()) if lam_rel else lam)
 
             default_params = list(self.params)
             variants = {

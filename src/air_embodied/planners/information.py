@@ -42,6 +42,13 @@ class UncertaintyFootprintPlanner(UncertaintyPlanner):
         super().__init__(config or UncertaintyConfig(normalise="footprint"))
 
 
+def expected_information_gain(H_train: torch.Tensor, H_cands: list[torch.Tensor], lam: float) -> np.ndarray:
+    """FisherRF's acquisition of each candidate: sum(H_cand / (H_train + lambda)), all
+    diagonals flat [P]."""
+    inv = 1.0 / (H_train + lam + 1e-30)
+    return np.array([float((h * inv).sum()) for h in H_cands])
+
+
 @register
 class FisherRFPlanner(Planner):
     """FisherRF's acquisition: the candidate maximising sum(H_cand / (H_train + lambda)),
@@ -80,11 +87,9 @@ class FisherRFPlanner(Planner):
         out: list[ViewAction] = []
         for _ in range(min(k, len(avail))):
             lam = self.lam * float(H_train.mean()) if self.relative else self.lam
-            inv = 1.0 / (H_train + lam + 1e-30)
+            left = [i for i in H_cand if all(a.candidate != i for a in out)]
             scores = np.full(len(ctx.candidates), -np.inf)
-            for i, h in H_cand.items():
-                if all(a.candidate != i for a in out):
-                    scores[i] = float((h * inv).sum())
+            scores[left] = expected_information_gain(H_train, [H_cand[i] for i in left], lam)
             if not out:
                 self.scores = scores
             i = int(np.argmax(scores))

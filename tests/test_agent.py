@@ -79,12 +79,16 @@ def _estimate(name: str):
     return estimate_from_points(pts, np.full_like(pts, 0.5), support_z=0.0)
 
 
-def _situation(est, omega: dict[str, float], observable=lambda d: d[2] > -0.5, **kw) -> Situation:
+def _situation(est, omega: dict[str, float], observable=lambda d: d[2] > -0.5, seen: dict[str, float] | None = None, **kw) -> Situation:
+    """A standing object: every region 20 deg from a view taken, the contact face 100 deg
+    (views are above the table), unless ``seen`` says otherwise."""
     from air_embodied.agent.mapping import region_directions
 
+    seen = {"contact": 100.0, **(seen or {})}
     names, dirs = region_directions()
-    regions = [{"name": n, "direction": d.tolist(), "omega": omega.get(n, 0.05), "observable": bool(observable(d)), "n_samples": 2, "contact": False} for n, d in zip(names, dirs)]
-    regions.append({"name": "contact", "direction": [0.0, 0.0, -1.0], "omega": omega.get("contact", 0.05), "observable": False, "n_samples": 2, "contact": True})
+    regions = [{"name": n, "direction": d.tolist(), "omega": omega.get(n, 0.05), "observable": bool(observable(d)), "n_samples": 2, "seen_deg": seen.get(n, 20.0), "contact": False}
+               for n, d in zip(names, dirs)]
+    regions.append({"name": "contact", "direction": [0.0, 0.0, -1.0], "omega": omega.get("contact", 0.05), "observable": False, "n_samples": 2, "seen_deg": seen["contact"], "contact": True})
     ok, why = can_topple(est)
     base = dict(regions=regions, height=est.height, footprint=est.footprint, can_topple=ok, topple_why=why, views_taken=10, views_total=20, manipulations_left=2,
                 manipulation_allowed=True, reperception_views=3, kappa_r=0.3, kappa_m=0.1, n_taken=10)
@@ -109,13 +113,30 @@ def test_an_unseen_side_gets_views_toward_it():
     np.testing.assert_allclose(u.targets[0].direction, [0, 1, 0], atol=1e-9)
 
 
+def test_a_flat_map_sends_views_to_the_regions_farthest_from_the_views_taken():
+    est = _estimate("block")
+    flat = {n: 0.04 for n in ("+x", "-x", "+y", "-y", "+x+y", "-x-y")}
+    u = RuleReasoner().decide(_situation(est, flat, seen={"+x": 5.0, "-x": 80.0, "+y": 10.0, "-y": 60.0, "+x+y": 3.0, "-x-y": 2.0}, views_taken=6))
+    assert u.decision == "views" and [t.region for t in u.targets] == ["-x", "-y"]
+    # a clearly more uncertain region still wins over a slightly less viewed one
+    u = RuleReasoner().decide(_situation(est, {**flat, "+y": 0.5}, seen={"+x": 5.0, "-x": 80.0, "+y": 40.0, "-y": 60.0}, views_taken=6))
+    assert u.targets[0].region == "+y"
+
+
 def test_low_uncertainty_everywhere_stops_early_and_early_knock_waits():
     est = _estimate("tall_box")
-    low = _situation(est, {}, observable=lambda d: True)
+    low = _situation(est, {}, observable=lambda d: True, seen={"contact": 20.0})  # the bottom was seen (after a knock-over)
     for r in low.regions:
         r["omega"] = 0.01
     u = RuleReasoner().decide(low)
     assert u.decision == "stop" and "below" in u.reason
+    # a contact face no view has come near counts as hidden even where the map reads it low
+    for r in low.regions:
+        if r["contact"]:
+            r["seen_deg"] = 100.0
+    low.views_taken = 12
+    u = RuleReasoner().decide(low)
+    assert u.decision == "manipulation" and "never seen" in u.reason
     # before half the budget is spent the standing object is viewed first
     u = RuleReasoner().decide(_situation(est, {"contact": 0.8, "+x": 0.4}, views_taken=5))
     assert u.decision == "views"
@@ -179,9 +200,7 @@ def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
     c = world.object_pose()[:3, 3] + [0, 0, 0.06]
     pts = np.random.default_rng(0).normal(size=(2000, 3)) * 0.03 + c
     g = from_points(pts, np.full_like(pts, 0.5), sh_degree=0, opacity=0.3)
-    K = world.cfg.camera.K * (32 / world.cfg.camera.width)
-    K[2, 2] = 1
-    state = build_map(g, c, 0.1, K, np.eye(4), world.reachable, 0.0, MapConfig())
+    state = build_map(g, c, 0.1, np.eye(4), world.reachable, 0.0, MapConfig())
     for d in ([0.0, -0.6, 0.8], [-0.7, 0.0, 0.7], [0.5, 0.7, 0.5]):
         u = np.asarray(d) / np.linalg.norm(d)
         vps, notes = synthesize_views(state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), world.joint_distance, 0.0, ViewConfig(), (0.2, 0.4))

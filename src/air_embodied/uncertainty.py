@@ -9,10 +9,13 @@ channels. With a background bin holding 1 - sum(w):
 
 A view's uncertainty Omega = (# pixels with xi_j > xi_t) / M over all M pixels (the
 paper's definition, the default; ``normalise="footprint"`` divides by the pixels of the
-object's projected bounding circle instead, which does not favour close views). Pixels
-the model does not cover (alpha < ``min_alpha``) inside the object's projected bounding
-circle count as uncertain too: nothing was reconstructed there (our decision; Lee et al.
-RA-L 2022 treat unobserved space the same way). A surface fitted by a thin opaque layer
+object's region of interest instead, which does not favour close views). Pixels the model
+does not cover (alpha < ``min_alpha``) inside the region of interest count as uncertain
+too: nothing was reconstructed there (our decision; Lee et al. RA-L 2022 treat unobserved
+space the same way). The region of interest is the object's projected bounding circle, or,
+given the estimated box, the pixels whose rays meet that box: for an object far from round
+(a tall box fills about a third of its bounding circle) the circle's empty rest would
+otherwise read as a large, constant "uncertainty" that no view can lower. A surface fitted by a thin opaque layer
 gives one dominant bin (xi ~ 0); a never-observed region holds the loose initial cloud
 spread over many bins (xi high) or nothing at all (uncovered).
 
@@ -69,6 +72,29 @@ def depth_bins(camera_z: Tensor, near: float, far: float, n_bins: int) -> Tensor
     return torch.nn.functional.one_hot(idx, n_bins).to(camera_z.dtype)
 
 
+def _pixel_rays(c2w: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The camera centre [3] and the unit rays [H*W,3] through the pixel centres (world)."""
+    vv, uu = np.mgrid[0:height, 0:width] + 0.5
+    d = np.stack([(uu.ravel() - K[0, 2]) / K[0, 0], (vv.ravel() - K[1, 2]) / K[1, 1], np.ones(uu.size)], 1) @ c2w[:3, :3].T
+    return c2w[:3, 3], d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def box_roi(c2w: np.ndarray, K: np.ndarray, width: int, height: int, box_pose: np.ndarray, box_extents: np.ndarray) -> np.ndarray:
+    """[H,W] bool: the pixels whose ray (in front of the camera) meets the box of centre and
+    axes ``box_pose`` [4,4] and full side lengths ``box_extents`` [3] (slab test, world frame)."""
+    o, d = _pixel_rays(c2w, K, width, height)
+    R = box_pose[:3, :3]
+    o_b = R.T @ (o - box_pose[:3, 3])
+    d_b = d @ R
+    half = np.asarray(box_extents, float) / 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d_b
+        t1, t2 = (-half - o_b) * inv, (half - o_b) * inv
+    lo = np.nanmax(np.minimum(t1, t2), axis=1)
+    hi = np.nanmin(np.maximum(t1, t2), axis=1)
+    return ((hi >= np.maximum(lo, 0.0)) & (hi > 0)).reshape(height, width)
+
+
 def _roi(c2w: np.ndarray, K: np.ndarray, width: int, height: int, center: np.ndarray, radius: float) -> np.ndarray:
     w2c = np.linalg.inv(c2w)
     p = w2c[:3, :3] @ center + w2c[:3, 3]
@@ -82,14 +108,19 @@ def _roi(c2w: np.ndarray, K: np.ndarray, width: int, height: int, center: np.nda
 
 
 @torch.no_grad()
-def entropy_map(g: Gaussians, c2w: np.ndarray, K: np.ndarray, width: int, height: int, center: np.ndarray, radius: float, cfg: UncertaintyConfig | None = None) -> EntropyMap:
+def entropy_map(
+    g: Gaussians, c2w: np.ndarray, K: np.ndarray, width: int, height: int, center: np.ndarray, radius: float, cfg: UncertaintyConfig | None = None,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
+) -> EntropyMap:
     """Per-pixel depth entropy and Omega of one view.
 
     Args:
         g: the model. c2w: [4,4] OpenCV camera-to-world. K: [3,3].
         center, radius: the object's bounding sphere (world, m): the depth bins span
             [d - radius, d + radius] around its camera depth d, and its projection is the
-            region where missing coverage counts as uncertainty.
+            region where missing coverage counts as uncertainty, unless ``box``
+            (pose [4,4], extents [3], the estimated oriented box, same frame) is given:
+            then it is the pixels whose rays meet the box.
     """
     cfg = cfg or UncertaintyConfig()
     a = g.activated()
@@ -108,7 +139,7 @@ def entropy_map(g: Gaussians, c2w: np.ndarray, K: np.ndarray, width: int, height
     P = torch.cat([W, (1 - alpha)[..., None].clamp_min(0)], -1)
     P = P / P.sum(-1, keepdim=True).clamp_min(1e-12)
     ent = -(P * torch.log(P.clamp_min(1e-12))).sum(-1).numpy()
-    roi = _roi(c2w, K, width, height, np.asarray(center, float), radius)
+    roi = _roi(c2w, K, width, height, np.asarray(center, float), radius) if box is None else box_roi(c2w, K, width, height, *box)
     alpha_np = alpha.numpy()
     xi_t = cfg.threshold * math.log(cfg.n_bins + 1)
     uncertain = ((ent > xi_t) & (alpha_np > 1e-3)) | (roi & (alpha_np < cfg.min_alpha))

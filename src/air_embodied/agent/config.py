@@ -13,9 +13,11 @@ class MapConfig:
     voxel: edge length (m). The grid is a cube of half-size ``r_max`` about the estimated
     centre. Views are sampled on voxel centres in the viewing shell r_min <= |p - c| <= r_max,
     ``n_samples`` of them spread by farthest-point order; each renders Omega at
-    ``resolution`` px looking at the centre. Omega is normalised by the object's projected
+    ``resolution`` px looking at the centre, with a focal length that makes the object's
+    bounding sphere fill the image. Omega is normalised by the object's projected
     footprint (not the paper's all-pixels M): the map compares directions from different
-    distances, and distance is W_kappa's job, not Omega's.
+    distances, and distance is W_kappa's job, not Omega's. The footprint is where rays meet
+    the estimated oriented box, its sides scaled by ``box_margin``.
     """
 
     voxel: float = 0.05
@@ -23,6 +25,7 @@ class MapConfig:
     r_max: float = 0.40
     n_samples: int = 36
     resolution: int = 32
+    box_margin: float = 1.1
     cone_deg: float = 30.0  # a region's Omega: the samples within this of its direction
 
 
@@ -32,15 +35,26 @@ class RuleConfig:
     projected pixels, 0..1).
 
     omega_stop: every region below this -> stop, the remaining views are not spent.
-    omega_contact: the contact face counts as unseen above this.
+    omega_contact: the contact face counts as unseen above this, or when no view taken came
+    within ``unseen_deg`` of its direction (a face resting on the table never has).
     max_views: views planned per decision (the reasoner then looks again).
     supplement_views: views kept for the newly exposed face after a knock-over.
+    Regions are ranked for views by (omega + omega_prior) (1 - exp(-(seen_deg / spread_deg)^2)):
+    the map's uncertainty, discounted where a view was already taken nearby (the reasoner's
+    side of eq. 10's density term). omega_prior keeps the ranking a spread when the map is
+    flat, which it is once the silhouette is covered (BENCHMARKS.md, Table I).
     """
 
     omega_stop: float = 0.03
     omega_contact: float = 0.15
+    unseen_deg: float = 75.0
     max_views: int = 2
     supplement_views: int = 3
+    omega_prior: float = 0.03
+    spread_deg: float = 30.0
+
+    def priority(self, omega: float, seen_deg: float) -> float:
+        return (omega + self.omega_prior) * (1.0 - math.exp(-((seen_deg / self.spread_deg) ** 2)))
 
 
 @dataclass(frozen=True)

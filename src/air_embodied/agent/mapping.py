@@ -3,7 +3,9 @@ direction (the regions the reasoner talks about).
 
 Everything is in the object frame. The samples are virtual views of the *model* (any
 pose can be rendered, also from below the table); whether the robot could take the view is
-a separate attribute (phi_o), from its own IK.
+a separate attribute (phi_o), from its own IK. Each sample's virtual camera frames the
+object's bounding sphere (its focal length makes the sphere fill the ``resolution`` px
+image), so the map spends its pixels on the object rather than on the room around it.
 """
 
 from __future__ import annotations
@@ -37,25 +39,29 @@ def region_directions() -> tuple[list[str], np.ndarray]:
 class Region:
     """A direction from the object's centre (object frame) with what the map says about it:
     omega: mean Omega of the samples within the cone; observable: some sample in the cone
-    is a view the robot can take; n_samples: how many samples the cone holds; contact:
-    the direction of the face resting on the table."""
+    is a view the robot can take; n_samples: how many samples the cone holds; seen_deg:
+    the angle (deg) between the direction and the nearest view taken so far, seen from the
+    centre (180 when none); contact: the direction of the face resting on the table."""
 
     name: str
     direction: np.ndarray
     omega: float
     observable: bool
     n_samples: int
+    seen_deg: float = 180.0
     contact: bool = False
 
     def summary(self) -> dict:
-        return {"name": self.name, "direction": [round(float(v), 3) for v in self.direction], "omega": round(self.omega, 4), "observable": self.observable, "n_samples": self.n_samples, "contact": self.contact}
+        return {"name": self.name, "direction": [round(float(v), 3) for v in self.direction], "omega": round(self.omega, 4), "observable": self.observable, "n_samples": self.n_samples,
+                "seen_deg": round(self.seen_deg, 1), "contact": self.contact}
 
 
 @dataclass
 class MapState:
     """The sampled map and its summary. samples [S,3] view positions, sample_poses [S,4,4],
     sample_omega [S], sample_observable [S] bool; regions: the 26 cube directions, then the
-    contact direction; down [3]: the world's down in the object frame."""
+    contact direction; down [3]: the world's down in the object frame; taken [T,3]: the
+    camera positions of the views taken so far."""
 
     map: VoxelMap
     center: np.ndarray
@@ -66,13 +72,14 @@ class MapState:
     sample_observable: np.ndarray
     regions: list[Region]
     down: np.ndarray
+    taken: np.ndarray
 
     def region(self, name: str) -> Region:
         return next(r for r in self.regions if r.name == name)
 
     def region_along(self, name: str, direction: np.ndarray, cone_deg: float) -> Region:
         """A region for any direction (object frame) from the same samples."""
-        return _regions([name], np.asarray(direction, float)[None], self.samples - self.center, self.sample_omega, self.sample_observable, cone_deg)[0]
+        return _regions([name], np.asarray(direction, float)[None], self.samples - self.center, self.sample_omega, self.sample_observable, cone_deg, self.taken - self.center)[0]
 
 
 def shell_samples(center: np.ndarray, cfg: MapConfig, start_dir: np.ndarray) -> tuple[VoxelMap, np.ndarray]:
@@ -86,26 +93,42 @@ def shell_samples(center: np.ndarray, cfg: MapConfig, start_dir: np.ndarray) -> 
     return vm, shell[farthest_point_order(shell, min(cfg.n_samples, len(shell)), start=first)]
 
 
+def framing_intrinsics(distance: float, radius: float, resolution: int) -> np.ndarray:
+    """[3,3] intrinsics of a ``resolution`` px square image in which a sphere of ``radius``
+    at ``distance`` (m) just fills the width: f = (res/2) sqrt(d^2 - r^2) / r."""
+    f = 0.5 * resolution * math.sqrt(max(distance**2 - radius**2, 1e-12)) / radius
+    return np.array([[f, 0.0, resolution / 2], [0.0, f, resolution / 2], [0.0, 0.0, 1.0]])
+
+
 def build_map(
-    g: Gaussians, center: np.ndarray, radius: float, K: np.ndarray, T_world_object: np.ndarray, reachable: Callable[[np.ndarray], np.ndarray] | None,
-    table_z: float, cfg: MapConfig, min_camera_z: float = 0.05, uncertainty: bool = True,
+    g: Gaussians, center: np.ndarray, radius: float, T_world_object: np.ndarray, reachable: Callable[[np.ndarray], np.ndarray] | None,
+    table_z: float, cfg: MapConfig, min_camera_z: float = 0.05, uncertainty: bool = True, box: tuple[np.ndarray, np.ndarray] | None = None,
+    taken: np.ndarray | None = None,
 ) -> MapState:
     """Sample Omega and observability in the shell around the object and fill the map.
 
     Args:
         g: the model (object frame). center [3], radius: the estimated object's bounding
-            sphere (object frame, m). K [3,3]: intrinsics at ``cfg.resolution`` px.
-        T_world_object [4,4]: the estimated object pose; reachable(world_poses [N,4,4]) ->
-            [N] bool: the robot's own check (None: everything above the table is).
+            sphere (object frame, m). T_world_object [4,4]: the estimated object pose;
+            reachable(world_poses [N,4,4]) -> [N] bool: the robot's own check (None:
+            everything above the table is).
         uncertainty: False leaves Omega out (1 everywhere: nothing known), for the
             ``llm-only`` control that decides without the map.
+        box: the estimated oriented box (pose [4,4], extents [3], object frame): missing
+            coverage counts as uncertain where rays meet it (``uncertainty.box_roi``);
+            None: within the bounding sphere. taken [T,3]: camera positions of the views
+            taken (object frame), for each region's ``seen_deg``.
     """
     R_ow = T_world_object[:3, :3].T
     up = R_ow @ np.array([0.0, 0.0, 1.0])  # world up, object frame
     vm, pts = shell_samples(center, cfg, up)
     poses = np.stack([look_at(p, center, up=up) for p in pts])
     ucfg = UncertaintyConfig(normalise="footprint")
-    omega = np.array([entropy_map(g, P, K, cfg.resolution, cfg.resolution, center, radius, ucfg).omega for P in poses]) if uncertainty else np.ones(len(poses))
+    res = cfg.resolution
+    omega = (
+        np.array([entropy_map(g, P, framing_intrinsics(float(np.linalg.norm(p - center)), radius, res), res, res, center, radius, ucfg, box=box).omega for p, P in zip(pts, poses)])
+        if uncertainty else np.ones(len(poses))
+    )
     world = np.einsum("ij,njk->nik", T_world_object, poses)
     above = world[:, 2, 3] > table_z + min_camera_z
     obs = above.copy()
@@ -117,18 +140,21 @@ def build_map(
     vm.write("sampled", pts, 1.0)
     names, dirs = region_directions()
     down = -up
-    regions = _regions(names + ["contact"], np.concatenate([dirs, down[None]]), pts - center, omega, obs, cfg.cone_deg)
+    taken = np.zeros((0, 3)) if taken is None else np.asarray(taken, float).reshape(-1, 3)
+    regions = _regions(names + ["contact"], np.concatenate([dirs, down[None]]), pts - center, omega, obs, cfg.cone_deg, taken - center)
     regions[-1].contact = True
-    return MapState(vm, np.asarray(center, float), float(radius), pts, poses, omega, obs, regions, down)
+    return MapState(vm, np.asarray(center, float), float(radius), pts, poses, omega, obs, regions, down, taken)
 
 
-def _regions(names: list[str], dirs: np.ndarray, rel: np.ndarray, omega: np.ndarray, obs: np.ndarray, cone_deg: float) -> list[Region]:
+def _regions(names: list[str], dirs: np.ndarray, rel: np.ndarray, omega: np.ndarray, obs: np.ndarray, cone_deg: float, rel_taken: np.ndarray) -> list[Region]:
     u = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    v = rel_taken / np.maximum(np.linalg.norm(rel_taken, axis=1, keepdims=True), 1e-12)
     cos = math.cos(math.radians(cone_deg))
     out = []
     for n, d in zip(names, dirs):
         inside = u @ d >= cos
         if not inside.any():  # the nearest sample stands in for an empty cone
             inside = u @ d >= (u @ d).max()
-        out.append(Region(n, d, float(omega[inside].mean()), bool(obs[inside].any()), int(inside.sum())))
+        seen = math.degrees(math.acos(float(np.clip((v @ d).max(), -1.0, 1.0)))) if len(v) else 180.0
+        out.append(Region(n, d, float(omega[inside].mean()), bool(obs[inside].any()), int(inside.sum()), seen))
     return out

@@ -103,10 +103,10 @@ class AirPlanner(Planner):
         ruled out and the reasoner asked once more, on the same map."""
         t0 = time.perf_counter()
         mc = self.cfg.map
-        s = mc.resolution / ctx.width
-        K = ctx.K * s
-        K[2, 2] = 1.0
-        state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, K, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z, uncertainty=self.cfg.use_map)
+        box = (ctx.estimate.obb_pose, ctx.estimate.obb_extents * mc.box_margin)
+        seen = np.stack([v.c2w[:3, 3].numpy() for v in ctx.trainer.views]) if ctx.trainer.views else None
+        state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z,
+                          uncertainty=self.cfg.use_map, box=box, taken=seen)
         t_map = time.perf_counter() - t0
         world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)  # the estimate in the world, once per decision
         images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None

@@ -6,11 +6,12 @@ rules, in the order they are tried (docs/agent.md):
 
 1. re-plan once: a knock-over that did not topple the object is tried again, higher;
 2. supplement: views of the face a knock-over exposed;
-3. knock over: the contact face is uncertain, no reachable view sees it, the object can
+3. knock over: the contact face is uncertain or was never seen, no reachable view sees it, the object can
    topple, a manipulation is left and enough views remain to use it (once half the view
    budget is spent, or when only the views it needs are left);
    (a squat object, or no manipulation left: no manipulation, and the reason is kept);
-4. views: the most uncertain observable regions, spread apart;
+4. views: the observable regions of highest priority (uncertain and far from the views
+   taken, ``RuleConfig.priority``), spread apart;
 5. stop: every region below ``omega_stop``.
 """
 
@@ -74,7 +75,10 @@ class Situation:
             m = self.last_manipulation
             lm = f"Last manipulation: {m['kind']} -> {m['outcome']} (tilt {m.get('tilt_deg', 0):.0f} deg, moved {1000 * m.get('displacement_m', 0):.0f} mm); {'one re-plan left' if self.replan_left else 'no re-plan left'}.\n"
         ex = f"Exposed by the last knock-over: region {self.exposed['name']} {self.exposed['direction']}, {self.supplement_left} supplement view(s) planned.\n" if self.exposed else ""
-        rows = "\n".join(f"  {r['name']:>8} {r['direction']}: omega {r['omega']:.3f}, {'observable' if r['observable'] else 'NOT observable'}{' (contact face)' if r['contact'] else ''}" for r in self.regions)
+        rows = "\n".join(
+            f"  {r['name']:>8} {r['direction']}: omega {r['omega']:.3f}, nearest view {r.get('seen_deg', 180.0):.0f} deg, {'observable' if r['observable'] else 'NOT observable'}{' (contact face)' if r['contact'] else ''}"
+            for r in self.regions
+        )
         return prompt("situation").format(
             height_mm=1000 * self.height, long_mm=1000 * self.footprint[0], short_mm=1000 * self.footprint[1], topple=self.topple_why, views_taken=self.views_taken,
             views_total=self.views_total, views_left=self.views_left, manipulations_left=self.manipulations_left,
@@ -128,7 +132,8 @@ class RuleReasoner:
             return Understanding(targets=[t], decision="views", reason="supplement views of the face the knock-over exposed",
                                  constraints=Constraints(n_views=min(c.max_views, s.supplement_left, s.views_left), distance_m=s.kappa_r, min_spacing_m=s.kappa_m))
         # 3. knock over to expose the contact face
-        hidden = contact["omega"] >= c.omega_contact and not contact["observable"]
+        never_seen = contact.get("seen_deg", 180.0) >= c.unseen_deg
+        hidden = (contact["omega"] >= c.omega_contact or never_seen) and not contact["observable"]
         if hidden:
             needed = s.reperception_views + c.supplement_views
             why_not = None
@@ -145,13 +150,13 @@ class RuleReasoner:
             if why_not is None and s.views_left <= max(needed, s.views_total // 2):
                 return Understanding(
                     targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")], decision="manipulation",
-                    reason=f"knock over to expose the contact face (omega {contact['omega']:.2f}, no reachable view)",
+                    reason=f"knock over to expose the contact face (omega {contact['omega']:.2f}{', never seen' if never_seen else ''}, no reachable view)",
                     manipulation=ManipulationPlan(kind="knock_over", direction=None, contact_height=2 / 3),
                 )
             if why_not is not None:
                 notes.append(f"hidden contact face left hidden: {why_not}")
         # 4. views of the most uncertain observable regions, spread apart
-        cand = sorted((r for r in s.regions if r["observable"] and not r["contact"] and r["omega"] >= c.omega_stop), key=lambda r: -r["omega"])
+        cand = sorted((r for r in s.regions if r["observable"] and not r["contact"] and r["omega"] >= c.omega_stop), key=lambda r: -c.priority(r["omega"], r.get("seen_deg", 180.0)))
         picked: list[dict] = []
         for r in cand:
             if all(np.dot(r["direction"], p["direction"]) < np.cos(np.radians(45)) for p in picked):
@@ -161,8 +166,8 @@ class RuleReasoner:
         note = ("; " + "; ".join(notes)) if notes else ""
         if picked:
             return Understanding(
-                targets=[self._target(r, _cause(r["omega"]), f"{r['n_samples']} map samples, mean omega {r['omega']:.2f}") for r in picked], decision="views",
-                reason=f"most uncertain reachable region{'s' if len(picked) > 1 else ''}{note}",
+                targets=[self._target(r, _cause(r["omega"]), f"{r['n_samples']} map samples, mean omega {r['omega']:.2f}, nearest view {r.get('seen_deg', 180.0):.0f} deg away") for r in picked],
+                decision="views", reason=f"most uncertain, least viewed reachable region{'s' if len(picked) > 1 else ''}{note}",
                 constraints=Constraints(n_views=len(picked), distance_m=s.kappa_r, min_spacing_m=s.kappa_m),
             )
         # 5. stop

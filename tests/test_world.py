@@ -310,9 +310,14 @@ def test_plan_camera_answers_what_move_camera_does(world):
     cands = np.concatenate([sphere_poses(c, r, 10, seed=5 + i) for i, r in enumerate((0.22, 0.35))])
     outcomes = []
     try:
-        for start in cands[world.reachable(cands)][:2]:
+        starts = 0
+        for start in cands[world.reachable(cands)]:
+            if starts == 2:
+                break
             world.set_state(state)
-            assert world.move_camera(start).success
+            if not world.move_camera(start).success:  # reachable, but no path from where the arm is
+                continue
+            starts += 1
             here = world.get_state()
             for p in cands:
                 q = world.joints()
@@ -325,7 +330,7 @@ def test_plan_camera_answers_what_move_camera_does(world):
                 world.set_state(here)
     finally:
         world.set_state(state)
-    assert any(outcomes) and not all(outcomes)
+    assert starts == 2 and any(outcomes) and not all(outcomes)
 
 
 def test_an_object_displaced_during_a_motion_is_reported():
@@ -346,3 +351,28 @@ def test_an_object_displaced_during_a_motion_is_reported():
         assert o.object_moved == pytest.approx(moved, abs=1e-9) and f"{moved * 1000:.0f} mm" in o.detail
     finally:
         w.close()
+
+
+def test_the_smooth_profile_stays_on_the_segment_within_its_limits():
+    from air_embodied.world.trajectory import JointLimits, linear_profile, smooth_profile
+
+    q0, q1 = np.array([0.0, -1.2, 1.0, 0.3, 0.0, 0.2]), np.array([0.8, -0.7, 0.4, 0.3, -0.5, 0.2])
+    lim, dt = JointLimits(1.5, 4.0, 40.0), 0.002
+    s = smooth_profile(q0, q1, lim, dt)
+    np.testing.assert_array_equal(s[-1], q1)
+    # on the straight line: every sample is q0 + lambda (q1 - q0), lambda rising 0 -> 1
+    lam = (s - q0) @ (q1 - q0) / ((q1 - q0) @ (q1 - q0))
+    np.testing.assert_allclose(s, q0 + lam[:, None] * (q1 - q0), atol=1e-9)
+    assert np.all(np.diff(lam) >= -1e-12) and lam[0] > 0
+    full = np.vstack([q0, q0, s, q1])  # at rest before and after
+    v = np.diff(full, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    assert np.abs(v).max() <= lim.velocity * (1 + 1e-6)
+    assert np.abs(a).max() <= lim.acceleration * 1.05  # finite differences of the sampled profile
+    # the time-optimal bound: no faster than constant-speed, no slower than a few ramps
+    t_lin = len(linear_profile(q0, q1, lim.velocity, dt)) * dt
+    t = len(s) * dt
+    assert t_lin < t < t_lin + 2 * lim.velocity / lim.acceleration + 2 * lim.acceleration / lim.jerk + 2 * dt
+    # the constant-speed ramp, by contrast, starts at full speed
+    lin = np.vstack([q0, linear_profile(q0, q1, lim.velocity, dt)])
+    assert np.abs(np.diff(lin, axis=0) / dt).max() == pytest.approx(lim.velocity, rel=1e-2)  # from the first step

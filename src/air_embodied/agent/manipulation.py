@@ -15,9 +15,9 @@ turned away from the robot cannot be viewed); toward_base: the cosine between th
 base (the object falls nearer the robot and stays reachable); agree: the cosine with the
 reasoner's direction, if it gave one; tried: 1 for a direction already tried. In order of
 phi_a, the first whose tool path the robot's IK can execute (stand-off, contact, push
-through, retreat: ``primitives.push_waypoints``) wins. The arm executes each segment as a
-joint-space move with settling (``World.execute_trajectory``); no separate time
-parameterisation is added (docs/agent.md).
+through, retreat: ``primitives.knock_over_waypoints`` / ``push_waypoints``) wins. The
+world times the joint path with a jerk-limited profile on the collision-checked segments
+(``World.execute_trajectory``, ``world/trajectory.py``; docs/agent.md).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 from ..geometry import make_pose
 from ..perception import ObjectEstimate
 from ..planners.knock import FRICTION
-from ..primitives import push_waypoints
+from ..primitives import knock_over_waypoints, push_waypoints
 from .schema import ManipulationPlan
 
 
@@ -84,7 +84,7 @@ def synthesize_manipulation(world: ObjectEstimate, plan: ManipulationPlan, table
     ext = np.array([world.obb_extents[0], world.obb_extents[1], world.height])
     for m in cands[:max_checks]:
         if plan.kind == "knock_over":
-            wps = push_waypoints(pose, ext, m.direction, height=m.height_fraction * world.height, travel=0.12, retreat=0.1)
+            wps = knock_over_waypoints(pose, ext, m.direction, m.height_fraction)
         else:
             wps = push_waypoints(pose, ext, m.direction, height=m.height_fraction * world.height, travel=0.06, retreat=0.1)
         wps[:, 2, 3] += table_z

@@ -25,6 +25,7 @@ from .camera import CameraConfig
 from .ik import IKConfig, SiteIK
 from .objects import TexturedMesh, get_object
 from .scene import ARM_JOINTS, GRIPPER_PREFIX, HOME_Q, SceneConfig, build_object_scene, build_scene, compile_spec
+from .trajectory import JointLimits, linear_profile, smooth_profile
 
 TCP_OFFSET = 0.16  # m from the flange to between the closed fingertips, along tool z
 REACH = 0.95  # m from the shoulder: beyond it no pose is reachable
@@ -37,6 +38,10 @@ class WorldConfig:
     ik: IKConfig = field(default_factory=IKConfig)
     pose_error: Literal["realistic", "exact"] = "realistic"
     joint_speed: float = 1.5  # rad/s, fastest joint during a move
+    # how a manipulation's joint path is timed (world/trajectory.py): "smooth" (jerk-limited,
+    # ruckig) within joint_limits, or "linear" (constant speed, a wait after each segment)
+    manipulation_profile: Literal["smooth", "linear"] = "smooth"
+    joint_limits: JointLimits = field(default_factory=JointLimits)
     settle_time: float = 0.3  # s of simulation after a move before capturing
     path_step: float = 0.05  # rad between collision-checked configurations along a path
     object_clearance: float = 0.02  # m the robot keeps from the object when moving the camera
@@ -53,6 +58,8 @@ class WorldConfig:
     hand_eye_seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.manipulation_profile not in ("smooth", "linear"):
+            raise ValueError(f"manipulation_profile must be 'smooth' or 'linear', got {self.manipulation_profile!r}")
         if self.pose_error not in ("realistic", "exact"):
             raise ValueError(f"pose_error must be 'realistic' or 'exact', got {self.pose_error!r}")
         t, deg = self.hand_eye_error
@@ -316,29 +323,34 @@ class SimWorld:
         return out
 
     # ------------------------------------------------------------------ motion
-    def _drive(self, q_target: np.ndarray, grip: float | None = None) -> MotionCost:
-        """Servo the arm along a straight joint-space line to q_target, then settle."""
+    def _drive(self, q_target: np.ndarray, grip: float | None = None, profile: str = "linear", settle: bool = True) -> MotionCost:
+        """Servo the arm along a straight joint-space line to q_target with the given
+        time profile (``trajectory``), then settle for ``settle_time`` if ``settle``."""
         q0 = self.d.ctrl[self.arm_act].copy()
-        dur = max(float(np.abs(q_target - q0).max()) / self.cfg.joint_speed, 0.05)
-        n = max(1, int(dur / self.m.opt.timestep))
+        dt = self.m.opt.timestep
+        if profile == "smooth":
+            targets = smooth_profile(q0, q_target, self.cfg.joint_limits, dt)
+        else:
+            targets = linear_profile(q0, q_target, self.cfg.joint_speed, dt)
         if grip is not None:
             self.d.ctrl[self.grip_act] = grip
         mujoco.mj_forward(self.m, self.d)  # positions of this state, also right after set_state
         q_prev, p_prev = self.joints(), self._tcp_position()
         joint, tool = 0.0, 0.0
-        for k in range(1, n + 1):
-            self.d.ctrl[self.arm_act] = q0 + (k / n) * (q_target - q0)
+        for target in targets:
+            self.d.ctrl[self.arm_act] = target
             mujoco.mj_step(self.m, self.d)
             q, p = self.d.qpos[self.arm_q], self._tcp_position()
             joint += float(np.linalg.norm(q - q_prev))
             tool += float(np.linalg.norm(p - p_prev))
             q_prev, p_prev = q.copy(), p
-        self._step(self.cfg.settle_time)
+        wait = self.cfg.settle_time if settle else 0.0
+        self._step(wait)
         if self.cfg.pose_error == "exact":
             self.d.qpos[self.arm_q] = q_target
             self.d.qvel[:] = 0
             mujoco.mj_forward(self.m, self.d)
-        return MotionCost(joint, tool, n * self.m.opt.timestep + self.cfg.settle_time)
+        return MotionCost(joint, tool, len(targets) * dt + wait)
 
     def _tcp_position(self) -> np.ndarray:
         s = self.ik.site
@@ -498,8 +510,9 @@ class SimWorld:
         if fail is not None and len(qs) - detour < 2:  # reaching the stand-off alone touches nothing: do not move
             self.set_state(saved)
             return ManipulationResult(False, before, self._object_pose(), fail, detail, 0, cost=MotionCost())
-        for q in qs:
-            cost = cost + self._drive(q)
+        smooth = self.cfg.manipulation_profile == "smooth"
+        for i, q in enumerate(qs):  # the smooth profile comes to rest by itself: no wait between segments
+            cost = cost + self._drive(q, profile=self.cfg.manipulation_profile, settle=not smooth or i == len(qs) - 1)
         settled, settle_s = self._settle()
         cost = cost + MotionCost(time_s=settle_s)
         self._via = None  # the detour above the object follows the object

@@ -333,3 +333,26 @@ def test_repetition_rate_follows_its_definition():
     far = a @ make_pose(axis_angle([0, 0, 1], np.radians(40)))[:3, :3].T  # 40 deg: x, y, (1,1,1) and -x move out
     assert rep.repeats(near, a) and not rep.repeats(far, a)
     assert rep.repetition_rate([a, near, far]) == pytest.approx(2 / 3)
+
+
+def test_the_map_frames_the_object_and_knows_where_views_were_taken():
+    from air_embodied.agent.mapping import framing_intrinsics
+    from air_embodied.splat.gaussians import from_points
+
+    # the bounding sphere's silhouette spans the image: project its points
+    r, d, res = 0.09, 0.3, 32
+    K = framing_intrinsics(d, r, res)
+    u = np.random.default_rng(0).normal(size=(20000, 3))
+    p = u / np.linalg.norm(u, axis=1, keepdims=True) * r + [0, 0, d]  # camera at the origin looking +z
+    px = p[:, 0] / p[:, 2] * K[0, 0]
+    assert np.abs(px).max() == pytest.approx(res / 2, rel=2e-3)
+    # seen_deg: the angle from a region's direction to the nearest view taken
+    c = np.array([0.45, 0.0, 0.1])
+    pts = np.random.default_rng(1).normal(size=(500, 3)) * 0.02 + c
+    g = from_points(pts, np.full_like(pts, 0.5), sh_degree=0, opacity=0.3)
+    taken = np.array([c + [0, 0, 0.3], c + 0.3 * np.array([np.cos(0.3), np.sin(0.3), 0.0])])
+    state = build_map(g, c, r, np.eye(4), None, 0.0, MapConfig(n_samples=12), taken=taken)
+    assert state.region("+z").seen_deg == pytest.approx(0.0, abs=1e-4)
+    assert state.region("+x").seen_deg == pytest.approx(np.degrees(0.3), abs=1e-4)
+    assert state.region("contact").seen_deg == pytest.approx(90.0, abs=1e-4)  # the side view is 90 deg from down
+    assert build_map(g, c, r, np.eye(4), None, 0.0, MapConfig(n_samples=12)).region("+z").seen_deg == 180.0

@@ -9,7 +9,7 @@ import torch
 from air_embodied.planners import PlanContext, make_planner
 from air_embodied.splat.gaussians import Gaussians
 from air_embodied.splat.trainer import Trainer, View
-from air_embodied.uncertainty import entropy_map
+from air_embodied.uncertainty import UncertaintyConfig, entropy_map
 from air_embodied.world.camera import look_at
 
 K = np.array([[60.0, 0, 32], [0, 60, 32], [0, 0, 1]])
@@ -146,3 +146,44 @@ def test_footprint_normalisation_does_not_favour_close_views():
     assert abs(f[0] - f[1]) < 0.25 * max(f)
     with pytest.raises(ValueError, match="normalise"):
         UncertaintyConfig(normalise="pixels")
+
+
+def test_the_box_region_is_the_projection_of_the_box():
+    """A pixel's ray meets the box exactly when its centre lies in the convex hull of the
+    projected corners (the box is convex and in front of the camera)."""
+    from scipy.spatial import Delaunay
+
+    from air_embodied.geometry import make_pose
+    from air_embodied.uncertainty import box_roi
+
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        a = rng.uniform(-np.pi, np.pi)
+        axes = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+        pose = make_pose(axes, rng.uniform(-0.02, 0.02, 3))
+        ext = rng.uniform(0.02, 0.12, 3)
+        cam = look_at(rng.normal(size=3) * 0.1 + [0.25, -0.1, 0.15], np.zeros(3))
+        roi = box_roi(cam, K, 64, 64, pose, ext)
+        corners = np.array([[sx, sy, sz] for sx in (-.5, .5) for sy in (-.5, .5) for sz in (-.5, .5)]) * ext @ axes.T + pose[:3, 3]
+        w2c = np.linalg.inv(cam)
+        q = corners @ w2c[:3, :3].T + w2c[:3, 3]
+        uv = (q @ K.T)[:, :2] / q[:, 2:3]
+        vv, uu = np.mgrid[0:64, 0:64] + 0.5
+        ref = Delaunay(uv).find_simplex(np.stack([uu.ravel(), vv.ravel()], 1)).reshape(64, 64) >= 0
+        assert ref.sum() > 20
+        assert (roi != ref).sum() <= 2, (roi != ref).sum()  # pixel centres on an edge may go either way
+    # a box behind the camera is not seen
+    assert not box_roi(look_at(np.array([0.3, 0, 0]), np.array([0.6, 0, 0])), K, 64, 64, np.eye(4), np.full(3, 0.05)).any()
+
+
+def test_missing_coverage_counts_only_inside_the_estimated_box():
+    """A thin wall fitted where the object is: with its bounding circle as the region of
+    interest the empty rest of the circle reads as uncertainty; with its box it does not."""
+    g = _fitted_wall()
+    cam = look_at(np.array([0.3, 0.0, 0.0]), np.zeros(3))
+    pose = np.eye(4)
+    pose[0, 3] = 0.03  # where the wall is
+    box = (pose, np.array([0.002, 0.14, 0.14]))
+    circle = entropy_map(g, cam, K, 64, 64, np.zeros(3), 0.1, UncertaintyConfig(normalise="footprint")).omega
+    boxed = entropy_map(g, cam, K, 64, 64, np.zeros(3), 0.1, UncertaintyConfig(normalise="footprint"), box=box).omega
+    assert circle > 0.1 and boxed < 0.02, (circle, boxed)

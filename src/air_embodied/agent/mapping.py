@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -72,7 +72,7 @@ class MapState:
     sample_observable: np.ndarray
     regions: list[Region]
     down: np.ndarray
-    taken: np.ndarray
+    taken: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def region(self, name: str) -> Region:
         return next(r for r in self.regions if r.name == name)

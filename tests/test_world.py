@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -376,3 +377,27 @@ def test_the_smooth_profile_stays_on_the_segment_within_its_limits():
     # the constant-speed ramp, by contrast, starts at full speed
     lin = np.vstack([q0, linear_profile(q0, q1, lim.velocity, dt)])
     assert np.abs(np.diff(lin, axis=0) / dt).max() == pytest.approx(lim.velocity, rel=1e-2)  # from the first step
+
+
+def test_an_arm_resting_on_the_table_can_still_leave(world):
+    """A sagging arm that comes to rest in contact with the table: paths are checked from
+    the configuration its servos hold (free when planned), not from the contact, so the
+    next motion is found; before, every path started in collision and the arm was stuck."""
+    state = world.get_state()
+    try:
+        c, poses = _views(world, 2)
+        assert world.move_camera(poses[0]).success
+        held = world.d.ctrl[world.arm_act].copy()
+        q = world.joints()
+        touch = next(d for d in np.linspace(0.05, 1.0, 96) if "table" in (world._collides(q + d * np.eye(6)[1]) or ""))
+        sag = q + (touch + 0.15) * np.eye(6)[1]  # into the table by more than a path step
+        world.d.qpos[world.arm_q] = sag  # as if it had sagged onto the table; the servos still hold `held`
+        world.d.qvel[:] = 0
+        mujoco.mj_forward(world.m, world.d)
+        assert "table" in world._collides(world.joints())
+        assert world._collides(held) is None
+        fail, detail = world.plan_camera(poses[1])
+        assert fail is None, detail
+        assert world.move_camera(poses[1]).success
+    finally:
+        world.set_state(state)

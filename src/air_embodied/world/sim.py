@@ -370,7 +370,17 @@ class SimWorld:
     def _free_path(self, q_now: np.ndarray, sols: list[np.ndarray]) -> tuple[list[np.ndarray] | None, str | None]:
         """Configurations to drive through to the first solution reachable from ``q_now``
         by a collision-free joint path: directly, else through home or a pose high above
-        the object. (None, the first collision) when every one collides."""
+        the object. (None, the first collision) when every one collides.
+
+        When the arm as measured is itself in contact (a sagging arm can come to rest on
+        the table at a low view), paths are checked from the configuration the servos
+        hold instead: that is where the next motion's reference starts, and it was
+        checked free when it was planned. Otherwise every path would start in collision
+        and the arm could never leave."""
+        if self._collides(q_now) is not None:
+            q_held = self.d.ctrl[self.arm_act].copy()
+            if self._collides(q_held) is None:
+                q_now = q_held
         first_hit = None
         for q in sols:
             hit = self._path_collision(q_now, q)

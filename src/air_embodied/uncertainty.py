@@ -15,9 +15,10 @@ too: nothing was reconstructed there (our decision; Lee et al. RA-L 2022 treat u
 space the same way). The region of interest is the object's projected bounding circle, or,
 given the estimated box, the pixels whose rays meet that box: for an object far from round
 (a tall box fills about a third of its bounding circle) the circle's empty rest would
-otherwise read as a large, constant "uncertainty" that no view can lower. A surface fitted by a thin opaque layer
-gives one dominant bin (xi ~ 0); a never-observed region holds the loose initial cloud
-spread over many bins (xi high) or nothing at all (uncovered).
+otherwise read as a large, constant "uncertainty" that no view can lower. A surface
+fitted by a thin opaque layer gives one dominant bin (xi ~ 0); a never-observed region
+holds the loose initial cloud spread over many bins (xi high) or nothing at all
+(uncovered).
 
 Approximation: each Gaussian's weight goes to the bin of its *centre's* camera depth,
 not spread over the depths its footprint covers along the ray (the paper bins the weight

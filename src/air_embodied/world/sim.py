@@ -344,7 +344,7 @@ class SimWorld:
             joint += float(np.linalg.norm(q - q_prev))
             tool += float(np.linalg.norm(p - p_prev))
             q_prev, p_prev = q.copy(), p
-        wait = self.cfg.settle_time if settle else 0.0
+        wait = self.cfg.settle_time if settle else dt  # _step runs at least one step
         self._step(wait)
         if self.cfg.pose_error == "exact":
             self.d.qpos[self.arm_q] = q_target

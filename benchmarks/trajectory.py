@@ -31,7 +31,7 @@ import numpy as np
 
 from air_embodied.world import CameraConfig, SimWorld, WorldConfig
 from air_embodied.world.manipulation import knock_over_waypoints, push_waypoints
-from air_embodied.world.sim import TCP_OFFSET
+from air_embodied.world.sim import tcp_position
 
 
 def _instrument(world: SimWorld, peaks: list) -> callable:
@@ -58,8 +58,7 @@ def _tcp(world: SimWorld, qs: np.ndarray) -> np.ndarray:
     for q in qs:
         d.qpos[world.arm_q] = q
         mujoco.mj_kinematics(world.m, d)
-        s = world.ik.site
-        out.append(d.site_xpos[s] + d.site_xmat[s].reshape(3, 3)[:, 2] * TCP_OFFSET)
+        out.append(tcp_position(d, world.ik.site))
     return np.array(out)
 
 
@@ -110,9 +109,8 @@ def run(objects: list[str], out_json: str | None) -> list[dict]:
                         r = w.execute_trajectory(wps)
                     finally:
                         undo()
-                    motion = peaks
                     row[profile] = {"success": r.success, "tilt_deg": r.tilt_deg, "displacement_mm": 1000 * r.displacement, "toppled": r.tilt_deg > 45, "time_s": r.cost.time_s,
-                                    "peak_arm_acc": max(p[0] for p in motion), "peak_ref_acc": max(p[1] for p in motion)}
+                                    "peak_arm_acc": max(p[0] for p in peaks), "peak_ref_acc": max(p[1] for p in peaks)}
                     w.close()
                 rows.append(row)
                 if "skipped" not in row:

@@ -35,6 +35,12 @@ from .viewpoints import synthesize_views
 _STATE = ("queue", "pending", "failed", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
 
 
+def _view_positions(ctx: PlanContext) -> np.ndarray:
+    """Camera positions [T,3] of the views trained on so far (object frame)."""
+    pos = [v.c2w[:3, 3].numpy() for v in ctx.trainer.views]
+    return np.stack(pos) if pos else np.zeros((0, 3))
+
+
 @register
 class AirPlanner(Planner):
     """The AIR agent (module docstring; docs/agent.md)."""
@@ -104,9 +110,8 @@ class AirPlanner(Planner):
         t0 = time.perf_counter()
         mc = self.cfg.map
         box = (ctx.estimate.obb_pose, ctx.estimate.obb_extents * mc.box_margin)
-        seen = np.stack([v.c2w[:3, 3].numpy() for v in ctx.trainer.views]) if ctx.trainer.views else None
         state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z,
-                          uncertainty=self.cfg.use_map, box=box, taken=seen)
+                          uncertainty=self.cfg.use_map, box=box, taken=_view_positions(ctx))
         t_map = time.perf_counter() - t0
         world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)  # the estimate in the world, once per decision
         images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None
@@ -171,7 +176,8 @@ class AirPlanner(Planner):
         return out
 
     def _taken(self, ctx: PlanContext) -> np.ndarray:
-        pos = [v.c2w[:3, 3].numpy() for v in ctx.trainer.views] + [np.asarray(p) for p in self.failed]
+        """Camera positions [T,3] of the views taken and of those that failed (object frame)."""
+        pos = list(_view_positions(ctx)) + [np.asarray(p) for p in self.failed]
         return np.stack(pos) if pos else np.zeros((0, 3))
 
     def _plan_views(self, ctx: PlanContext, state: MapState, und: Understanding, rec: dict) -> list[str]:

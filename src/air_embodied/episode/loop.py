@@ -329,7 +329,6 @@ class Episode:
             if self.planner.note:  # every pick's note counts, a turned-down pick's too
                 notes.append(self.planner.note)
             self.planner.note = ""
-            note = "; ".join(dict.fromkeys(notes))
             scores, self.planner.scores = self.planner.scores, None
             a = actions[0] if actions else None
             if not isinstance(a, ViewAction) or a.candidate is None or len(rejected) >= MAX_REJECTED:
@@ -341,9 +340,10 @@ class Episode:
             self.rejected[a.candidate] = True
             self.log(f"  {self.cfg.planner}: candidate {a.candidate} has no motion from here ({fail.value}: {detail}); it picks again")
             if not self.available.any():
-                actions, note = [], "; ".join(dict.fromkeys(notes + ["no candidate view can be reached from where the arm is"]))
+                actions = []
+                notes.append("no candidate view can be reached from where the arm is")
                 break
-        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": note, "scores": scores, "rejected": rejected}
+        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": "; ".join(dict.fromkeys(notes)), "scores": scores, "rejected": rejected}
 
     def _take_view(self, a: ViewAction, plan: dict) -> None:
         c2w_world = self.T_wo @ a.c2w

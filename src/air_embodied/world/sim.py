@@ -31,6 +31,12 @@ TCP_OFFSET = 0.16  # m from the flange to between the closed fingertips, along t
 REACH = 0.95  # m from the shoulder: beyond it no pose is reachable
 
 
+def tcp_position(d: mujoco.MjData, site: int) -> np.ndarray:
+    """[3] world position of the tool centre point, ``TCP_OFFSET`` along the flange
+    site's z axis, in the kinematics of ``d``."""
+    return d.site_xpos[site] + d.site_xmat[site].reshape(3, 3)[:, 2] * TCP_OFFSET
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -353,8 +359,7 @@ class SimWorld:
         return MotionCost(joint, tool, len(targets) * dt + wait)
 
     def _tcp_position(self) -> np.ndarray:
-        s = self.ik.site
-        return self.d.site_xpos[s] + self.d.site_xmat[s].reshape(3, 3)[:, 2] * TCP_OFFSET
+        return tcp_position(self.d, self.ik.site)
 
     def _via_points(self) -> list[np.ndarray]:
         """Intermediate configurations for detours: home, and the camera 0.4 m above the object."""

@@ -106,7 +106,7 @@ def assert_same_run(a: dict, b: dict, dir_a, dir_b) -> None:
 
     from air_embodied.splat.ply import load_ply
 
-    for k in ("psnr", "ssim", "psnr_below", "chamfer", "fscore", "completeness_bottom", "acr", "n_views", "registration_error_mm", "motion_cost"):
+    for k in ("psnr", "ssim", "psnr_below", "psnr_bottom", "chamfer", "fscore", "completeness_bottom", "acr", "n_views", "registration_error_mm", "motion_cost"):
         assert a[k] == b[k], k
     assert [c["psnr"] for c in a["curve"]] == [c["psnr"] for c in b["curve"]]
     pa, pb = load_ply(dir_a / "gaussians.ply"), load_ply(dir_b / "gaussians.ply")

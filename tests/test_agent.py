@@ -212,6 +212,35 @@ def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
         np.testing.assert_allclose(vps[0].c2w[:3, 2], -p / np.linalg.norm(p), atol=1e-6)
 
 
+def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
+    """The map's most uncertain voxels toward a target lie low beside the table, out of
+    the arm's reach (as after a knock-over): the IK check goes on down the ranking, a chunk
+    at a time, each voxel checked once, until a reachable view turns up."""
+    from air_embodied.agent.mapping import MapState
+
+    c = np.zeros(3)
+    vm = VoxelMap.around(c, 0.4, 0.05)
+    z = vm.centers()[:, 2]
+    vm.attrs["omega"] = np.exp(-5.0 * z).reshape(vm.shape).astype(np.float32)  # highest low down
+    state = MapState(vm, c, 0.05, np.zeros((0, 3)), np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, bool), [], np.array([0.0, 0.0, -1.0]))
+    checked = []
+
+    def joint_distance(poses):
+        checked.extend(map(tuple, np.round(poses[:, :3, 3], 6)))
+        return np.where(poses[:, 2, 3] >= 0.0, 1.0, np.inf)  # reachable only above the centre
+
+    u = np.array([1.0, 0.0, 0.0])
+    vps, notes = synthesize_views(state, [("low", u), ("low", u)], 2, 0.3, np.zeros((0, 3)), np.eye(4), joint_distance, -1.0, ViewConfig(shortlist=4), (0.2, 0.4))
+    assert len(vps) == 2 and not notes
+    for v in vps:
+        p = v.c2w[:3, 3]
+        assert p[2] >= 0.0 and np.degrees(np.arccos(p @ u / np.linalg.norm(p))) <= 15.0 + 1e-6
+    assert len(checked) == len(set(checked)) > 4  # past the first chunk, no voxel twice
+    # a search cut off before the reachable voxels finds none, and says so
+    vps, notes = synthesize_views(state, [("low", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), joint_distance, -1.0, ViewConfig(shortlist=4, max_ik_checks=4), (0.2, 0.4))
+    assert not vps and "no reachable viewpoint toward low" in notes[0]
+
+
 def test_the_closed_loop_cuts_a_2cm_3deg_camera_error_within_two_moves(world):
     from air_embodied.world import SimWorld, WorldConfig
 
@@ -287,6 +316,10 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert [mv["outcome"] for mv in m["manipulations"]] == ["toppled"]
     assert m["registration_error_mm"] < 3 and m["n_views"] == 12
     assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
+    # the views from under the object, the only ones that see the face it stood on (at this
+    # profile, seeds 0-4: +0.30 dB [+0.09, +0.51] over uniform; psnr_below, half of whose
+    # views lie level with the sides, -0.27 [-0.44, -0.08]: BENCHMARKS.md)
+    assert m["psnr_bottom"] > u["psnr_bottom"], (m["psnr_bottom"], u["psnr_bottom"])
     log = [json.loads(line) for line in (tmp_path / "air/agent/log.jsonl").read_text().splitlines()]
     decisions = [r for r in log if r["event"] == "decision"]
     assert any(r["understanding"]["decision"] == "manipulation" for r in decisions)

@@ -12,7 +12,7 @@ import torch
 from air_embodied.episode import Episode, EpisodeConfig, run_episode
 from helpers import assert_same_run
 
-KEYS = ("psnr", "ssim", "lpips", "psnr_below", "ssim_below", "accuracy", "completeness", "completeness_bottom", "chamfer", "fscore", "acr", "n_views", "wall_s", "curve",
+KEYS = ("psnr", "ssim", "lpips", "psnr_below", "ssim_below", "psnr_bottom", "n_test_bottom", "accuracy", "completeness", "completeness_bottom", "chamfer", "fscore", "acr", "n_views", "wall_s", "curve",
         "manipulations", "motion_cost", "registration_error_mm", "registration_error_deg", "failed_views", "stop_reason")
 QUIET = dict(progress=False, log=lambda *a: None)
 

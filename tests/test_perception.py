@@ -13,6 +13,7 @@ from air_embodied.episode import Episode, EpisodeConfig
 from air_embodied.episode import reperception as rp
 from air_embodied.geometry import axis_angle, inverse, make_pose, pose_error, transform_points
 from air_embodied.perception import ICPConfig, estimate_from_points, mask_in_view, register, topple_hypotheses
+from air_embodied.perception.registration import colour_match
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "objects" / "glue_2"
 
@@ -81,6 +82,29 @@ def test_colour_tells_apart_poses_that_geometry_cannot():
     grey_p, grey_q = np.full_like(col, 0.5), np.full_like(qcol, 0.5)  # without colour: a tie
     r2 = register(moved, grey_q, p, grey_p, cfg=ICPConfig())
     assert r2.runner_up_fitness > r2.fitness - 0.03
+
+
+def test_a_half_turn_under_world_fixed_light_is_told_apart_by_chromaticity():
+    """A real case (the smoke episode's knock-over of ``tall_box``, seed 4): lights are
+    fixed in the world, so the faces that turned are shaded anew, and on RGB alone the
+    half-turn about the box's axis matched more points than the true pose; chromaticity,
+    unchanged by shading under white light, tells them apart."""
+    z = np.load(Path(__file__).parent / "data" / "registration_half_turn.npz")
+    src, tgt = z["src"].astype(np.float64), z["tgt"].astype(np.float64)
+    src_col, tgt_col = z["src_col"] / 255.0, z["tgt_col"] / 255.0
+    err = lambda r: math.degrees(pose_error(inverse(r.T), z["T_true"], at=tgt.mean(0))[1])
+    rgb_only = register(src, src_col, tgt, tgt_col, cfg=ICPConfig(chroma_tol=0.0), seed=4, expected_up=z["expected_up"])
+    assert err(rgb_only) > 170  # the failure this guards against
+    r = register(src, src_col, tgt, tgt_col, seed=4, expected_up=z["expected_up"])
+    assert err(r) < 1.0 and r.fitness > r.runner_up_fitness + 0.2, (err(r), r.fitness, r.runner_up_fitness)
+
+
+def test_colour_match_accepts_shading_and_rejects_another_colour():
+    c, a = ICPConfig(), np.array([[0.6, 0.3, 0.2]])
+    assert colour_match(a, a * 1.8, c)[0] and not np.abs(a - a * 1.8).mean() < c.colour_tol  # shaded: by chromaticity
+    assert not colour_match(a, a * 2.5, c)[0]  # beyond the shading ratio
+    assert not colour_match(a, np.array([[0.2, 0.3, 0.6]]), c)[0]  # another hue, same brightness
+    assert not colour_match(np.array([[0.9, 0.9, 0.9]]), np.array([[0.1, 0.1, 0.1]]), c)[0]  # white vs black: both grey
 
 
 def test_registration_refuses_too_few_points():

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-METRICS = ("psnr", "ssim", "lpips", "psnr_below", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "rejected_picks", "n_views", "wall_s", "select_s_mean", "corrective_moves", "camera_error_mm_mean", "train_pose_error_mm_mean")
-HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "turned-down picks", "views", "wall (s)", "decision (s/step)", "corrective moves", "camera err (mm)", "trained-pose err (mm)")
+METRICS = ("psnr", "ssim", "lpips", "psnr_below", "psnr_bottom", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "rejected_picks", "n_views", "wall_s", "select_s_mean", "corrective_moves", "camera_error_mm_mean", "train_pose_error_mm_mean")
+HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "PSNR bottom↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "turned-down picks", "views", "wall (s)", "decision (s/step)", "corrective moves", "camera err (mm)", "trained-pose err (mm)")
 MM = ("accuracy", "completeness", "chamfer", "completeness_bottom")
 
 
@@ -163,7 +163,7 @@ def summarise(results: list[dict], out: Path, execution: dict | None = None) -> 
     return table + "\n\n" + paired
 
 
-PAIRED = ("psnr", "psnr_below", "chamfer", "fscore", "completeness_bottom", "motion_time_s")
+PAIRED = ("psnr", "psnr_below", "psnr_bottom", "chamfer", "fscore", "completeness_bottom", "motion_time_s")
 
 
 def paired_differences(results: list[dict], planner: str, key: str, baseline: str = "uniform", n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float, int] | None:

@@ -97,7 +97,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         err = "" if mv.get("registration_error_mm") is None else f", registration error {mv['registration_error_mm']:.1f} mm / {mv['registration_error_deg']:.2f} deg"
         print(f"{mv['kind']} after {mv['at_view']} views: {mv['outcome']}{err}")
     if m["psnr_below"] is not None:
-        print(f"from below the object's centre: PSNR {m['psnr_below']:.2f} dB; Completeness of the bottom faces {m['completeness_bottom'] * 1000:.2f} mm; motion {m['motion_cost']['time_s']:.0f} s of robot time")
+        bottom = f", from under it {m['psnr_bottom']:.2f} dB" if m.get("psnr_bottom") is not None else ""
+        print(f"from below the object's centre: PSNR {m['psnr_below']:.2f} dB{bottom}; Completeness of the bottom faces {m['completeness_bottom'] * 1000:.2f} mm; motion {m['motion_cost']['time_s']:.0f} s of robot time")
     if m["stop_reason"]:
         print(f"stopped early: {m['stop_reason']}")
     print(f"results in {args.out}: metrics.json, steps.jsonl, estimates.jsonl, gaussians.ply, mesh.ply, curve.png, renders.png")

@@ -49,7 +49,7 @@ class RuleConfig:
     omega_contact: float = 0.15
     unseen_deg: float = 75.0
     max_views: int = 2
-    supplement_views: int = 3
+    supplement_views: int = 1
     omega_prior: float = 0.03
     spread_deg: float = 30.0
 
@@ -67,10 +67,12 @@ class ViewConfig:
     already taken are penalised by W_varkappa, with lambda_varkappa = 1/(2 sigma_m^2).
     cone_deg: the option set W_Phi holds shell voxels within this of a target direction
     (widened to each of ``cone_wide_deg`` in turn when none is reachable). path_lambda: eq. 1's lambda per
-    rad of joint motion. shortlist: this many best-scored voxels get an IK check.
+    rad of joint motion. shortlist: the IK check takes the option set this many voxels at a
+    time, best phi first, and stops at the first chunk that holds a reachable view, after at
+    most ``max_ik_checks`` voxels per cone.
     """
 
-    fill: float = 0.6
+    fill: float = 0.75
     sigma_kappa: float = 0.05
     kappa_m: float = 0.10
     sigma_m: float = 0.05
@@ -78,6 +80,7 @@ class ViewConfig:
     cone_wide_deg: tuple[float, ...] = (35.0, 60.0)
     path_lambda: float = 0.01
     shortlist: int = 12
+    max_ik_checks: int = 96  # ~2-6 ms each on the simulated arm
     min_camera_z: float = 0.05  # m above the table
 
     @property

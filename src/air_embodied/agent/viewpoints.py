@@ -14,8 +14,10 @@ For a target direction u (object frame) and every voxel centre p of the map:
 Eq. 10 in the paper reuses kappa_p; we read it as the density term its text describes, a
 penalty on closeness to views already taken (d_p), saturating at kappa_m. The camera at
 p looks at the object's centre (up: the world's up), so the target region faces it.
-The ``shortlist`` best phi get the IK check; batches are picked greedily (each pick
-counts as taken for the next).
+The option set is IK-checked best phi first, ``shortlist`` voxels at a time, until a chunk
+holds a reachable view (at most ``max_ik_checks``; a high-Omega voxel low beside the
+table is often out of the arm's reach); batches are picked greedily (each pick counts as
+taken for the next).
 """
 
 from __future__ import annotations
@@ -79,6 +81,13 @@ def synthesize_views(
     taken = np.asarray(taken, float).reshape(-1, 3)
     out: list[Viewpoint] = []
     notes: list[str] = []
+    zetas: dict[int, float] = {}  # voxel -> zeta: the joints do not move within one call
+
+    def zeta_of(j: int, c2w: np.ndarray) -> float:
+        if j not in zetas:
+            zetas[j] = float(joint_distance((T_world_object @ c2w)[None])[0]) if joint_distance is not None else 0.0
+        return zetas[j]
+
     for i in range(n_views):
         name, u = targets[i % len(targets)]
         picked = None
@@ -91,15 +100,19 @@ def synthesize_views(
             phi = np.where(W_phi, phi_omega * wk * wm, -np.inf)
             # ties in phi (a flat map) go to the voxel closest to the direction
             align = (centers - state.center) @ u / np.maximum(kappa_p, 1e-9)
-            order = np.lexsort((-align, -phi))[: min(cfg.shortlist, int(W_phi.sum()))]
-            poses = np.stack([look_at(centers[j], state.center, up=up) for j in order])
-            zeta = joint_distance(np.einsum("ij,njk->nik", T_world_object, poses)) if joint_distance is not None else np.zeros(len(order))
-            score = phi[order] - cfg.path_lambda * zeta
-            if np.isfinite(score).any():
-                b = int(np.nanargmax(np.where(np.isfinite(score), score, -np.inf)))
-                j = order[b]
-                picked = Viewpoint(poses[b], name, {"phi_omega": float(phi_omega[j]), "w_kappa": float(wk[j]), "w_varkappa": float(wm[j]), "zeta_rad": float(zeta[b]),
-                                                    "score": float(score[b]), "cone_deg": cone, "kappa_p": float(kappa_p[j])})
+            ranked = np.lexsort((-align, -phi))[: min(cfg.max_ik_checks, int(W_phi.sum()))]
+            for lo in range(0, len(ranked), cfg.shortlist):  # best phi first, until a chunk holds a reachable one
+                order = ranked[lo : lo + cfg.shortlist]
+                poses = np.stack([look_at(centers[j], state.center, up=up) for j in order])
+                zeta = np.array([zeta_of(int(j), P) for j, P in zip(order, poses)])
+                score = phi[order] - cfg.path_lambda * zeta
+                if np.isfinite(score).any():
+                    b = int(np.argmax(np.where(np.isfinite(score), score, -np.inf)))
+                    j = order[b]
+                    picked = Viewpoint(poses[b], name, {"phi_omega": float(phi_omega[j]), "w_kappa": float(wk[j]), "w_varkappa": float(wm[j]), "zeta_rad": float(zeta[b]),
+                                                        "score": float(score[b]), "cone_deg": cone, "kappa_p": float(kappa_p[j])})
+                    break
+            if picked is not None:
                 break
         if picked is None:
             notes.append(f"no reachable viewpoint toward {name} within {max(cfg.cone_wide_deg, default=cfg.cone_deg):.0f} deg")

@@ -37,7 +37,8 @@ class Evaluation:
     """Ground truth for one episode, fixed at setup (the object at its initial pose).
 
     test_poses [N,4,4] (object frame); below [N] bool: test views below the object's
-    centre; gt: object-only renders (rgb, depth, mask) per test view; gt_mesh: trimesh in
+    centre; under [N] bool: test views below its lowest point, the only ones that see the
+    face it rests on; gt: object-only renders (rgb, depth, mask) per test view; gt_mesh: trimesh in
     the object frame.
     """
 
@@ -50,6 +51,7 @@ class Evaluation:
         self.radius = float(np.linalg.norm(hi - lo) / 2) * 1.1
         self.test_poses = random_sphere_poses(profile.n_test_views, cfg.test_radius, self.center, seed=1000 + cfg.seed)
         self.below = self.test_poses[:, 2, 3] < self.center[2]
+        self.under = self.test_poses[:, 2, 3] < lo[2]
         self.curve_idx = np.linspace(0, len(self.test_poses) - 1, profile.curve_views).round().astype(int)
         self.gt = world.render_object_only(self.test_poses)
         self.background = tuple(world.cfg.background)  # of the ground-truth renders; the model is composited over it too
@@ -108,11 +110,12 @@ class Evaluation:
             comp_bottom = float(cKDTree(rec).query(self.bottom_points)[0].mean())
         else:
             comp_bottom = None if not len(self.bottom_points) else float("inf")
-        below = self.below
+        below, under = self.below, self.under
         m = {
             "psnr": float(ps.mean()), "ssim": float(ss.mean()), "lpips": float(np.mean(lpv)) if lpv else None,
             "psnr_below": float(ps[below].mean()) if below.any() else None, "ssim_below": float(ss[below].mean()) if below.any() else None,
             "n_test_below": int(below.sum()),
+            "psnr_bottom": float(ps[under].mean()) if under.any() else None, "n_test_bottom": int(under.sum()),
             "accuracy": geo.accuracy, "completeness": geo.completeness, "chamfer": geo.chamfer, "fscore": geo.fscore, "fscore_tau": geo.tau,
             "completeness_bottom": comp_bottom,
         }

@@ -32,10 +32,14 @@ class ICPConfig:
     inlier_dist: a source point within this of the model is a geometric match; None: 1.5x
     the model's median point spacing (at least 2 mm).
     colour_tol: a geometric match whose mean absolute RGB difference from its model point
-    is below this also matches in colour. The selection criterion is the share of source
-    points that match both ways (``fitness``): geometry alone cannot tell apart the
-    symmetric poses of a box or a can, and parts the model has not yet seen match nothing
-    in any pose (measured: docs/perception.md).
+    is below this also matches in colour. So does one whose chromaticity (rgb / (r+g+b))
+    differs by less than ``chroma_tol`` (mean absolute) with a brightness ratio within
+    ``shading_ratio``: lights are fixed in the world, so a
+    face that turned is shaded by a different factor but keeps its chromaticity under
+    white light (measured: docs/perception.md; a half-turn of ``tall_box`` won on RGB
+    alone). The selection criterion is the share of source points that match both ways
+    (``fitness``): geometry alone cannot tell apart the symmetric poses of a box or a can,
+    and parts the model has not yet seen match nothing in any pose.
     """
 
     coarse_points: int = 800
@@ -46,13 +50,15 @@ class ICPConfig:
     max_dist_end: float = 0.004
     inlier_dist: float | None = None
     colour_tol: float = 0.08
+    chroma_tol: float = 0.02
+    shading_ratio: float = 2.0
     normal_k: int = 12
 
 
 @dataclass
 class RegistrationResult:
     """T [4,4] maps source points onto the target (model) frame. fitness: share of source
-    points within ``inlier_dist`` of the model and within ``colour_tol`` of its colour (the
+    points within ``inlier_dist`` of the model that match its colour (``colour_match``; the
     criterion that picked this fit among ``n_hypotheses``); geometric_fitness: share within
     ``inlier_dist``; rmse (m) and colour_error (median absolute RGB difference) over those;
     hypothesis: index of the winning start; runner_up_fitness: the best fit at another pose (how
@@ -128,15 +134,25 @@ def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 4) -> np.ndarray:
     return np.stack([R.T for R in out])
 
 
-def _score(src: np.ndarray, src_col: np.ndarray, tgt_col: np.ndarray, tree: cKDTree, T: np.ndarray, inlier: float, colour_tol: float) -> tuple[float, float, float, float]:
-    """(fitness, geometric fitness, rmse m, median colour error) of the fit T."""
+def colour_match(a: np.ndarray, b: np.ndarray, cfg: ICPConfig) -> np.ndarray:
+    """[N] bool: do colours a [N,3] and b [N,3] (0..1) match, by RGB or up to shading
+    (``ICPConfig``)?"""
+    match = np.abs(a - b).mean(1) < cfg.colour_tol
+    # (dark colours have noisy chromaticity, but within the ratio they match by RGB anyway)
+    sa, sb = np.maximum(a.sum(1), 1e-9), np.maximum(b.sum(1), 1e-9)
+    chroma = np.abs(a / sa[:, None] - b / sb[:, None]).mean(1)
+    return match | ((chroma < cfg.chroma_tol) & (np.maximum(sa / sb, sb / sa) <= cfg.shading_ratio))
+
+
+def _score(src: np.ndarray, src_col: np.ndarray, tgt_col: np.ndarray, tree: cKDTree, T: np.ndarray, inlier: float, cfg: ICPConfig) -> tuple[float, float, float, float]:
+    """(fitness, geometric fitness, rmse m, median RGB error) of the fit T."""
     p = src @ T[:3, :3].T + T[:3, 3]
     d, j = tree.query(p, distance_upper_bound=inlier)
     ok = np.isfinite(d)
     if not ok.any():
         return 0.0, 0.0, float("inf"), 1.0
-    cd = np.abs(src_col[ok] - tgt_col[j[ok]]).mean(1)
-    return float((cd < colour_tol).sum() / len(src)), float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))), float(np.median(cd))
+    a, b = src_col[ok], tgt_col[j[ok]]
+    return float(colour_match(a, b, cfg).sum() / len(src)), float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))), float(np.median(np.abs(a - b).mean(1)))
 
 
 def _scipy_icp(tgt: np.ndarray, normals: np.ndarray, tree: cKDTree) -> ICP:
@@ -201,7 +217,7 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     coarse = []
     for h, R in enumerate(hyps):
         T = fit(sub, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2))
-        coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg.colour_tol)[0], h, T))
+        coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg)[0], h, T))
     coarse.sort(key=lambda x: (not _plausible(x[2], expected_up, prior_deg), x[0], x[1]))
     distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
     for c in coarse:
@@ -212,7 +228,7 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     best = []
     for _, h, T in distinct:
         T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
-        best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg.colour_tol)))
+        best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
     best.sort(key=lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0]))
     h, T, fit, geo, rmse, col = best[0]
     others = [b[2] for b in best[1:] if not _same_pose(b[1], T)]

@@ -135,7 +135,8 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
     assert any("stopped with 4 of 6 views" in line for line in lines)
 
 
-def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path):
+@pytest.mark.parametrize("planner", ["uniform", "air"])  # candidate views; the agent's free-space views
+def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner):
     """A pick with no motion from where the arm is (the motion planner's answer) is set
     aside before anything moves: no failed attempt, the planner picks again, the budget is
     filled, and the count is reported."""
@@ -161,7 +162,7 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path):
             self.since_move = []
             return super().move_camera(c2w)
 
-    cfg = EpisodeConfig(object="tall_box", planner="uniform", views=7, profile="smoke")
+    cfg = EpisodeConfig(object="tall_box", planner=planner, views=7, profile="smoke")
     world = _Blocked(WorldConfig(camera=CameraConfig(64, 64)))
     ep = Episode(cfg, tmp_path, world=world, **QUIET)
     try:

@@ -319,8 +319,9 @@ class Episode:
 
     def _select(self) -> dict:
         """The planner's pick, checked by the motion planner from where the arm is now (what
-        execution checks): a candidate view with no collision-free motion from here is
-        set aside until the arm next moves, and the planner picks again."""
+        execution checks): a view with no collision-free motion from here is not executed
+        and the planner picks again (a candidate is set aside until the arm next moves; a
+        free-space view, the agent's, is seen as not taken by the planner's next select)."""
         t0 = time.perf_counter()
         rejected: list[dict] = []
         notes: list[str] = []
@@ -331,14 +332,17 @@ class Episode:
             self.planner.note = ""
             scores, self.planner.scores = self.planner.scores, None
             a = actions[0] if actions else None
-            if not isinstance(a, ViewAction) or a.candidate is None or len(rejected) >= MAX_REJECTED:
+            if not isinstance(a, ViewAction) or len(rejected) >= MAX_REJECTED:
                 break
             fail, detail = self.world.plan_camera(self.T_wo @ a.c2w)
             if fail is None:
                 break
-            rejected.append({"candidate": a.candidate, "failure": fail.value, "detail": detail})
+            what = f"candidate {a.candidate}" if a.candidate is not None else "the view at [" + ", ".join(f"{x:.3f}" for x in a.c2w[:3, 3]) + "] (object frame)"
+            rejected.append({"candidate": a.candidate, "position": np.asarray(a.c2w[:3, 3]).tolist(), "failure": fail.value, "detail": detail})
+            self.log(f"  {self.cfg.planner}: {what} has no motion from here ({fail.value}: {detail}); it picks again")
+            if a.candidate is None:  # a free-space view: the planner sees it was not taken
+                continue
             self.rejected[a.candidate] = True
-            self.log(f"  {self.cfg.planner}: candidate {a.candidate} has no motion from here ({fail.value}: {detail}); it picks again")
             if not self.available.any():
                 actions = []
                 notes.append("no candidate view can be reached from where the arm is")

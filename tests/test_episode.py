@@ -110,6 +110,7 @@ def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
 
 
 def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
+    from air_embodied.episode.loop import MAX_REJECTED
     from air_embodied.planners.base import REGISTRY, Planner, ViewAction, register
 
     @register
@@ -129,6 +130,7 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
         REGISTRY.pop("_test_unreachable")
     assert m["n_views"] == 4  # the initial views only: no failed view was counted
     assert m["failed_views"] == 4 * 6 and "picks without filling the budget" in m["stop_reason"]
+    assert m["rejected_picks"] == 4 * 6 * MAX_REJECTED  # the motion planner said no first, each time
     steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
     assert sum(1 for s in steps if s.get("kind") == "view" and not s["success"]) == 24
     assert all(s["failure"] == "unreachable" for s in steps if s.get("kind") == "view")
@@ -174,3 +176,4 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner)
     steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
     rejected = [r for s in steps for r in s.get("rejected", [])]
     assert len(rejected) == 3 and all(r["failure"] == "collision" for r in rejected)
+    assert all((r["candidate"] is None) == (planner == "air") for r in rejected)  # the agent's views are free-space ones

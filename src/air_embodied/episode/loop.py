@@ -296,7 +296,8 @@ class Episode:
             attempts += 1
             res = self._journaled("plan", self._select)
             for r in res.get("rejected", []):  # also when the plan was replayed from the journal
-                self.rejected[r["candidate"]] = True
+                if r["candidate"] is not None:  # (a free-space view is no candidate to set aside)
+                    self.rejected[r["candidate"]] = True
             self.rejected_picks += len(res.get("rejected", []))
             if res["note"]:
                 self.log(f"  {cfg.planner}: {res['note']}")

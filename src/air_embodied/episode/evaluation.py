@@ -38,8 +38,8 @@ class Evaluation:
 
     test_poses [N,4,4] (object frame); below [N] bool: test views below the object's
     centre; under [N] bool: test views below its lowest point, the only ones that see the
-    face it rests on; gt: object-only renders (rgb, depth, mask) per test view; gt_mesh: trimesh in
-    the object frame.
+    face it rests on; gt: object-only renders (rgb, depth, mask) per test view; gt_mesh:
+    trimesh in the object frame.
     """
 
     def __init__(self, world, cfg: EpisodeConfig, profile: Profile) -> None:

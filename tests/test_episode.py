@@ -139,9 +139,9 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
 
 @pytest.mark.parametrize("planner", ["uniform", "air"])  # candidate views; the agent's free-space views
 def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner):
-    """A pick with no motion from where the arm is (the motion planner's answer) is set
-    aside before anything moves: no failed attempt, the planner picks again, the budget is
-    filled, and the count is reported."""
+    """A pick with no motion from where the arm is (the motion planner's answer) is not
+    executed: no failed attempt, the planner picks again (a baseline's candidate or the
+    agent's free-space view), the budget is filled, and the count is reported."""
     from air_embodied.world import CameraConfig, Failure, SimWorld, WorldConfig
 
     class _Blocked(SimWorld):

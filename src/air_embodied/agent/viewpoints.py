@@ -83,10 +83,14 @@ def synthesize_views(
     notes: list[str] = []
     zetas: dict[int, float] = {}  # voxel -> zeta: the joints do not move within one call
 
-    def zeta_of(j: int, c2w: np.ndarray) -> float:
-        if j not in zetas:
-            zetas[j] = float(joint_distance((T_world_object @ c2w)[None])[0]) if joint_distance is not None else 0.0
-        return zetas[j]
+    def zeta_of(order: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """zeta [n] of voxels ``order`` with camera poses [n,4,4]; one batched query for
+        the voxels not asked before."""
+        new = [k for k, j in enumerate(order) if int(j) not in zetas]
+        if new:
+            z = joint_distance(np.einsum("ij,njk->nik", T_world_object, poses[new])) if joint_distance is not None else np.zeros(len(new))
+            zetas.update((int(order[k]), float(v)) for k, v in zip(new, z))
+        return np.array([zetas[int(j)] for j in order])
 
     for i in range(n_views):
         name, u = targets[i % len(targets)]
@@ -104,7 +108,7 @@ def synthesize_views(
             for lo in range(0, len(ranked), cfg.shortlist):  # best phi first, until a chunk holds a reachable one
                 order = ranked[lo : lo + cfg.shortlist]
                 poses = np.stack([look_at(centers[j], state.center, up=up) for j in order])
-                zeta = np.array([zeta_of(int(j), P) for j, P in zip(order, poses)])
+                zeta = zeta_of(order, poses)
                 score = phi[order] - cfg.path_lambda * zeta
                 if np.isfinite(score).any():
                     b = int(np.argmax(np.where(np.isfinite(score), score, -np.inf)))

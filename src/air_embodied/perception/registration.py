@@ -36,9 +36,10 @@ class ICPConfig:
     differs by less than ``chroma_tol`` (mean absolute) with a brightness ratio within
     ``shading_ratio``: lights are fixed in the world, so a face that turned is shaded by a
     different factor but keeps its chromaticity under white light (measured:
-    docs/perception.md; a half-turn of ``tall_box`` won on RGB alone). The selection criterion is the share of source points that match both ways
-    (``fitness``): geometry alone cannot tell apart the symmetric poses of a box or a can,
-    and parts the model has not yet seen match nothing in any pose.
+    docs/perception.md; a half-turn of ``tall_box`` won on RGB alone). The selection
+    criterion is the share of source points that match both ways (``fitness``): geometry
+    alone cannot tell apart the symmetric poses of a box or a can, and parts the model has
+    not yet seen match nothing in any pose.
     """
 
     coarse_points: int = 800

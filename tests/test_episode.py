@@ -177,3 +177,7 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner)
     rejected = [r for s in steps for r in s.get("rejected", [])]
     assert len(rejected) == 3 and all(r["failure"] == "collision" for r in rejected)
     assert all((r["candidate"] is None) == (planner == "air") for r in rejected)  # the agent's views are free-space ones
+    if planner == "air":  # a turned-down view changes nothing the map is built from: it is not built again
+        decisions = [json.loads(line) for line in (tmp_path / "agent" / "log.jsonl").read_text().splitlines()]
+        built = [(d["n_views"], d["decision_index"]) for d in decisions if d["event"] == "decision" and not d["map_reused"]]
+        assert len({n for n, _ in built}) == len(built)

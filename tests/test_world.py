@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import mujoco
@@ -401,3 +402,54 @@ def test_an_arm_resting_on_the_table_can_still_leave(world):
         assert world.move_camera(poses[1]).success
     finally:
         world.set_state(state)
+
+
+def test_an_arm_inside_the_object_clearance_can_leave_without_coming_closer():
+    """An arm at rest within the object's clearance (measured and held alike: the object
+    settled toward it): a path away is found, and no point on it comes closer to the object
+    than the start, less the 1 mm allowed for the discretisation. Before, every path
+    started inside the clearance, so every one "collided" and the arm was stuck."""
+    world = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))  # its own: the search starts from where one view puts the arm
+    world.reset("tall_box")
+    try:
+        c, poses = _views(world, 2)
+        assert world.move_camera(poses[0]).success
+        q = world.joints()
+        c_full = world.cfg.object_clearance
+        near, d0 = None, c_full
+        for j in range(6):  # the closest approach to the object along one joint, short of touching it
+            for sign in (1, -1):
+                for d in np.linspace(0.005, 1.2, 240):
+                    qj = q + sign * d * np.eye(6)[j]
+                    hit = world._collides(qj)
+                    if hit and "within" not in hit:
+                        break  # touches something
+                    dist = world._object_distance(qj, c_full)
+                    if hit and 0.002 < dist < d0:
+                        near, d0 = qj, dist
+        assert near is not None, "no configuration within the clearance next to this view"
+        assert d0 < c_full / 2
+        cfg = world.cfg
+        try:  # a fine path resolution puts the first checked step inside the clearance
+            world.cfg = dataclasses.replace(cfg, path_step=0.002)
+            assert world._path_collision(near, q) is None  # back out the way it came
+            closer = next(q + s * (near - q) for s in np.linspace(1.0, 1.2, 41)[1:] if world._object_distance(q + s * (near - q), c_full) < d0 - 0.0015)
+            assert "within" in (world._path_collision(near, closer) or "")  # but not closer
+        finally:
+            world.cfg = cfg
+        world.d.qpos[world.arm_q] = near
+        world.d.ctrl[world.arm_act] = near  # the servos hold it too
+        world.d.qvel[:] = 0
+        mujoco.mj_forward(world.m, world.d)
+        fail, detail = world.plan_camera(poses[1])
+        assert fail is None, detail
+        path, _, _ = world._camera_path(poses[1])
+        start = world.joints()
+        for w in path:
+            for t in np.linspace(0, 1, 41):
+                assert world._object_distance(start + t * (w - start), c_full) >= d0 - 0.0011
+            start = w
+        assert world._object_distance(path[-1], c_full) >= c_full - 1e-9  # the goal keeps the full clearance
+        assert world.move_camera(poses[1]).success
+    finally:
+        world.close()

@@ -66,6 +66,7 @@ class AirPlanner(Planner):
         self.last_outcome: dict | None = None
         self.corrections: list[np.ndarray] = []  # camera-frame ICP corrections of the views (t m, rotvec rad)
         self._surface: tuple[int, ModelSurface] | None = None
+        self._map: tuple[tuple, MapState] | None = None  # (what it was built from, the map) of the last decision
 
     # ------------------------------------------------------------------ select
     def select(self, ctx: PlanContext, k: int = 1) -> list:
@@ -109,9 +110,16 @@ class AirPlanner(Planner):
         ruled out and the reasoner asked once more, on the same map."""
         t0 = time.perf_counter()
         mc = self.cfg.map
-        box = (ctx.estimate.obb_pose, ctx.estimate.obb_extents * mc.box_margin)
-        state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z,
-                          uncertainty=self.cfg.use_map, box=box, taken=_view_positions(ctx))
+        # Nothing the map depends on changes until a view is taken, a manipulation is done or
+        # the object estimate moves: a view the motion planner turned down reuses the map.
+        key = (len(ctx.trainer.views), ctx.manipulations_done, np.asarray(ctx.T_world_object).tobytes(), ctx.estimate.obb_pose.tobytes(), ctx.estimate.obb_extents.tobytes(), float(ctx.radius))
+        if self._map is not None and self._map[0] == key:
+            state, reused = self._map[1], True
+        else:
+            box = (ctx.estimate.obb_pose, ctx.estimate.obb_extents * mc.box_margin)
+            state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z,
+                              uncertainty=self.cfg.use_map, box=box, taken=_view_positions(ctx))
+            self._map, reused = (key, state), False
         t_map = time.perf_counter() - t0
         world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)  # the estimate in the world, once per decision
         images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None
@@ -123,7 +131,7 @@ class AirPlanner(Planner):
             und = Understanding.model_validate(und.model_dump())  # whatever the backend, the schema holds
             t_reason = time.perf_counter() - t1
             rec = {"event": "decision", "decision_index": sit.decision_index, "n_views": len(ctx.trainer.views),
-                   "reasoner": self.reasoner.name, "situation": sit.text(), "understanding": und.model_dump(), "map_reused": attempt > 0}
+                   "reasoner": self.reasoner.name, "situation": sit.text(), "understanding": und.model_dump(), "map_reused": reused or attempt > 0}
             if getattr(self.reasoner, "transcript", None) is not None:
                 rec["llm"], self.reasoner.transcript = self.reasoner.transcript, []
             action, notes = None, []
@@ -262,6 +270,7 @@ class AirPlanner(Planner):
             if k in state:
                 setattr(self, k, state[k])
         self._surface = None
+        self._map = None
 
 
 @register

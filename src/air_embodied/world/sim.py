@@ -240,8 +240,9 @@ class SimWorld:
         mujoco.mj_forward(self.m, self.d)
         return self._cam_pose(self.d)
 
-    def _collides(self, q: np.ndarray, ignore_object: bool = False) -> str | None:
-        """None if configuration q is free, else a description of the first contact."""
+    def _collides(self, q: np.ndarray, ignore_object: bool = False, clearance: float | None = None) -> str | None:
+        """None if configuration q is free, else a description of the first contact.
+        ``clearance`` (m) overrides ``object_clearance`` (a path leaving it, below)."""
         dc = self.dc
         dc.qpos[:] = self.d.qpos
         dc.qpos[self.arm_q] = q
@@ -261,17 +262,37 @@ class SimWorld:
             if ignore_object and other == self.obj_body:
                 continue
             return f"robot touches {m.body(other).name}"
-        if not ignore_object and self.cfg.object_clearance > 0:
-            c = self.cfg.object_clearance
+        c = self.cfg.object_clearance if clearance is None else clearance
+        if not ignore_object and c > 0:
             for gi in self._robot_colliders:
                 if mujoco.mj_geomDistance(m, dc, gi, self.obj_geom, c, self._fromto) < c:
                     return f"robot within {c * 100:.0f} cm of the object ({m.body(m.geom_bodyid[gi]).name})"
         return None
 
+    def _object_distance(self, q: np.ndarray, upto: float) -> float:
+        """Smallest distance (m) from the robot at configuration q to the object, capped at ``upto``."""
+        dc = self.dc
+        dc.qpos[:] = self.d.qpos
+        dc.qpos[self.arm_q] = q
+        mujoco.mj_fwdPosition(self.m, dc)
+        return min((mujoco.mj_geomDistance(self.m, dc, gi, self.obj_geom, upto, self._fromto) for gi in self._robot_colliders), default=upto)
+
     def _path_collision(self, q0: np.ndarray, q1: np.ndarray, ignore_object: bool = False) -> str | None:
+        """None if the straight joint path q0 → q1 is free (checked every ``path_step``).
+
+        A start already inside the object's clearance (the object settled toward the
+        arm, or the arm sagged toward it) may leave it: along the path the robot must
+        not come closer to the object than it starts, less 1 mm for the discretisation;
+        without this every path from there "collides" and the arm is stuck."""
+        clearance = None
+        c = self.cfg.object_clearance
+        if not ignore_object and c > 0:
+            d0 = self._object_distance(q0, c)
+            if d0 < c:
+                clearance = max(d0 - 0.001, 0.0)
         n = max(1, int(np.ceil(np.abs(q1 - q0).max() / self.cfg.path_step)))
         for t in np.linspace(0, 1, n + 1)[1:]:
-            hit = self._collides(q0 + t * (q1 - q0), ignore_object)
+            hit = self._collides(q0 + t * (q1 - q0), ignore_object, clearance)
             if hit:
                 return hit
         return None

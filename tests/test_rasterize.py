@@ -239,3 +239,83 @@ def test_compiled_projection_matches_autograd_of_the_torch_projection(dtype):
     for a, b in zip(gc, gt):
         assert b.abs().sum() > 0
         torch.testing.assert_close(a, b, **gtol)
+
+
+def _brute_force_composite(means2d, conics, opacities, feats, ids, offsets, width, height, tile):
+    """Every tile's whole Gaussian list at every pixel, in list order (the kernel's
+    definition without its per-block culling): features, alpha and n_used [H,W]."""
+    import numpy as np
+
+    from air_embodied.splat.kernel import ALPHA_MAX, ALPHA_MIN, T_MIN
+
+    tiles_x = (width + tile - 1) // tile
+    out = np.zeros((height, width, feats.shape[1]))
+    alpha_out = np.zeros((height, width))
+    used = np.zeros((height, width), int)
+    for py in range(height):
+        for px in range(width):
+            t = (py // tile) * tiles_x + px // tile
+            T = 1.0
+            for k, g in enumerate(ids[offsets[t]:offsets[t + 1]]):
+                dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
+                a, b, c = conics[g]
+                sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
+                if sigma < 0 or opacities[g] <= 0:
+                    continue
+                alpha = min(ALPHA_MAX, opacities[g] * np.exp(-sigma))
+                if alpha < ALPHA_MIN:
+                    continue
+                if T * (1 - alpha) < T_MIN:
+                    break
+                out[py, px] += alpha * T * feats[g]
+                T *= 1 - alpha
+                used[py, px] = k + 1
+            alpha_out[py, px] = 1 - T
+    return out, alpha_out, used
+
+
+def test_per_block_culling_keeps_every_contribution():
+    """The kernel culls a tile's Gaussians again per 4x4 block by the bounding box of each
+    one's cutoff ellipse: crafted Gaussians that stress it (needles across block borders,
+    a huge one, a non-positive-definite conic, zero opacity, partial tiles) composite as a
+    walk of the tile's whole list at every pixel does, and the gradients with respect to
+    the features sum what that walk's weights say."""
+    import numpy as np
+
+    from air_embodied.splat.binning import bin_gaussians
+    from air_embodied.splat.kernel import composite_backward, composite_forward
+
+    rng = np.random.default_rng(0)
+    width, height = 37, 29  # partial tiles and blocks at both edges
+    n = 100
+    means = rng.uniform([-4, -4], [width + 4, height + 4], (n, 2))
+    ang = rng.uniform(0, np.pi, n)
+    s1, s2 = rng.uniform(0.3, 3.0, n), rng.uniform(0.3, 3.0, n)
+    s1[:40] = 25.0  # needles: long along one axis,
+    s2[:40] = 0.35  # thinner than a pixel across
+    s1[40:43] = 60.0  # larger than the image
+    s2[40:43] = 40.0
+    R = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1), np.stack([np.sin(ang), np.cos(ang)], -1)], -2)
+    cov = R @ (np.eye(2)[None] * np.stack([s1 ** 2, s2 ** 2], -1)[:, None, :]) @ R.transpose(0, 2, 1)
+    inv = np.linalg.inv(cov)
+    conics = np.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1)
+    conics[43] = [0.5, 1.0, 0.5]  # not positive definite
+    opac = rng.uniform(0.05, 0.9, n)
+    opac[40:43] = 0.02
+    opac[44] = 0.0
+    feats = rng.uniform(0, 1, (n, 5))
+    radii = np.full((n, 2), 64)  # every Gaussian in every tile: the blocks do all the culling
+    bins = bin_gaussians(means, rng.uniform(1, 2, n), radii, width, height)
+    args = [x.astype(np.float64) for x in (means, conics, opac, feats)] + [bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size]
+    f, a, used = composite_forward(*args)
+    f_ref, a_ref, used_ref = _brute_force_composite(means, conics, opac, feats, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)
+    assert (a_ref > 0.5).mean() > 0.2 and (a_ref < 0.2).mean() > 0.1  # a scene with both full and nearly empty pixels
+    np.testing.assert_allclose(f, f_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(a, a_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(used, used_ref)
+    g_feat = rng.normal(size=(height, width, 5))
+    _, _, _, g_f = composite_backward(*args, a, used, g_feat, np.zeros((height, width)))
+    # d(sum g . pixel)/d f_g = sum over pixels of weight_g(pixel) g(pixel): one-hot features read the weights
+    eye = np.eye(n)
+    w_ref = _brute_force_composite(means, conics, opac, eye, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)[0]
+    np.testing.assert_allclose(g_f, np.einsum("hwn,hwk->nk", w_ref, g_feat), rtol=1e-9, atol=1e-11)

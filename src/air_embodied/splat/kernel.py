@@ -1,15 +1,25 @@
 """Compiled per-pixel alpha compositing (forward and backward), numba, CPU.
 
 One thread per 16x16 tile (``prange``); each tile first gathers its Gaussians into
-contiguous local arrays. The backward pass writes each tile's gradient into its own rows
-of a per-intersection buffer, reduced afterwards in a fixed order, so results are
-bit-identical run to run whatever the thread count. The backward walk hands each
-(pixel, Gaussian) gradient to a sink: its sum for training (``composite_backward``), the
-sum of its outer products for the Fisher diagonal (``composite_fisher``).
+contiguous local arrays (features padded to whole 8-lane vectors), then culls them again
+per 4x4 block of pixels (``_block_lists``): a block keeps the Gaussians whose cutoff
+ellipse (alpha >= 1/255) has a bounding box, widened by a pixel, that reaches one of its
+pixel centres, copied contiguously in the tile's depth order. Per pixel, the Mahalanobis
+term of its block's Gaussians is one vectorised pass (``_mahalanobis``), those within
+their cutoff are compacted without branches (``_within_cutoff``), and only those are
+composited. The culling is conservative and the per-pixel test exact, so the result is
+the tile-wide walk's, to float rounding.
+
+The backward pass writes each tile's gradient into its own rows of a per-intersection
+buffer, reduced afterwards in a fixed order, so results are bit-identical run to run
+whatever the thread count. The backward walk hands each (pixel, Gaussian) gradient to a
+sink: its sum for training (``composite_backward``), the sum of its outer products for
+the Fisher diagonal (``composite_fisher``).
 
 Numerics (gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.999,
 o exp(-sigma)), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
-Gaussian that would take its transmittance below 1e-4.
+Gaussian that would take its transmittance below 1e-4. Pixel centres are (px + 0.5,
+py + 0.5) in the features' precision.
 """
 
 from __future__ import annotations
@@ -35,8 +45,10 @@ def _sigma_cutoff(opacity):
 @numba.njit(cache=True, inline="always")
 def _gather_tile(means2d, conics, opacities, feats, ids, start, n):
     """Copy a tile's n Gaussians (list entries start..start+n) into contiguous arrays:
-    mean x, y; conic a, b, c; opacity; sigma cutoff; features [n,K]."""
+    mean x, y; conic a, b, c; opacity; sigma cutoff; features [n,Kp] (K, zero-padded to a
+    multiple of 8)."""
     K = feats.shape[1]
+    Kp = (K + 7) // 8 * 8
     dtype = feats.dtype
     lx = np.empty(n, dtype)
     ly = np.empty(n, dtype)
@@ -45,7 +57,7 @@ def _gather_tile(means2d, conics, opacities, feats, ids, start, n):
     lc = np.empty(n, dtype)
     lo = np.empty(n, dtype)
     ls = np.empty(n, dtype)
-    lf = np.empty((n, K), dtype)
+    lf = np.zeros((n, Kp), dtype)
     for k in range(n):
         g = ids[start + k]
         ls[k] = _sigma_cutoff(opacities[g])
@@ -58,6 +70,115 @@ def _gather_tile(means2d, conics, opacities, feats, ids, start, n):
         for ch in range(K):
             lf[k, ch] = feats[g, ch]
     return lx, ly, la, lb, lc, lo, ls, lf
+
+
+BLOCK = 4  # pixels: a tile's Gaussians are culled again per BLOCK x BLOCK block of pixels
+
+
+@numba.njit(cache=True, inline="always")
+def _span(m, r, origin, size):
+    """Tile-local pixel indices [lo, hi] whose centres origin + i + 0.5 lie within m +- r."""
+    lo = max(0, int(np.ceil(m - r - origin - 0.5)))
+    hi = min(size - 1, int(np.floor(m + r - origin - 0.5)))
+    return lo, hi
+
+
+@numba.njit(cache=True)
+def _block_lists(lx, ly, la, lb, lc, lo, ls, x0, y0, tile, block):
+    """Per block of a tile, its Gaussians (tile list order) whose cutoff ellipse
+    sigma <= ls can reach one of its pixel centres: the ellipse's bounding box, widened by a
+    pixel (a conic that is not positive definite reaches every block). CSR: block b holds
+    entries boff[b]..boff[b+1] of the block-local copies (x, y, a, b, c, opacity, cutoff,
+    tile index), each contiguous so that the per-pixel pass vectorises."""
+    nbx = (tile + block - 1) // block
+    n = lx.shape[0]
+    b0 = np.empty((n, 4), np.int64)  # block column and row ranges of each Gaussian
+    counts = np.zeros(nbx * nbx + 1, np.int64)
+    for k in range(n):
+        cut = np.float64(ls[k])
+        if cut < 0.0:  # zero opacity: never composited
+            b0[k, 0] = 1
+            b0[k, 1] = 0
+            b0[k, 2] = 1
+            b0[k, 3] = 0
+            continue
+        a = np.float64(la[k])
+        b = np.float64(lb[k])
+        c = np.float64(lc[k])
+        det = a * c - b * b
+        if a > 0.0 and c > 0.0 and det > 0.0:
+            rx = np.sqrt(2.0 * cut * c / det) + 1.0
+            ry = np.sqrt(2.0 * cut * a / det) + 1.0
+            i0, i1 = _span(np.float64(lx[k]), rx, x0, tile)
+            j0, j1 = _span(np.float64(ly[k]), ry, y0, tile)
+            if i0 > i1 or j0 > j1:
+                b0[k, 0] = 1
+                b0[k, 1] = 0
+                b0[k, 2] = 1
+                b0[k, 3] = 0
+                continue
+            b0[k, 0] = i0 // block
+            b0[k, 1] = i1 // block
+            b0[k, 2] = j0 // block
+            b0[k, 3] = j1 // block
+        else:
+            b0[k, 0] = 0
+            b0[k, 1] = nbx - 1
+            b0[k, 2] = 0
+            b0[k, 3] = nbx - 1
+        for by in range(b0[k, 2], b0[k, 3] + 1):
+            for bx in range(b0[k, 0], b0[k, 1] + 1):
+                counts[by * nbx + bx + 1] += 1
+    boff = np.cumsum(counts)
+    total = boff[-1]
+    fill = boff[:-1].copy()
+    dtype = lx.dtype
+    bx_ = np.empty(total, dtype)
+    by_ = np.empty(total, dtype)
+    ba = np.empty(total, dtype)
+    bb = np.empty(total, dtype)
+    bc = np.empty(total, dtype)
+    bo = np.empty(total, dtype)
+    bs = np.empty(total, dtype)
+    bk = np.empty(total, np.int64)
+    for k in range(n):
+        for by in range(b0[k, 2], b0[k, 3] + 1):
+            for bx in range(b0[k, 0], b0[k, 1] + 1):
+                q = by * nbx + bx
+                e = fill[q]
+                fill[q] = e + 1
+                bx_[e] = lx[k]
+                by_[e] = ly[k]
+                ba[e] = la[k]
+                bb[e] = lb[k]
+                bc[e] = lc[k]
+                bo[e] = lo[k]
+                bs[e] = ls[k]
+                bk[e] = k
+    return boff, bx_, by_, ba, bb, bc, bo, bs, bk
+
+
+@numba.njit(cache=True, fastmath=True, inline="never")
+def _mahalanobis(x, y, a, b, c, fx, fy, out):
+    """out[j] = sigma of Gaussian j (mean x, y; conic a, b, c) at the pixel centre (fx, fy).
+    A function of its own on contiguous slices: inlined into the tile loop, LLVM did not
+    vectorise it (5x slower)."""
+    for j in range(x.shape[0]):
+        dx = x[j] - fx
+        dy = y[j] - fy
+        out[j] = 0.5 * (a[j] * dx * dx + c[j] * dy * dy) + b[j] * dx * dy
+
+
+@numba.njit(cache=True, inline="always")
+def _within_cutoff(sig, cutoff, hit):
+    """Indices j with 0 <= sig[j] <= cutoff[j] into hit[:m], in order; returns m. Branch-free:
+    about a tenth of a tile's pairs pass, in no predictable pattern."""
+    m = 0
+    for j in range(sig.shape[0]):
+        s = sig[j]
+        hit[m] = j
+        m += (s >= 0.0) & (s <= cutoff[j])
+    return m
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
@@ -87,33 +208,41 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
         ty = t // tiles_x
         tx = t - ty * tiles_x
         lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
-        acc = np.zeros(K, dtype)
+        boff, bx_, by_, ba, bb, bc, bo, bs, bk = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
+        nbx = (tile + BLOCK - 1) // BLOCK
+        Kp = lf.shape[1]
+        acc = np.zeros(Kp, dtype)
         sig = np.empty(n, dtype)
+        hit = np.empty(n + 1, np.int64)
+        cxy = np.empty(2, dtype)  # the pixel centre, rounded to the features' precision
         for py in range(ty * tile, min((ty + 1) * tile, height)):
-            fy = py + 0.5
+            cxy[1] = py + 0.5
+            fy = cxy[1]
             for px in range(tx * tile, min((tx + 1) * tile, width)):
-                fx = px + 0.5
-                # pass 1 (vectorisable): Mahalanobis term of every Gaussian of the tile
-                for k in range(n):
-                    dx = lx[k] - fx
-                    dy = ly[k] - fy
-                    sig[k] = 0.5 * (la[k] * dx * dx + lc[k] * dy * dy) + lb[k] * dx * dy
+                cxy[0] = px + 0.5
+                fx = cxy[0]
+                q = ((py - ty * tile) // BLOCK) * nbx + (px - tx * tile) // BLOCK
+                e0 = boff[q]
+                m_all = boff[q + 1] - e0
+                # pass 1 (vectorisable): Mahalanobis term of the block's Gaussians
+                _mahalanobis(bx_[e0:e0 + m_all], by_[e0:e0 + m_all], ba[e0:e0 + m_all], bb[e0:e0 + m_all], bc[e0:e0 + m_all], fx, fy, sig)
+                m = _within_cutoff(sig[:m_all], bs[e0:e0 + m_all], hit)
                 T = 1.0
                 last = 0
-                for ch in range(K):
+                for ch in range(Kp):
                     acc[ch] = 0.0
-                for k in range(n):
-                    sigma = sig[k]
-                    if sigma < 0.0 or sigma > ls[k]:
-                        continue
-                    alpha = min(ALPHA_MAX, lo[k] * np.exp(-sigma))
+                for i in range(m):
+                    j = hit[i]
+                    sigma = sig[j]
+                    alpha = min(ALPHA_MAX, bo[e0 + j] * np.exp(-sigma))
                     if alpha < ALPHA_MIN:
                         continue
                     next_T = T * (1.0 - alpha)
                     if next_T < T_MIN:
                         break
                     w = alpha * T
-                    for ch in range(K):
+                    k = bk[e0 + j]
+                    for ch in range(Kp):
                         acc[ch] += w * lf[k, ch]
                     T = next_T
                     last = k + 1
@@ -158,31 +287,41 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
         ty = t // tiles_x
         tx = t - ty * tiles_x
         lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
-        rec = np.zeros(K, dtype)
-        gpix = np.zeros(K, dtype)
+        boff, bx_, by_, ba, bb, bc, bo, bs, bk = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
+        nbx = (tile + BLOCK - 1) // BLOCK
+        Kp = lf.shape[1]
+        rec = np.zeros(Kp, dtype)
+        gpix = np.zeros(Kp, dtype)
         sig = np.empty(n, dtype)
+        hit = np.empty(n + 1, np.int64)
         v = np.zeros(6 + K, dtype)
+        cxy = np.empty(2, dtype)  # the pixel centre, rounded to the features' precision
         for py in range(ty * tile, min((ty + 1) * tile, height)):
-            fy = py + 0.5
+            cxy[1] = py + 0.5
+            fy = cxy[1]
             for px in range(tx * tile, min((tx + 1) * tile, width)):
                 last = n_used[py, px]
                 if last == 0:
                     continue
-                fx = px + 0.5
+                cxy[0] = px + 0.5
+                fx = cxy[0]
                 T_final = 1.0 - out_alpha[py, px]
                 T = T_final
                 ga_out = g_alpha[py, px]
                 for ch in range(K):
                     rec[ch] = 0.0
                     gpix[ch] = g_feat[py, px, ch]
-                for k in range(last):
-                    dx = lx[k] - fx
-                    dy = ly[k] - fy
-                    sig[k] = 0.5 * (la[k] * dx * dx + lc[k] * dy * dy) + lb[k] * dx * dy
-                for k in range(last - 1, -1, -1):
-                    sigma = sig[k]
-                    if sigma < 0.0 or sigma > ls[k]:
-                        continue
+                q = ((py - ty * tile) // BLOCK) * nbx + (px - tx * tile) // BLOCK
+                e0 = boff[q]
+                m_all = boff[q + 1] - e0
+                while m_all > 0 and bk[e0 + m_all - 1] >= last:  # entries up to the last contributor
+                    m_all -= 1
+                _mahalanobis(bx_[e0:e0 + m_all], by_[e0:e0 + m_all], ba[e0:e0 + m_all], bb[e0:e0 + m_all], bc[e0:e0 + m_all], fx, fy, sig)
+                m = _within_cutoff(sig[:m_all], bs[e0:e0 + m_all], hit)
+                for i in range(m - 1, -1, -1):
+                    j = hit[i]
+                    k = bk[e0 + j]
+                    sigma = sig[j]
                     G = np.exp(-sigma)
                     raw = lo[k] * G
                     alpha = min(ALPHA_MAX, raw)
@@ -195,16 +334,17 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
                     d_alpha = 0.0
                     # one pass: colour gradient, dC/dalpha (uses the Gaussians behind k) and
                     # the update of rec = sum over Gaussians behind of f_j alpha_j prod(1 - alpha)
-                    for ch in range(K):
+                    for ch in range(Kp):
                         gc = gpix[ch]
                         f = lf[k, ch]
-                        v[6 + ch] = w * gc
                         d_alpha += (f - rec[ch]) * gc
                         rec[ch] = alpha * f + (1.0 - alpha) * rec[ch]
+                    for ch in range(K):
+                        v[6 + ch] = w * gpix[ch]
                     d_alpha = d_alpha * T + ga_out * T_final / (1.0 - alpha)
                     if raw > ALPHA_MAX:  # clamped: alpha does not depend on the geometry
-                        for j in range(6):
-                            v[j] = 0.0
+                        for j2 in range(6):
+                            v[j2] = 0.0
                     else:
                         d_sigma = -raw * d_alpha
                         v[0] = d_sigma * (la[k] * dx + lb[k] * dy)

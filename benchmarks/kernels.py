@@ -1,0 +1,113 @@
+"""The compositing kernels of this tree against another tree's, side by side in one process.
+
+    git archive <commit> src | tar -x -C /tmp/before
+    python benchmarks/kernels.py --against /tmp/before/src [--threads 1 2] [--rounds 6]
+
+Renders the rasterizer benchmark's scene (``raster.py``: 128x128, 20k random Gaussians,
+23 channels), captures the inputs the CPU backend hands to ``composite_forward`` and
+``composite_backward``, then times both trees' kernels on those same inputs in alternating
+blocks of 9 calls (kernels alone), and the whole forward+backward with each tree's kernels
+swapped into this tree's rasterizer (blocks of 8). Prints medians and the ratios, and how
+far the outputs of the two kernels differ.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _load(path: str, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _blocks(fns: dict, rounds: int, per_block: int) -> dict:
+    """Median seconds of each callable, timed in alternating blocks."""
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            fn()
+            for _ in range(per_block):
+                t0 = time.perf_counter()
+                fn()
+                times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--against", required=True, help="the other tree's src folder (e.g. from `git archive`)")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--rounds", type=int, default=6)
+    args = ap.parse_args(argv)
+    other = os.path.join(args.against, "air_embodied", "splat", "kernel.py")
+    if not os.path.isfile(other):
+        ap.error(f"--against: no air_embodied/splat/kernel.py under {args.against}")
+    import numba
+
+    sys.path.insert(0, HERE)
+    import raster
+
+    from air_embodied.splat import rasterize as R
+
+    mine = _load(os.path.join(os.path.dirname(R.__file__), "kernel.py"), "kernel_this")
+    theirs = _load(other, "kernel_other")
+    captured = {}
+    fwd0, bwd0 = R.composite_forward, R.composite_backward
+
+    def grab_f(*a):
+        captured["f"] = a
+        return fwd0(*a)
+
+    def grab_b(*a):
+        captured["b"] = a
+        return bwd0(*a)
+
+    R.composite_forward, R.composite_backward = grab_f, grab_b
+    step = raster._fwd_bwd("cpu", 128, 128, 20000, "cpu")
+    step()
+    R.composite_forward, R.composite_backward = fwd0, bwd0
+    f, b = captured["f"], captured["b"]
+    out_m, out_t = mine.composite_forward(*f), theirs.composite_forward(*f)
+    g_m, g_t = mine.composite_backward(*b), theirs.composite_backward(*b)
+    rel = lambda x, y: float(np.abs(x.astype(np.float64) - y).max() / max(np.abs(y).max(), 1e-30))
+    print(f"outputs, this vs other: features {rel(out_m[0], out_t[0]):.1e}, alpha {rel(out_m[1], out_t[1]):.1e} (relative max), "
+          f"n_used equal: {bool(np.array_equal(out_m[2], out_t[2]))}; gradients " + ", ".join(f"{rel(x, y):.1e}" for x, y in zip(g_m, g_t)))
+
+    def pipeline(mod):
+        def run():
+            R.composite_forward, R.composite_backward = mod.composite_forward, mod.composite_backward
+            try:
+                step()
+            finally:
+                R.composite_forward, R.composite_backward = fwd0, bwd0
+
+        return run
+
+    for nt in args.threads:
+        numba.set_num_threads(min(nt, numba.config.NUMBA_NUM_THREADS))
+        torch.set_num_threads(nt)
+        k = _blocks({"fwd this": lambda: mine.composite_forward(*f), "fwd other": lambda: theirs.composite_forward(*f),
+                     "bwd this": lambda: mine.composite_backward(*b), "bwd other": lambda: theirs.composite_backward(*b)}, args.rounds, 9)
+        p = _blocks({"this": pipeline(mine), "other": pipeline(theirs)}, args.rounds, 8)
+        print(f"{nt} thread(s): kernels fwd {1e3 * k['fwd other']:.1f} -> {1e3 * k['fwd this']:.1f} ms ({k['fwd other'] / k['fwd this']:.2f}x), "
+              f"bwd {1e3 * k['bwd other']:.1f} -> {1e3 * k['bwd this']:.1f} ms ({k['bwd other'] / k['bwd this']:.2f}x); "
+              f"rasterizer fwd+bwd {1e3 * p['other']:.1f} -> {1e3 * p['this']:.1f} ms ({p['other'] / p['this']:.2f}x)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    sys.exit(main())

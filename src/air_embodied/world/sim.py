@@ -264,18 +264,27 @@ class SimWorld:
             return f"robot touches {m.body(other).name}"
         c = self.cfg.object_clearance if clearance is None else clearance
         if not ignore_object and c > 0:
-            for gi in self._robot_colliders:
-                if mujoco.mj_geomDistance(m, dc, gi, self.obj_geom, c, self._fromto) < c:
-                    return f"robot within {c * 100:.0f} cm of the object ({m.body(m.geom_bodyid[gi]).name})"
+            dist, gi = self._nearest_to_object(c)
+            if dist < c:
+                return f"robot within {c * 100:.1f} cm of the object ({m.body(m.geom_bodyid[gi]).name})"
         return None
+
+    def _nearest_to_object(self, upto: float) -> tuple[float, int]:
+        """(distance m, geom) of the robot geom nearest the object in ``self.dc`` as last
+        positioned, distances capped at ``upto``."""
+        best, best_gi = upto, -1
+        for gi in self._robot_colliders:
+            d = mujoco.mj_geomDistance(self.m, self.dc, gi, self.obj_geom, upto, self._fromto)
+            if d < best:
+                best, best_gi = d, gi
+        return best, best_gi
 
     def _object_distance(self, q: np.ndarray, upto: float) -> float:
         """Smallest distance (m) from the robot at configuration q to the object, capped at ``upto``."""
-        dc = self.dc
-        dc.qpos[:] = self.d.qpos
-        dc.qpos[self.arm_q] = q
-        mujoco.mj_fwdPosition(self.m, dc)
-        return min((mujoco.mj_geomDistance(self.m, dc, gi, self.obj_geom, upto, self._fromto) for gi in self._robot_colliders), default=upto)
+        self.dc.qpos[:] = self.d.qpos
+        self.dc.qpos[self.arm_q] = q
+        mujoco.mj_fwdPosition(self.m, self.dc)
+        return self._nearest_to_object(upto)[0]
 
     def _path_collision(self, q0: np.ndarray, q1: np.ndarray, ignore_object: bool = False) -> str | None:
         """None if the straight joint path q0 → q1 is free (checked every ``path_step``).

@@ -92,15 +92,13 @@ def _block_lists(lx, ly, la, lb, lc, lo, ls, x0, y0, tile, block):
     tile index), each contiguous so that the per-pixel pass vectorises."""
     nbx = (tile + block - 1) // block
     n = lx.shape[0]
-    b0 = np.empty((n, 4), np.int64)  # block column and row ranges of each Gaussian
+    b0 = np.empty((n, 4), np.int64)  # block columns b0[:, 0]..b0[:, 1], rows b0[:, 2]..b0[:, 3]
+    b0[:, 0::2] = 1
+    b0[:, 1::2] = 0  # empty ranges unless set below
     counts = np.zeros(nbx * nbx + 1, np.int64)
     for k in range(n):
         cut = np.float64(ls[k])
         if cut < 0.0:  # zero opacity: never composited
-            b0[k, 0] = 1
-            b0[k, 1] = 0
-            b0[k, 2] = 1
-            b0[k, 3] = 0
             continue
         a = np.float64(la[k])
         b = np.float64(lb[k])
@@ -112,10 +110,6 @@ def _block_lists(lx, ly, la, lb, lc, lo, ls, x0, y0, tile, block):
             i0, i1 = _span(np.float64(lx[k]), rx, x0, tile)
             j0, j1 = _span(np.float64(ly[k]), ry, y0, tile)
             if i0 > i1 or j0 > j1:
-                b0[k, 0] = 1
-                b0[k, 1] = 0
-                b0[k, 2] = 1
-                b0[k, 3] = 0
                 continue
             b0[k, 0] = i0 // block
             b0[k, 1] = i1 // block

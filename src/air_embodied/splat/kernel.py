@@ -43,21 +43,21 @@ def _sigma_cutoff(opacity):
 
 
 @numba.njit(cache=True, inline="always")
+def _seven(n, like):
+    """Seven empty [n] arrays of ``like``'s dtype: mean x, y; conic a, b, c; opacity; cutoff."""
+    d = like.dtype
+    return np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d)
+
+
+@numba.njit(cache=True, inline="always")
 def _gather_tile(means2d, conics, opacities, feats, ids, start, n):
     """Copy a tile's n Gaussians (list entries start..start+n) into contiguous arrays:
     mean x, y; conic a, b, c; opacity; sigma cutoff; features [n,Kp] (K, zero-padded to a
     multiple of 8)."""
     K = feats.shape[1]
     Kp = (K + 7) // 8 * 8
-    dtype = feats.dtype
-    lx = np.empty(n, dtype)
-    ly = np.empty(n, dtype)
-    la = np.empty(n, dtype)
-    lb = np.empty(n, dtype)
-    lc = np.empty(n, dtype)
-    lo = np.empty(n, dtype)
-    ls = np.empty(n, dtype)
-    lf = np.zeros((n, Kp), dtype)
+    lx, ly, la, lb, lc, lo, ls = _seven(n, feats)
+    lf = np.zeros((n, Kp), feats.dtype)
     for k in range(n):
         g = ids[start + k]
         ls[k] = _sigma_cutoff(opacities[g])
@@ -126,14 +126,7 @@ def _block_lists(lx, ly, la, lb, lc, lo, ls, x0, y0, tile, block):
     boff = np.cumsum(counts)
     total = boff[-1]
     fill = boff[:-1].copy()
-    dtype = lx.dtype
-    bx_ = np.empty(total, dtype)
-    by_ = np.empty(total, dtype)
-    ba = np.empty(total, dtype)
-    bb = np.empty(total, dtype)
-    bc = np.empty(total, dtype)
-    bo = np.empty(total, dtype)
-    bs = np.empty(total, dtype)
+    bx_, by_, ba, bb, bc, bo, bs = _seven(total, lx)
     bk = np.empty(total, np.int64)
     for k in range(n):
         for by in range(b0[k, 2], b0[k, 3] + 1):

@@ -128,3 +128,38 @@ def test_ray_without_a_cluster_is_a_clear_error(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     assert main(["bench", "--objects", "tall_box", "--planners", "uniform", "--views", "5", "--profile", "smoke", "--ray", f"127.0.0.1:{port}", "--out", str(tmp_path)]) == 2
+
+
+def test_local_workers_end_when_the_bench_process_is_killed(tmp_path):
+    """`kill PID` of a bench reaches only its main process: its spawned workers notice and
+    end instead of running on (they had gone on writing episodes nobody would gather)."""
+    pids = tmp_path / "pids"
+    script = (
+        "import os, sys, time\n"
+        "from air_embodied.parallel import run_local\n"
+        "def job(path):\n"
+        "    with open(path, 'a') as f: f.write(f'{os.getpid()}\\n')\n"
+        "    time.sleep(120)\n"
+        "if __name__ == '__main__':\n"
+        f"    list(run_local(job, [{str(pids)!r}] * 2, workers=2, threads=1))\n"
+    )
+    (tmp_path / "bench_like.py").write_text(script)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1] / "src"), str(tmp_path)])}
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "bench_like.py")], cwd=tmp_path, env=env)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
+            time.sleep(0.5)
+        workers = [int(p) for p in pids.read_text().split()]
+        assert len(workers) == 2
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.time() + 15
+        alive = workers
+        while alive and time.time() < deadline:
+            time.sleep(0.5)
+            alive = [p for p in alive if Path(f"/proc/{p}").exists() and "zombie" not in Path(f"/proc/{p}/status").read_text().lower()]
+        assert not alive, f"workers {alive} outlived their killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()

@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import socket
+import time
 import traceback
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -86,9 +87,28 @@ def _local_job(packed: tuple) -> tuple[int, bool, Any]:
     return (i, *_guarded(fn, arg))
 
 
+PARENT_POLL_S = 1.0  # how often a worker process checks that the process that started it is alive
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Pool initializer: end this worker soon after its parent dies. A pool's workers
+    outlive a parent that is killed (``kill PID``, not Ctrl-C, which reaches the whole
+    process group) and would go on writing episodes into run directories nobody reads;
+    what an episode had captured is in its journal, and a rerun resumes it."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def run_local(fn: Callable[[Any], Any], args: list, workers: int = 1, threads: int = 0) -> Iterator[tuple[int, bool, Any]]:
     """Jobs in this process (``workers`` = 1) or in ``workers`` spawned processes, each
-    with ``threads`` threads (default: cores / workers); in order of completion."""
+    with ``threads`` threads (default: cores / workers); in order of completion. Worker
+    processes end within ``PARENT_POLL_S`` of this process's death."""
     n = threads_per_job(workers, threads)
     packed = [(fn, i, a, n) for i, a in enumerate(args)]
     if workers == 1:  # OpenMP read its environment when torch was imported (cli sets the wait policy first)
@@ -100,7 +120,7 @@ def run_local(fn: Callable[[Any], Any], args: list, workers: int = 1, threads: i
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
-        with mp.get_context("spawn").Pool(workers) as pool:
+        with mp.get_context("spawn").Pool(workers, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
             yield from pool.imap_unordered(_local_job, packed)
     finally:
         for k, v in saved.items():

@@ -179,5 +179,6 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner)
     assert all((r["candidate"] is None) == (planner == "air") for r in rejected)  # the agent's views are free-space ones
     if planner == "air":  # a turned-down view changes nothing the map is built from: it is not built again
         decisions = [json.loads(line) for line in (tmp_path / "agent" / "log.jsonl").read_text().splitlines()]
-        built = [(d["n_views"], d["decision_index"]) for d in decisions if d["event"] == "decision" and not d["map_reused"]]
-        assert len({n for n, _ in built}) == len(built)
+        built = [d["n_views"] for d in decisions if d["event"] == "decision" and not d["map_reused"]]
+        assert len(set(built)) == len(built)  # one map per state of the model
+        assert any(d["event"] == "decision" and d["map_reused"] for d in decisions)  # and a decision again on one

@@ -243,10 +243,7 @@ class SimWorld:
     def _collides(self, q: np.ndarray, ignore_object: bool = False, clearance: float | None = None) -> str | None:
         """None if configuration q is free, else a description of the first contact.
         ``clearance`` (m) overrides ``object_clearance`` (a path leaving it, below)."""
-        dc = self.dc
-        dc.qpos[:] = self.d.qpos
-        dc.qpos[self.arm_q] = q
-        mujoco.mj_fwdPosition(self.m, dc)
+        dc = self._place(q)
         m = self.m
         for i in range(dc.ncon):
             con = dc.contact[i]
@@ -269,6 +266,14 @@ class SimWorld:
                 return f"robot within {c * 100:.1f} cm of the object ({m.body(m.geom_bodyid[gi]).name})"
         return None
 
+    def _place(self, q: np.ndarray) -> mujoco.MjData:
+        """The collision-checking data ``self.dc`` with the arm at configuration q and
+        everything else as now, positions computed."""
+        self.dc.qpos[:] = self.d.qpos
+        self.dc.qpos[self.arm_q] = q
+        mujoco.mj_fwdPosition(self.m, self.dc)
+        return self.dc
+
     def _nearest_to_object(self, upto: float) -> tuple[float, int]:
         """(distance m, geom) of the robot geom nearest the object in ``self.dc`` as last
         positioned, distances capped at ``upto``."""
@@ -281,9 +286,7 @@ class SimWorld:
 
     def _object_distance(self, q: np.ndarray, upto: float) -> float:
         """Smallest distance (m) from the robot at configuration q to the object, capped at ``upto``."""
-        self.dc.qpos[:] = self.d.qpos
-        self.dc.qpos[self.arm_q] = q
-        mujoco.mj_fwdPosition(self.m, self.dc)
+        self._place(q)
         return self._nearest_to_object(upto)[0]
 
     def _path_collision(self, q0: np.ndarray, q1: np.ndarray, ignore_object: bool = False) -> str | None:

@@ -168,6 +168,21 @@ def _within_cutoff(sig, cutoff, hit):
     return m
 
 
+@numba.njit(cache=True, inline="always")
+def _pixel_hits(blocks, q, limit, fx, fy, sig, hit):
+    """For the pixel at (fx, fy) in block q of ``blocks`` (``_block_lists``' output): the
+    Mahalanobis terms of the block's Gaussians with tile index < ``limit`` into sig, the
+    indices of those within their cutoff into hit[:m]; returns (e0, m), e0 the block's
+    first entry (hit indices are relative to it)."""
+    boff, bx_, by_, ba, bb, bc, bo, bs, bk = blocks
+    e0 = boff[q]
+    m_all = boff[q + 1] - e0
+    while m_all > 0 and bk[e0 + m_all - 1] >= limit:  # the list is in tile order
+        m_all -= 1
+    _mahalanobis(bx_[e0:e0 + m_all], by_[e0:e0 + m_all], ba[e0:e0 + m_all], bb[e0:e0 + m_all], bc[e0:e0 + m_all], fx, fy, sig)
+    return e0, _within_cutoff(sig[:m_all], bs[e0:e0 + m_all], hit)
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
 def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
     """Alpha-composite features front to back.
@@ -195,7 +210,8 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
         ty = t // tiles_x
         tx = t - ty * tiles_x
         lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
-        boff, bx_, by_, ba, bb, bc, bo, bs, bk = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
+        blocks = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
+        bo, bk = blocks[6], blocks[8]
         nbx = (tile + BLOCK - 1) // BLOCK
         Kp = lf.shape[1]
         acc = np.zeros(Kp, dtype)
@@ -209,11 +225,7 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
                 cxy[0] = px + 0.5
                 fx = cxy[0]
                 q = ((py - ty * tile) // BLOCK) * nbx + (px - tx * tile) // BLOCK
-                e0 = boff[q]
-                m_all = boff[q + 1] - e0
-                # pass 1 (vectorisable): Mahalanobis term of the block's Gaussians
-                _mahalanobis(bx_[e0:e0 + m_all], by_[e0:e0 + m_all], ba[e0:e0 + m_all], bb[e0:e0 + m_all], bc[e0:e0 + m_all], fx, fy, sig)
-                m = _within_cutoff(sig[:m_all], bs[e0:e0 + m_all], hit)
+                e0, m = _pixel_hits(blocks, q, n, fx, fy, sig, hit)
                 T = 1.0
                 last = 0
                 for ch in range(Kp):
@@ -274,7 +286,8 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
         ty = t // tiles_x
         tx = t - ty * tiles_x
         lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
-        boff, bx_, by_, ba, bb, bc, bo, bs, bk = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
+        blocks = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
+        bk = blocks[8]
         nbx = (tile + BLOCK - 1) // BLOCK
         Kp = lf.shape[1]
         rec = np.zeros(Kp, dtype)
@@ -299,12 +312,7 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
                     rec[ch] = 0.0
                     gpix[ch] = g_feat[py, px, ch]
                 q = ((py - ty * tile) // BLOCK) * nbx + (px - tx * tile) // BLOCK
-                e0 = boff[q]
-                m_all = boff[q + 1] - e0
-                while m_all > 0 and bk[e0 + m_all - 1] >= last:  # entries up to the last contributor
-                    m_all -= 1
-                _mahalanobis(bx_[e0:e0 + m_all], by_[e0:e0 + m_all], ba[e0:e0 + m_all], bb[e0:e0 + m_all], bc[e0:e0 + m_all], fx, fy, sig)
-                m = _within_cutoff(sig[:m_all], bs[e0:e0 + m_all], hit)
+                e0, m = _pixel_hits(blocks, q, last, fx, fy, sig, hit)  # up to the last contributor
                 for i in range(m - 1, -1, -1):
                     j = hit[i]
                     k = bk[e0 + j]

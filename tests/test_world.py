@@ -101,6 +101,18 @@ def test_object_only_renders_have_fixed_background(world):
         assert (depth[~mask] == 0).all() and (depth[mask] > 0).all()
 
 
+def test_object_only_renders_light_the_object_as_the_world_does(world):
+    # a test view shows the object as a camera at that pose in the robot's world would:
+    # the same lights, so a model of the captures can match it (the ground-truth scene's
+    # own lights, with a fill from below, differed by 0.016 per channel on these views)
+    _, poses = _views(world, 3)
+    for c2w, (rgb, depth, mask) in zip(poses, world.render_object_only(np.stack(poses))):
+        w_rgb, w_depth, w_mask = world.render_from(c2w)
+        both = mask & w_mask & (np.abs(depth - w_depth) < 1e-4)  # the object's own pixels, uncovered
+        assert both.sum() > 1000
+        assert np.abs(rgb[both] - w_rgb[both]).max() < 1e-3, np.abs(rgb[both] - w_rgb[both]).max()
+
+
 def test_ik_fk_round_trip(world):
     c, poses = _views(world, 1)
     T_site = poses[0] @ np.linalg.inv(world.T_site_cam)

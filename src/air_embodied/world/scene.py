@@ -96,6 +96,19 @@ def _common_visual(spec: mujoco.MjSpec) -> None:
     spec.stat.center = [0.4, 0.0, 0.2]
 
 
+def _add_lights(spec: mujoco.MjSpec) -> None:
+    """The world's two directional lights (world frame, no shadows), besides the headlight.
+
+    The capture world and the ground-truth scene share them, so a test view shows the
+    object as a camera at that pose in the robot's world would see it. (Until 2026-12-16
+    the ground-truth scene had its own key light and a fill light from below that the
+    world does not have: the faces a knock-over exposes were scored against a lighting no
+    capture could reproduce.)"""
+    directional = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+    spec.worldbody.add_light(name="key", pos=[0.8, -0.6, 1.5], dir=[-0.4, 0.3, -1], type=directional, diffuse=[0.5, 0.5, 0.5], castshadow=False)
+    spec.worldbody.add_light(name="fill", pos=[-0.2, 0.8, 1.2], dir=[0.3, -0.5, -1], type=directional, diffuse=[0.25, 0.25, 0.25], castshadow=False)
+
+
 def add_free_camera(spec: mujoco.MjSpec, cam: CameraConfig, name: str = "free_cam") -> None:
     """A mocap body carrying a camera, for renders from arbitrary poses."""
     body = spec.worldbody.add_body(name=f"{name}_body", mocap=True)
@@ -134,8 +147,7 @@ def build_scene(obj: TexturedMesh, cam: CameraConfig, cfg: SceneConfig) -> mujoc
     tx, ty = cfg.table_size
     table = spec.worldbody.add_body(name="table", pos=[tx / 2 - 0.15, 0, -0.025])
     table.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[tx / 2, ty / 2, 0.025], rgba=[0.55, 0.45, 0.35, 1], friction=[cfg.friction, 0.005, 0.0001])
-    spec.worldbody.add_light(name="key", pos=[0.8, -0.6, 1.5], dir=[-0.4, 0.3, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.5, 0.5, 0.5], castshadow=False)
-    spec.worldbody.add_light(name="fill", pos=[-0.2, 0.8, 1.2], dir=[0.3, -0.5, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.25, 0.25, 0.25], castshadow=False)
+    _add_lights(spec)
     add_object(spec, obj, friction=cfg.friction)
     add_free_camera(spec, cam)
     return spec
@@ -147,8 +159,7 @@ def build_object_scene(obj: TexturedMesh, cam: CameraConfig) -> mujoco.MjSpec:
     _common_visual(spec)
     spec.visual.map.znear = cam.znear / spec.stat.extent
     spec.visual.map.zfar = cam.zfar / spec.stat.extent
-    spec.worldbody.add_light(name="key", pos=[0.5, -0.5, 1.5], dir=[-0.3, 0.3, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.5, 0.5, 0.5], castshadow=False)
-    spec.worldbody.add_light(name="fill", pos=[-0.5, 0.5, -1.0], dir=[0.3, -0.3, 1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.25, 0.25, 0.25], castshadow=False)
+    _add_lights(spec)
     add_object(spec, obj, mocap=True)
     add_free_camera(spec, cam)
     return spec

@@ -47,6 +47,39 @@ def test_knock_over_topples_registers_and_reveals_the_bottom(knock_runs):
     assert not np.allclose(est[1]["T_world_object"], np.eye(4), atol=0.01)
 
 
+def test_a_finished_episode_rescored_with_the_same_evaluation_gives_its_metrics(knock_runs, tmp_path, capsys):
+    import shutil
+
+    from air_embodied.cli import main
+    from air_embodied.episode.rescore import RescoreError, rescore
+
+    d, m, _ = knock_runs
+    run = tmp_path / "knock"
+    shutil.copytree(d / "knock", run)
+    (run / "renders.png").unlink()
+    assert main(["rescore", str(tmp_path)]) == 0
+    assert "1 finished episode" in capsys.readouterr().out
+    r = json.loads((run / "metrics.json").read_text())
+    assert json.loads((run / "metrics_asrun.json").read_text()) == m  # the metrics as run are kept
+    for k in ("psnr", "ssim", "psnr_below", "psnr_bottom", "acr"):
+        assert abs(r[k] - m[k]) < 1e-4, (k, r[k], m[k])  # every checkpoint's model, against ground truth rendered again
+    for k in ("accuracy", "completeness", "completeness_bottom", "fscore"):
+        assert abs(r[k] - m[k]) < 1e-6, (k, r[k], m[k])
+    assert [c["n_views"] for c in r["curve"]] == [c["n_views"] for c in m["curve"]]
+    assert np.allclose([c["psnr"] for c in r["curve"]], [c["psnr"] for c in m["curve"]], atol=1e-4)
+    assert r["rescored"]["changed"] == {} and r["registration_error_mm"] == m["registration_error_mm"]
+    assert (run / "renders.png").exists()
+    # a second rescore keeps the metrics as first run
+    rescore(run, log=lambda *a: None)
+    assert json.loads((run / "metrics_asrun.json").read_text()) == m
+    # an incomplete run is refused, naming it
+    (run / "checkpoints/model_002.pt").unlink()
+    with pytest.raises(RescoreError, match="checkpoints but"):
+        rescore(run)
+    assert main(["rescore", str(tmp_path / "nothing")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
 def test_frames_after_the_knock_are_stored_in_the_object_frame(knock_runs):
     """Depth of every frame, back-projected with the pose in transforms.json, lands on the
     ground-truth mesh at the object's *initial* pose; the world pose beside it on the mesh

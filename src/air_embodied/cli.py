@@ -124,6 +124,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_rescore(args: argparse.Namespace) -> int:
+    from .episode.rescore import episode_dirs, rescore
+
+    runs = episode_dirs(args.paths)
+    print(f"rescore: {len(runs)} finished episode(s); the metrics as run are kept in metrics_asrun.json")
+    for i, run in enumerate(runs, 1):
+        old = json.loads((run / "metrics.json").read_text())
+        m = rescore(run, log=lambda *a: None)
+        print(f"[{i}/{len(runs)}] {run}: PSNR {old['psnr']:.2f} -> {m['psnr']:.2f} dB, below {_db(old.get('psnr_below'))} -> {_db(m.get('psnr_below'))}")
+    print("run the bench command again (same --out) to rewrite its tables from the rescored metrics")
+    return 0
+
+
+def _db(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.2f}"
+
+
 def cmd_objects(args: argparse.Namespace) -> int:
     from .world.objects import PROCEDURAL_OBJECTS
 
@@ -181,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("run_dir", help="the --out of `air-embodied run`")
     v.add_argument("--port", type=int, default=8080)
     v.set_defaults(func=cmd_view)
+    s = sub.add_parser("rescore", help="evaluate finished episodes again with this version's evaluation, from their checkpoints")
+    s.add_argument("paths", nargs="+", help="episode directories, or a bench's --out (every finished episode below it)")
+    s.set_defaults(func=cmd_rescore)
     o = sub.add_parser("objects", help="list the built-in procedural objects")
     o.set_defaults(func=cmd_objects)
     return p

@@ -77,6 +77,12 @@ def _sees_object(obs: Observation) -> bool:
     return obs.success and int((obs.mask & (obs.depth > 0)).sum()) >= rp.MIN_OBJECT_PIXELS
 
 
+def episode_world(cfg: EpisodeConfig) -> SimWorld:
+    """The simulated world an episode of ``cfg`` runs in (reset it to the object yourself)."""
+    res = PROFILES[cfg.profile].resolution
+    return SimWorld(WorldConfig(camera=CameraConfig(res, res), pose_error=cfg.pose_error, hand_eye_error=cfg.hand_eye_error, hand_eye_seed=cfg.seed))
+
+
 class Episode:
     """Set up (or resume) an episode in ``out``; ``run()`` completes it.
 
@@ -99,7 +105,7 @@ class Episode:
         else:
             cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
         res = self.p.resolution
-        self.world = world or SimWorld(WorldConfig(camera=CameraConfig(res, res), pose_error=cfg.pose_error, hand_eye_error=cfg.hand_eye_error, hand_eye_seed=cfg.seed))
+        self.world = world or episode_world(cfg)
         self.world.reset(cfg.object, seed=cfg.seed)
         self.K = self.world.cfg.camera.K
         self.eval = Evaluation(self.world, cfg, self.p)  # ground truth, for evaluation only

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from ..fileio import atomic_write
 from ..perception import RGBD, observed_points
-from ..splat.gaussians import from_points
+from ..splat.gaussians import Gaussians, from_points
 from ..splat.trainer import TrainConfig, Trainer, View
 from .config import Profile
 
@@ -97,10 +97,26 @@ class Reconstruction:
     def render(self, c2w: np.ndarray, background: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb [H,W,3], depth [H,W], alpha [H,W]) of the current model at the capture
         resolution; rgb over ``background`` (None: the training background)."""
-        res = self.p.resolution
-        with torch.no_grad():
-            out = self.trainer.render(torch.as_tensor(c2w), torch.as_tensor(self.K, dtype=torch.float32), res, res, depth=True)
-        rgb, alpha = out.colors[0].numpy(), out.alphas[0].numpy()
-        if background is not None:
-            rgb = rgb + (1.0 - alpha) * (np.asarray(background, np.float32) - np.asarray(self.trainer.cfg.background, np.float32))
-        return rgb, out.depths[0, ..., 0].numpy(), alpha[..., 0]
+        return render_model(self.trainer, c2w, self.K, self.p.resolution, background)
+
+
+def render_model(trainer: Trainer, c2w: np.ndarray, K: np.ndarray, res: int, background: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb [res,res,3], depth [res,res] m, alpha [res,res]) of ``trainer``'s model from the
+    camera-to-object pose ``c2w`` [4,4] (OpenCV axes) with intrinsics ``K`` [3,3]; rgb over
+    ``background`` (None: the training background)."""
+    with torch.no_grad():
+        out = trainer.render(torch.as_tensor(c2w), torch.as_tensor(K, dtype=torch.float32), res, res, depth=True)
+    rgb, alpha = out.colors[0].numpy(), out.alphas[0].numpy()
+    if background is not None:
+        rgb = rgb + (1.0 - alpha) * (np.asarray(background, np.float32) - np.asarray(trainer.cfg.background, np.float32))
+    return rgb, out.depths[0, ..., 0].numpy(), alpha[..., 0]
+
+
+def load_checkpoint(path: Path) -> Trainer:
+    """The trainer saved in a checkpoint (``Trainer.state_dict``), without its views: enough
+    to render the model as it was."""
+    state = torch.load(path, weights_only=False)
+    cfg = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
+    tr = Trainer(Gaussians(**state["params"]), cfg, scene_scale=state["scene_scale"])
+    tr.load_state_dict(state)
+    return tr

@@ -310,15 +310,16 @@ def test_the_hand_eye_error_is_hidden_from_the_robot(world):
 def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     from air_embodied.episode import EpisodeConfig, run_episode
 
-    cfg = dict(object="tall_box", views=12, profile="smoke", seed=0)
+    cfg = dict(object="tall_box", views=16, profile="smoke", seed=0)
     m = run_episode(EpisodeConfig(planner="air", **cfg), tmp_path / "air", **QUIET)
     u = run_episode(EpisodeConfig(planner="uniform", **cfg), tmp_path / "uniform", **QUIET)
     assert [mv["outcome"] for mv in m["manipulations"]] == ["toppled"]
-    assert m["registration_error_mm"] < 3 and m["n_views"] == 12
+    assert m["registration_error_mm"] < 3 and m["n_views"] == 16
     assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
-    # the views from under the object, the only ones that see the face it stood on (at this
-    # profile, seeds 0-4: +0.30 dB [+0.09, +0.51] over uniform; psnr_below, half of whose
-    # views lie level with the sides, -0.27 [-0.44, -0.08]: BENCHMARKS.md)
+    # the test views below the object's centre (seed 0: +0.31 dB; seeds 0-4 at this profile
+    # and budget: +0.22 [-0.13, +0.56], at 12 views -0.07 [-0.27, +0.14]: BENCHMARKS.md) and
+    # those from under it, the only ones that see the face it stood on (+0.88 [+0.64, +1.13])
+    assert m["psnr_below"] > u["psnr_below"], (m["psnr_below"], u["psnr_below"])
     assert m["psnr_bottom"] > u["psnr_bottom"], (m["psnr_bottom"], u["psnr_bottom"])
     log = [json.loads(line) for line in (tmp_path / "air/agent/log.jsonl").read_text().splitlines()]
     decisions = [r for r in log if r["event"] == "decision"]

@@ -76,6 +76,11 @@ def test_a_finished_episode_rescored_with_the_same_evaluation_gives_its_metrics(
     (run / "checkpoints/model_002.pt").unlink()
     with pytest.raises(RescoreError, match="checkpoints but"):
         rescore(run)
+    shutil.copytree(d / "knock", tmp_path / "other")
+    assert main(["rescore", str(tmp_path)]) == 2  # the others are rescored, the incomplete one named
+    err = capsys.readouterr().err
+    assert "1 of 2 episode(s) not rescored" in err and str(run) in err
+    assert (tmp_path / "other/metrics_asrun.json").exists()
     assert main(["rescore", str(tmp_path / "nothing")]) == 2
     assert "not a directory" in capsys.readouterr().err
 

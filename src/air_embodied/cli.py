@@ -125,15 +125,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_rescore(args: argparse.Namespace) -> int:
-    from .episode.rescore import episode_dirs, rescore
+    from .episode.rescore import RescoreError, episode_dirs, rescore
 
     runs = episode_dirs(args.paths)
     print(f"rescore: {len(runs)} finished episode(s); the metrics as run are kept in metrics_asrun.json")
+    failed = []
     for i, run in enumerate(runs, 1):
-        old = json.loads((run / "metrics.json").read_text())
-        m = rescore(run, log=lambda *a: None)
+        try:
+            old = json.loads((run / "metrics.json").read_text())
+            m = rescore(run, log=lambda *a: None)
+        except RescoreError as e:  # the others are still worth rescoring
+            failed.append(str(e))
+            print(f"[{i}/{len(runs)}] skipped: {e}", file=sys.stderr)
+            continue
         print(f"[{i}/{len(runs)}] {run}: PSNR {old['psnr']:.2f} -> {m['psnr']:.2f} dB, below {_db(old.get('psnr_below'))} -> {_db(m.get('psnr_below'))}")
     print("run the bench command again (same --out) to rewrite its tables from the rescored metrics")
+    if failed:
+        print(f"error: {len(failed)} of {len(runs)} episode(s) not rescored:\n" + "\n".join(failed), file=sys.stderr)
+        return 2
     return 0
 
 

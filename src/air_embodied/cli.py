@@ -139,7 +139,8 @@ def cmd_rescore(args: argparse.Namespace) -> int:
             print(f"[{i}/{len(runs)}] skipped: {e}", file=sys.stderr)
             continue
         print(f"[{i}/{len(runs)}] {run}: PSNR {old['psnr']:.2f} -> {m['psnr']:.2f} dB, below {_db(old.get('psnr_below'))} -> {_db(m.get('psnr_below'))}")
-    print("run the bench command again (same --out) to rewrite its tables from the rescored metrics")
+    if len(failed) < len(runs):
+        print("run the bench command again (same --out) to rewrite its tables from the rescored metrics")
     if failed:
         print(f"error: {len(failed)} of {len(runs)} episode(s) not rescored:\n" + "\n".join(failed), file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ from pathlib import Path
 from .. import __version__
 from ..eval.images import average_contribution_rate
 from ..fileio import atomic_write
+from ..world.objects import ObjectError
 from .config import PROFILES, EpisodeConfig
 from .evaluation import Evaluation
 from .loop import episode_world
@@ -73,7 +74,10 @@ def rescore(run: str | Path, log=print) -> dict:
     profile = PROFILES[cfg.profile]
     world = episode_world(cfg)
     try:
-        world.reset(cfg.object, seed=cfg.seed)
+        try:
+            world.reset(cfg.object, seed=cfg.seed)
+        except ObjectError as e:
+            raise RescoreError(f"{run}: its object cannot be loaded here ({e})") from e
         ev = Evaluation(world, cfg, profile)
         K = world.cfg.camera.K
         curve, trainer = [], None

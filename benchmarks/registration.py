@@ -5,14 +5,15 @@ the clouds a real episode registers.
 
 For each object and seed, a ``uniform-knock`` episode runs and the inputs of its
 registration (the new views' points, the model's points) are kept together with the
-simulator's true motion. Each engine then registers them from the same 48 rotation
+simulator's true motion. Each engine then registers them from the same 112 rotation
 hypotheses (``topple_hypotheses``) and the same selection criterion (share of points
 that match in geometry and colour), so only the ICP itself differs:
 
 - ``ours``: ``perception.register`` (coarse fits on 800 points, the 4 best refined);
 - ``open3d``: ``registration_icp`` point-to-plane inside ``register`` (its ``icp``
   argument), the correspondence distance in three fixed stages over the same schedule;
-- ``open3d-colored``: ``registration_colored_icp`` for the refinement on all points.
+- ``open3d-colored``: ``registration_colored_icp`` for the refinement on all points;
+- ``ours AxR`` (``--grids``): ours from ``topple_hypotheses(A, R)`` instead of the default.
 
 The episode's own arguments (the push direction as prior) are passed to every engine.
 
@@ -101,6 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", nargs="+", default=["tall_box", "can"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--profile", default="smoke")
+    ap.add_argument("--grids", nargs="*", default=[], metavar="AxR", help="also ours with topple_hypotheses(A azimuths, R rolls), e.g. 8x4 8x12")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
@@ -111,9 +113,12 @@ def main(argv=None) -> int:
     _setup_env()
     torch.set_num_threads(2)
     from air_embodied.geometry import inverse, pose_error
-    from air_embodied.perception import register
+    from air_embodied.perception import register, topple_hypotheses
 
     engines = {"ours": lambda src, sc, tgt, tc, kw: register(src, sc, tgt, tc, **kw).T}
+    for g in args.grids:
+        na, nr = (int(x) for x in g.split("x"))
+        engines[f"ours {g}"] = lambda src, sc, tgt, tc, kw, H=topple_hypotheses(na, nr): register(src, sc, tgt, tc, **kw, hypotheses=H).T
     try:
         import open3d  # noqa: F401
 

@@ -69,6 +69,19 @@ def test_registration_recovers_a_topple_from_partial_views():
     assert r.n_hypotheses == len(topple_hypotheses())
 
 
+def test_the_hypotheses_start_every_lying_roll_within_15_degrees():
+    """ICP corrects the roll of a (nearly) revolution-symmetric body lying down only from a
+    close start, since its geometry barely changes as it rolls: on the benchmark's fallen
+    glue stick, 90-degree roll steps registered it 29 mm / 24 degrees off."""
+    H = topple_hypotheses()
+    angle = lambda A, B: math.degrees(math.acos(np.clip((np.trace(A.T @ B) - 1) / 2, -1, 1)))
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        az = 2 * math.pi * rng.integers(8) / 8  # the fall's azimuth ICP corrects (the axis is geometry)
+        motion = axis_angle((0, 0, 1), az) @ axis_angle((0, 1, 0), math.pi / 2) @ axis_angle((0, 0, 1), rng.uniform(0, 2 * math.pi))
+        assert min(angle(R, motion.T) for R in H) <= 15.0 + 1e-6  # registration rotations are the motions' inverses
+
+
 def test_colour_tells_apart_poses_that_geometry_cannot():
     """A box turned by a half turn about its axis fits the model equally well either way;
     only the face colours say which it is."""

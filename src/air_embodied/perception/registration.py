@@ -116,12 +116,18 @@ def icp_point_to_plane(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray
     return T
 
 
-def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 4) -> np.ndarray:
+def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 12) -> np.ndarray:
     """Rotations [M,3,3] (source -> target, z up) that cover the ways a rigid object can come
     to rest after a push or a knock-over: upright or upside down with any spin about the
     vertical (``n_azimuth`` steps), and lying on a side (a quarter turn about a horizontal
     axis) with the fall direction at ``n_azimuth`` azimuths and ``n_roll`` rolls about the
-    object's own axis. The identity comes first."""
+    object's own axis. The identity comes first.
+
+    The roll is stepped finely (30°) because ICP corrects the roll of a nearly
+    revolution-symmetric body lying down only from a close start (its geometry barely
+    changes as it rolls), and the colour criterion can only pick among the starts: with 4
+    rolls a fallen `glue_2` registered 29 mm / 24° off (BENCHMARKS.md, "Registration
+    engines")."""
     az = [2 * math.pi * i / n_azimuth for i in range(n_azimuth)]
     out = [axis_angle((0, 0, 1), a) for a in az]
     out += [axis_angle((0, 0, 1), a) @ axis_angle((1, 0, 0), math.pi) for a in az]

@@ -317,8 +317,8 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert m["registration_error_mm"] < 3 and m["n_views"] == 16
     assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
     # the test views below the object's centre (seed 0: +0.31 dB; seeds 0-4 at this profile
-    # and budget: +0.22 [-0.13, +0.56], at 12 views -0.07 [-0.27, +0.14]: BENCHMARKS.md) and
-    # those from under it, the only ones that see the face it stood on (+0.88 [+0.64, +1.13])
+    # and budget: +0.20 [-0.13, +0.52], at 12 views -0.06 [-0.27, +0.15]: BENCHMARKS.md) and
+    # those from under it, the only ones that see the face it stood on (+0.88 [+0.64, +1.11])
     assert m["psnr_below"] > u["psnr_below"], (m["psnr_below"], u["psnr_below"])
     assert m["psnr_bottom"] > u["psnr_bottom"], (m["psnr_bottom"], u["psnr_bottom"])
     log = [json.loads(line) for line in (tmp_path / "air/agent/log.jsonl").read_text().splitlines()]

@@ -3,7 +3,8 @@
     python benchmarks/tables.py OUT RUN[:PLANNER,...] ... [--against uniform fisherrf air]
 
 Each RUN is a bench's --out (its finished episodes are read from their metrics.json);
-``:air,uniform`` keeps only those planners of it. Writes OUT/results.md and OUT/results.csv
+``:air,uniform`` keeps only those planners of it; an episode (object, planner, seed) that a
+later RUN holds too is taken from the later one (a re-run). Writes OUT/results.md and OUT/results.csv
 (the bench's own tables) and prints the main table and one paired table per --against
 planner (same object and seed, bootstrap 95% intervals). BENCHMARKS.md's Table I is
 ``python benchmarks/tables.py /tmp/table1 runs/table1_v3:fisherrf,uniform runs/table1_v3b
@@ -37,14 +38,21 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", metavar="RUN[:PLANNER,...]")
     ap.add_argument("--against", nargs="*", default=["uniform"], help="baselines of the paired tables")
     args = ap.parse_args()
-    res = [m for spec in args.runs for m in load(spec)]
+    by_key: dict[tuple, dict] = {}
+    replaced = 0
+    for spec in args.runs:
+        for m in load(spec):
+            key = (m["object"].rstrip("/").split("/")[-1], m["planner"], m["seed"])
+            replaced += key in by_key
+            by_key[key] = m  # a later folder's re-run of the same episode wins
+    res = list(by_key.values())
     res.sort(key=lambda r: (ORDER.index(r["planner"]) if r["planner"] in ORDER else len(ORDER), r["planner"], r["seed"]))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summarise(res, out)
     md = (out / "results.md").read_text()
     table = md[md.index("| object | planner"):]
-    print(f"{len(res)} episodes\n\n" + table[: table.index("\n\n")])
+    print(f"{len(res)} episodes ({replaced} replaced by a later folder's re-run)\n\n" + table[: table.index("\n\n")])
     rows = [dict(r, object=r.get("object_name") or r["object"].rstrip("/").split("/")[-1], motion_time_s=(r.get("motion_cost") or {}).get("time_s")) for r in res]
     for b in args.against:
         print("\n" + paired_table(rows, b))

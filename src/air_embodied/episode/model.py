@@ -116,7 +116,6 @@ def load_checkpoint(path: Path) -> Trainer:
     """The trainer saved in a checkpoint (``Trainer.state_dict``), without its views: enough
     to render the model as it was."""
     state = torch.load(path, weights_only=False)
-    cfg = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
-    tr = Trainer(Gaussians(**state["params"]), cfg, scene_scale=state["scene_scale"])
+    tr = Trainer(Gaussians(**state["params"]), TrainConfig(**state["config"]), scene_scale=state["scene_scale"])
     tr.load_state_dict(state)
     return tr

@@ -27,7 +27,7 @@ from .model import load_checkpoint, render_model
 
 ASRUN = "metrics_asrun.json"
 RESCORED_KEYS = ("psnr", "ssim", "lpips", "psnr_below", "ssim_below", "n_test_below", "psnr_bottom", "n_test_bottom",
-                 "accuracy", "completeness", "chamfer", "fscore", "fscore_tau", "completeness_bottom", "acr", "curve")
+                 "accuracy", "completeness", "chamfer", "fscore", "fscore_tau", "completeness_bottom", "acr")  # and the curve
 
 
 class RescoreError(ValueError):
@@ -66,7 +66,7 @@ def rescore(run: str | Path, log=print) -> dict:
     except (OSError, json.JSONDecodeError) as e:
         raise RescoreError(f"{run}: not a readable finished episode ({e}); it needs config.json, metrics.json and steps.jsonl") from e
     known = {f.name for f in fields(EpisodeConfig)}
-    cfg = EpisodeConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items() if k in known})
+    cfg = EpisodeConfig(**{k: v for k, v in raw.items() if k in known})  # a field a later version dropped is ignored
     curve_steps = [s for s in steps if "psnr" in s]
     ckpts = sorted((run / "checkpoints").glob("model_*.pt"))
     if len(ckpts) != len(curve_steps):
@@ -80,17 +80,18 @@ def rescore(run: str | Path, log=print) -> dict:
             raise RescoreError(f"{run}: its object cannot be loaded here ({e})") from e
         ev = Evaluation(world, cfg, profile)
         K = world.cfg.camera.K
-        curve, trainer = [], None
-        for ck in ckpts:
+        renderer = lambda tr: lambda c2w: render_model(tr, c2w, K, profile.resolution, ev.background)
+        curve = []
+        for ck in ckpts:  # one model in memory at a time
             trainer = load_checkpoint(ck)
-            curve.append(ev.curve_quality(lambda c2w, tr=trainer: render_model(tr, c2w, K, profile.resolution, ev.background))["psnr"])
-        m, renders, _ = ev.final(lambda c2w: render_model(trainer, c2w, K, profile.resolution, ev.background), K, log)
+            curve.append(ev.curve_quality(renderer(trainer))["psnr"])
+        m, renders, _ = ev.final(renderer(trainer), K, log)
     finally:
         world.close()
     new = {**m, "acr": average_contribution_rate(curve), "curve": [{"n_views": s["n_views"], "psnr": c} for s, c in zip(curve_steps, curve)]}
     if not (run / ASRUN).exists():
         atomic_write(run / ASRUN, json.dumps(metrics, indent=1).encode())
-    changed = {k: [metrics.get(k), new.get(k)] for k in RESCORED_KEYS if k != "curve" and _differs(metrics.get(k), new.get(k))}
+    changed = {k: [metrics.get(k), new.get(k)] for k in RESCORED_KEYS if _differs(metrics.get(k), new.get(k))}
     out = {**metrics, **new, "rescored": {"at": time.strftime("%Y-%m-%dT%H:%M:%S"), "version": __version__, "as_run": ASRUN, "changed": changed}}
     atomic_write(run / "metrics.json", json.dumps(out, indent=1).encode())
     ev.plots(renders, out, run)

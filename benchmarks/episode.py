@@ -1,11 +1,14 @@
 """Wall time of one episode, its top costs, and the compiled projection's share.
 
     python benchmarks/episode.py [--planner uniform] [--views 20] [--profile default] [--projection both] [--top 15]
+    python benchmarks/episode.py --torch-threads 2 1 --rounds 2 --top 0
 
 Runs the episode (tall_box, seed 0) in a fresh temporary directory and prints its wall
 time; with ``--projection both`` the same episode runs again with the CPU backend's torch
 projection (before/after, one run). Then once more under cProfile, for the functions with
-the most internal time (``--top``; 0 skips it).
+the most internal time (``--top``; 0 skips it). Threads: numba's ``--threads`` (default
+this process's cores) and torch's ``--torch-threads`` (default 1, as ``air-embodied``
+runs); several values run alternately.
 """
 
 from __future__ import annotations
@@ -51,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", default="default", choices=["smoke", "default"])
     ap.add_argument("--projection", choices=["compiled", "both"], default="compiled")
     ap.add_argument("--top", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=0, help="numba's threads (0: this process's cores)")
+    ap.add_argument("--torch-threads", type=int, nargs="+", default=[1], help="torch's intra-op threads; several: one episode with each, alternating (before/after, one run)")
+    ap.add_argument("--rounds", type=int, default=1, help="with several --torch-threads: this many alternating rounds")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     sys.path.insert(0, HERE)
@@ -59,11 +65,18 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from raster import _with_torch_projection
 
-    recs = {"compiled": episode(args.planner, args.views, args.profile)}
-    if args.projection == "both":
-        recs["torch"] = _with_torch_projection(episode)(args.planner, args.views, args.profile)
+    from air_embodied import parallel
+
+    recs = {}
+    for r in range(args.rounds):
+        for tt in args.torch_threads:
+            eff = parallel.set_threads(args.threads or parallel.cores(), tt)
+            key = f"compiled, numba threads {eff['numba_threads']}, torch threads {eff['torch_threads']}" + (f", round {r + 1}" if args.rounds > 1 else "")
+            recs[key] = dict(episode(args.planner, args.views, args.profile), **eff)
+            if args.projection == "both":
+                recs[key.replace("compiled", "torch")] = dict(_with_torch_projection(episode)(args.planner, args.views, args.profile), **eff)
     for k, r in recs.items():
-        print(f"{args.planner} on tall_box, {args.views} views, {args.profile}, {k} projection: {r['wall_s']:.1f} s, PSNR {r['psnr']:.2f} dB", flush=True)
+        print(f"{args.planner} on tall_box, {args.views} views, {args.profile}, {k.replace('compiled', 'compiled projection').replace('torch,', 'torch projection,')}: {r['wall_s']:.1f} s, PSNR {r['psnr']:.2f} dB", flush=True)
     if args.top:
         recs["profiled"] = episode(args.planner, args.views, args.profile, args.top)
         print(f"under cProfile: {recs['profiled']['wall_s']:.1f} s\n{recs['profiled']['profile']}")

@@ -36,7 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--gaussians", type=int, nargs="+", default=[10000])
     ap.add_argument("--dataset", help="an `air-embodied capture` folder instead of the synthetic sphere")
     ap.add_argument("--iters", type=int, default=300)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="numba's threads (the compiled kernels)")
+    ap.add_argument("--torch-threads", type=int, default=1, help="torch's intra-op threads (its own ops: losses, Adam, the autograd graph)")
     ap.add_argument("--densify", type=int, default=0, help="--dataset: run 3DGS density control every N iterations and report, per round, how many Gaussians pass the gradient threshold against the growth cap")
     ap.add_argument("--projection", choices=["compiled", "both"], default="compiled", help="both: also train with the torch projection in the CPU backend (before/after, one run)")
     ap.add_argument("--json")
@@ -45,7 +46,7 @@ def main(argv=None) -> int:
     sys.path[:0] = [os.path.join(here, "..", "tests"), here]
     if importlib.util.find_spec("air_embodied") is None:  # a checkout without an install
         sys.path.insert(0, os.path.join(here, "..", "src"))
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.torch_threads)
     import numba
 
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
@@ -102,7 +103,7 @@ def _dataset(args, n_points: int) -> dict:
     with torch.no_grad():
         p = sum(psnr(tr.render(views[i].c2w, views[i].K, W, H).colors[0], views[i].rgb) for i in held) / len(held)
     rec = {"dataset": args.dataset, "size": [W, H], "n_gaussians": len(tr.gaussians), "train_views": len(train), "iters": args.iters, "it_per_s": args.iters / dt,
-           "held_out_psnr": float(p), "peak_rss_mb": _peak_mb(), "threads": args.threads}
+           "held_out_psnr": float(p), "peak_rss_mb": _peak_mb(), "threads": args.threads, "torch_threads": args.torch_threads}
     print(f"{W}x{H}, {rec['n_gaussians']} Gaussians, {len(train)} views: {rec['it_per_s']:.1f} it/s, peak RSS {rec['peak_rss_mb']:.0f} MB, held-out PSNR {p:.2f} dB", flush=True)
     if tr.density_log:
         rec["density"] = tr.density_log

@@ -5,9 +5,9 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "2")
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import torch  # noqa: E402
+from air_embodied.parallel import set_threads  # noqa: E402
 
-torch.set_num_threads(2)
+set_threads(2)  # numba's kernels on both cores, torch's ops on one (as the command line runs)
 
 from air_embodied.cli import _setup_env  # noqa: E402
 

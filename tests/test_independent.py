@@ -30,16 +30,54 @@ def _real_sh_3dgs(l: int, m: int, d: np.ndarray) -> np.ndarray:
     return (-1) ** m * real
 
 
-def test_eval_sh_is_the_real_spherical_harmonics_in_3dgs_order():
+@pytest.mark.parametrize("impl", ["torch", "compiled"])
+def test_eval_sh_is_the_real_spherical_harmonics_in_3dgs_order(impl):
+    from air_embodied.splat import sh_kernel
+
+    fn = eval_sh if impl == "torch" else sh_kernel.eval_sh
     d = np.random.default_rng(0).normal(size=(40, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     eye = torch.eye(16, dtype=torch.float64)[None].expand(40, 16, 16)
-    ours = eval_sh(3, eye, torch.as_tensor(d)).numpy()  # column k: basis function k
+    ours = fn(3, eye, torch.as_tensor(d)).numpy()  # column k: basis function k
     k = 0
     for l in range(4):
         for m in range(-l, l + 1):
             np.testing.assert_allclose(ours[:, k], _real_sh_3dgs(l, m, d), atol=1e-12, err_msg=f"l={l} m={m}")
             k += 1
+
+
+def test_compiled_sh_gradients_against_autograd_and_finite_differences_of_scipy():
+    """The compiled SH's analytic backward (coefficients and the unnormalised viewing
+    direction) against autograd through the torch form, at every degree, a zero
+    direction (the normalisation's clamp) included; and the direction gradient at
+    degree 3 against central differences of the scipy basis."""
+    from air_embodied.splat import sh_kernel
+
+    g = torch.Generator().manual_seed(11)
+    c = torch.randn(30, 16, 2, generator=g, dtype=torch.float64)
+    d = torch.randn(30, 3, generator=g, dtype=torch.float64) * torch.logspace(-2, 1, 30, dtype=torch.float64)[:, None]
+    d[0] = 0.0
+    w = torch.randn(30, 2, generator=g, dtype=torch.float64)
+    for degree in range(4):
+        got = []
+        for fn in (eval_sh, sh_kernel.eval_sh):
+            cl, dl = c.clone().requires_grad_(), d.clone().requires_grad_()
+            out = fn(degree, cl, dl)
+            gc, gd = torch.autograd.grad((out * w).sum(), (cl, dl), allow_unused=True)
+            got.append((out.detach(), gc, torch.zeros_like(d) if gd is None else gd))
+        for a, b in zip(*got):
+            torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=f"degree {degree}")
+        if degree == 3:
+            g_dirs = got[1][2].numpy()
+    basis = lambda v: np.stack([_real_sh_3dgs(l, m, v / np.linalg.norm(v)[None])[0] for l in range(4) for m in range(-l, l + 1)])
+    colour = lambda i, v: float(basis(v) @ c[i].numpy() @ w[i].numpy())
+    eps = 1e-6
+    for i, j in ((3, 0), (7, 1), (12, 2), (25, 0), (29, 2)):
+        vp, vm = d[i].numpy().copy(), d[i].numpy().copy()
+        vp[j] += eps
+        vm[j] -= eps
+        assert g_dirs[i, j] == pytest.approx((colour(i, vp[None]) - colour(i, vm[None])) / (2 * eps), rel=1e-5, abs=1e-8)
+    assert np.abs(g_dirs).max() > 0.1  # the direction matters at degree 3
 
 
 def _ewa_twin(means, rotmats, scales, viewmat, K, eps2d=0.3):
@@ -131,3 +169,38 @@ def test_ssim_gradient_against_finite_differences_of_the_scipy_twin():
         xm.reshape(-1)[i] -= eps
         fd = (_ssim_twin(xp, y.numpy()) - _ssim_twin(xm, y.numpy())) / (2 * eps)
         assert analytic.reshape(-1)[i].item() == pytest.approx(fd, rel=1e-5, abs=1e-9), i
+
+
+def test_compiled_ssim_matches_the_torch_ops_and_the_scipy_twin_in_float32():
+    """The compiled SSIM (CPU tensors) against the torch-op form (``_SSIM``, the path CUDA
+    tensors take) on a float32 batch: value and gradient, each image of the batch against
+    the scipy twin, and the same bits whatever numba's thread count."""
+    import numba
+
+    from air_embodied.splat.losses import _SSIM, _gauss_1d
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 33, 47, 3, generator=g)
+    y = (x + 0.15 * torch.randn(2, 33, 47, 3, generator=g)).clamp(0, 1)
+    xr = x.clone().requires_grad_()
+    value = ssim(xr, y)
+    grad = torch.autograd.grad(value, xr)[0]
+    xt = x.clone().requires_grad_()
+    ref = _SSIM.apply(xt.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), _gauss_1d(11, 1.5, torch.float32, "cpu"))
+    ref_grad = torch.autograd.grad(ref, xt)[0]
+    value, ref = float(value.detach()), float(ref.detach())
+    assert value == pytest.approx(ref, abs=2e-6)
+    torch.testing.assert_close(grad, ref_grad, rtol=1e-3, atol=1e-9)
+    twin = np.mean([_ssim_twin(x[b].double().numpy(), y[b].double().numpy()) for b in range(2)])
+    assert value == pytest.approx(twin, abs=2e-6)
+    with torch.no_grad():  # the value alone (no gradient computed) is the same number
+        assert float(ssim(x, y)) == value
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        xr1 = x.clone().requires_grad_()
+        v1 = ssim(xr1, y)
+        g1 = torch.autograd.grad(v1, xr1)[0]
+    finally:
+        numba.set_num_threads(before)
+    assert float(v1.detach()) == value and torch.equal(g1, grad)

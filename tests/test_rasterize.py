@@ -222,12 +222,12 @@ def test_compiled_projection_matches_autograd_of_the_torch_projection(dtype):
     finite = torch.ones(n, dtype=torch.bool)
     finite[15:18] = False
     g = torch.Generator().manual_seed(4)
-    w2d, wcon, wdep = torch.randn(n, 2, generator=g, dtype=dtype), torch.randn(n, 3, generator=g, dtype=dtype), torch.randn(n, generator=g, dtype=dtype)
+    w2d, wcon, wdep, wnrm = (torch.randn(*s, generator=g, dtype=dtype) for s in ((n, 2), (n, 3), (n,), (n, 3)))
     res = {}
     for name, fn in (("torch", project), ("compiled", project_compiled)):
         leaves = [t.clone().requires_grad_() for t in (means, quats, scales)]
         p = fn(leaves[0], quat_to_rotmat(leaves[1]), leaves[2], finite, viewmats[0], Ks[0], W, H, 0.01, 1e10, 0.3)
-        loss = (p.means2d * w2d).sum() + (p.conics * wcon * 1e-3).sum() + (p.depths * wdep).sum() + p.normals.sum()
+        loss = (p.means2d * w2d).sum() + (p.conics * wcon * 1e-3).sum() + (p.depths * wdep).sum() + (p.normals * wnrm).sum()
         res[name] = (p, torch.autograd.grad(loss, leaves))
     (pt, gt), (pc, gc) = res["torch"], res["compiled"]
     assert (pt.radii[:10] == 0).any() and (pt.radii[10:15] == 0).all() and (pt.radii[15:18] == 0).all() and (pt.radii > 0).sum() > 40
@@ -239,6 +239,31 @@ def test_compiled_projection_matches_autograd_of_the_torch_projection(dtype):
     for a, b in zip(gc, gt):
         assert b.abs().sum() > 0
         torch.testing.assert_close(a, b, **gtol)
+
+
+def test_compiled_rotations_match_autograd_of_the_torch_rotations():
+    """The compiled quaternion -> rotation (forward, analytic backward) against autograd
+    through the torch form, on quaternions of every length, one below the normalisation's
+    clamp (1e-12) among them, with random upstream gradients."""
+    from air_embodied.splat.projection import quat_to_rotmat
+    from air_embodied.splat.projection_kernel import quat_to_rotmat as compiled
+
+    g = torch.Generator().manual_seed(7)
+    q = torch.randn(64, 4, generator=g, dtype=torch.float64) * torch.logspace(-3, 2, 64, dtype=torch.float64)[:, None]
+    q[0] = torch.tensor([1e-13, 2e-13, 0.0, -1e-13], dtype=torch.float64)
+    w = torch.randn(64, 3, 3, generator=g, dtype=torch.float64)
+    outs = []
+    for fn in (quat_to_rotmat, compiled):
+        leaf = q.clone().requires_grad_()
+        R = fn(leaf)
+        outs.append((R, torch.autograd.grad((R * w).sum(), leaf)[0]))
+    (Rt, gt), (Rc, gc) = outs
+    torch.testing.assert_close(Rc, Rt, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(gc[1:], gt[1:], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(gc[0], gt[0], rtol=1e-9, atol=1.0)  # |g| ~ 1e12 below the clamp
+    assert gc[0].abs().max() > 1e10
+    ortho = Rc[1:] @ Rc[1:].transpose(1, 2)
+    torch.testing.assert_close(ortho, torch.eye(3, dtype=torch.float64).expand(63, 3, 3), rtol=0, atol=1e-12)
 
 
 def _brute_force_composite(means2d, conics, opacities, feats, ids, offsets, width, height, tile):
@@ -319,3 +344,31 @@ def test_per_block_culling_keeps_every_contribution():
     eye = np.eye(n)
     w_ref = _brute_force_composite(means, conics, opac, eye, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)[0]
     np.testing.assert_allclose(g_f, np.einsum("hwn,hwk->nk", w_ref, g_feat), rtol=1e-9, atol=1e-11)
+
+
+def test_small_work_runs_on_the_calling_thread_with_the_same_result():
+    """``serial_below``: one numba thread inside the block for small work, the caller's
+    count again afterwards (also after an exception), and a per-Gaussian kernel gives the
+    same bits either way."""
+    import numba
+    import numpy as np
+
+    from air_embodied.splat import sh_kernel
+    from air_embodied.splat.threads import serial_below
+
+    before = numba.get_num_threads()
+    assert before == 2  # conftest
+    with serial_below(10, 100):
+        assert numba.get_num_threads() == 1
+    with serial_below(100, 100):
+        assert numba.get_num_threads() == 2
+    with pytest.raises(RuntimeError), serial_below(1, 100):
+        raise RuntimeError("inside")
+    assert numba.get_num_threads() == before
+    g = torch.Generator().manual_seed(1)
+    c, d = torch.randn(20_000, 16, 3, generator=g), torch.randn(20_000, 3, generator=g)
+    nb = 16
+    parallel = sh_kernel.sh_forward(nb, c.numpy(), d.numpy())
+    with serial_below(0, 1):
+        serial = sh_kernel.sh_forward(nb, c.numpy(), d.numpy())
+    assert np.array_equal(parallel, serial)

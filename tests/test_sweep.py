@@ -38,7 +38,7 @@ def test_local_workers_share_the_cores_and_a_failure_stops_nothing():
     seen = [p for _, ok, p in run_local(_threads_seen, [0, 1, 2, 3], workers=2) if ok]
     assert len(seen) == 4 and len({s["pid"] for s in seen}) == 2  # two worker processes
     assert all(s["numba"] == 1 and s["torch"] == 1 and s["omp_wait"] == "PASSIVE" for s in seen), seen  # 2 cores / 2 workers
-    assert {(s["numba"], s["torch"]) for _, _, s in run_local(_threads_seen, [0], workers=1, threads=2)} == {(2, 2)}
+    assert {(s["numba"], s["torch"]) for _, _, s in run_local(_threads_seen, [0], workers=1, threads=2)} == {(2, 1)}  # torch: parallel.TORCH_THREADS
     got = {i: (ok, p) for i, ok, p in run_local(_fails_on_one, [0, 1, 2], workers=2, threads=1)}
     assert got[0] == (True, 0) and got[2] == (True, 20)
     assert got[1][0] is False and "job one is broken" in got[1][1]

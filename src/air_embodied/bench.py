@@ -33,7 +33,7 @@ class BenchConfig:
     views: int = 20
     profile: str = "default"
     workers: int = 1  # local episodes in parallel processes
-    threads: int = 0  # numba and torch threads per local episode; 0 = cores / workers
+    threads: int = 0  # numba's threads per local episode (torch's: parallel.TORCH_THREADS); 0 = cores / workers
     manipulations: int = 2
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # m, deg: hidden camera calibration error, for every planner alike
     ray: str = ""  # a Ray cluster's address (or "auto"): every episode a task there instead of local processes
@@ -242,9 +242,9 @@ def _execution(cfg: BenchConfig) -> dict:
     from . import parallel
 
     if cfg.ray:
-        return {"runner": "ray", "address": cfg.ray, "cpus_per_episode": cfg.cpus_per_episode, "threads_per_episode": cfg.cpus_per_episode, "retries": parallel.RAY_RETRIES}
+        return {"runner": "ray", "address": cfg.ray, "cpus_per_episode": cfg.cpus_per_episode, "threads_per_episode": cfg.cpus_per_episode, "torch_threads": parallel.TORCH_THREADS, "retries": parallel.RAY_RETRIES}
     n = parallel.threads_per_job(cfg.workers, cfg.threads)
-    return {"runner": "local", "workers": cfg.workers, "threads_per_episode": n, "cores": parallel.cores(), "numba_threading_layer": parallel.threading_layer(), **parallel.thread_env(n), "host": platform.node()}
+    return {"runner": "local", "workers": cfg.workers, "threads_per_episode": n, "torch_threads": min(parallel.TORCH_THREADS, n), "cores": parallel.cores(), "numba_threading_layer": parallel.threading_layer(), **parallel.thread_env(n), "host": platform.node()}
 
 
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:

@@ -58,8 +58,17 @@ def cmd_capture(args: argparse.Namespace) -> int:
 CALIBRATION_ERROR = (0.005, 1.0)  # m, deg: the hidden hand-eye error of --calibration-error
 
 
+def _set_threads() -> None:
+    """numba's pool on this process's cores, torch's on one (``parallel.set_threads``)."""
+    from . import parallel
+
+    parallel.set_threads(parallel.cores())
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, run_episode
+
+    _set_threads()
 
     from .agent.planner import AGENT_PLANNERS
 
@@ -127,6 +136,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_rescore(args: argparse.Namespace) -> int:
     from .episode.rescore import RescoreError, episode_dirs, rescore
 
+    _set_threads()
     runs = episode_dirs(args.paths)
     print(f"rescore: {len(runs)} finished episode(s); the metrics as run are kept in metrics_asrun.json")
     failed = []
@@ -198,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--manipulations", type=int, default=2)
     b.add_argument("--profile", choices=["smoke", "default"], default="default")
     b.add_argument("--workers", type=int, default=1, help="episodes in parallel local processes")
-    b.add_argument("--threads", type=int, default=0, help="numba and torch threads per local episode (default: cores / workers)")
+    b.add_argument("--threads", type=int, default=0, help="numba's threads per local episode (default: cores / workers); torch's ops run on one (docs/sweeps.md)")
     b.add_argument("--ray", default="", metavar="ADDRESS", help="run every episode as a task on this Ray cluster (host:port, or auto); the --out must be shared by all nodes (docs/sweeps.md)")
     b.add_argument("--cpus-per-episode", type=int, default=1, help="CPUs (and threads) of each Ray task")
     b.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike")

@@ -39,13 +39,23 @@ def threads_per_job(workers: int, threads: int = 0) -> int:
     return threads or max(1, cores() // workers)
 
 
-def set_threads(n: int) -> dict:
-    """Use ``n`` threads in numba's and torch's pools in this process; returns what is in
-    effect (numba's pool cannot grow past its size at import, ``NUMBA_NUM_THREADS``)."""
+TORCH_THREADS = 1  # torch's intra-op pool in a job, whatever its cores (``set_threads``)
+
+
+def set_threads(n: int, torch_threads: int = TORCH_THREADS) -> dict:
+    """Use ``n`` threads in numba's pool (the compiled kernels) and ``torch_threads`` in
+    torch's intra-op pool in this process; returns what is in effect (numba's pool cannot
+    grow past its size at import, ``NUMBA_NUM_THREADS``).
+
+    Torch gets one thread by default: in training its ops are small (the losses, Adam, the
+    autograd graph of SH and features on [N] tensors and 128^2 images), and with passive
+    OpenMP waiting (``thread_env``) each parallel op pays for waking a sleeping thread.
+    Measured (BENCHMARKS.md, "Torch's threads"): a second torch thread made training
+    slower at every size tried, 1.3x slower at 128^2 / 10k Gaussians."""
     import torch
 
     numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
-    torch.set_num_threads(n)
+    torch.set_num_threads(max(1, min(torch_threads, n)))
     return {"threads": n, "numba_threads": numba.get_num_threads(), "torch_threads": torch.get_num_threads()}
 
 

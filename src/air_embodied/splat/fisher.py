@@ -72,7 +72,7 @@ def _chain_activation(H: dict[str, Tensor], leaves: dict[str, Tensor], activatio
 
 def _exact(leaves, params, sh_degree, vm: Tensor, K: Tensor, width: int, height: int, background: Tensor) -> dict[str, Tensor]:
     colors = torch.cat([leaves["sh0"], leaves["shN"]], 1)
-    s = sanitise(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], colors, None, sh_degree)
+    s = sanitise(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], colors, None, sh_degree, compiled=True)
     # rasterization's defaults (near 0.01 m, far 1e10, eps2d 0.3 px², 16 px tiles), RGB only
     proj, col, _, bins = camera_inputs(s, vm, K, width, height, ci=0, near_plane=0.01, far_plane=1e10, eps2d=0.3, render_depth=False, render_normals=False, tile_size=16, compiled=True)
     y = torch.cat([proj.means2d, proj.conics, s.opacities[:, None], col], 1)  # [N, 9]: the kernel's inputs

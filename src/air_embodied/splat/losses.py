@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from .ssim_kernel import C1, C2, ssim_value_grad
+from .threads import MIN_PARALLEL_PIXELS, serial_below
 
 
 def _gauss_1d(size: int, sigma: float, dtype, device) -> Tensor:
@@ -24,18 +28,15 @@ def _blur(t: Tensor, g: Tensor) -> Tensor:
     return F.conv2d(t, g.view(1, 1, k, 1).expand(C, 1, k, 1), padding=(k // 2, 0), groups=C)
 
 
-_C1, _C2 = 0.01**2, 0.03**2
-
-
 def _ssim_terms(x: Tensor, y: Tensor, g: Tensor) -> tuple[Tensor, ...]:
     """Local moments (one blur of the five maps stacked) and the SSIM map's factors:
     mu_x, mu_y, A1 = 2 mu_x mu_y + C1, A2 = 2 s_xy + C2, D1, D2 (the denominators)."""
     C = x.shape[1]
     mu_x, mu_y, exx, eyy, exy = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), g).split(C, dim=1)
-    a1 = 2 * mu_x * mu_y + _C1
-    a2 = 2 * (exy - mu_x * mu_y) + _C2
-    d1 = mu_x**2 + mu_y**2 + _C1
-    d2 = (exx - mu_x**2) + (eyy - mu_y**2) + _C2
+    a1 = 2 * mu_x * mu_y + C1
+    a2 = 2 * (exy - mu_x * mu_y) + C2
+    d1 = mu_x**2 + mu_y**2 + C1
+    d2 = (exx - mu_x**2) + (eyy - mu_y**2) + C2
     return mu_x, mu_y, a1, a2, d1, d2
 
 
@@ -66,19 +67,42 @@ class _SSIM(torch.autograd.Function):
         return b_mu + 2 * x * b_xx + y * b_xy, None, None
 
 
+class _SSIMCompiled(torch.autograd.Function):
+    """``_SSIM`` on CPU tensors in one compiled call (``ssim_kernel``): the gradient is
+    computed with the value when ``x`` requires it and scaled in backward.
+    x, y: [B,H,W,C]; g: the 1D window."""
+
+    @staticmethod
+    def forward(ctx, x, y, g):
+        want = bool(ctx.needs_input_grad[0])
+        xn = np.ascontiguousarray(x.detach().numpy())
+        with serial_below(xn.size, MIN_PARALLEL_PIXELS):
+            value, grad = ssim_value_grad(xn, np.ascontiguousarray(y.detach().numpy(), dtype=xn.dtype), g.numpy(), want)
+        ctx.grad = torch.from_numpy(grad) if want else None
+        return torch.tensor(value, dtype=x.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * ctx.grad, None, None
+
+
 def ssim(img: Tensor, ref: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM as in 3DGS: Gaussian 11x11 window (sigma 1.5), zero padding, C1=0.01^2, C2=0.03^2.
 
     Args: img, ref [H,W,C] or [B,H,W,C] in [0,1]. Returns a scalar. The gradient to ``img``
-    is analytic (``_SSIM``); a ``ref`` that requires grad goes through autograd instead.
+    is analytic: compiled on CPU tensors (``_SSIMCompiled``), torch ops elsewhere
+    (``_SSIM``); a ``ref`` that requires grad goes through autograd instead.
     """
     if img.shape != ref.shape:
         raise ValueError(f"ssim: shapes differ, {tuple(img.shape)} vs {tuple(ref.shape)}")
     x = img if img.ndim == 4 else img[None]
     y = ref if ref.ndim == 4 else ref[None]
+    ref_grad = y.requires_grad and torch.is_grad_enabled()
+    if x.device.type == "cpu" and not ref_grad:
+        return _SSIMCompiled.apply(x, y, _gauss_1d(window, sigma, x.dtype, x.device))
     x, y = x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2)
     g = _gauss_1d(window, sigma, x.dtype, x.device)
-    if not (y.requires_grad and torch.is_grad_enabled()):
+    if not ref_grad:
         return _SSIM.apply(x, y, g)
     _, _, a1, a2, d1, d2 = _ssim_terms(x, y, g)
     return (a1 * a2 / (d1 * d2)).mean()

@@ -4,8 +4,9 @@ The same numerics as ``projection.project`` (the pure-torch version, kept as the
 reference and for the ``torch`` backend), as one pass over the Gaussians instead of ~60
 small torch ops and their autograd graph. ``ProjectFn`` is the autograd Function:
 inputs means [N,3], rotmats [N,3,3], scales [N,3] (and the camera); differentiable outputs
-means2d [N,2], conics [N,3], depths [N]; radii [N,2] int32 and camera-frame points [N,3]
-carry no gradient.
+means2d [N,2], conics [N,3], depths [N] and the flattened Gaussians' normals [N,3];
+radii [N,2] int32 and camera-frame points [N,3] carry no gradient. ``quat_to_rotmat``
+is the rotations' compiled counterpart (quaternions normalised, analytic backward).
 
 Backward, per Gaussian (p = R m + t, z_s = z or 1 when culled by depth, M = R rot diag(s),
 T_0 = (fx/z_s) M_0 - (fx t_x / z_s^2) M_2, T_1 likewise, a = |T_0|^2 + eps, b = T_0.T_1,
@@ -22,7 +23,8 @@ import torch
 from numba import prange
 from torch import Tensor
 
-from .projection import Projected, flat_normals
+from .projection import Projected
+from .threads import MIN_PARALLEL_GAUSSIANS, serial_below
 
 
 @numba.njit(cache=True, inline="always")
@@ -71,10 +73,21 @@ def _rot_column(R, rotmats, i, k):
             R[2, 0] * rotmats[i, 0, k] + R[2, 1] * rotmats[i, 1, k] + R[2, 2] * rotmats[i, 2, k])
 
 
+@numba.njit(cache=True, inline="always")
+def _smallest(scales, i):
+    """The axis of Gaussian i's smallest scale (the first of equal ones, as torch.argmin)."""
+    k = 0
+    for j in (1, 2):
+        if scales[i, j] < scales[i, k]:
+            k = j
+    return k
+
+
 @numba.njit(parallel=True, cache=True)
 def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d):
     """means [N,3], rotmats [N,3,3], scales [N,3], finite [N] bool, R [3,3], t [3] ->
-    means2d [N,2], conics [N,3], depths [N], radii [N,2] int32, points_cam [N,3]."""
+    means2d [N,2], conics [N,3], depths [N], radii [N,2] int32, points_cam [N,3],
+    normals [N,3] (``projection.flat_normals``)."""
     N = means.shape[0]
     dtype = means.dtype
     means2d = np.empty((N, 2), dtype)
@@ -82,11 +95,15 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
     depths = np.empty(N, dtype)
     radii = np.zeros((N, 2), np.int32)
     pts = np.empty((N, 3), dtype)
+    normals = np.empty((N, 3), dtype)
     lim_xp, lim_xn, lim_yp, lim_yn = _frustum_limits(fx, fy, cx, cy, width, height)
     for i in prange(N):
         x, y, z, in_depth, zs = _to_camera(means, i, R, t, near, far, finite[i])
         pts[i, 0], pts[i, 1], pts[i, 2] = x, y, z
         depths[i] = z
+        n0, n1, n2 = _rot_column(R, rotmats, i, _smallest(scales, i))
+        sign = -1.0 if n0 * x + n1 * y + n2 * z > 0.0 else 1.0
+        normals[i, 0], normals[i, 1], normals[i, 2] = sign * n0, sign * n1, sign * n2
         inv_z, tx, ty, a0, b0, a1, b1, _, _ = _jacobian(x, y, zs, fx, fy, lim_xp, lim_xn, lim_yp, lim_yn)
         a = eps2d
         b = 0.0
@@ -119,13 +136,14 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
         if ok and on_screen and fin:
             radii[i, 0] = np.int32(rx)
             radii[i, 1] = np.int32(ry)
-    return means2d, conics, depths, radii, pts
+    return means2d, conics, depths, radii, pts, normals
 
 
 @numba.njit(parallel=True, cache=True)
-def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d, g_means2d, g_conics, g_depths):
+def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d, g_means2d, g_conics, g_depths, g_normals):
     """Gradients of the means [N,3], rotmats [N,3,3] and scales [N,3] from those of
-    means2d [N,2], conics [N,3] and depths [N]."""
+    means2d [N,2], conics [N,3], depths [N] and normals [N,3] (the normals' axis and
+    sign are choices, without a gradient, as in the torch version)."""
     N = means.shape[0]
     dtype = means.dtype
     g_means = np.zeros((N, 3), dtype)
@@ -181,6 +199,12 @@ def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width
             # W = R rot_i: d rot_i[j, k] = sum_r R[r, j] dW[r, k], with dW = dM s
             for j in range(3):
                 g_rot[i, j, k] = (R[0, j] * gM0 + R[1, j] * gM1 + R[2, j] * gM2) * s
+        # normal = sign R rot_i[:, k*]: d rot_i[j, k*] += sign sum_r R[r, j] g_normal[r]
+        ks = _smallest(scales, i)
+        n0, n1, n2 = _rot_column(R, rotmats, i, ks)
+        sign = -1.0 if n0 * x + n1 * y + n2 * z > 0.0 else 1.0
+        for j in range(3):
+            g_rot[i, j, ks] += sign * (R[0, j] * g_normals[i, 0] + R[1, j] * g_normals[i, 1] + R[2, j] * g_normals[i, 2])
         # the Jacobian's entries to the clamped point and depth
         g_tx = g_b0 * fx * inv_z * inv_z
         g_ty = g_b1 * fy * inv_z * inv_z
@@ -217,24 +241,82 @@ class ProjectFn(torch.autograd.Function):
         t = np.ascontiguousarray(viewmat[:3, 3].detach().numpy().astype(arrs[0].dtype))
         Kn = K.detach().double().numpy()
         cam = (float(Kn[0, 0]), float(Kn[1, 1]), float(Kn[0, 2]), float(Kn[1, 2]), float(width), float(height), float(near), float(far), float(eps2d))
-        m2d, con, dep, radii, pts = project_forward(*arrs, fin, R, t, *cam)
+        with serial_below(arrs[0].shape[0], MIN_PARALLEL_GAUSSIANS):
+            m2d, con, dep, radii, pts, nrm = project_forward(*arrs, fin, R, t, *cam)
         ctx.saved = (arrs, fin, R, t, cam)
-        out = (torch.from_numpy(m2d), torch.from_numpy(con), torch.from_numpy(dep), torch.from_numpy(radii), torch.from_numpy(pts))
+        out = (torch.from_numpy(m2d), torch.from_numpy(con), torch.from_numpy(dep), torch.from_numpy(radii), torch.from_numpy(pts), torch.from_numpy(nrm))
         ctx.mark_non_differentiable(out[3], out[4])
         return out
 
     @staticmethod
-    def backward(ctx, g_m2d, g_con, g_dep, _g_radii, _g_pts):
+    def backward(ctx, g_m2d, g_con, g_dep, _g_radii, _g_pts, g_nrm):
         arrs, fin, R, t, cam = ctx.saved
         dt = arrs[0].dtype
         N = arrs[0].shape[0]
-        g = [np.zeros(s, dt) if x is None else np.ascontiguousarray(x.numpy(), dtype=dt) for x, s in ((g_m2d, (N, 2)), (g_con, (N, 3)), (g_dep, (N,)))]
-        gm, gr, gs = project_backward(*arrs, fin, R, t, *cam, *g)
+        g = [np.zeros(s, dt) if x is None else np.ascontiguousarray(x.numpy(), dtype=dt) for x, s in ((g_m2d, (N, 2)), (g_con, (N, 3)), (g_dep, (N,)), (g_nrm, (N, 3)))]
+        with serial_below(N, MIN_PARALLEL_GAUSSIANS):
+            gm, gr, gs = project_backward(*arrs, fin, R, t, *cam, *g)
         return torch.from_numpy(gm), torch.from_numpy(gr), torch.from_numpy(gs), None, None, None, None, None, None, None, None
 
 
 def project_compiled(means: Tensor, rotmats: Tensor, scales: Tensor, finite: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int, near_plane: float, far_plane: float, eps2d: float) -> Projected:
     """``projection.project`` through the compiled kernels (same arguments and result);
     the camera (viewmat, K) gets no gradient."""
-    m2d, conics, depths, radii, pts = ProjectFn.apply(means, rotmats, scales, finite, viewmat, K, width, height, near_plane, far_plane, eps2d)
-    return Projected(means2d=m2d, conics=conics, depths=depths, radii=radii, normals=flat_normals(rotmats, scales, viewmat[:3, :3], pts), points_cam=pts)
+    m2d, conics, depths, radii, pts, normals = ProjectFn.apply(means, rotmats, scales, finite, viewmat, K, width, height, near_plane, far_plane, eps2d)
+    return Projected(means2d=m2d, conics=conics, depths=depths, radii=radii, normals=normals, points_cam=pts)
+
+
+@numba.njit(cache=True)
+def _rotmats_forward(q):
+    """[N,4] quaternions (w, x, y, z) -> [N,3,3], normalised by max(|q|, 1e-12). Serial:
+    a few microseconds per thousand, less than waking a second thread."""
+    N = q.shape[0]
+    out = np.empty((N, 3, 3), q.dtype)
+    for i in range(N):
+        nrm = max(np.sqrt(q[i, 0] ** 2 + q[i, 1] ** 2 + q[i, 2] ** 2 + q[i, 3] ** 2), 1e-12)
+        w, x, y, z = q[i, 0] / nrm, q[i, 1] / nrm, q[i, 2] / nrm, q[i, 3] / nrm
+        out[i, 0, 0], out[i, 0, 1], out[i, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        out[i, 1, 0], out[i, 1, 1], out[i, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        out[i, 2, 0], out[i, 2, 1], out[i, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return out
+
+
+@numba.njit(cache=True)
+def _rotmats_backward(q, g):
+    """Gradient [N,4] of the quaternions from that of the rotations g [N,3,3]: through
+    R(u) at the unit quaternion u = q / |q| (dR/du written out), then the normalisation,
+    (g_u - u (u . g_u)) / |q| (below the clamp, g_u / 1e-12)."""
+    N = q.shape[0]
+    out = np.empty((N, 4), q.dtype)
+    for i in range(N):
+        raw = np.sqrt(q[i, 0] ** 2 + q[i, 1] ** 2 + q[i, 2] ** 2 + q[i, 3] ** 2)
+        nrm = max(raw, 1e-12)
+        w, x, y, z = q[i, 0] / nrm, q[i, 1] / nrm, q[i, 2] / nrm, q[i, 3] / nrm
+        G = g[i]
+        gw = 2 * (-z * G[0, 1] + y * G[0, 2] + z * G[1, 0] - x * G[1, 2] - y * G[2, 0] + x * G[2, 1])
+        gx = 2 * (y * G[0, 1] + z * G[0, 2] + y * G[1, 0] - 2 * x * G[1, 1] - w * G[1, 2] + z * G[2, 0] + w * G[2, 1] - 2 * x * G[2, 2])
+        gy = 2 * (-2 * y * G[0, 0] + x * G[0, 1] + w * G[0, 2] + x * G[1, 0] + z * G[1, 2] - w * G[2, 0] + z * G[2, 1] - 2 * y * G[2, 2])
+        gz = 2 * (-2 * z * G[0, 0] - w * G[0, 1] + x * G[0, 2] + w * G[1, 0] - 2 * z * G[1, 1] + y * G[1, 2] + x * G[2, 0] + y * G[2, 1])
+        if raw > 1e-12:
+            d = w * gw + x * gx + y * gy + z * gz
+            gw, gx, gy, gz = gw - w * d, gx - x * d, gy - y * d, gz - z * d
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = gw / nrm, gx / nrm, gy / nrm, gz / nrm
+    return out
+
+
+class _QuatToRotmat(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, quats):
+        q = np.ascontiguousarray(quats.detach().numpy())
+        ctx.q = q
+        return torch.from_numpy(_rotmats_forward(q))
+
+    @staticmethod
+    def backward(ctx, g):
+        return torch.from_numpy(_rotmats_backward(ctx.q, np.ascontiguousarray(g.numpy(), dtype=ctx.q.dtype)))
+
+
+def quat_to_rotmat(quats: Tensor) -> Tensor:
+    """``projection.quat_to_rotmat`` compiled, for CPU tensors: [N,4] quaternions
+    (w, x, y, z; normalised here) -> [N,3,3] rotation matrices."""
+    return _QuatToRotmat.apply(quats)

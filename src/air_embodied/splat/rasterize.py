@@ -2,7 +2,8 @@
 
 Backends:
     ``"cpu"``    the compiled numba projection with its analytic backward
-                 (``projection_kernel.py``) + tile binning + the compiled compositing
+                 (``projection_kernel.py``, rotations and normals included) and SH
+                 (``sh_kernel.py``) + tile binning + the compiled compositing
                  kernel (``kernel.py``). The default without CUDA.
     ``"torch"``  the pure-torch projection (``projection.py``, autograd) and the same
                  binning with pure-torch compositing (``reference.py``); the test reference.
@@ -27,8 +28,10 @@ from .binning import TileBins, bin_gaussians
 from .kernel import composite_backward, composite_forward
 from .projection import Projected, project, quat_to_rotmat
 from .projection_kernel import project_compiled
+from .projection_kernel import quat_to_rotmat as quat_to_rotmat_compiled
 from .reference import composite_reference
 from .sh import eval_sh, num_sh_bases
+from .sh_kernel import eval_sh as eval_sh_compiled
 
 Backend = Literal["auto", "cpu", "torch", "gsplat"]
 
@@ -136,8 +139,14 @@ def _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degr
     """[N] bool: Gaussians whose parameters, colours and features are all finite and whose
     quaternion is non-zero."""
     n = means.shape[0]
+    nonzero = quats.detach().norm(dim=-1) > 0
+    tensors = [t for t in (means, quats, scales, opacities, colors, features) if t is not None]
+    # the common case in one sum per tensor: any inf or NaN makes its sum non-finite (a
+    # sum that overflows only sends us to the per-Gaussian check below)
+    if bool(nonzero.all()) and all(bool(torch.isfinite(t.detach().sum())) for t in tensors):
+        return nonzero
     ok = _finite_rows(means, n) & _finite_rows(quats, n) & _finite_rows(scales, n) & _finite_rows(opacities, n)
-    ok &= quats.detach().norm(dim=-1) > 0
+    ok &= nonzero
     ok &= _finite_rows(colors, n, 1 if (sh_degree is None and colors.ndim == 3) else 0)
     if features is not None:
         ok &= _finite_rows(features, n, 1 if features.ndim == 3 else 0)
@@ -161,7 +170,9 @@ class Sanitised:
     all_finite: bool
 
 
-def sanitise(means, quats, scales, opacities, colors, features, sh_degree) -> Sanitised:
+def sanitise(means, quats, scales, opacities, colors, features, sh_degree, compiled: bool = False) -> Sanitised:
+    """``Sanitised`` inputs; ``compiled``: the rotations through the compiled
+    ``projection_kernel.quat_to_rotmat`` (CPU tensors) instead of torch ops."""
     finite = _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degree)
     all_finite = bool(finite.all())
     fin3 = finite[:, None]
@@ -172,7 +183,8 @@ def sanitise(means, quats, scales, opacities, colors, features, sh_degree) -> Sa
         quats_s = torch.where(fin3, quats, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quats.dtype))
         scales_s = torch.where(fin3, scales, torch.full_like(scales, 1e-3))
         opac_s = torch.where(finite, opacities, torch.zeros_like(opacities)).clamp(0.0, 1.0)
-    return Sanitised(means_s, quat_to_rotmat(quats_s), scales_s, opac_s, colors, features, sh_degree, finite, all_finite)
+    rotmats = quat_to_rotmat_compiled(quats_s) if compiled else quat_to_rotmat(quats_s)
+    return Sanitised(means_s, rotmats, scales_s, opac_s, colors, features, sh_degree, finite, all_finite)
 
 
 def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled):
@@ -185,7 +197,8 @@ def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_p
         col = s.colors if s.colors.ndim == 2 else s.colors[ci]
     else:
         campos = torch.linalg.inv(viewmat)[:3, 3]
-        col = torch.clamp_min(eval_sh(s.sh_degree, s.colors, s.means - campos) + 0.5, 0.0)
+        sh = eval_sh_compiled if compiled else eval_sh
+        col = torch.clamp_min(sh(s.sh_degree, s.colors, s.means - campos) + 0.5, 0.0)
     if not s.all_finite:
         col = torch.where(fin3, col, torch.zeros_like(col))
     parts = [col]
@@ -259,7 +272,7 @@ def rasterization(
             render_normals=render_normals, tile_size=tile_size,
         )
 
-    scene = sanitise(means, quats, scales, opacities, colors, features, sh_degree)
+    scene = sanitise(means, quats, scales, opacities, colors, features, sh_degree, compiled=impl == "cpu")
     C = viewmats.shape[0]
     outs_c, outs_a, outs_d, outs_n, outs_f = [], [], [], [], []
     meta: dict = {"means2d": [], "radii": [], "depths": []}

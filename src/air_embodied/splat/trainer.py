@@ -125,8 +125,10 @@ class Trainer:
 
     def _make_optimizer(self) -> None:
         lrs = self._lrs()
+        # fused: one compiled update per parameter instead of ~10 tensor ops (0.3 ms of an
+        # 8 ms iteration at 128^2 / 5k Gaussians; BENCHMARKS.md, "Training's own overhead")
         self.opt = torch.optim.Adam(
-            [{"params": [getattr(self.g, k)], "lr": lrs[k], "name": k} for k in PARAM_NAMES], eps=1e-15
+            [{"params": [getattr(self.g, k)], "lr": lrs[k], "name": k} for k in PARAM_NAMES], eps=1e-15, fused=True
         )
 
     def _reset_stats(self) -> None:

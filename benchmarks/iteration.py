@@ -1,0 +1,126 @@
+"""What a training iteration costs outside the compositing kernels, one piece at a time.
+
+    python benchmarks/iteration.py [--gaussians 5000] [--size 128] [--rounds 8] [--json FILE]
+
+The episode's setting: a model of a few thousand Gaussians (SH degree 1) at 128^2 with
+every default loss term (masks and depth from the renders). Synthetic: Gaussians on a
+10 cm sphere (``tests/helpers.sphere_scene``), 16 views rendered from the ground truth
+at 0.8 m (the object covers ~10% of the image, as in an episode), training from its
+perturbed copy. Each variant replaces one piece of the CPU path by
+what it was before (torch's ops, always-parallel kernels, torch's per-op Adam); all
+variants train the same trainer in alternating blocks of 50 iterations in one process,
+and the medians of ``--rounds`` blocks are reported with their ratio to the defaults.
+Threads: numba 2, torch 1 (``parallel.set_threads``); ``--torch-threads 2`` is the
+variant "torch on two threads".
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+import torch
+
+
+@contextlib.contextmanager
+def _variant(name: str, trainer):
+    from air_embodied.splat import losses, projection, projection_kernel, rasterize, sh, sh_kernel
+
+    saved = []
+
+    def patch(obj, attr, value):
+        saved.append((obj, attr, getattr(obj, attr)))
+        setattr(obj, attr, value)
+
+    if name == "SSIM as torch ops":
+        class TorchOps:  # the torch-op form on the same [B,H,W,C] inputs
+            @staticmethod
+            def apply(x, y, g):
+                return losses._SSIM.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), g)
+
+        patch(losses, "_SSIMCompiled", TorchOps)
+    elif name == "SH as torch ops":
+        patch(rasterize, "eval_sh_compiled", sh.eval_sh)
+    elif name == "rotations as torch ops":
+        patch(rasterize, "quat_to_rotmat_compiled", projection.quat_to_rotmat)
+    elif name == "small kernels on two threads":
+        patch(projection_kernel, "MIN_PARALLEL_GAUSSIANS", 0)
+        patch(sh_kernel, "MIN_PARALLEL_GAUSSIANS", 0)
+        patch(losses, "MIN_PARALLEL_PIXELS", 0)
+    elif name == "torch's per-op Adam":
+        for group in trainer.opt.param_groups:
+            saved.append((group, "fused", group["fused"]))
+            group["fused"] = False
+    elif name == "torch on two threads":
+        n = torch.get_num_threads()
+        torch.set_num_threads(2)
+        saved.append((None, n, None))
+    try:
+        yield
+    finally:
+        for obj, attr, value in reversed(saved):
+            if obj is None:
+                torch.set_num_threads(attr)
+            elif isinstance(obj, dict):
+                obj[attr] = value
+            else:
+                setattr(obj, attr, value)
+
+
+VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's per-op Adam", "torch on two threads")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gaussians", type=int, default=5000)
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--rounds", type=int, default=8)
+    ap.add_argument("--block", type=int, default=50, help="iterations per timed block")
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    here = os.path.dirname(os.path.abspath(__file__))
+    sys.path[:0] = [os.path.join(here, "..", "tests"), here]
+    if importlib.util.find_spec("air_embodied") is None:  # a checkout without an install
+        sys.path.insert(0, os.path.join(here, "..", "src"))
+    from helpers import perturbed, render_views, ring_cameras, sphere_scene
+
+    from air_embodied import parallel
+    from air_embodied.splat.trainer import TrainConfig, Trainer, View
+
+    eff = parallel.set_threads(2)
+    gt = sphere_scene(args.gaussians)
+    gt.scales = gt.scales + math.log(math.sqrt(300 / args.gaussians))
+    gt.shN = torch.zeros(args.gaussians, 3, 3)  # SH degree 1, as the default profile
+    views = [View(v.rgb, v.c2w, v.K, depth=v.depth, mask=v.depth > 0) for v in render_views(gt, ring_cameras(16, dist=0.8), args.size, args.size)]
+    tr = Trainer(perturbed(gt), TrainConfig(sh_degree_interval=1))
+    tr.add_views(views)
+    tr.train(args.block)  # compilation, and the SH degree up to 1
+    times: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    for _ in range(args.rounds):
+        for name in VARIANTS:
+            with _variant(name, tr):
+                t0 = time.perf_counter()
+                tr.train(args.block)
+                times[name].append((time.perf_counter() - t0) / args.block * 1e3)
+    base = statistics.median(times["defaults"])
+    rec = {"size": args.size, "n_gaussians": args.gaussians, "block": args.block, "rounds": args.rounds, **eff, "ms_per_iteration": {}}
+    print(f"{args.size}^2, {args.gaussians} Gaussians, SH degree 1, numba {eff['numba_threads']} / torch {eff['torch_threads']} threads; medians of {args.rounds} blocks of {args.block} iterations")
+    for name in VARIANTS:
+        m = statistics.median(times[name])
+        rec["ms_per_iteration"][name] = m
+        print(f"  {name:30s} {m:6.2f} ms/iteration  ({m / base:.2f}x the defaults)", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rec, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,6 +1,7 @@
-"""SSIM loss, forward+backward: ours (separable blur of the stacked moments, analytic
-gradient) against the textbook form it replaced (five 11x11 grouped convolutions,
-autograd), on random images; value and gradient agreement and medians.
+"""SSIM loss, forward+backward: ours on CPU tensors (one compiled call, ``ssim_kernel``),
+ours as torch ops (separable blur of the stacked moments, analytic gradient, the path CUDA
+tensors take) and the textbook form (five 11x11 grouped convolutions, autograd), on
+random images; value and gradient agreement and medians.
 
     python benchmarks/ssim.py [--sizes 128 256] [--threads 2]
 """
@@ -38,7 +39,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from air_embodied.splat.losses import ssim
+    import numba
+
+    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    from air_embodied.splat.losses import _SSIM, _gauss_1d, ssim
+
+    def torch_ops(img, ref):
+        return _SSIM.apply(img[None].permute(0, 3, 1, 2), ref[None].permute(0, 3, 1, 2), _gauss_1d(11, 1.5, img.dtype, img.device))
 
     for size in args.sizes:
         g = torch.Generator().manual_seed(0)
@@ -46,16 +53,16 @@ def main(argv: list[str] | None = None) -> int:
         b = torch.rand(size, size, 3, generator=g)
         ga = torch.autograd.grad(textbook(a, b), a)[0]
         gb = torch.autograd.grad(ssim(a, b), a)[0]
-        res: dict = {"textbook": [], "ours": []}
+        res: dict = {"textbook": [], "torch ops": [], "ours": []}
         for _ in range(6):
-            for name, fn in (("textbook", textbook), ("ours", ssim)):
+            for name, fn in (("textbook", textbook), ("torch ops", torch_ops), ("ours", ssim)):
                 t0 = time.perf_counter()
                 for _ in range(10):
                     fn(a, b).backward()
                 res[name].append((time.perf_counter() - t0) / 10 * 1e3)
-        t, o = statistics.median(res["textbook"]), statistics.median(res["ours"])
+        t, o, tops = statistics.median(res["textbook"]), statistics.median(res["ours"]), statistics.median(res["torch ops"])
         print(f"{size}x{size}: value diff {abs(float(textbook(a, b).detach()) - float(ssim(a, b).detach())):.1e}, gradient max diff {float((ga - gb).abs().max()):.1e} "
-              f"(max |grad| {float(ga.abs().max()):.1e}); fwd+bwd textbook {t:.2f} ms, ours {o:.2f} ms: {t / o:.2f}x", flush=True)
+              f"(max |grad| {float(ga.abs().max()):.1e}); fwd+bwd textbook {t:.2f} ms, torch ops {tops:.2f} ms, ours {o:.2f} ms: {t / o:.2f}x and {tops / o:.2f}x", flush=True)
     return 0
 
 

@@ -4,8 +4,8 @@ Both runners take a picklable function and a list of arguments and yield
 ``(index, ok, payload)`` as jobs finish: ``payload`` is the function's result, or the
 error's text when ``ok`` is False. A failed job never stops the others.
 
-Threads: every job runs with an explicit thread count for numba's and torch's pools
-(``set_threads``), so that K parallel jobs on C cores use C threads in all, not K x C.
+Threads: every job runs with an explicit thread count for numba's pool and one thread in
+torch's (``set_threads``), so that K parallel jobs on C cores use C threads in all, not K x C.
 """
 
 from __future__ import annotations
@@ -50,8 +50,8 @@ def set_threads(n: int, torch_threads: int = TORCH_THREADS) -> dict:
     Torch gets one thread by default: in training its ops are small (the losses, Adam, the
     autograd graph of SH and features on [N] tensors and 128^2 images), and with passive
     OpenMP waiting (``thread_env``) each parallel op pays for waking a sleeping thread.
-    Measured (BENCHMARKS.md, "Torch's threads"): a second torch thread made training
-    slower at every size tried, 1.3x slower at 128^2 / 10k Gaussians."""
+    Measured (BENCHMARKS.md, "Training's own overhead"): a second torch thread made a
+    default episode 1.5x slower and training slower at every size tried."""
     import torch
 
     numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
@@ -164,7 +164,7 @@ def _reachable(address: str, timeout_s: float = 5.0) -> None:
 
 def run_ray(fn: Callable[[Any], Any], args: list, address: str, cpus_per_job: int = 1, env: dict[str, str] | None = None) -> Iterator[tuple[int, bool, Any]]:
     """Each job as a Ray task on the cluster at ``address`` (``auto``: the one this machine
-    belongs to) with ``cpus_per_job`` CPUs and as many threads; in order of completion.
+    belongs to) with ``cpus_per_job`` CPUs and as many numba threads; in order of completion.
 
     A task whose worker process or node dies is retried (``RAY_RETRIES`` times); an
     exception raised by ``fn`` is not (it would fail again), it is reported. ``env`` is

@@ -74,13 +74,17 @@ def _rot_column(R, rotmats, i, k):
 
 
 @numba.njit(cache=True, inline="always")
-def _smallest(scales, i):
-    """The axis of Gaussian i's smallest scale (the first of equal ones, as torch.argmin)."""
+def _normal(R, rotmats, scales, i, x, y, z):
+    """Gaussian i's flattened normal (``projection.flat_normals``) as (k, sign, n0, n1, n2):
+    k its smallest scale's axis (the first of equal ones, as torch.argmin), n column k of
+    R rot_i, sign -1 where n faces away from the camera (n . p > 0 at the camera-frame
+    centre p = (x, y, z)); the normal is sign * n."""
     k = 0
     for j in (1, 2):
         if scales[i, j] < scales[i, k]:
             k = j
-    return k
+    n0, n1, n2 = _rot_column(R, rotmats, i, k)
+    return k, (-1.0 if n0 * x + n1 * y + n2 * z > 0.0 else 1.0), n0, n1, n2
 
 
 @numba.njit(parallel=True, cache=True)
@@ -101,8 +105,7 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
         x, y, z, in_depth, zs = _to_camera(means, i, R, t, near, far, finite[i])
         pts[i, 0], pts[i, 1], pts[i, 2] = x, y, z
         depths[i] = z
-        n0, n1, n2 = _rot_column(R, rotmats, i, _smallest(scales, i))
-        sign = -1.0 if n0 * x + n1 * y + n2 * z > 0.0 else 1.0
+        _, sign, n0, n1, n2 = _normal(R, rotmats, scales, i, x, y, z)
         normals[i, 0], normals[i, 1], normals[i, 2] = sign * n0, sign * n1, sign * n2
         inv_z, tx, ty, a0, b0, a1, b1, _, _ = _jacobian(x, y, zs, fx, fy, lim_xp, lim_xn, lim_yp, lim_yn)
         a = eps2d
@@ -200,9 +203,7 @@ def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width
             for j in range(3):
                 g_rot[i, j, k] = (R[0, j] * gM0 + R[1, j] * gM1 + R[2, j] * gM2) * s
         # normal = sign R rot_i[:, k*]: d rot_i[j, k*] += sign sum_r R[r, j] g_normal[r]
-        ks = _smallest(scales, i)
-        n0, n1, n2 = _rot_column(R, rotmats, i, ks)
-        sign = -1.0 if n0 * x + n1 * y + n2 * z > 0.0 else 1.0
+        ks, sign, _, _, _ = _normal(R, rotmats, scales, i, x, y, z)
         for j in range(3):
             g_rot[i, j, ks] += sign * (R[0, j] * g_normals[i, 0] + R[1, j] * g_normals[i, 1] + R[2, j] * g_normals[i, 2])
         # the Jacobian's entries to the clamped point and depth

@@ -372,3 +372,35 @@ def test_small_work_runs_on_the_calling_thread_with_the_same_result():
     with serial_below(0, 1):
         serial = sh_kernel.sh_forward(nb, c.numpy(), d.numpy())
     assert np.array_equal(parallel, serial)
+
+
+_FRESH_BACKWARD = """
+import numpy as np
+from air_embodied.splat.binning import bin_gaussians
+from air_embodied.splat.kernel import _backward_tiles, composite_backward, composite_forward
+rng = np.random.default_rng(0)
+n = 50
+m2d = rng.uniform(0, 32, (n, 2)).astype(np.float32)
+con = np.tile(np.array([[0.2, 0.0, 0.2]], np.float32), (n, 1))
+op = np.full(n, 0.5, np.float32)
+f = rng.random((n, 4), dtype=np.float32)
+b = bin_gaussians(m2d.astype(np.float64), rng.random(n), np.full((n, 2), 6), 32, 32)
+_, a, used = composite_forward(m2d, con, op, f, b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size)
+composite_backward(m2d, con, op, f, b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size, a, used, np.ones((32, 32, 4), np.float32), np.ones((32, 32), np.float32))
+print(sum(_backward_tiles.stats.cache_misses.values()))
+"""
+
+
+def test_a_fresh_process_loads_the_backward_kernel_from_numba_s_cache():
+    """The backward kernel compiles once per machine, not once per process: it used to take
+    the gradient sink as a function argument, which numba keys by the function's address,
+    so every new process (every bench worker, every episode) compiled it again (~4 s) and
+    could fail to save it."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_NUM_THREADS="2")
+    for _ in range(2):  # the first may fill a cold cache; the second must find it
+        out = subprocess.run([sys.executable, "-c", _FRESH_BACKWARD], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "0", out.stdout + out.stderr

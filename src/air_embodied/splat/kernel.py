@@ -12,9 +12,9 @@ the tile-wide walk's, to float rounding.
 
 The backward pass writes each tile's gradient into its own rows of a per-intersection
 buffer, reduced afterwards in a fixed order, so results are bit-identical run to run
-whatever the thread count. The backward walk hands each (pixel, Gaussian) gradient to a
-sink: its sum for training (``composite_backward``), the sum of its outer products for
-the Fisher diagonal (``composite_fisher``).
+whatever the thread count. The backward walk adds up each (pixel, Gaussian) gradient:
+its sum for training (``composite_backward``), the sum of its outer products for the
+Fisher diagonal (``composite_fisher``).
 
 Numerics (gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.999,
 o exp(-sigma)), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
@@ -271,10 +271,14 @@ def _add_outer(buf, row, v):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, sink):
-    """Walk every pixel's contributors back to front; hand each (pixel, Gaussian) pair's
+def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer):
+    """Walk every pixel's contributors back to front; add each (pixel, Gaussian) pair's
     gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c, opacity, feats) [6+K] to
-    ``sink(buf, row, v)``, row = the pair's entry in the intersection list."""
+    row ``row`` of ``buf`` (the pair's entry in the intersection list): v itself
+    (``_add_row``), or the upper triangle of v v^T when ``outer`` (``_add_outer``). A flag,
+    not a function argument: numba keys a function-typed argument by the function's
+    address, so every new process missed the cache, compiled again and could fail to save
+    it ("underlying object has vanished")."""
     K = feats.shape[1]
     dtype = feats.dtype
     n_tiles = offsets.shape[0] - 1
@@ -348,7 +352,10 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
                         v[3] = d_sigma * dx * dy
                         v[4] = d_sigma * 0.5 * dy * dy
                         v[5] = G * d_alpha
-                    sink(buf, start + k, v)
+                    if outer:
+                        _add_outer(buf, start + k, v)
+                    else:
+                        _add_row(buf, start + k, v)
 
 
 @numba.njit(cache=True)
@@ -372,7 +379,7 @@ def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, h
     """
     K = feats.shape[1]
     buf = np.zeros((ids.shape[0], 6 + K), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, _add_row)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, False)
     red = _reduce(ids, buf, means2d.shape[0])
     return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]
 
@@ -392,7 +399,7 @@ def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, hei
     """
     D = 6 + feats.shape[1]
     buf = np.zeros((ids.shape[0], D * (D + 1) // 2), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, _add_outer)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, True)
     upper = _reduce(ids, buf, means2d.shape[0])
     iu, ju = np.triu_indices(D)
     M = np.zeros((means2d.shape[0], D, D), feats.dtype)

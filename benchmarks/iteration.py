@@ -33,10 +33,11 @@ import torch
 def _variant(name: str, trainer):
     from air_embodied.splat import losses, projection, projection_kernel, rasterize, sh, sh_kernel
 
-    saved = []
+    undo = []  # callables that put each patched piece back
 
     def patch(obj, attr, value):
-        saved.append((obj, attr, getattr(obj, attr)))
+        old = getattr(obj, attr)
+        undo.append(lambda: setattr(obj, attr, old))
         setattr(obj, attr, value)
 
     if name == "SSIM as torch ops":
@@ -56,22 +57,17 @@ def _variant(name: str, trainer):
         patch(losses, "MIN_PARALLEL_PIXELS", 0)
     elif name == "torch's per-op Adam":
         for group in trainer.opt.param_groups:
-            saved.append((group, "fused", group["fused"]))
+            undo.append(lambda group=group, old=group["fused"]: group.update(fused=old))
             group["fused"] = False
     elif name == "torch on two threads":
         n = torch.get_num_threads()
+        undo.append(lambda: torch.set_num_threads(n))
         torch.set_num_threads(2)
-        saved.append((None, n, None))
     try:
         yield
     finally:
-        for obj, attr, value in reversed(saved):
-            if obj is None:
-                torch.set_num_threads(attr)
-            elif isinstance(obj, dict):
-                obj[attr] = value
-            else:
-                setattr(obj, attr, value)
+        for fn in reversed(undo):
+            fn()
 
 
 VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's per-op Adam", "torch on two threads")

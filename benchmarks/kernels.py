@@ -1,11 +1,13 @@
 """The compositing kernels of this tree against another tree's, side by side in one process.
 
     git archive <commit> src | tar -x -C /tmp/before
-    python benchmarks/kernels.py --against /tmp/before/src [--threads 1 2] [--rounds 6]
+    python benchmarks/kernels.py --against /tmp/before/src [--scene raster|sphere] [--threads 1 2] [--rounds 6]
 
-Renders the rasterizer benchmark's scene (``raster.py``: 128x128, 20k random Gaussians,
-23 channels), captures the inputs the CPU backend hands to ``composite_forward`` and
-``composite_backward``, then times both trees' kernels on those same inputs in alternating
+Captures the inputs the CPU backend hands to ``composite_forward`` and
+``composite_backward`` for one scene: ``raster`` (default), the rasterizer benchmark's
+(``raster.py``: 128x128, 20k random Gaussians filling the view, 23 channels); ``sphere``,
+an episode's setting (``iteration.py``'s: a 10 cm sphere of 5000 Gaussians at 0.8 m,
+~10% of a 128x128 image, RGB + depth, one iteration of training). Then it times both trees' kernels on those same inputs in alternating
 blocks of 9 calls (kernels alone), and the whole forward+backward with each tree's kernels
 swapped into this tree's rasterizer (blocks of 8). Prints medians and the ratios, and how
 far the outputs of the two kernels differ.
@@ -14,10 +16,12 @@ far the outputs of the two kernels differ.
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import os
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -26,11 +30,15 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def _load(path: str, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def _load_copy(path: str, name: str):
+    """The module at ``path``, imported from a copy named ``name`` in a temporary folder.
+    Loaded in place under another name, its numba cache would be written beside the other
+    tree's source with environments that name a module that tree does not have, and that
+    tree's own processes would then fail to load it ("No module named '<dynamic>'")."""
+    folder = tempfile.mkdtemp(prefix="kernels-")
+    shutil.copy(path, os.path.join(folder, name + ".py"))
+    sys.path.insert(0, folder)
+    return importlib.import_module(name)
 
 
 def _blocks(fns: dict, rounds: int, per_block: int) -> dict:
@@ -46,24 +54,45 @@ def _blocks(fns: dict, rounds: int, per_block: int) -> dict:
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+def _sphere_step():
+    """One training iteration on iteration.py's sphere (an episode's sizes), as a callable."""
+    import math
+
+    sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+    from helpers import perturbed, render_views, ring_cameras, sphere_scene
+
+    from air_embodied.splat.trainer import TrainConfig, Trainer, View
+
+    n = 5000
+    gt = sphere_scene(n)
+    gt.scales = gt.scales + math.log(math.sqrt(300 / n))
+    gt.shN = torch.zeros(n, 3, 3)
+    views = [View(v.rgb, v.c2w, v.K, depth=v.depth, mask=v.depth > 0) for v in render_views(gt, ring_cameras(16, dist=0.8), 128, 128)]
+    tr = Trainer(perturbed(gt), TrainConfig(sh_degree_interval=1))
+    tr.add_views(views)
+    tr.train(50)
+    return lambda: tr.train(1)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--against", required=True, help="the other tree's src folder (e.g. from `git archive`)")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--scene", choices=["raster", "sphere"], default="raster")
     args = ap.parse_args(argv)
     other = os.path.join(args.against, "air_embodied", "splat", "kernel.py")
     if not os.path.isfile(other):
         ap.error(f"--against: no air_embodied/splat/kernel.py under {args.against}")
-    import numba
 
     sys.path.insert(0, HERE)
     import raster
 
     from air_embodied.splat import rasterize as R
 
-    mine = _load(os.path.join(os.path.dirname(R.__file__), "kernel.py"), "kernel_this")
-    theirs = _load(other, "kernel_other")
+    from air_embodied.splat import kernel as mine
+
+    theirs = _load_copy(other, "kernel_other")
     captured = {}
     fwd0, bwd0 = R.composite_forward, R.composite_backward
 
@@ -76,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         return bwd0(*a)
 
     R.composite_forward, R.composite_backward = grab_f, grab_b
-    step = raster._fwd_bwd("cpu", 128, 128, 20000, "cpu")
+    step = raster._fwd_bwd("cpu", 128, 128, 20000, "cpu") if args.scene == "raster" else _sphere_step()
     step()
     R.composite_forward, R.composite_backward = fwd0, bwd0
     f, b = captured["f"], captured["b"]
@@ -96,15 +125,17 @@ def main(argv: list[str] | None = None) -> int:
 
         return run
 
+    from air_embodied import parallel
+
+    whole = "rasterizer fwd+bwd" if args.scene == "raster" else "training iteration"
     for nt in args.threads:
-        numba.set_num_threads(min(nt, numba.config.NUMBA_NUM_THREADS))
-        torch.set_num_threads(nt)
+        parallel.set_threads(nt)  # numba nt, torch 1 (as training runs)
         k = _blocks({"fwd this": lambda: mine.composite_forward(*f), "fwd other": lambda: theirs.composite_forward(*f),
                      "bwd this": lambda: mine.composite_backward(*b), "bwd other": lambda: theirs.composite_backward(*b)}, args.rounds, 9)
         p = _blocks({"this": pipeline(mine), "other": pipeline(theirs)}, args.rounds, 8)
         print(f"{nt} thread(s): kernels fwd {1e3 * k['fwd other']:.1f} -> {1e3 * k['fwd this']:.1f} ms ({k['fwd other'] / k['fwd this']:.2f}x), "
               f"bwd {1e3 * k['bwd other']:.1f} -> {1e3 * k['bwd this']:.1f} ms ({k['bwd other'] / k['bwd this']:.2f}x); "
-              f"rasterizer fwd+bwd {1e3 * p['other']:.1f} -> {1e3 * p['this']:.1f} ms ({p['other'] / p['this']:.2f}x)", flush=True)
+              f"{whole} {1e3 * p['other']:.1f} -> {1e3 * p['this']:.1f} ms ({p['other'] / p['this']:.2f}x)", flush=True)
     return 0
 
 

@@ -141,7 +141,10 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
 def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner):
     """A pick with no motion from where the arm is (the motion planner's answer) is not
     executed: no failed attempt, the planner picks again (a baseline's candidate or the
-    agent's free-space view), the budget is filled, and the count is reported."""
+    agent's free-space view), the budget is filled, and the count is reported. The real
+    motion planner may turn down picks of its own (the agent's free-space views can be out
+    of the arm's reach, and which ones it picks depends on the model, so on the machine's
+    rounding): those count too, and only the test's three are asserted by name."""
     from air_embodied.world import CameraConfig, Failure, SimWorld, WorldConfig
 
     class _Blocked(SimWorld):
@@ -171,11 +174,12 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner)
         m = ep.run()
     finally:
         world.close()
-    assert m["n_views"] == 7 and m["failed_views"] == 0 and m["rejected_picks"] == 3
+    assert m["n_views"] == 7 and m["failed_views"] == 0
     assert len(world.turned_down) == 3 and world.violations == 0
     steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
     rejected = [r for s in steps for r in s.get("rejected", [])]
-    assert len(rejected) == 3 and all(r["failure"] == "collision" for r in rejected)
+    assert m["rejected_picks"] == len(rejected) and all(r["failure"] == "collision" for r in rejected)
+    assert sum(r["detail"].endswith("(test)") for r in rejected) == 3
     assert all((r["candidate"] is None) == (planner == "air") for r in rejected)  # the agent's views are free-space ones
     if planner == "air":  # a turned-down view changes nothing the map is built from: it is not built again
         decisions = [json.loads(line) for line in (tmp_path / "agent" / "log.jsonl").read_text().splitlines()]

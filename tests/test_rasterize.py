@@ -299,12 +299,15 @@ def _brute_force_composite(means2d, conics, opacities, feats, ids, offsets, widt
     return out, alpha_out, used
 
 
-def test_per_block_culling_keeps_every_contribution():
-    """The kernel culls a tile's Gaussians again per 4x4 block by the bounding box of each
-    one's cutoff ellipse: crafted Gaussians that stress it (needles across block borders,
-    a huge one, a non-positive-definite conic, zero opacity, partial tiles) composite as a
-    walk of the tile's whole list at every pixel does, and the gradients with respect to
-    the features sum what that walk's weights say."""
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_footprint_culling_keeps_every_contribution(dtype):
+    """The kernel visits only each Gaussian's footprint (its cutoff ellipse's bounding box,
+    and per row the span the ellipse crosses): crafted Gaussians that stress it (needles
+    across tile borders, a huge one, a non-positive-definite conic, zero opacity, partial
+    tiles) composite as a walk of the tile's whole list at every pixel does, and the
+    gradients with respect to the features sum what that walk's weights say. In float32
+    too, where the span must hold every pixel that the rounded test lets through: the
+    reference walks in float64 on the same float32 inputs."""
     import numpy as np
 
     from air_embodied.splat.binning import bin_gaussians
@@ -331,19 +334,22 @@ def test_per_block_culling_keeps_every_contribution():
     feats = rng.uniform(0, 1, (n, 5))
     radii = np.full((n, 2), 64)  # every Gaussian in every tile: the blocks do all the culling
     bins = bin_gaussians(means, rng.uniform(1, 2, n), radii, width, height)
-    args = [x.astype(np.float64) for x in (means, conics, opac, feats)] + [bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size]
+    means, conics, opac, feats = (x.astype(dtype).astype(np.float64) for x in (means, conics, opac, feats))
+    args = [x.astype(dtype) for x in (means, conics, opac, feats)] + [bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size]
     f, a, used = composite_forward(*args)
     f_ref, a_ref, used_ref = _brute_force_composite(means, conics, opac, feats, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)
     assert (a_ref > 0.5).mean() > 0.2 and (a_ref < 0.2).mean() > 0.1  # a scene with both full and nearly empty pixels
-    np.testing.assert_allclose(f, f_ref, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(a, a_ref, rtol=1e-10, atol=1e-12)
+    tol = dict(rtol=1e-10, atol=1e-12) if dtype == "float64" else dict(rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(f, f_ref, **tol)
+    np.testing.assert_allclose(a, a_ref, **tol)
     np.testing.assert_array_equal(used, used_ref)
-    g_feat = rng.normal(size=(height, width, 5))
-    _, _, _, g_f = composite_backward(*args, a, used, g_feat, np.zeros((height, width)))
+    g_feat = rng.normal(size=(height, width, 5)).astype(dtype)
+    _, _, _, g_f = composite_backward(*args, a, used, g_feat, np.zeros((height, width), dtype))
     # d(sum g . pixel)/d f_g = sum over pixels of weight_g(pixel) g(pixel): one-hot features read the weights
     eye = np.eye(n)
     w_ref = _brute_force_composite(means, conics, opac, eye, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)[0]
-    np.testing.assert_allclose(g_f, np.einsum("hwn,hwk->nk", w_ref, g_feat), rtol=1e-9, atol=1e-11)
+    tol = dict(rtol=1e-9, atol=1e-11) if dtype == "float64" else dict(rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(g_f, np.einsum("hwn,hwk->nk", w_ref, g_feat.astype(np.float64)), **tol)
 
 
 def test_small_work_runs_on_the_calling_thread_with_the_same_result():

@@ -66,7 +66,11 @@ def test_the_viewer_draws_the_episode_in_a_real_browser(run_dir, tmp_path):
             bare = _shot(page, tmp_path / "no_splats.png")
             model.visible = True
             c = (slice(200, 400), slice(150, 450))  # around the object, left of the panel
-            assert np.abs(full[c] - bare[c]).mean() > 2.0, np.abs(full[c] - bare[c]).mean()
+            # pixels that change: how large the object is on screen depends on where the
+            # episode left it (a mean over the region was 0.7 levels for a lying box seen
+            # past the frustums' images, 2+ for a standing one); 424 pixels changed there
+            changed = int((np.abs(full[c] - bare[c]).max(-1) > 20).sum())
+            assert changed > 150, changed
             # the slider scrubs: step 0 shows the 4 initial views only, and the picture changes
             page.wait_for_timeout(2000)
             before = _shot(page, tmp_path / "last_step.png")

@@ -1,20 +1,24 @@
-"""Compiled per-pixel alpha compositing (forward and backward), numba, CPU.
+"""Compiled alpha compositing (forward and backward), numba, CPU.
 
-One thread per 16x16 tile (``prange``); each tile first gathers its Gaussians into
-contiguous local arrays (features padded to whole 8-lane vectors), then culls them again
-per 4x4 block of pixels (``_block_lists``): a block keeps the Gaussians whose cutoff
-ellipse (alpha >= 1/255) has a bounding box, widened by a pixel, that reaches one of its
-pixel centres, copied contiguously in the tile's depth order. Per pixel, the Mahalanobis
-term of its block's Gaussians is one vectorised pass (``_mahalanobis``), those within
-their cutoff are compacted without branches (``_within_cutoff``), and only those are
-composited. The culling is conservative and the per-pixel test exact, so the result is
-the tile-wide walk's, to float rounding.
+Per 16x16 tile, its pixels' state lives in small local arrays, and the tile's Gaussian
+list is walked once, in depth order; each Gaussian visits only the pixels of its
+footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/255,
+widened by a pixel, once per Gaussian and call; per row of it, the span the ellipse
+crosses), tests each exactly, branch-free (``_footprint_hits``), and composites those
+within it. The forward pass walks front to back and stops a pixel as the per-pixel walk
+does. The backward pass walks back to front from the deepest last contributor of the
+tile's pixels, recovers each pixel's transmittance by division, and sums a Gaussian's
+gradient over the tile's pixels before writing it once. Each pixel sees the same
+Gaussians in the same order as a walk of the tile's whole list at that pixel would, so
+the result is that walk's, to float rounding. Tiles go to threads in groups of about
+equal work (``_balanced_bins``): an object covers a few tiles of the image.
 
 The backward pass writes each tile's gradient into its own rows of a per-intersection
 buffer, reduced afterwards in a fixed order, so results are bit-identical run to run
-whatever the thread count. The backward walk adds up each (pixel, Gaussian) gradient:
-its sum for training (``composite_backward``), the sum of its outer products for the
-Fisher diagonal (``composite_fisher``).
+whatever the thread count. Per (pixel, Gaussian) pair the backward's gradient is
+v = d(pixel . g)/d(mean x, mean y, conic a, b, c, opacity, feats); training takes the sum
+of v over pixels (``composite_backward``), the Fisher diagonal the sum of v v^T
+(``composite_fisher``).
 
 Numerics (gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.999,
 o exp(-sigma)), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
@@ -42,148 +46,234 @@ def _sigma_cutoff(opacity):
     return np.log(opacity / ALPHA_MIN) + 1e-3
 
 
-@numba.njit(cache=True, inline="always")
-def _seven(n, like):
-    """Seven empty [n] arrays of ``like``'s dtype: mean x, y; conic a, b, c; opacity; cutoff."""
-    d = like.dtype
-    return np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d), np.empty(n, d)
+@numba.njit(cache=True)
+def _footprints(means2d, conics, opacities, width, height):
+    """Per Gaussian, once per call rather than once per tile it touches: its sigma cutoff
+    cut [N] and its footprint box [N,4] (first x, last x, first y, last y; inclusive
+    pixel indices within the image): the pixels whose centres the bounding box of its
+    cutoff ellipse, widened by a pixel, holds. Empty (first > last) for zero opacity or
+    off the image; the whole image for a conic that is not positive definite."""
+    n = means2d.shape[0]
+    cut = np.empty(n, means2d.dtype)
+    box = np.empty((n, 4), np.int64)
+    for g in range(n):
+        s = _sigma_cutoff(opacities[g])
+        cut[g] = s
+        a = np.float64(conics[g, 0])
+        b = np.float64(conics[g, 1])
+        c = np.float64(conics[g, 2])
+        det = a * c - b * b
+        box[g, 0] = 0
+        box[g, 1] = width - 1
+        box[g, 2] = 0
+        box[g, 3] = height - 1
+        if s < 0.0:
+            box[g, 0] = 1
+            box[g, 1] = 0
+        elif a > 0.0 and c > 0.0 and det > 0.0:
+            rx = np.sqrt(2.0 * np.float64(s) * c / det) + 1.0
+            ry = np.sqrt(2.0 * np.float64(s) * a / det) + 1.0
+            mx = np.float64(means2d[g, 0])
+            my = np.float64(means2d[g, 1])
+            # clamped before the conversion to integers: a needle's radius can be huge
+            box[g, 0] = int(np.ceil(max(mx - rx - 0.5, -1.0)))
+            box[g, 1] = int(np.floor(min(mx + rx - 0.5, width + 0.0)))
+            box[g, 2] = int(np.ceil(max(my - ry - 0.5, -1.0)))
+            box[g, 3] = int(np.floor(min(my + ry - 0.5, height + 0.0)))
+            box[g, 0] = max(box[g, 0], 0)
+            box[g, 1] = min(box[g, 1], width - 1)
+            box[g, 2] = max(box[g, 2], 0)
+            box[g, 3] = min(box[g, 3], height - 1)
+    return cut, box
 
 
 @numba.njit(cache=True, inline="always")
-def _gather_tile(means2d, conics, opacities, feats, ids, start, n):
-    """Copy a tile's n Gaussians (list entries start..start+n) into contiguous arrays:
-    mean x, y; conic a, b, c; opacity; sigma cutoff; features [n,Kp] (K, zero-padded to a
-    multiple of 8)."""
+def _gather_features(feats, ids, start, n):
+    """A tile's n Gaussians' features (list entries start..start+n) as a contiguous [n,Kp]
+    array, K zero-padded to a multiple of 8 so that the channel loops have no remainder."""
     K = feats.shape[1]
     Kp = (K + 7) // 8 * 8
-    lx, ly, la, lb, lc, lo, ls = _seven(n, feats)
     lf = np.zeros((n, Kp), feats.dtype)
     for k in range(n):
         g = ids[start + k]
-        ls[k] = _sigma_cutoff(opacities[g])
-        lx[k] = means2d[g, 0]
-        ly[k] = means2d[g, 1]
-        la[k] = conics[g, 0]
-        lb[k] = conics[g, 1]
-        lc[k] = conics[g, 2]
-        lo[k] = opacities[g]
         for ch in range(K):
             lf[k, ch] = feats[g, ch]
-    return lx, ly, la, lb, lc, lo, ls, lf
-
-
-BLOCK = 4  # pixels: a tile's Gaussians are culled again per BLOCK x BLOCK block of pixels
+    return lf
 
 
 @numba.njit(cache=True, inline="always")
-def _span(m, r, origin, size):
-    """Tile-local pixel indices [lo, hi] whose centres origin + i + 0.5 lie within m +- r."""
-    lo = max(0, int(np.ceil(m - r - origin - 0.5)))
-    hi = min(size - 1, int(np.floor(m + r - origin - 0.5)))
-    return lo, hi
+def _clip(box, g, x0, y0, tile):
+    """Gaussian g's footprint box in the tile at pixel (x0, y0), tile-local and inclusive:
+    (i0, i1, j0, j1); empty when i0 > i1 or j0 > j1."""
+    return max(box[g, 0] - x0, 0), min(box[g, 1] - x0, tile - 1), max(box[g, 2] - y0, 0), min(box[g, 3] - y0, tile - 1)
 
 
 @numba.njit(cache=True)
-def _block_lists(lx, ly, la, lb, lc, lo, ls, x0, y0, tile, block):
-    """Per block of a tile, its Gaussians (tile list order) whose cutoff ellipse
-    sigma <= ls can reach one of its pixel centres: the ellipse's bounding box, widened by a
-    pixel (a conic that is not positive definite reaches every block). CSR: block b holds
-    entries boff[b]..boff[b+1] of the block-local copies (x, y, a, b, c, opacity, cutoff,
-    tile index), each contiguous so that the per-pixel pass vectorises."""
-    nbx = (tile + block - 1) // block
-    n = lx.shape[0]
-    b0 = np.empty((n, 4), np.int64)  # block columns b0[:, 0]..b0[:, 1], rows b0[:, 2]..b0[:, 3]
-    b0[:, 0::2] = 1
-    b0[:, 1::2] = 0  # empty ranges unless set below
-    counts = np.zeros(nbx * nbx + 1, np.int64)
-    for k in range(n):
-        cut = np.float64(ls[k])
-        if cut < 0.0:  # zero opacity: never composited
-            continue
-        a = np.float64(la[k])
-        b = np.float64(lb[k])
-        c = np.float64(lc[k])
-        det = a * c - b * b
-        if a > 0.0 and c > 0.0 and det > 0.0:
-            rx = np.sqrt(2.0 * cut * c / det) + 1.0
-            ry = np.sqrt(2.0 * cut * a / det) + 1.0
-            i0, i1 = _span(np.float64(lx[k]), rx, x0, tile)
-            j0, j1 = _span(np.float64(ly[k]), ry, y0, tile)
-            if i0 > i1 or j0 > j1:
-                continue
-            b0[k, 0] = i0 // block
-            b0[k, 1] = i1 // block
-            b0[k, 2] = j0 // block
-            b0[k, 3] = j1 // block
-        else:
-            b0[k, 0] = 0
-            b0[k, 1] = nbx - 1
-            b0[k, 2] = 0
-            b0[k, 3] = nbx - 1
-        for by in range(b0[k, 2], b0[k, 3] + 1):
-            for bx in range(b0[k, 0], b0[k, 1] + 1):
-                counts[by * nbx + bx + 1] += 1
-    boff = np.cumsum(counts)
-    total = boff[-1]
-    fill = boff[:-1].copy()
-    bx_, by_, ba, bb, bc, bo, bs = _seven(total, lx)
-    bk = np.empty(total, np.int64)
-    for k in range(n):
-        for by in range(b0[k, 2], b0[k, 3] + 1):
-            for bx in range(b0[k, 0], b0[k, 1] + 1):
-                q = by * nbx + bx
-                e = fill[q]
-                fill[q] = e + 1
-                bx_[e] = lx[k]
-                by_[e] = ly[k]
-                ba[e] = la[k]
-                bb[e] = lb[k]
-                bc[e] = lc[k]
-                bo[e] = lo[k]
-                bs[e] = ls[k]
-                bk[e] = k
-    return boff, bx_, by_, ba, bb, bc, bo, bs, bk
+def _balanced_bins(cost, n_bins):
+    """The tiles in n_bins groups of about equal total cost (greedy, costliest first), one
+    group per thread: an object covers a few tiles, and halving the tile range would give
+    one thread most of it. Returns (tiles, off): group b is tiles[off[b]:off[b+1]]. Which
+    thread renders a tile does not change its result."""
+    n = cost.shape[0]
+    order = np.argsort(-cost, kind="mergesort")
+    load = np.zeros(n_bins, np.int64)
+    of = np.empty(n, np.int64)
+    for r in range(n):
+        t = order[r]
+        b = np.argmin(load)
+        of[t] = b
+        load[b] += cost[t] + 1
+    off = np.zeros(n_bins + 1, np.int64)
+    for t in range(n):
+        off[of[t] + 1] += 1
+    off = np.cumsum(off)
+    fill = off[:-1].copy()
+    tiles = np.empty(n, np.int64)
+    for t in range(n):
+        tiles[fill[of[t]]] = t
+        fill[of[t]] += 1
+    return tiles, off
 
 
-@numba.njit(cache=True, fastmath=True, inline="never")
-def _mahalanobis(x, y, a, b, c, fx, fy, out):
-    """out[j] = sigma of Gaussian j (mean x, y; conic a, b, c) at the pixel centre (fx, fy).
-    A function of its own on contiguous slices: inlined into the tile loop, LLVM did not
-    vectorise it (5x slower)."""
-    for j in range(x.shape[0]):
-        dx = x[j] - fx
-        dy = y[j] - fy
-        out[j] = 0.5 * (a[j] * dx * dx + c[j] * dy * dy) + b[j] * dx * dy
+@numba.njit(cache=True)
+def _tile_work(n_used, offsets, tiles_x, tile):
+    """Per tile, the list entries its pixels walk back, summed over its pixels: a proxy of
+    the backward's work on it."""
+    work = np.zeros(offsets.shape[0] - 1, np.int64)
+    for py in range(n_used.shape[0]):
+        for px in range(n_used.shape[1]):
+            work[(py // tile) * tiles_x + px // tile] += n_used[py, px]
+    return work
 
 
 @numba.njit(cache=True, inline="always")
-def _within_cutoff(sig, cutoff, hit):
-    """Indices j with 0 <= sig[j] <= cutoff[j] into hit[:m], in order; returns m. Branch-free:
-    about a tenth of a tile's pairs pass, in no predictable pattern."""
-    m = 0
-    for j in range(sig.shape[0]):
-        s = sig[j]
-        hit[m] = j
-        m += (s >= 0.0) & (s <= cutoff[j])
+def _centres(x0, y0, tile, dtype):
+    """Pixel centres of the tile at pixel (x0, y0): x [tile], y [tile], rounded to dtype."""
+    cx = np.empty(tile, dtype)
+    cy = np.empty(tile, dtype)
+    for i in range(tile):
+        cx[i] = x0 + i + 0.5
+        cy[i] = y0 + i + 0.5
+    return cx, cy
+
+
+@numba.njit(cache=True, inline="always")
+def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, lim, k, hit, sg, m):
+    """The pixels p = j * tile + i of a Gaussian's clipped footprint box (i0..i1, j0..j1)
+    with lim[p] > k and 0 <= sigma <= s_cut, in row-major order: p into hit, sigma into sg,
+    from entry m on; returns the new end.
+
+    Per row, only the span where the ellipse sigma = s_cut (1 + 1e-3) + 1e-3 crosses it is
+    tested (float64 roots of the quadratic in x, widened by 0.01 px; the whole row for a
+    conic that is not positive definite). The margin in sigma keeps the span a superset of
+    the pixels that pass the exact test in float32, whose rounding is relative to the
+    quadratic form's terms (large for needles). The test is exact and branch-free: about
+    half of a box's pixels pass, in no pattern a branch predictor learns."""
+    a64 = np.float64(a)
+    b64 = np.float64(b)
+    det = a64 * np.float64(c) - b64 * b64
+    pd = a64 > 0.0 and det > 0.0  # as _footprints decides
+    for j in range(j0, j1 + 1):
+        dy = my - cy[j]
+        lo = i0
+        hi = i1
+        if pd:
+            dy64 = np.float64(dy)
+            disc = 2.0 * a64 * (np.float64(s_cut) * (1.0 + 1e-3) + 1e-3) - det * dy64 * dy64
+            if disc < 0.0:
+                continue
+            r = np.sqrt(disc) / a64 + 0.01
+            xm = np.float64(mx) + b64 * dy64 / a64 - x0 - 0.5  # the span's centre, tile-local index
+            lo = max(lo, int(np.ceil(max(xm - r, -1.0))))
+            hi = min(hi, int(np.floor(min(xm + r, tile + 0.0))))
+        for i in range(lo, hi + 1):
+            p = j * tile + i
+            dx = mx - cx[i]
+            sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
+            hit[m] = p
+            sg[m] = sigma
+            m += (sigma >= 0.0) & (sigma <= s_cut) & (lim[p] > k)
     return m
 
 
-@numba.njit(cache=True, inline="always")
-def _pixel_hits(blocks, q, limit, fx, fy, sig, hit):
-    """For the pixel at (fx, fy) in block q of ``blocks`` (``_block_lists``' output): the
-    Mahalanobis terms of the block's Gaussians with tile index < ``limit`` into sig, the
-    indices of those within their cutoff into hit[:m]; returns (e0, m), e0 the block's
-    first entry (hit indices are relative to it)."""
-    boff, bx_, by_, ba, bb, bc, bo, bs, bk = blocks
-    e0 = boff[q]
-    m_all = boff[q + 1] - e0
-    while m_all > 0 and bk[e0 + m_all - 1] >= limit:  # the list is in tile order
-        m_all -= 1
-    _mahalanobis(bx_[e0:e0 + m_all], by_[e0:e0 + m_all], ba[e0:e0 + m_all], bb[e0:e0 + m_all], bc[e0:e0 + m_all], fx, fy, sig)
-    return e0, _within_cutoff(sig[:m_all], bs[e0:e0 + m_all], hit)
+@numba.njit(cache=True, fastmath=True)
+def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used):
+    """Tile t of ``composite_forward``, written into its pixels of the outputs."""
+    K = feats.shape[1]
+    dtype = feats.dtype
+    start = offsets[t]
+    n = offsets[t + 1] - start
+    if n == 0:
+        return
+    ty = t // tiles_x
+    tx = t - ty * tiles_x
+    x0 = tx * tile
+    y0 = ty * tile
+    lf = _gather_features(feats, ids, start, n)
+    Kp = lf.shape[1]
+    # the tile's pixels, p = j * tile + i; live[p] = 1 while pixel p takes Gaussians, 0
+    # once it has stopped and for pixels off the image
+    T = np.ones(tile * tile, dtype)
+    acc = np.zeros((tile * tile, Kp), dtype)
+    last = np.zeros(tile * tile, np.int32)
+    live = np.zeros(tile * tile, np.int64)
+    n_live = 0
+    for j in range(min(tile, height - y0)):
+        for i in range(min(tile, width - x0)):
+            live[j * tile + i] = 1
+            n_live += 1
+    cx, cy = _centres(x0, y0, tile, dtype)
+    hit = np.empty(tile * tile, np.int64)
+    sg = np.empty(tile * tile, dtype)
+    for k in range(n):
+        g = ids[start + k]
+        i0, i1, j0, j1 = _clip(box, g, x0, y0, tile)
+        if i0 > i1 or j0 > j1:
+            continue
+        o = opacities[g]
+        m = _footprint_hits(means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], cut[g], i0, i1, j0, j1, cx, cy, x0, tile, live, 0, hit, sg, 0)
+        for h in range(m):
+            p = hit[h]
+            alpha = min(ALPHA_MAX, o * np.exp(-sg[h]))
+            if alpha < ALPHA_MIN:
+                continue
+            next_T = T[p] * (1.0 - alpha)
+            if next_T < T_MIN:
+                live[p] = 0
+                n_live -= 1
+                continue
+            w = alpha * T[p]
+            for ch in range(Kp):
+                acc[p, ch] += w * lf[k, ch]
+            T[p] = next_T
+            last[p] = k + 1
+        if n_live == 0:  # every pixel of the tile has stopped
+            break
+    for j in range(min(tile, height - y0)):
+        for i in range(min(tile, width - x0)):
+            p = j * tile + i
+            for ch in range(K):
+                out_feat[y0 + j, x0 + i, ch] = acc[p, ch]
+            out_alpha[y0 + j, x0 + i] = 1.0 - T[p]
+            n_used[y0 + j, x0 + i] = last[p]
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
+def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, n_bins):
+    """``composite_forward`` with the tiles in n_bins groups, one per thread."""
+    K = feats.shape[1]
+    dtype = feats.dtype
+    out_feat = np.zeros((height, width, K), dtype)
+    out_alpha = np.zeros((height, width), dtype)
+    n_used = np.zeros((height, width), np.int32)
+    cut, box = _footprints(means2d, conics, opacities, width, height)
+    tiles, bin_off = _balanced_bins(offsets[1:] - offsets[:-1], n_bins)
+    for b in prange(bin_off.shape[0] - 1):
+        for r in range(bin_off[b], bin_off[b + 1]):
+            _forward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used)
+    return out_feat, out_alpha, n_used
+
+
 def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
     """Alpha-composite features front to back.
 
@@ -196,60 +286,7 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
         n_used [H,W] int32 (number of the tile's list entries up to and including the last
         contributor; 0 = none).
     """
-    K = feats.shape[1]
-    dtype = feats.dtype
-    out_feat = np.zeros((height, width, K), dtype)
-    out_alpha = np.zeros((height, width), dtype)
-    n_used = np.zeros((height, width), np.int32)
-    n_tiles = offsets.shape[0] - 1
-    for t in prange(n_tiles):
-        start = offsets[t]
-        n = offsets[t + 1] - start
-        if n == 0:
-            continue
-        ty = t // tiles_x
-        tx = t - ty * tiles_x
-        lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
-        blocks = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
-        bo, bk = blocks[6], blocks[8]
-        nbx = (tile + BLOCK - 1) // BLOCK
-        Kp = lf.shape[1]
-        acc = np.zeros(Kp, dtype)
-        sig = np.empty(n, dtype)
-        hit = np.empty(n + 1, np.int64)
-        cxy = np.empty(2, dtype)  # the pixel centre, rounded to the features' precision
-        for py in range(ty * tile, min((ty + 1) * tile, height)):
-            cxy[1] = py + 0.5
-            fy = cxy[1]
-            for px in range(tx * tile, min((tx + 1) * tile, width)):
-                cxy[0] = px + 0.5
-                fx = cxy[0]
-                q = ((py - ty * tile) // BLOCK) * nbx + (px - tx * tile) // BLOCK
-                e0, m = _pixel_hits(blocks, q, n, fx, fy, sig, hit)
-                T = 1.0
-                last = 0
-                for ch in range(Kp):
-                    acc[ch] = 0.0
-                for i in range(m):
-                    j = hit[i]
-                    sigma = sig[j]
-                    alpha = min(ALPHA_MAX, bo[e0 + j] * np.exp(-sigma))
-                    if alpha < ALPHA_MIN:
-                        continue
-                    next_T = T * (1.0 - alpha)
-                    if next_T < T_MIN:
-                        break
-                    w = alpha * T
-                    k = bk[e0 + j]
-                    for ch in range(Kp):
-                        acc[ch] += w * lf[k, ch]
-                    T = next_T
-                    last = k + 1
-                for ch in range(K):
-                    out_feat[py, px, ch] = acc[ch]
-                out_alpha[py, px] = 1.0 - T
-                n_used[py, px] = last
-    return out_feat, out_alpha, n_used
+    return _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads())
 
 
 @numba.njit(cache=True, inline="always")
@@ -270,92 +307,132 @@ def _add_outer(buf, row, v):
             i += 1
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer):
-    """Walk every pixel's contributors back to front; add each (pixel, Gaussian) pair's
-    gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c, opacity, feats) [6+K] to
-    row ``row`` of ``buf`` (the pair's entry in the intersection list): v itself
-    (``_add_row``), or the upper triangle of v v^T when ``outer`` (``_add_outer``). A flag,
-    not a function argument: numba keys a function-typed argument by the function's
-    address, so every new process missed the cache, compiled again and could fail to save
-    it ("underlying object has vanished")."""
+@numba.njit(cache=True, fastmath=True)
+def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, cut, box):
+    """Tile t of ``_backward_tiles``: its rows of buf."""
     K = feats.shape[1]
     dtype = feats.dtype
-    n_tiles = offsets.shape[0] - 1
-    for t in prange(n_tiles):
-        start = offsets[t]
-        n = offsets[t + 1] - start
-        if n == 0:
-            continue
-        ty = t // tiles_x
-        tx = t - ty * tiles_x
-        lx, ly, la, lb, lc, lo, ls, lf = _gather_tile(means2d, conics, opacities, feats, ids, start, n)
-        blocks = _block_lists(lx, ly, la, lb, lc, lo, ls, tx * tile, ty * tile, tile, BLOCK)
-        bk = blocks[8]
-        nbx = (tile + BLOCK - 1) // BLOCK
-        Kp = lf.shape[1]
-        rec = np.zeros(Kp, dtype)
-        gpix = np.zeros(Kp, dtype)
-        sig = np.empty(n, dtype)
-        hit = np.empty(n + 1, np.int64)
-        v = np.zeros(6 + K, dtype)
-        cxy = np.empty(2, dtype)  # the pixel centre, rounded to the features' precision
-        for py in range(ty * tile, min((ty + 1) * tile, height)):
-            cxy[1] = py + 0.5
-            fy = cxy[1]
-            for px in range(tx * tile, min((tx + 1) * tile, width)):
-                last = n_used[py, px]
-                if last == 0:
-                    continue
-                cxy[0] = px + 0.5
-                fx = cxy[0]
-                T_final = 1.0 - out_alpha[py, px]
-                T = T_final
-                ga_out = g_alpha[py, px]
+    start = offsets[t]
+    n = offsets[t + 1] - start
+    if n == 0:
+        return
+    ty = t // tiles_x
+    tx = t - ty * tiles_x
+    x0 = tx * tile
+    y0 = ty * tile
+    # the tile's pixels, p = j * tile + i: transmittance (recovered back to front), the
+    # features behind (rec), the incoming gradients
+    T = np.ones(tile * tile, dtype)
+    T_final = np.ones(tile * tile, dtype)
+    ga = np.zeros(tile * tile, dtype)
+    last = np.zeros(tile * tile, np.int64)
+    kmax = 0
+    for j in range(min(tile, height - y0)):
+        for i in range(min(tile, width - x0)):
+            p = j * tile + i
+            last[p] = n_used[y0 + j, x0 + i]
+            T_final[p] = 1.0 - out_alpha[y0 + j, x0 + i]
+            T[p] = T_final[p]
+            ga[p] = g_alpha[y0 + j, x0 + i]
+            kmax = max(kmax, last[p])
+    if kmax == 0:
+        return
+    lf = _gather_features(feats, ids, start, kmax)
+    Kp = lf.shape[1]
+    rec = np.zeros((tile * tile, Kp), dtype)
+    gpix = np.zeros((tile * tile, Kp), dtype)
+    for j in range(min(tile, height - y0)):
+        for i in range(min(tile, width - x0)):
+            if last[j * tile + i] > 0:
                 for ch in range(K):
-                    rec[ch] = 0.0
-                    gpix[ch] = g_feat[py, px, ch]
-                q = ((py - ty * tile) // BLOCK) * nbx + (px - tx * tile) // BLOCK
-                e0, m = _pixel_hits(blocks, q, last, fx, fy, sig, hit)  # up to the last contributor
-                for i in range(m - 1, -1, -1):
-                    j = hit[i]
-                    k = bk[e0 + j]
-                    sigma = sig[j]
-                    G = np.exp(-sigma)
-                    raw = lo[k] * G
-                    alpha = min(ALPHA_MAX, raw)
-                    if alpha < ALPHA_MIN:
-                        continue
-                    T = T / (1.0 - alpha)
-                    w = alpha * T
-                    dx = lx[k] - fx
-                    dy = ly[k] - fy
-                    d_alpha = 0.0
-                    # one pass: colour gradient, dC/dalpha (uses the Gaussians behind k) and
-                    # the update of rec = sum over Gaussians behind of f_j alpha_j prod(1 - alpha)
-                    for ch in range(Kp):
-                        gc = gpix[ch]
-                        f = lf[k, ch]
-                        d_alpha += (f - rec[ch]) * gc
-                        rec[ch] = alpha * f + (1.0 - alpha) * rec[ch]
-                    for ch in range(K):
-                        v[6 + ch] = w * gpix[ch]
-                    d_alpha = d_alpha * T + ga_out * T_final / (1.0 - alpha)
-                    if raw > ALPHA_MAX:  # clamped: alpha does not depend on the geometry
-                        for j2 in range(6):
-                            v[j2] = 0.0
-                    else:
-                        d_sigma = -raw * d_alpha
-                        v[0] = d_sigma * (la[k] * dx + lb[k] * dy)
-                        v[1] = d_sigma * (lc[k] * dy + lb[k] * dx)
-                        v[2] = d_sigma * 0.5 * dx * dx
-                        v[3] = d_sigma * dx * dy
-                        v[4] = d_sigma * 0.5 * dy * dy
-                        v[5] = G * d_alpha
-                    if outer:
-                        _add_outer(buf, start + k, v)
-                    else:
-                        _add_row(buf, start + k, v)
+                    gpix[j * tile + i, ch] = g_feat[y0 + j, x0 + i, ch]
+    cx, cy = _centres(x0, y0, tile, dtype)
+    hit = np.empty(tile * tile, np.int64)
+    sg = np.empty(tile * tile, dtype)
+    px_c = np.empty(tile * tile, dtype)  # each pixel's centre, without dividing p by tile
+    py_c = np.empty(tile * tile, dtype)
+    for j in range(tile):
+        for i in range(tile):
+            px_c[j * tile + i] = cx[i]
+            py_c[j * tile + i] = cy[j]
+    v = np.zeros(6 + K, dtype)
+    vsum = np.zeros(6 + K, dtype)
+    for k in range(kmax - 1, -1, -1):
+        g = ids[start + k]
+        i0, i1, j0, j1 = _clip(box, g, x0, y0, tile)
+        if i0 > i1 or j0 > j1:
+            continue
+        mx = means2d[g, 0]
+        my = means2d[g, 1]
+        a = conics[g, 0]
+        b = conics[g, 1]
+        c = conics[g, 2]
+        o = opacities[g]
+        m = _footprint_hits(mx, my, a, b, c, cut[g], i0, i1, j0, j1, cx, cy, x0, tile, last, k, hit, sg, 0)
+        if m == 0:
+            continue
+        hits = 0
+        for q in range(6 + K):
+            vsum[q] = 0.0
+        for h in range(m):
+            p = hit[h]
+            G = np.exp(-sg[h])
+            raw = o * G
+            alpha = min(ALPHA_MAX, raw)
+            if alpha < ALPHA_MIN:
+                continue
+            hits += 1
+            Tp = T[p] / (1.0 - alpha)
+            T[p] = Tp
+            w = alpha * Tp
+            d_alpha = 0.0
+            # one pass: colour gradient, dC/dalpha (uses the Gaussians behind k) and
+            # the update of rec = sum over Gaussians behind of f_j alpha_j prod(1 - alpha)
+            for ch in range(Kp):
+                gc = gpix[p, ch]
+                f = lf[k, ch]
+                d_alpha += (f - rec[p, ch]) * gc
+                rec[p, ch] = alpha * f + (1.0 - alpha) * rec[p, ch]
+            d_alpha = d_alpha * Tp + ga[p] * T_final[p] / (1.0 - alpha)
+            dx = mx - px_c[p]
+            dy = my - py_c[p]
+            if raw > ALPHA_MAX:  # clamped: alpha does not depend on the geometry
+                for q in range(6):
+                    v[q] = 0.0
+            else:
+                d_sigma = -raw * d_alpha
+                v[0] = d_sigma * (a * dx + b * dy)
+                v[1] = d_sigma * (c * dy + b * dx)
+                v[2] = d_sigma * 0.5 * dx * dx
+                v[3] = d_sigma * dx * dy
+                v[4] = d_sigma * 0.5 * dy * dy
+                v[5] = G * d_alpha
+            for ch in range(K):
+                v[6 + ch] = w * gpix[p, ch]
+            if outer:
+                _add_outer(buf, start + k, v)
+            else:
+                for q in range(6 + K):
+                    vsum[q] += v[q]
+        if hits > 0 and not outer:
+            _add_row(buf, start + k, vsum)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, n_bins):
+    """Walk each tile's Gaussians back to front from its pixels' last contributor; for each
+    (pixel, Gaussian) pair, the gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c,
+    opacity, feats) [6+K]. Row ``start + k`` of ``buf`` (the pair's entry in the
+    intersection list) gets the sum of v over the tile's pixels, or when ``outer`` the sum
+    of the upper triangles of v v^T (``_add_outer``). A flag, not a function argument:
+    numba keys a function-typed argument by the function's address, so every new process
+    missed the cache, compiled again and could fail to save it ("underlying object has
+    vanished")."""
+    cut, box = _footprints(means2d, conics, opacities, width, height)
+    tiles, bin_off = _balanced_bins(_tile_work(n_used, offsets, tiles_x, tile), n_bins)
+    for b in prange(bin_off.shape[0] - 1):
+        for r in range(bin_off[b], bin_off[b + 1]):
+            _backward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, cut, box)
 
 
 @numba.njit(cache=True)
@@ -379,7 +456,7 @@ def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, h
     """
     K = feats.shape[1]
     buf = np.zeros((ids.shape[0], 6 + K), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, False)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, False, numba.get_num_threads())
     red = _reduce(ids, buf, means2d.shape[0])
     return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]
 
@@ -399,7 +476,7 @@ def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, hei
     """
     D = 6 + feats.shape[1]
     buf = np.zeros((ids.shape[0], D * (D + 1) // 2), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, True)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, True, numba.get_num_threads())
     upper = _reduce(ids, buf, means2d.shape[0])
     iu, ju = np.triu_indices(D)
     M = np.zeros((means2d.shape[0], D, D), feats.dtype)

@@ -5,6 +5,7 @@ Works on a private ``MjData`` (kinematics only), so queries never disturb the si
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -59,24 +60,46 @@ class SiteIK:
         return T
 
     def _solve_from(self, T_des: np.ndarray, q0: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """Damped least squares from q0: dq = J^T (J J^T + damping I)^-1 e, with e the
+        site's position and rotation error [6] (world frame), each step capped at
+        ``max_step`` and clipped to the joint ranges. The system is solved by MuJoCo's
+        Cholesky routines into preallocated buffers: per iteration the numpy calls, not
+        the arithmetic, were the cost (an episode asks for ~60k iterations)."""
         c = self.cfg
+        m, d, site = self.m, self.d, self.site
         q = q0.copy()
-        jp = np.zeros((3, self.m.nv))
-        jr = np.zeros((3, self.m.nv))
+        jp = np.zeros((3, m.nv))
+        jr = np.zeros((3, m.nv))
+        J = np.empty((6, len(self.dadr)))
+        A = np.empty((6, 6))
+        damp = c.damping * np.eye(6)
+        e = np.empty(6)
+        x = np.empty(6)
+        quat = np.empty(4)
+        rv = np.empty(3)
+        p_des = T_des[:3, 3]
+        R_des = T_des[:3, :3]
         ep = er = np.inf
         for _ in range(c.max_iters):
-            self.d.qpos[self.qadr] = q
-            mujoco.mj_kinematics(self.m, self.d)
-            mujoco.mj_comPos(self.m, self.d)
-            p = self.d.site_xpos[self.site]
-            R = self.d.site_xmat[self.site].reshape(3, 3)
-            e = np.concatenate([T_des[:3, 3] - p, rotation_error(T_des[:3, :3], R)])
-            ep, er = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+            d.qpos[self.qadr] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            e[:3] = p_des - d.site_xpos[site]
+            mujoco.mju_mat2Quat(quat, (R_des @ d.site_xmat[site].reshape(3, 3).T).ravel())
+            mujoco.mju_quat2Vel(rv, quat, 1.0)
+            e[3:] = rv
+            ep = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+            er = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
             if ep < c.tol_pos and er < c.tol_rot:
                 break
-            mujoco.mj_jacSite(self.m, self.d, jp, jr, self.site)
-            J = np.vstack([jp[:, self.dadr], jr[:, self.dadr]])
-            dq = J.T @ np.linalg.solve(J @ J.T + c.damping * np.eye(6), e)
+            mujoco.mj_jacSite(m, d, jp, jr, site)
+            J[:3] = jp[:, self.dadr]
+            J[3:] = jr[:, self.dadr]
+            np.matmul(J, J.T, out=A)
+            A += damp
+            mujoco.mju_cholFactor(A, 0.0)
+            mujoco.mju_cholSolve(x, A, e)
+            dq = J.T @ x
             n = np.abs(dq).max()
             if n > c.max_step:
                 dq *= c.max_step / n

@@ -147,6 +147,14 @@ def _tile_work(n_used, offsets, tiles_x, tile):
 
 
 @numba.njit(cache=True, inline="always")
+def _tile_at(t, offsets, tiles_x, tile):
+    """Tile t's list (entries start..start+n) and its first pixel (x0, y0)."""
+    start = offsets[t]
+    ty = t // tiles_x
+    return start, offsets[t + 1] - start, (t - ty * tiles_x) * tile, ty * tile
+
+
+@numba.njit(cache=True, inline="always")
 def _centres(x0, y0, tile, dtype):
     """Pixel centres of the tile at pixel (x0, y0): x [tile], y [tile], rounded to dtype."""
     cx = np.empty(tile, dtype)
@@ -201,14 +209,9 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
     """Tile t of ``composite_forward``, written into its pixels of the outputs."""
     K = feats.shape[1]
     dtype = feats.dtype
-    start = offsets[t]
-    n = offsets[t + 1] - start
+    start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)
     if n == 0:
         return
-    ty = t // tiles_x
-    tx = t - ty * tiles_x
-    x0 = tx * tile
-    y0 = ty * tile
     lf = _gather_features(feats, ids, start, n)
     Kp = lf.shape[1]
     # the tile's pixels, p = j * tile + i; live[p] = 1 while pixel p takes Gaussians, 0
@@ -312,14 +315,9 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
     """Tile t of ``_backward_tiles``: its rows of buf."""
     K = feats.shape[1]
     dtype = feats.dtype
-    start = offsets[t]
-    n = offsets[t + 1] - start
+    start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)
     if n == 0:
         return
-    ty = t // tiles_x
-    tx = t - ty * tiles_x
-    x0 = tx * tile
-    y0 = ty * tile
     # the tile's pixels, p = j * tile + i: transmittance (recovered back to front), the
     # features behind (rec), the incoming gradients
     T = np.ones(tile * tile, dtype)

@@ -7,10 +7,11 @@ Captures the inputs the CPU backend hands to ``composite_forward`` and
 ``composite_backward`` for one scene: ``raster`` (default), the rasterizer benchmark's
 (``raster.py``: 128x128, 20k random Gaussians filling the view, 23 channels); ``sphere``,
 an episode's setting (``iteration.py``'s: a 10 cm sphere of 5000 Gaussians at 0.8 m,
-~10% of a 128x128 image, RGB + depth, one iteration of training). Then it times both trees' kernels on those same inputs in alternating
-blocks of 9 calls (kernels alone), and the whole forward+backward with each tree's kernels
-swapped into this tree's rasterizer (blocks of 8). Prints medians and the ratios, and how
-far the outputs of the two kernels differ.
+~10% of a 128x128 image, RGB + depth, one iteration of training). Then it times both
+trees' kernels on those same inputs in alternating blocks of 9 calls (kernels alone), and
+the whole step (the rasterizer's forward+backward, or the training iteration) with each
+tree's kernels swapped in (blocks of 8). Threads: numba's as given, torch's 1. Prints
+medians and the ratios, and how far the outputs of the two kernels differ.
 """
 
 from __future__ import annotations

@@ -24,9 +24,9 @@ class IKConfig:
 
 def rotation_error(R_des: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Rotation vector (world frame) that turns R into R_des."""
-    q = np.zeros(4)
+    q = np.empty(4)
     mujoco.mju_mat2Quat(q, (R_des @ R.T).ravel())
-    v = np.zeros(3)
+    v = np.empty(3)
     mujoco.mju_quat2Vel(v, q, 1.0)
     return v
 
@@ -75,8 +75,6 @@ class SiteIK:
         damp = c.damping * np.eye(6)
         e = np.empty(6)
         x = np.empty(6)
-        quat = np.empty(4)
-        rv = np.empty(3)
         p_des = T_des[:3, 3]
         R_des = T_des[:3, :3]
         ep = er = np.inf
@@ -85,9 +83,7 @@ class SiteIK:
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
             e[:3] = p_des - d.site_xpos[site]
-            mujoco.mju_mat2Quat(quat, (R_des @ d.site_xmat[site].reshape(3, 3).T).ravel())
-            mujoco.mju_quat2Vel(rv, quat, 1.0)
-            e[3:] = rv
+            e[3:] = rotation_error(R_des, d.site_xmat[site].reshape(3, 3))
             ep = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
             er = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
             if ep < c.tol_pos and er < c.tol_rot:

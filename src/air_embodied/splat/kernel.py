@@ -111,8 +111,8 @@ def _clip(box, g, x0, y0, tile):
 @numba.njit(cache=True)
 def _balanced_bins(cost, n_bins):
     """The tiles in n_bins groups of about equal total cost (greedy, costliest first), one
-    group per thread: an object covers a few tiles, and halving the tile range would give
-    one thread most of it. Returns (tiles, off): group b is tiles[off[b]:off[b+1]]. Which
+    group per thread, because an object covers a few tiles of the image, wherever it
+    lies. Returns (tiles, off): group b is tiles[off[b]:off[b+1]]. Which
     thread renders a tile does not change its result."""
     n = cost.shape[0]
     order = np.argsort(-cost, kind="mergesort")

@@ -73,6 +73,23 @@ def _variant(name: str, trainer):
 VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's per-op Adam", "torch on two threads")
 
 
+def sphere_trainer(n_gaussians: int = 5000, size: int = 128):
+    """A trainer in an episode's setting (the module docstring's): a perturbed copy of a
+    10 cm sphere of n Gaussians (SH degree 1) learning from 16 views of it at 0.8 m,
+    size x size, with depth and masks. Needs ``tests`` on sys.path (``helpers``)."""
+    from helpers import perturbed, render_views, ring_cameras, sphere_scene
+
+    from air_embodied.splat.trainer import TrainConfig, Trainer, View
+
+    gt = sphere_scene(n_gaussians)
+    gt.scales = gt.scales + math.log(math.sqrt(300 / n_gaussians))
+    gt.shN = torch.zeros(n_gaussians, 3, 3)  # SH degree 1, as the default profile
+    views = [View(v.rgb, v.c2w, v.K, depth=v.depth, mask=v.depth > 0) for v in render_views(gt, ring_cameras(16, dist=0.8), size, size)]
+    tr = Trainer(perturbed(gt), TrainConfig(sh_degree_interval=1))
+    tr.add_views(views)
+    return tr
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gaussians", type=int, default=5000)
@@ -85,18 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     sys.path[:0] = [os.path.join(here, "..", "tests"), here]
     if importlib.util.find_spec("air_embodied") is None:  # a checkout without an install
         sys.path.insert(0, os.path.join(here, "..", "src"))
-    from helpers import perturbed, render_views, ring_cameras, sphere_scene
-
     from air_embodied import parallel
-    from air_embodied.splat.trainer import TrainConfig, Trainer, View
 
     eff = parallel.set_threads(2)
-    gt = sphere_scene(args.gaussians)
-    gt.scales = gt.scales + math.log(math.sqrt(300 / args.gaussians))
-    gt.shN = torch.zeros(args.gaussians, 3, 3)  # SH degree 1, as the default profile
-    views = [View(v.rgb, v.c2w, v.K, depth=v.depth, mask=v.depth > 0) for v in render_views(gt, ring_cameras(16, dist=0.8), args.size, args.size)]
-    tr = Trainer(perturbed(gt), TrainConfig(sh_degree_interval=1))
-    tr.add_views(views)
+    tr = sphere_trainer(args.gaussians, args.size)
     tr.train(args.block)  # compilation, and the SH degree up to 1
     times: dict[str, list[float]] = {v: [] for v in VARIANTS}
     for _ in range(args.rounds):

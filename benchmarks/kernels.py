@@ -57,20 +57,10 @@ def _blocks(fns: dict, rounds: int, per_block: int) -> dict:
 
 def _sphere_step():
     """One training iteration on iteration.py's sphere (an episode's sizes), as a callable."""
-    import math
-
     sys.path.insert(0, os.path.join(HERE, "..", "tests"))
-    from helpers import perturbed, render_views, ring_cameras, sphere_scene
+    from iteration import sphere_trainer
 
-    from air_embodied.splat.trainer import TrainConfig, Trainer, View
-
-    n = 5000
-    gt = sphere_scene(n)
-    gt.scales = gt.scales + math.log(math.sqrt(300 / n))
-    gt.shN = torch.zeros(n, 3, 3)
-    views = [View(v.rgb, v.c2w, v.K, depth=v.depth, mask=v.depth > 0) for v in render_views(gt, ring_cameras(16, dist=0.8), 128, 128)]
-    tr = Trainer(perturbed(gt), TrainConfig(sh_degree_interval=1))
-    tr.add_views(views)
+    tr = sphere_trainer()
     tr.train(50)
     return lambda: tr.train(1)
 

@@ -332,7 +332,7 @@ def test_footprint_culling_keeps_every_contribution(dtype):
     opac[40:43] = 0.02
     opac[44] = 0.0
     feats = rng.uniform(0, 1, (n, 5))
-    radii = np.full((n, 2), 64)  # every Gaussian in every tile: the blocks do all the culling
+    radii = np.full((n, 2), 64)  # every Gaussian in every tile: the footprints do all the culling
     bins = bin_gaussians(means, rng.uniform(1, 2, n), radii, width, height)
     means, conics, opac, feats = (x.astype(dtype).astype(np.float64) for x in (means, conics, opac, feats))
     args = [x.astype(dtype) for x in (means, conics, opac, feats)] + [bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size]

@@ -76,14 +76,10 @@ def _footprints(means2d, conics, opacities, width, height):
             mx = np.float64(means2d[g, 0])
             my = np.float64(means2d[g, 1])
             # clamped before the conversion to integers: a needle's radius can be huge
-            box[g, 0] = int(np.ceil(max(mx - rx - 0.5, -1.0)))
-            box[g, 1] = int(np.floor(min(mx + rx - 0.5, width + 0.0)))
-            box[g, 2] = int(np.ceil(max(my - ry - 0.5, -1.0)))
-            box[g, 3] = int(np.floor(min(my + ry - 0.5, height + 0.0)))
-            box[g, 0] = max(box[g, 0], 0)
-            box[g, 1] = min(box[g, 1], width - 1)
-            box[g, 2] = max(box[g, 2], 0)
-            box[g, 3] = min(box[g, 3], height - 1)
+            box[g, 0] = max(int(np.ceil(max(mx - rx - 0.5, -1.0))), 0)
+            box[g, 1] = min(int(np.floor(min(mx + rx - 0.5, width + 0.0))), width - 1)
+            box[g, 2] = max(int(np.ceil(max(my - ry - 0.5, -1.0))), 0)
+            box[g, 3] = min(int(np.floor(min(my + ry - 0.5, height + 0.0))), height - 1)
     return cut, box
 
 

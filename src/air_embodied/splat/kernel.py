@@ -241,7 +241,7 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
                 live[p] = 0
                 n_live -= 1
                 continue
-            w = alpha * T[p]
+            w = dtype.type(alpha * T[p])  # in the features' precision: the channel loop vectorises
             for ch in range(Kp):
                 acc[p, ch] += w * lf[k, ch]
             T[p] = next_T
@@ -349,8 +349,9 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
         for i in range(tile):
             px_c[j * tile + i] = cx[i]
             py_c[j * tile + i] = cy[j]
-    v = np.zeros(6 + K, dtype)
-    vsum = np.zeros(6 + K, dtype)
+    zero = np.zeros(1, dtype)[0]
+    v = np.zeros(6 + K, dtype)  # outer: one pair's gradient
+    vf = np.zeros(Kp, dtype)  # the features' part of the sum of v over the tile's pixels
     for k in range(kmax - 1, -1, -1):
         g = ids[start + k]
         i0, i1, j0, j1 = _clip(box, g, x0, y0, tile)
@@ -366,8 +367,14 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
         if m == 0:
             continue
         hits = 0
-        for q in range(6 + K):
-            vsum[q] = 0.0
+        # the geometric part of the sum of v, in registers
+        s0 = zero
+        s1 = s0
+        s2 = s0
+        s3 = s0
+        s4 = s0
+        s5 = s0
+        vf[:] = 0.0
         for h in range(m):
             p = hit[h]
             G = np.exp(-sg[h])
@@ -376,40 +383,64 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
             if alpha < ALPHA_MIN:
                 continue
             hits += 1
-            Tp = T[p] / (1.0 - alpha)
+            inv = 1.0 / (1.0 - alpha)
+            Tp = T[p] * inv
             T[p] = Tp
             w = alpha * Tp
-            d_alpha = 0.0
-            # one pass: colour gradient, dC/dalpha (uses the Gaussians behind k) and
-            # the update of rec = sum over Gaussians behind of f_j alpha_j prod(1 - alpha)
+            d_alpha = zero
+            # one pass over the channels, in the features' precision so that it vectorises:
+            # dC/dalpha (uses the Gaussians behind k), the update of rec = sum over
+            # Gaussians behind of f_j alpha_j prod(1 - alpha), and the features' gradient
+            # summed over the tile
+            alpha_c = dtype.type(alpha)
+            w_c = dtype.type(w)
             for ch in range(Kp):
                 gc = gpix[p, ch]
-                f = lf[k, ch]
-                d_alpha += (f - rec[p, ch]) * gc
-                rec[p, ch] = alpha * f + (1.0 - alpha) * rec[p, ch]
-            d_alpha = d_alpha * Tp + ga[p] * T_final[p] / (1.0 - alpha)
+                fr = lf[k, ch] - rec[p, ch]
+                d_alpha += fr * gc
+                rec[p, ch] += alpha_c * fr
+                vf[ch] += w_c * gc
+            d_alpha = d_alpha * Tp + ga[p] * T_final[p] * inv
             dx = mx - px_c[p]
             dy = my - py_c[p]
             if raw > ALPHA_MAX:  # clamped: alpha does not depend on the geometry
-                for q in range(6):
-                    v[q] = 0.0
+                d_sigma = zero
+                d_op = zero
             else:
                 d_sigma = -raw * d_alpha
-                v[0] = d_sigma * (a * dx + b * dy)
-                v[1] = d_sigma * (c * dy + b * dx)
-                v[2] = d_sigma * 0.5 * dx * dx
-                v[3] = d_sigma * dx * dy
-                v[4] = d_sigma * 0.5 * dy * dy
-                v[5] = G * d_alpha
-            for ch in range(K):
-                v[6 + ch] = w * gpix[p, ch]
+                d_op = G * d_alpha
+            v0 = d_sigma * (a * dx + b * dy)
+            v1 = d_sigma * (c * dy + b * dx)
+            v2 = d_sigma * 0.5 * dx * dx
+            v3 = d_sigma * dx * dy
+            v4 = d_sigma * 0.5 * dy * dy
+            v5 = d_op
             if outer:
+                v[0] = v0
+                v[1] = v1
+                v[2] = v2
+                v[3] = v3
+                v[4] = v4
+                v[5] = v5
+                for ch in range(K):
+                    v[6 + ch] = w * gpix[p, ch]
                 _add_outer(buf, start + k, v)
             else:
-                for q in range(6 + K):
-                    vsum[q] += v[q]
+                s0 += v0
+                s1 += v1
+                s2 += v2
+                s3 += v3
+                s4 += v4
+                s5 += v5
         if hits > 0 and not outer:
-            _add_row(buf, start + k, vsum)
+            buf[start + k, 0] += s0
+            buf[start + k, 1] += s1
+            buf[start + k, 2] += s2
+            buf[start + k, 3] += s3
+            buf[start + k, 4] += s4
+            buf[start + k, 5] += s5
+            for ch in range(K):
+                buf[start + k, 6 + ch] += vf[ch]
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)

@@ -115,6 +115,59 @@ def test_ssim_and_psnr_hand_values():
     assert psnr(z, z + 0.1) == pytest.approx(20.0, abs=1e-4)  # mse 0.01 -> 20 dB
 
 
+def test_view_l1_hand_values_and_the_compiled_form_against_torch_ops():
+    """The trainer's L1 terms: a 1x2 view by hand, then the compiled form (CPU tensors)
+    against the torch-op form (the CUDA path) with and without mask, depth and ignored
+    pixels, exact zero errors (torch's |e|' = 0 there) and no valid depth pixel: values
+    and gradients."""
+    from air_embodied.splat.losses import _view_l1_torch, view_l1
+
+    bg = torch.tensor([1.0, 1.0, 1.0])
+    img = torch.tensor([[[0.5, 0.5, 0.5], [0.2, 0.4, 0.6]]], requires_grad=True)
+    alpha = torch.tensor([[0.9, 0.3]], requires_grad=True)
+    depth = torch.tensor([[1.0, 2.0]], requires_grad=True)
+    rgb = torch.tensor([[[0.4, 0.5, 0.7], [0.0, 0.0, 0.0]]])
+    mask = torch.tensor([[True, False]])  # pixel 1 is background: target (1, 1, 1)
+    ref = torch.tensor([[1.25, 3.0]])  # pixel 1 is off the mask: not valid
+    value = view_l1(img, alpha, depth, rgb, mask, ref, None, bg, 0.8, 0.1, 0.5)
+    # colours: |0.1| + 0 + |-0.2| + |-0.8| + |-0.6| + |-0.4| = 2.1 over 6; alpha |-0.1| + |0.3|
+    # over 2; depth |-0.25| over 1 valid pixel
+    expect = 0.8 * 2.1 / 6 + 0.1 * 0.4 / 2 + 0.5 * 0.25
+    assert float(value.detach()) == pytest.approx(expect, rel=1e-6)
+    gi, ga, gd = torch.autograd.grad(value, (img, alpha, depth))
+    torch.testing.assert_close(gi, 0.8 / 6 * torch.tensor([[[1.0, 0.0, -1.0], [-1.0, -1.0, -1.0]]]))
+    torch.testing.assert_close(ga, 0.1 / 2 * torch.tensor([[-1.0, 1.0]]))
+    torch.testing.assert_close(gd, 0.5 * torch.tensor([[-1.0, 0.0]]))
+
+    gen = torch.Generator().manual_seed(4)
+    for dtype in (torch.float32, torch.float64):
+        H_, W_ = 13, 17
+        rgb = torch.rand(H_, W_, 3, generator=gen, dtype=dtype)
+        img = rgb.clone()
+        img[::2] += 0.1 * torch.randn(7, W_, 3, generator=gen, dtype=dtype)  # odd rows: zero error
+        alpha = torch.rand(H_, W_, generator=gen, dtype=dtype)
+        alpha[0, :4] = 1.0
+        mask = torch.rand(H_, W_, generator=gen) > 0.4
+        mask[0, :4] = True  # alpha = mask there: zero error
+        ref = torch.rand(H_, W_, generator=gen, dtype=dtype) * (torch.rand(H_, W_, generator=gen) > 0.3)
+        depth = ref + 0.05 * torch.randn(H_, W_, generator=gen, dtype=dtype)
+        ignore = torch.rand(H_, W_, generator=gen) > 0.8
+        cases = [
+            (mask, ref, ignore), (mask, ref, None), (None, ref, None), (mask, None, ignore), (None, None, None),
+            (mask, torch.zeros_like(ref), None),  # no valid depth pixel: no depth term
+        ]
+        for m, r, ig in cases:
+            got, want = [], []
+            for fn, out in ((view_l1, got), (_view_l1_torch, want)):
+                x, a, d = (t.clone().requires_grad_() for t in (img, alpha, depth))
+                v = fn(x, a, d if r is not None else None, rgb, m, r, ig, bg.to(dtype), 0.8, 0.1, 0.5 / 0.3)
+                out.append(float(v.detach()))
+                out.extend(g if g is not None else torch.zeros_like(t) for g, t in zip(torch.autograd.grad(v, (x, a, d), allow_unused=True), (x, a, d)))
+            assert got[0] == pytest.approx(want[0], rel=1e-6), (m is None, r is None, ig is None)
+            for g_got, g_want in zip(got[1:], want[1:]):
+                torch.testing.assert_close(g_got, g_want, rtol=1e-6, atol=0)
+
+
 def test_depth_to_normals_of_a_tilted_plane():
     K = intrinsics(32, 32, 60, dtype=torch.float64)
     # plane z = 1 + 0.5 x in camera frame -> normal ~ (0.5, 0, -1) normalised (toward camera)

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .l1_kernel import view_l1_value_grad
 from .ssim_kernel import C1, C2, ssim_value_grad
 from .threads import MIN_PARALLEL_PIXELS, serial_below
 
@@ -117,10 +118,72 @@ def psnr(img: Tensor, ref: Tensor, mask: Tensor | None = None) -> float:
     return float("inf") if mse == 0 else -10.0 * math.log10(mse)
 
 
-def photometric_loss(img: Tensor, ref: Tensor, lambda_dssim: float = 0.2) -> Tensor:
-    """(1 - lambda) L1 + lambda (1 - SSIM), the 3DGS image loss. img, ref: [H,W,3]."""
-    l1 = (img - ref).abs().mean()
-    return (1 - lambda_dssim) * l1 + lambda_dssim * (1 - ssim(img, ref))
+def _view_l1_torch(img, alpha, depth, rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth) -> Tensor:
+    target = rgb.to(img.dtype)
+    if mask is not None:
+        target = torch.where(mask[..., None], target, background.to(img.dtype))
+    if ignore is not None:  # the model's own value there: zero error
+        target = torch.where(ignore[..., None], img.detach(), target)
+    loss = w_rgb * (img - target).abs().mean()
+    if mask is not None and w_mask != 0:
+        mask_t = mask.to(alpha.dtype)
+        if ignore is not None:
+            mask_t = torch.where(ignore, alpha.detach(), mask_t)
+        loss = loss + w_mask * (alpha - mask_t).abs().mean()
+    if ref_depth is not None and w_depth != 0:
+        valid = ref_depth > 0
+        if mask is not None:
+            valid = valid & mask
+        if ignore is not None:
+            valid = valid & ~ignore
+        if valid.any():
+            loss = loss + w_depth * (depth[valid] - ref_depth[valid].to(depth.dtype)).abs().mean()
+    return loss
+
+
+class _ViewL1Compiled(torch.autograd.Function):
+    """``_view_l1_torch`` on CPU tensors in one compiled call (``l1_kernel``): the
+    gradients come with the value and are scaled in backward."""
+
+    @staticmethod
+    def forward(ctx, img, alpha, depth, consts):
+        rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth = consts
+        dt = img.detach().numpy().dtype
+
+        def arr(t, absent_dtype):  # a missing [H,W] input is a [0,0] array
+            return np.zeros((0, 0), absent_dtype) if t is None else np.ascontiguousarray(t.detach().numpy())
+
+        value, gi, ga, gd = view_l1_value_grad(
+            arr(img, dt), arr(alpha, dt), arr(depth, dt), arr(rgb, dt), arr(mask, bool), arr(ref_depth, dt), arr(ignore, bool),
+            np.asarray(background.detach().numpy(), np.float64), float(w_rgb), float(w_mask), float(w_depth),
+        )
+        ctx.grads = (torch.from_numpy(gi), torch.from_numpy(ga), torch.from_numpy(gd) if gd.size else None)
+        return torch.tensor(value, dtype=img.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        gi, ga, gd = ctx.grads
+        return grad * gi, grad * ga, (grad * gd if gd is not None and ctx.needs_input_grad[2] else None), None
+
+
+def view_l1(img: Tensor, alpha: Tensor, depth: Tensor | None, rgb: Tensor, mask: Tensor | None, ref_depth: Tensor | None, ignore: Tensor | None, background: Tensor, w_rgb: float, w_mask: float, w_depth: float) -> Tensor:
+    """A view's L1 terms: w_rgb mean |img - target| + w_mask mean |alpha - mask| +
+    w_depth mean over valid pixels |depth - ref_depth|.
+
+    Args:
+        img [H,W,3], alpha [H,W], depth [H,W] or None: the render.
+        rgb [H,W,3] the capture, mask [H,W] bool or None, ref_depth [H,W] metres (0 = no
+        data) or None, ignore [H,W] bool or None (pixels left out: zero error there, still
+        counted in the means), background [3]: the target is rgb on the mask and the
+        background off it.
+        valid: ref_depth > 0, on the mask, not ignored; no valid pixel, no depth term.
+    Returns a scalar. Compiled on CPU tensors (``l1_kernel``), torch ops elsewhere.
+    """
+    if depth is None:
+        w_depth = 0.0
+    if img.device.type == "cpu":
+        return _ViewL1Compiled.apply(img, alpha, depth, (rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth))
+    return _view_l1_torch(img, alpha, depth, rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth)
 
 
 def flatten_loss(scales: Tensor) -> Tensor:

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from .gaussians import PARAM_NAMES, Gaussians
-from .losses import depth_normal_loss, flatten_loss, photometric_loss
+from .losses import depth_normal_loss, flatten_loss, ssim, view_l1
 from .rasterize import Backend, rasterization
 
 
@@ -187,28 +187,19 @@ class Trainer:
             use_normals = c.normal_weight > 0
             out = self.render(v.c2w, v.K, W, H, depth=use_depth or use_normals, normals=use_normals)
             img = out.colors[0]
-            bg = torch.tensor(c.background, dtype=img.dtype)
-            target = v.rgb.to(img.dtype)
-            if v.mask is not None:
-                target = torch.where(v.mask[..., None], target, bg)
             alpha = out.alphas[0, ..., 0]
-            mask_t = v.mask.to(alpha.dtype) if v.mask is not None else None
-            if v.ignore is not None:  # the loss sees the model's own value there: zero error
-                target = torch.where(v.ignore[..., None], img.detach(), target)
-                if mask_t is not None:
-                    mask_t = torch.where(v.ignore, alpha.detach(), mask_t)
-            loss = photometric_loss(img, target, c.lambda_dssim)
-            if mask_t is not None and c.mask_weight > 0:
-                loss = loss + c.mask_weight * (alpha - mask_t).abs().mean()
-            if use_depth:
-                valid = v.depth > 0
+            bg = torch.tensor(c.background, dtype=img.dtype)
+            loss = view_l1(
+                img, alpha, out.depths[0, ..., 0] if use_depth else None, v.rgb, v.mask, v.depth if use_depth else None, v.ignore, bg,
+                1 - c.lambda_dssim, c.mask_weight, c.depth_weight / self.scene_scale,
+            )
+            if c.lambda_dssim > 0:
+                target = v.rgb.to(img.dtype)
                 if v.mask is not None:
-                    valid = valid & v.mask
-                if v.ignore is not None:
-                    valid = valid & ~v.ignore
-                if valid.any():
-                    d = out.depths[0, ..., 0]
-                    loss = loss + c.depth_weight * (d[valid] - v.depth[valid].to(d.dtype)).abs().mean() / self.scene_scale
+                    target = torch.where(v.mask[..., None], target, bg)
+                if v.ignore is not None:  # the loss sees the model's own value there
+                    target = torch.where(v.ignore[..., None], img.detach(), target)
+                loss = loss + c.lambda_dssim * (1 - ssim(img, target))
             if c.flatten_weight > 0:
                 loss = loss + c.flatten_weight * flatten_loss(torch.exp(self.g.scales)) / self.scene_scale
             if use_normals:

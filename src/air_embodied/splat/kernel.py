@@ -3,8 +3,8 @@
 Per 16x16 tile, its pixels' state lives in small local arrays, and the tile's Gaussian
 list is walked once, in depth order; each Gaussian visits only the pixels of its
 footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/255,
-widened by a pixel, once per Gaussian and call; per row of it, the span the ellipse
-crosses), tests each exactly, branch-free (``_footprint_hits``), and composites those
+widened by a pixel, once per Gaussian and call; for a needle across the axes, per row of
+it, the span the ellipse crosses), tests each exactly, branch-free (``_footprint_hits``), and composites those
 within it. The forward pass walks front to back and stops a pixel as the per-pixel walk
 does. The backward pass walks back to front from the deepest last contributor of the
 tile's pixels, recovers each pixel's transmittance by division, and sums a Gaussian's
@@ -167,21 +167,24 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     with lim[p] > k and 0 <= sigma <= s_cut, in row-major order: p into hit, sigma into sg,
     from entry m on; returns the new end.
 
-    Per row, only the span where the ellipse sigma = s_cut (1 + 1e-3) + 1e-3 crosses it is
-    tested (float64 roots of the quadratic in x, widened by 0.01 px; the whole row for a
-    conic that is not positive definite). The margin in sigma keeps the span a superset of
-    the pixels that pass the exact test in float32, whose rounding is relative to the
-    quadratic form's terms (large for needles). The test is exact and branch-free: about
-    half of a box's pixels pass, in no pattern a branch predictor learns."""
+    For an ellipse that fills less than about half its box (b^2 > a c / 2: a needle
+    across the axes; it fills pi/4 sqrt(1 - b^2 / (a c)) of it), only the span of each row
+    where the ellipse sigma = s_cut (1 + 1e-3) + 1e-3 crosses it is tested (float64 roots
+    of the quadratic in x, widened by 0.01 px). The margin in sigma keeps the span a
+    superset of the pixels that pass the exact test in float32, whose rounding is relative
+    to the quadratic form's terms (large for needles). Other footprints test whole rows of
+    the box: a span's root costs more than the few pixels it saves there (BENCHMARKS.md).
+    The test is exact and branch-free: about half of a box's pixels pass, in no pattern a
+    branch predictor learns."""
     a64 = np.float64(a)
     b64 = np.float64(b)
     det = a64 * np.float64(c) - b64 * b64
-    pd = a64 > 0.0 and det > 0.0  # as _footprints decides
+    spans = a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)  # positive definite, as _footprints decides, and a needle
     for j in range(j0, j1 + 1):
         dy = my - cy[j]
         lo = i0
         hi = i1
-        if pd:
+        if spans:
             dy64 = np.float64(dy)
             disc = 2.0 * a64 * (np.float64(s_cut) * (1.0 + 1e-3) + 1e-3) - det * dy64 * dy64
             if disc < 0.0:

@@ -118,8 +118,8 @@ def test_ssim_and_psnr_hand_values():
 def test_view_l1_hand_values_and_the_compiled_form_against_torch_ops():
     """The trainer's L1 terms: a 1x2 view by hand, then the compiled form (CPU tensors)
     against the torch-op form (the CUDA path) with and without mask, depth and ignored
-    pixels, exact zero errors (torch's |e|' = 0 there) and no valid depth pixel: values
-    and gradients."""
+    pixels, exact zero errors (torch's |e|' = 0 there) and no valid depth pixel: values,
+    gradients and the colour target SSIM gets."""
     from air_embodied.splat.losses import _view_l1_torch, view_l1
 
     bg = torch.tensor([1.0, 1.0, 1.0])
@@ -129,7 +129,8 @@ def test_view_l1_hand_values_and_the_compiled_form_against_torch_ops():
     rgb = torch.tensor([[[0.4, 0.5, 0.7], [0.0, 0.0, 0.0]]])
     mask = torch.tensor([[True, False]])  # pixel 1 is background: target (1, 1, 1)
     ref = torch.tensor([[1.25, 3.0]])  # pixel 1 is off the mask: not valid
-    value = view_l1(img, alpha, depth, rgb, mask, ref, None, bg, 0.8, 0.1, 0.5)
+    value, target = view_l1(img, alpha, depth, rgb, mask, ref, None, bg, 0.8, 0.1, 0.5)
+    torch.testing.assert_close(target, torch.tensor([[[0.4, 0.5, 0.7], [1.0, 1.0, 1.0]]]))
     # colours: |0.1| + 0 + |-0.2| + |-0.8| + |-0.6| + |-0.4| = 2.1 over 6; alpha |-0.1| + |0.3|
     # over 2; depth |-0.25| over 1 valid pixel
     expect = 0.8 * 2.1 / 6 + 0.1 * 0.4 / 2 + 0.5 * 0.25
@@ -160,8 +161,9 @@ def test_view_l1_hand_values_and_the_compiled_form_against_torch_ops():
             got, want = [], []
             for fn, out in ((view_l1, got), (_view_l1_torch, want)):
                 x, a, d = (t.clone().requires_grad_() for t in (img, alpha, depth))
-                v = fn(x, a, d if r is not None else None, rgb, m, r, ig, bg.to(dtype), 0.8, 0.1, 0.5 / 0.3)
+                v, target = fn(x, a, d if r is not None else None, rgb, m, r, ig, bg.to(dtype), 0.8, 0.1, 0.5 / 0.3)
                 out.append(float(v.detach()))
+                out.append(target)
                 out.extend(g if g is not None else torch.zeros_like(t) for g, t in zip(torch.autograd.grad(v, (x, a, d), allow_unused=True), (x, a, d)))
             assert got[0] == pytest.approx(want[0], rel=1e-6), (m is None, r is None, ig is None)
             for g_got, g_want in zip(got[1:], want[1:]):

@@ -38,8 +38,9 @@ def view_l1_value_grad(img, alpha, depth, rgb, mask, ref_depth, ignore, backgrou
         mask, not ignored; the depth term is 0 when no pixel is valid.
 
     Returns:
-        (value as float64, g_img [H,W,3], g_alpha [H,W], g_depth [H,W] or [0,0]), the
-        gradients in img's dtype. At ignored pixels every error is zero.
+        (value as float64, g_img [H,W,3], g_alpha [H,W], g_depth [H,W] or [0,0], target
+        [H,W,3]), in img's dtype but the value; target is the colours' target, img itself
+        at ignored pixels (for SSIM). At ignored pixels every error is zero.
     """
     H, W = alpha.shape
     dt = img.dtype
@@ -59,16 +60,21 @@ def view_l1_value_grad(img, alpha, depth, rgb, mask, ref_depth, ignore, backgrou
     g_img = np.zeros((H, W, 3), dt)
     g_alpha = np.zeros((H, W), dt)
     g_depth = np.zeros((H, W) if use_depth else (0, 0), dt)
+    target = np.empty((H, W, 3), dt)
     s_rgb = 0.0
     s_mask = 0.0
     s_depth = 0.0
     for i in range(H):
         for j in range(W):
             if has_ignore and ignore[i, j]:
+                for ch in range(3):
+                    target[i, j, ch] = img[i, j, ch]
                 continue
             on = not has_mask or mask[i, j]
             for ch in range(3):
-                e = img[i, j, ch] - dt.type(rgb[i, j, ch] if on else background[ch])  # in img's dtype, as torch
+                t = dt.type(rgb[i, j, ch] if on else background[ch])
+                target[i, j, ch] = t
+                e = img[i, j, ch] - t  # in img's dtype, as torch
                 s_rgb += abs(e)
                 g_img[i, j, ch] = k_rgb * _sign(e)
             if use_mask:
@@ -79,4 +85,4 @@ def view_l1_value_grad(img, alpha, depth, rgb, mask, ref_depth, ignore, backgrou
                 e = depth[i, j] - dt.type(ref_depth[i, j])
                 s_depth += abs(e)
                 g_depth[i, j] = k_depth * _sign(e)
-    return k_rgb * s_rgb + k_mask * s_mask + k_depth * s_depth, g_img, g_alpha, g_depth
+    return k_rgb * s_rgb + k_mask * s_mask + k_depth * s_depth, g_img, g_alpha, g_depth, target

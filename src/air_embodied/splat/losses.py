@@ -138,7 +138,7 @@ def _view_l1_torch(img, alpha, depth, rgb, mask, ref_depth, ignore, background, 
             valid = valid & ~ignore
         if valid.any():
             loss = loss + w_depth * (depth[valid] - ref_depth[valid].to(depth.dtype)).abs().mean()
-    return loss
+    return loss, target.detach()
 
 
 class _ViewL1Compiled(torch.autograd.Function):
@@ -153,20 +153,22 @@ class _ViewL1Compiled(torch.autograd.Function):
         def arr(t, absent_dtype):  # a missing [H,W] input is a [0,0] array
             return np.zeros((0, 0), absent_dtype) if t is None else np.ascontiguousarray(t.detach().numpy())
 
-        value, gi, ga, gd = view_l1_value_grad(
+        value, gi, ga, gd, target = view_l1_value_grad(
             arr(img, dt), arr(alpha, dt), arr(depth, dt), arr(rgb, dt), arr(mask, bool), arr(ref_depth, dt), arr(ignore, bool),
             np.asarray(background.detach().numpy(), np.float64), float(w_rgb), float(w_mask), float(w_depth),
         )
         ctx.grads = (torch.from_numpy(gi), torch.from_numpy(ga), torch.from_numpy(gd) if gd.size else None)
-        return torch.tensor(value, dtype=img.dtype)
+        target = torch.from_numpy(target)
+        ctx.mark_non_differentiable(target)
+        return torch.tensor(value, dtype=img.dtype), target
 
     @staticmethod
-    def backward(ctx, grad):
+    def backward(ctx, grad, _):
         gi, ga, gd = ctx.grads
         return grad * gi, grad * ga, (grad * gd if gd is not None and ctx.needs_input_grad[2] else None), None
 
 
-def view_l1(img: Tensor, alpha: Tensor, depth: Tensor | None, rgb: Tensor, mask: Tensor | None, ref_depth: Tensor | None, ignore: Tensor | None, background: Tensor, w_rgb: float, w_mask: float, w_depth: float) -> Tensor:
+def view_l1(img: Tensor, alpha: Tensor, depth: Tensor | None, rgb: Tensor, mask: Tensor | None, ref_depth: Tensor | None, ignore: Tensor | None, background: Tensor, w_rgb: float, w_mask: float, w_depth: float) -> tuple[Tensor, Tensor]:
     """A view's L1 terms: w_rgb mean |img - target| + w_mask mean |alpha - mask| +
     w_depth mean over valid pixels |depth - ref_depth|.
 
@@ -177,7 +179,9 @@ def view_l1(img: Tensor, alpha: Tensor, depth: Tensor | None, rgb: Tensor, mask:
         counted in the means), background [3]: the target is rgb on the mask and the
         background off it.
         valid: ref_depth > 0, on the mask, not ignored; no valid pixel, no depth term.
-    Returns a scalar. Compiled on CPU tensors (``l1_kernel``), torch ops elsewhere.
+    Returns (the loss, a scalar; the colours' target [H,W,3], detached: img's own value at
+    ignored pixels, the one SSIM compares against). Compiled on CPU tensors
+    (``l1_kernel``), torch ops elsewhere.
     """
     if depth is None:
         w_depth = 0.0

@@ -189,16 +189,11 @@ class Trainer:
             img = out.colors[0]
             alpha = out.alphas[0, ..., 0]
             bg = torch.tensor(c.background, dtype=img.dtype)
-            loss = view_l1(
+            loss, target = view_l1(
                 img, alpha, out.depths[0, ..., 0] if use_depth else None, v.rgb, v.mask, v.depth if use_depth else None, v.ignore, bg,
                 1 - c.lambda_dssim, c.mask_weight, c.depth_weight / self.scene_scale,
             )
             if c.lambda_dssim > 0:
-                target = v.rgb.to(img.dtype)
-                if v.mask is not None:
-                    target = torch.where(v.mask[..., None], target, bg)
-                if v.ignore is not None:  # the loss sees the model's own value there
-                    target = torch.where(v.ignore[..., None], img.detach(), target)
                 loss = loss + c.lambda_dssim * (1 - ssim(img, target))
             if c.flatten_weight > 0:
                 loss = loss + c.flatten_weight * flatten_loss(torch.exp(self.g.scales)) / self.scene_scale

@@ -291,6 +291,52 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
     return _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads())
 
 
+DEPTH_ALPHA_MIN = 1e-6  # below it a pixel's expected depth is 0 (no hit)
+
+
+@numba.njit(cache=True)
+def finish(out_feat, out_alpha, background, depth_channel):
+    """In place, what ``rasterization`` makes of the composited channels: the first
+    len(background) channels (colours) over ``background`` [D], out += (1 - alpha) bg; the
+    channel ``depth_channel`` (-1: none) from sum w z to the expected depth,
+    sum w z / alpha where alpha > DEPTH_ALPHA_MIN, else 0. out_feat [H,W,K], out_alpha [H,W]."""
+    H, W = out_alpha.shape
+    D = background.shape[0]
+    for i in range(H):
+        for j in range(W):
+            a = out_alpha[i, j]
+            for ch in range(D):
+                out_feat[i, j, ch] += (1.0 - a) * background[ch]
+            if depth_channel >= 0:
+                out_feat[i, j, depth_channel] = out_feat[i, j, depth_channel] / a if a > DEPTH_ALPHA_MIN else 0.0
+
+
+@numba.njit(cache=True)
+def finish_backward(out_alpha, g_feat, g_alpha, depth, background, depth_channel):
+    """The gradients with respect to ``finish``'s outputs (g_feat [H,W,K], g_alpha [H,W];
+    depth [H,W] its expected depth, [0,0] without one) as gradients with respect to its
+    inputs, the raw composited channels and alpha; returns (g_feat, g_alpha), new arrays."""
+    H, W = out_alpha.shape
+    D = background.shape[0]
+    gf = g_feat.copy()
+    ga = g_alpha.copy()
+    for i in range(H):
+        for j in range(W):
+            a = out_alpha[i, j]
+            s = ga[i, j]
+            for ch in range(D):
+                s -= g_feat[i, j, ch] * background[ch]
+            if depth_channel >= 0:
+                if a > DEPTH_ALPHA_MIN:
+                    g = g_feat[i, j, depth_channel]
+                    gf[i, j, depth_channel] = g / a
+                    s -= g * depth[i, j] / a
+                else:
+                    gf[i, j, depth_channel] = 0.0
+            ga[i, j] = s
+    return gf, ga
+
+
 @numba.njit(cache=True, inline="always")
 def _add_row(buf, row, v):
     """Sink of the gradient: buf[row] += v."""

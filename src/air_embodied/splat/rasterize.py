@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from .binning import TileBins, bin_gaussians
-from .kernel import composite_backward, composite_forward
+from .kernel import DEPTH_ALPHA_MIN, composite_backward, composite_forward, finish, finish_backward
 from .projection import Projected, project, quat_to_rotmat
 from .projection_kernel import project_compiled
 from .projection_kernel import quat_to_rotmat as quat_to_rotmat_compiled
@@ -80,16 +80,22 @@ def _resolve_backend(backend: Backend, device: torch.device) -> str:
 
 
 class _Composite(torch.autograd.Function):
-    """Autograd wrapper around the numba kernels (one camera)."""
+    """Autograd wrapper around the numba kernels (one camera): composited channels [H,W,K]
+    with the colours over ``background`` and the depth channel normalised
+    (``kernel.finish``), and alpha [H,W]."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int):
+    def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int, background: np.ndarray, depth_channel: int):
         arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (means2d, conics, opacities, feats)]
         out_f, out_a, n_used = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size)
+        background = background.astype(out_f.dtype)
+        finish(out_f, out_a, background, depth_channel)
         ctx.arrs = arrs
         ctx.bins = bins
         ctx.size = (width, height)
         ctx.out = (out_a, n_used)
+        # a copy: the outputs are views of out_f that a caller may change in place
+        ctx.finish = (out_f[:, :, depth_channel].copy() if depth_channel >= 0 else np.zeros((0, 0), out_f.dtype), background, depth_channel)
         return torch.from_numpy(out_f), torch.from_numpy(out_a)
 
     @staticmethod
@@ -100,8 +106,9 @@ class _Composite(torch.autograd.Function):
         dt = ctx.arrs[3].dtype
         gf = np.ascontiguousarray(g_feat.numpy(), dtype=dt) if g_feat is not None else np.zeros(out_a.shape + (ctx.arrs[3].shape[1],), dt)
         ga = np.ascontiguousarray(g_alpha.numpy(), dtype=dt) if g_alpha is not None else np.zeros(out_a.shape, dt)
+        gf, ga = finish_backward(out_a, gf, ga, *ctx.finish)
         gm, gc, go, gff = composite_backward(*ctx.arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, out_a, n_used, gf, ga)
-        return torch.from_numpy(gm), torch.from_numpy(gc), torch.from_numpy(go), torch.from_numpy(gff), None, None, None
+        return torch.from_numpy(gm), torch.from_numpy(gc), torch.from_numpy(go), torch.from_numpy(gff), None, None, None, None, None
 
 
 def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, features):
@@ -282,21 +289,25 @@ def rasterization(
         proj, col, feats, bins = camera_inputs(scene, viewmats[ci], Ks[ci], width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled)
         if means.requires_grad and torch.is_grad_enabled():
             proj.means2d.retain_grad()
+        D = col.shape[-1]
+        # on CPU the kernel also lays the colours over the background and normalises the
+        # depth (``kernel.finish``): a few dozen torch ops fewer per render and backward
+        bg_fused = impl == "cpu" and backgrounds is not None and not (backgrounds.requires_grad and torch.is_grad_enabled())
         if impl == "cpu":
-            out_f, out_a = _Composite.apply(proj.means2d, proj.conics, scene.opacities, feats, bins, width, height)
+            bg = backgrounds[ci].detach().numpy() if bg_fused else np.zeros(0)
+            out_f, out_a = _Composite.apply(proj.means2d, proj.conics, scene.opacities, feats, bins, width, height, bg, D if render_depth else -1)
         else:
             out_f, out_a = composite_reference(proj.means2d, proj.conics, scene.opacities, feats, bins, width, height)
-        D = col.shape[-1]
         alpha = out_a[..., None]
         rgb = out_f[..., :D]
-        if backgrounds is not None:
+        if backgrounds is not None and not bg_fused:
             rgb = rgb + (1.0 - alpha) * backgrounds[ci]
         outs_c.append(rgb)
         outs_a.append(alpha)
         j = D
         if render_depth:
             acc = out_f[..., j : j + 1]
-            outs_d.append(torch.where(alpha > 1e-6, acc / alpha.clamp_min(1e-6), torch.zeros_like(acc)))
+            outs_d.append(acc if impl == "cpu" else torch.where(alpha > DEPTH_ALPHA_MIN, acc / alpha.clamp_min(DEPTH_ALPHA_MIN), torch.zeros_like(acc)))
             j += 1
         if render_normals:
             outs_n.append(out_f[..., j : j + 3])
@@ -308,10 +319,15 @@ def rasterization(
         meta["depths"].append(proj.depths)
 
     return RenderOutput(
-        colors=torch.stack(outs_c),
-        alphas=torch.stack(outs_a),
-        depths=torch.stack(outs_d) if render_depth else None,
-        normals=torch.stack(outs_n) if render_normals else None,
-        features=torch.stack(outs_f) if features is not None else None,
+        colors=_stack(outs_c),
+        alphas=_stack(outs_a),
+        depths=_stack(outs_d) if render_depth else None,
+        normals=_stack(outs_n) if render_normals else None,
+        features=_stack(outs_f) if features is not None else None,
         meta=meta,
     )
+
+
+def _stack(per_camera: list[Tensor]) -> Tensor:
+    """[C,...]; one camera's output as a view, not a copy."""
+    return per_camera[0][None] if len(per_camera) == 1 else torch.stack(per_camera)

@@ -1,7 +1,9 @@
 """Tile binning: which Gaussians touch which 16x16 tile, front to back.
 
 Not differentiable (integer bookkeeping). Deterministic: Gaussians are ordered by a
-stable sort on depth (ties broken by index), then bucketed per tile with a counting sort.
+stable sort on depth (ties broken by index; ``stable_argsort``, a radix sort: numpy's
+stable argsort took 3.6x its time at 5k Gaussians, BENCHMARKS.md), then bucketed per tile
+with a counting sort.
 """
 
 from __future__ import annotations
@@ -26,6 +28,48 @@ class TileBins:
     tiles_x: int
     tiles_y: int
     tile_size: int
+
+
+@numba.njit(cache=True)
+def stable_argsort(keys):
+    """The permutation ``np.argsort(keys, kind="stable")`` gives for float64 keys [N]:
+    ascending, equal keys (0.0 and -0.0 included) in index order, NaNs last. An LSD radix
+    sort over the keys' bits, 8 at a time, mapped so that unsigned order is float order;
+    a byte that all keys share (the exponent's, mostly) is skipped."""
+    n = keys.shape[0]
+    bits = (keys + 0.0).view(np.uint64)  # + 0.0: -0.0 becomes 0.0
+    u = np.empty(n, np.uint64)
+    top = np.uint64(1) << np.uint64(63)
+    for i in range(n):
+        b = bits[i]
+        if keys[i] != keys[i]:  # NaN: after everything, in index order
+            u[i] = ~np.uint64(0)
+        else:
+            u[i] = ~b if b & top else b | top
+    counts = np.zeros((8, 257), np.int64)  # per byte, histograms from one pass
+    for i in range(n):
+        b = u[i]
+        for byte in range(8):
+            counts[byte, ((b >> np.uint64(8 * byte)) & np.uint64(255)) + 1] += 1
+    order = np.arange(n)
+    u2 = np.empty(n, np.uint64)
+    order2 = np.empty(n, np.int64)
+    for byte in range(8):
+        c = counts[byte]
+        if c.max() == n:  # every key has this byte
+            continue
+        for d in range(256):
+            c[d + 1] += c[d]
+        sh = np.uint64(8 * byte)
+        for i in range(n):  # the keys travel with the indices: no gathers
+            b = u[i]
+            d = (b >> sh) & np.uint64(255)
+            u2[c[d]] = b
+            order2[c[d]] = order[i]
+            c[d] += 1
+        u, u2 = u2, u
+        order, order2 = order2, order
+    return order
 
 
 @numba.njit(cache=True)
@@ -78,7 +122,7 @@ def bin_gaussians(means2d: np.ndarray, depths: np.ndarray, radii: np.ndarray, wi
     """
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
-    order = np.argsort(depths, kind="stable").astype(np.int64)
+    order = stable_argsort(np.ascontiguousarray(depths, dtype=np.float64))
     offsets, ids = _bin(
         order,
         np.ascontiguousarray(means2d[:, 0], dtype=np.float64),

@@ -23,7 +23,7 @@ def _sign(e):
     return (e > 0.0) * 1.0 - (e < 0.0) * 1.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)  # fastmath: the sums vectorise (2.3x here, BENCHMARKS.md)
 def view_l1_value_grad(img, alpha, depth, rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth):
     """value = w_rgb mean_{pixels, channels} |img - target| + w_mask mean_pixels |alpha - mask|
     + w_depth mean_valid |depth - ref_depth|, and its gradients.

@@ -338,13 +338,6 @@ def finish_backward(out_alpha, g_feat, g_alpha, depth, background, depth_channel
 
 
 @numba.njit(cache=True, inline="always")
-def _add_row(buf, row, v):
-    """Sink of the gradient: buf[row] += v."""
-    for j in range(v.shape[0]):
-        buf[row, j] += v[j]
-
-
-@numba.njit(cache=True, inline="always")
 def _add_outer(buf, row, v):
     """Sink of the Fisher diagonal: buf[row] += the upper triangle of v v^T (row-major)."""
     i = 0

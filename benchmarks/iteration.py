@@ -1,13 +1,13 @@
 """What a training iteration costs outside the compositing kernels, one piece at a time.
 
-    python benchmarks/iteration.py [--gaussians 5000] [--size 128] [--rounds 8] [--json FILE]
+    python benchmarks/iteration.py [--gaussians 5000] [--size 128] [--rounds 8] [--variants NAME ...] [--json FILE]
 
 The episode's setting: a model of a few thousand Gaussians (SH degree 1) at 128^2 with
 every default loss term (masks and depth from the renders). Synthetic: Gaussians on a
 10 cm sphere (``tests/helpers.sphere_scene``), 16 views rendered from the ground truth
 at 0.8 m (the object covers ~10% of the image, as in an episode), training from its
 perturbed copy. Each variant replaces one piece of the CPU path by
-what it was before (torch's ops, always-parallel kernels, torch's per-op Adam); all
+what it was before (torch's ops, always-parallel kernels, torch.optim's fused Adam); all
 variants train the same trainer in alternating blocks of 50 iterations in one process,
 and the medians of ``--rounds`` blocks are reported with their ratio to the defaults.
 Threads: numba 2, torch 1 (``parallel.set_threads``); ``--torch-threads 2`` is the
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import importlib.util
 import json
 import math
@@ -55,10 +56,19 @@ def _variant(name: str, trainer):
         patch(projection_kernel, "MIN_PARALLEL_GAUSSIANS", 0)
         patch(sh_kernel, "MIN_PARALLEL_GAUSSIANS", 0)
         patch(losses, "MIN_PARALLEL_PIXELS", 0)
-    elif name == "torch's per-op Adam":
-        for group in trainer.opt.param_groups:
-            undo.append(lambda group=group, old=group["fused"]: group.update(fused=old))
-            group["fused"] = False
+    elif name == "torch's fused Adam":
+        ours = trainer.opt
+        theirs = torch.optim.Adam([{k: v for k, v in g.items() if k != "betas" and k != "eps"} for g in ours.param_groups], eps=ours.param_groups[0]["eps"], fused=True)
+        theirs.load_state_dict(copy.deepcopy(ours.state_dict()))
+        trainer.opt = theirs
+
+        def back():  # density control may have replaced the parameters meanwhile
+            for a, b in zip(ours.param_groups, theirs.param_groups):
+                a["params"] = list(b["params"])
+            ours.load_state_dict(theirs.state_dict())
+            trainer.opt = ours
+
+        undo.append(back)
     elif name == "torch on two threads":
         n = torch.get_num_threads()
         undo.append(lambda: torch.set_num_threads(n))
@@ -70,7 +80,7 @@ def _variant(name: str, trainer):
             fn()
 
 
-VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's per-op Adam", "torch on two threads")
+VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's fused Adam", "torch on two threads")
 
 
 def sphere_trainer(n_gaussians: int = 5000, size: int = 128):
@@ -96,8 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--block", type=int, default=50, help="iterations per timed block")
+    ap.add_argument("--variants", nargs="+", choices=VARIANTS[1:], default=list(VARIANTS[1:]), help="which variants to time against the defaults")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    variants = ("defaults", *args.variants)
     here = os.path.dirname(os.path.abspath(__file__))
     sys.path[:0] = [os.path.join(here, "..", "tests"), here]
     if importlib.util.find_spec("air_embodied") is None:  # a checkout without an install
@@ -107,9 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     eff = parallel.set_threads(2)
     tr = sphere_trainer(args.gaussians, args.size)
     tr.train(args.block)  # compilation, and the SH degree up to 1
-    times: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    times: dict[str, list[float]] = {v: [] for v in variants}
     for _ in range(args.rounds):
-        for name in VARIANTS:
+        for name in variants:
             with _variant(name, tr):
                 t0 = time.perf_counter()
                 tr.train(args.block)
@@ -117,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     base = statistics.median(times["defaults"])
     rec = {"size": args.size, "n_gaussians": args.gaussians, "block": args.block, "rounds": args.rounds, **eff, "ms_per_iteration": {}}
     print(f"{args.size}^2, {args.gaussians} Gaussians, SH degree 1, numba {eff['numba_threads']} / torch {eff['torch_threads']} threads; medians of {args.rounds} blocks of {args.block} iterations")
-    for name in VARIANTS:
+    for name in variants:
         m = statistics.median(times[name])
         rec["ms_per_iteration"][name] = m
         print(f"  {name:30s} {m:6.2f} ms/iteration  ({m / base:.2f}x the defaults)", flush=True)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .adam import Adam
 from .gaussians import Gaussians, rotmat_to_quat
 from .sh import eval_sh, num_sh_bases
 
@@ -88,7 +89,7 @@ def transform_moments(name: str, T, sh_degree: int, first: Tensor, second: Tenso
 
 
 @torch.no_grad()
-def transform_optimizer(opt: torch.optim.Optimizer, old: Gaussians, new: Gaussians, T, sh_degree: int) -> None:
+def transform_optimizer(opt: Adam, old: Gaussians, new: Gaussians, T, sh_degree: int) -> None:
     """Swap ``old``'s parameters for ``new``'s in ``opt`` (param groups named as
     ``PARAM_NAMES``), carrying Adam's state through the motion."""
     for group in opt.param_groups:

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
+from .adam import Adam
 from .gaussians import PARAM_NAMES, Gaussians
 from .losses import depth_normal_loss, flatten_loss, ssim, view_l1
 from .rasterize import Backend, rasterization
@@ -125,11 +126,7 @@ class Trainer:
 
     def _make_optimizer(self) -> None:
         lrs = self._lrs()
-        # fused: one compiled update per parameter instead of ~10 tensor ops (0.3 ms of an
-        # 8 ms iteration at 128^2 / 5k Gaussians; BENCHMARKS.md, "Training's own overhead")
-        self.opt = torch.optim.Adam(
-            [{"params": [getattr(self.g, k)], "lr": lrs[k], "name": k} for k in PARAM_NAMES], eps=1e-15, fused=True
-        )
+        self.opt = Adam([{"params": [getattr(self.g, k)], "lr": lrs[k], "name": k} for k in PARAM_NAMES], eps=1e-15)
 
     def _reset_stats(self) -> None:
         n = len(self.g)

@@ -7,7 +7,8 @@ every default loss term (masks and depth from the renders). Synthetic: Gaussians
 10 cm sphere (``tests/helpers.sphere_scene``), 16 views rendered from the ground truth
 at 0.8 m (the object covers ~10% of the image, as in an episode), training from its
 perturbed copy. Each variant replaces one piece of the CPU path by
-what it was before (torch's ops, always-parallel kernels, torch.optim's fused Adam); all
+what it was before (torch's ops, always-parallel kernels, torch.optim's fused Adam, the
+densification statistics gathered with density control off); all
 variants train the same trainer in alternating blocks of 50 iterations in one process,
 and the medians of ``--rounds`` blocks are reported with their ratio to the defaults.
 Threads: numba 2, torch 1 (``parallel.set_threads``); ``--torch-threads 2`` is the
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import dataclasses
 import importlib.util
 import json
 import math
@@ -69,6 +71,10 @@ def _variant(name: str, trainer):
             trainer.opt = ours
 
         undo.append(back)
+    elif name == "gradient statistics gathered":  # as before they were skipped with density control off
+        cfg = trainer.cfg
+        undo.append(lambda: setattr(trainer, "cfg", cfg))
+        trainer.cfg = dataclasses.replace(cfg, densify_every=10**9, opacity_reset_every=0)  # on, but no round within the run
     elif name == "torch on two threads":
         n = torch.get_num_threads()
         undo.append(lambda: torch.set_num_threads(n))
@@ -80,7 +86,7 @@ def _variant(name: str, trainer):
             fn()
 
 
-VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's fused Adam", "torch on two threads")
+VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's fused Adam", "gradient statistics gathered", "torch on two threads")
 
 
 def sphere_trainer(n_gaussians: int = 5000, size: int = 128):

@@ -299,6 +299,30 @@ def _brute_force_composite(means2d, conics, opacities, feats, ids, offsets, widt
     return out, alpha_out, used
 
 
+def test_the_kernel_s_exp_is_within_an_ulp_of_the_correctly_rounded_float32():
+    import numba
+    import numpy as np
+
+    from air_embodied.splat.kernel import EXP_S_MAX, _exp_neg
+
+    @numba.njit
+    def many(s):
+        out = np.empty(s.shape[0], np.float32)
+        for i in range(s.shape[0]):
+            out[i] = _exp_neg(s[i])
+        return out
+
+    # every sigma a hit can have: 0 <= sigma <= log(255) + 1e-3 (opacity <= 1)
+    s = np.linspace(0.0, 5.6, 400001).astype(np.float32)
+    got = many(s)
+    ref = np.exp(-s.astype(np.float64)).astype(np.float32)
+    ulps = np.abs(got.view(np.int32).astype(np.int64) - ref.view(np.int32).astype(np.int64))
+    assert ulps.max() <= 1 and (ulps == 0).mean() > 0.99
+    assert (np.diff(got) <= 0).all()  # monotone, as exp is
+    far = many(np.array([EXP_S_MAX, 50.0, 1e30], np.float32))  # beyond its range: exp(-EXP_S_MAX), never growing
+    assert far[0] == far[1] == far[2] and abs(far[0] - math.exp(-EXP_S_MAX)) <= 4 * np.spacing(far[0])  # 2 ulps at s = 8
+
+
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_footprint_culling_keeps_every_contribution(dtype):
     """The kernel visits only each Gaussian's footprint (its cutoff ellipse's bounding box,

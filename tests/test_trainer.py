@@ -54,6 +54,23 @@ def test_resume_continues_bit_exact(scene):
         assert torch.equal(v, getattr(b.gaussians, k)), k
 
 
+def test_gradient_statistics_are_gathered_only_while_density_control_can_use_them(scene):
+    gt, train, _ = scene
+    on = Trainer(perturbed(gt), TrainConfig(seed=4, densify_every=1000, densify_stop=6))
+    off = Trainer(perturbed(gt), TrainConfig(seed=4))
+    for tr in (on, off):
+        tr.add_views(train)
+        tr.train(4)
+    # with density control on, every Gaussian seen in the 4 views has a count and a mean
+    # screen-space gradient; off, none is gathered
+    assert on.grad_count.max() == 4 and (on.grad_accum[on.grad_count > 0] > 0).all()
+    assert not off.grad_count.any() and not off.grad_accum.any()
+    # past densify_stop nothing more is gathered (steps 7 and 8 could not densify)
+    count = on.grad_count.clone()
+    on.train(4)
+    assert (on.grad_count - count).max() == 2  # steps 5 and 6 gathered, 7 and 8 did not
+
+
 def test_views_can_be_added_to_a_trained_model(scene):
     gt, train, test = scene
     tr = Trainer(perturbed(gt), TrainConfig(seed=1))

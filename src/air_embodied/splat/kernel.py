@@ -21,7 +21,7 @@ of v over pixels (``composite_backward``), the Fisher diagonal the sum of v v^T
 (``composite_fisher``).
 
 Numerics (gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.999,
-o exp(-sigma)), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
+o exp(-sigma)) (exp in float32 by ``_exp_neg``, within an ulp), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
 Gaussian that would take its transmittance below 1e-4. Pixel centres are (px + 0.5,
 py + 0.5) in the features' precision.
 """
@@ -44,6 +44,25 @@ def _sigma_cutoff(opacity):
     if opacity <= 0.0:
         return -1.0
     return np.log(opacity / ALPHA_MIN) + 1e-3
+
+
+EXP_S_MAX = 8.0  # _exp_neg's range; a hit's sigma is at most log(255) + 1e-3 < 5.55
+
+
+@numba.njit(cache=True, inline="always")
+def _exp_neg(s):
+    """exp(-s) to float32's precision for 0 <= s <= EXP_S_MAX (larger s is taken as
+    EXP_S_MAX), as float64 arithmetic only, so that a loop of it vectorises: numba's exp
+    is a libm call per element, the costliest step per (pixel, Gaussian) pair. exp(-s) =
+    exp(-s/16)^16, the inner one by its Taylor polynomial of degree 8 (error < 1e-9 at
+    s/16 <= 0.5). Rounded to float32 it is within 1 ulp of the correctly rounded value on
+    [0, 5.6] (tested), which numpy's float32 exp is not (2 ulps); 2 ulps at s = 8."""
+    t = min(np.float64(s), EXP_S_MAX) * 0.0625
+    e = 1.0 + t * (-1.0 + t * (0.5 + t * (-1.0 / 6.0 + t * (1.0 / 24.0 + t * (-1.0 / 120.0 + t * (1.0 / 720.0 + t * (-1.0 / 5040.0 + t * (1.0 / 40320.0))))))))
+    e = e * e
+    e = e * e
+    e = e * e
+    return e * e
 
 
 @numba.njit(cache=True)
@@ -164,8 +183,10 @@ def _centres(x0, y0, tile, dtype):
 @numba.njit(cache=True, inline="always")
 def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, lim, k, hit, sg, m):
     """The pixels p = j * tile + i of a Gaussian's clipped footprint box (i0..i1, j0..j1)
-    with lim[p] > k and 0 <= sigma <= s_cut, in row-major order: p into hit, sigma into sg,
-    from entry m on; returns the new end.
+    with lim[p] > k and 0 <= sigma <= s_cut, in row-major order: p into hit and the
+    Gaussian's falloff there, exp(-sigma), into sg, from entry m on; returns the new end.
+    The falloffs are taken in a pass of their own over the hits, which vectorises in
+    float32 (``_exp_neg``).
 
     For an ellipse that fills less than about half its box (b^2 > a c / 2: a needle
     across the axes; it fills pi/4 sqrt(1 - b^2 / (a c)) of it), only the span of each row
@@ -180,6 +201,7 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     b64 = np.float64(b)
     det = a64 * np.float64(c) - b64 * b64
     spans = a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)  # positive definite, as _footprints decides, and a needle
+    m0 = m
     for j in range(j0, j1 + 1):
         dy = my - cy[j]
         lo = i0
@@ -200,6 +222,13 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
             hit[m] = p
             sg[m] = sigma
             m += (sigma >= 0.0) & (sigma <= s_cut) & (lim[p] > k)
+    fall = sg[m0:m]  # indices from 0: without a possible negative index the loop vectorises
+    if sg.itemsize == 4:
+        for h in range(fall.shape[0]):
+            fall[h] = _exp_neg(fall[h])
+    else:  # float64 features: libm's exp, to float64's precision
+        for h in range(fall.shape[0]):
+            fall[h] = np.exp(-fall[h])
     return m
 
 
@@ -236,7 +265,7 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
         m = _footprint_hits(means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], cut[g], i0, i1, j0, j1, cx, cy, x0, tile, live, 0, hit, sg, 0)
         for h in range(m):
             p = hit[h]
-            alpha = min(ALPHA_MAX, o * np.exp(-sg[h]))
+            alpha = min(ALPHA_MAX, o * sg[h])
             if alpha < ALPHA_MIN:
                 continue
             next_T = T[p] * (1.0 - alpha)
@@ -419,7 +448,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
         vf[:] = 0.0
         for h in range(m):
             p = hit[h]
-            G = np.exp(-sg[h])
+            G = sg[h]
             raw = o * G
             alpha = min(ALPHA_MAX, raw)
             if alpha < ALPHA_MIN:

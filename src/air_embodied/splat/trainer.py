@@ -209,6 +209,12 @@ class Trainer:
 
     # ---------------------------------------------------------------- density control
     def _accumulate_grad_stats(self, out, W: int, H: int) -> None:
+        """The per-Gaussian mean screen-space gradient that density control reads; only
+        while a later step can still densify (with ``densify_every`` 0, the default, these
+        statistics stay zero and the ops are skipped)."""
+        c = self.cfg
+        if c.densify_every <= 0 or (c.densify_stop is not None and self.step >= c.densify_stop):
+            return
         m2d = out.meta["means2d"][0]
         if m2d.grad is None:
             return
@@ -231,7 +237,9 @@ class Trainer:
     @torch.no_grad()
     def densify_and_prune(self) -> dict[str, int]:
         """3DGS adaptive density control: clone small / split large high-gradient Gaussians,
-        prune transparent and oversized ones, never exceeding ``max_gaussians``."""
+        prune transparent and oversized ones, never exceeding ``max_gaussians``. The
+        gradients are those gathered since the last round, only while ``densify_every`` > 0
+        (``_accumulate_grad_stats``): called with density control off, it only prunes."""
         c = self.cfg
         g = self.g
         n = len(g)

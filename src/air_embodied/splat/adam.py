@@ -31,7 +31,7 @@ _UNSUPPORTED = {"weight_decay": 0.0, "amsgrad": False, "maximize": False}
 @numba.njit(cache=True)
 def _update(p, g, m, v, step_size, bc2_sqrt, beta1, beta2, eps):
     """In place, one Adam step of the flat arrays p, m, v [n] with gradient g [n] (one
-    dtype); the scalars in that dtype, as torch's fused CPU kernel takes them."""
+    dtype), the update's scalars rounded to that dtype so that the loop vectorises."""
     dt = p.dtype
     one_b1 = dt.type(1.0 - beta1)
     b2 = dt.type(beta2)

@@ -21,9 +21,10 @@ of v over pixels (``composite_backward``), the Fisher diagonal the sum of v v^T
 (``composite_fisher``).
 
 Numerics (gsplat): sigma = 0.5(a dx^2 + c dy^2) + b dx dy, alpha = min(0.999,
-o exp(-sigma)) (exp in float32 by ``_exp_neg``, within an ulp), Gaussians with alpha < 1/255 are skipped, and a pixel stops before the
-Gaussian that would take its transmittance below 1e-4. Pixel centres are (px + 0.5,
-py + 0.5) in the features' precision.
+o exp(-sigma)) (the exp in float32 by ``_exp_neg``, within an ulp), Gaussians with
+alpha < 1/255 are skipped, and a pixel stops before the Gaussian that would take its
+transmittance below 1e-4. Pixel centres are (px + 0.5, py + 0.5) in the features'
+precision.
 """
 
 from __future__ import annotations

@@ -65,25 +65,15 @@ def _sphere_step():
     return lambda: tr.train(1)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--against", required=True, help="the other tree's src folder (e.g. from `git archive`)")
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--rounds", type=int, default=6)
-    ap.add_argument("--scene", choices=["raster", "sphere"], default="raster")
-    args = ap.parse_args(argv)
-    other = os.path.join(args.against, "air_embodied", "splat", "kernel.py")
-    if not os.path.isfile(other):
-        ap.error(f"--against: no air_embodied/splat/kernel.py under {args.against}")
-
+def capture(scene: str):
+    """(forward args, backward args, step): the arguments the CPU backend hands to
+    ``composite_forward`` and ``composite_backward`` in one step of ``scene`` (``raster`` or
+    ``sphere``, as the module docstring says), and the step as a callable."""
     sys.path.insert(0, HERE)
     import raster
 
     from air_embodied.splat import rasterize as R
 
-    from air_embodied.splat import kernel as mine
-
-    theirs = _load_copy(other, "kernel_other")
     captured = {}
     fwd0, bwd0 = R.composite_forward, R.composite_backward
 
@@ -95,11 +85,33 @@ def main(argv: list[str] | None = None) -> int:
         captured["b"] = a
         return bwd0(*a)
 
+    step = raster._fwd_bwd("cpu", 128, 128, 20000, "cpu") if scene == "raster" else _sphere_step()
     R.composite_forward, R.composite_backward = grab_f, grab_b
-    step = raster._fwd_bwd("cpu", 128, 128, 20000, "cpu") if args.scene == "raster" else _sphere_step()
-    step()
-    R.composite_forward, R.composite_backward = fwd0, bwd0
-    f, b = captured["f"], captured["b"]
+    try:
+        step()
+    finally:
+        R.composite_forward, R.composite_backward = fwd0, bwd0
+    return captured["f"], captured["b"], step
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--against", required=True, help="the other tree's src folder (e.g. from `git archive`)")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--scene", choices=["raster", "sphere"], default="raster")
+    args = ap.parse_args(argv)
+    other = os.path.join(args.against, "air_embodied", "splat", "kernel.py")
+    if not os.path.isfile(other):
+        ap.error(f"--against: no air_embodied/splat/kernel.py under {args.against}")
+
+    from air_embodied.splat import rasterize as R
+
+    from air_embodied.splat import kernel as mine
+
+    theirs = _load_copy(other, "kernel_other")
+    fwd0, bwd0 = R.composite_forward, R.composite_backward
+    f, b, step = capture(args.scene)
     out_m, out_t = mine.composite_forward(*f), theirs.composite_forward(*f)
     g_m, g_t = mine.composite_backward(*b), theirs.composite_backward(*b)
     rel = lambda x, y: float(np.abs(x.astype(np.float64) - y).max() / max(np.abs(y).max(), 1e-30))

@@ -4,6 +4,7 @@ quiet machine and beside one busy process.
 
     python benchmarks/threads.py [--runs 15] [--layers omp workqueue] [--json FILE]
     python benchmarks/threads.py --chunks [--size 128 --gaussians 20000]
+    python benchmarks/threads.py --halves [--rounds 8]
 
 Waiting settings: OpenMP's default (threads spin a while before sleeping),
 ``OMP_WAIT_POLICY=PASSIVE`` (they sleep at once) and ``GOMP_SPINCOUNT=N`` (spin N times).
@@ -11,6 +12,7 @@ Waiting settings: OpenMP's default (threads spin a while before sleeping),
 ``--chunks``: in one process, 1 and 2 threads with static tiles (numba's default) and
 with dynamic chunks of 1, 2 and 4 tiles (``numba.set_parallel_chunksize``), interleaved
 over 3 rounds of 8 calls; the ratio 1 thread / 2 threads is the parallel efficiency.
+``--halves``: why two threads buy what they do (``halves``).
 
 Every setting of the main table runs in a fresh process (a threading layer is fixed at the first parallel
 call); the busy process is a pure-Python loop started before and killed after each
@@ -79,15 +81,80 @@ def chunks(size: int, n: int) -> list[dict]:
     return recs
 
 
+def halves(rounds: int) -> list[dict]:
+    """What each of two threads does in the forward kernel, alone and side by side: on
+    iteration.py's sphere (an episode's sizes; ``kernels.capture``), the tiles in the two
+    groups the kernel gives two threads (``kernel._balanced_bins``), each group timed on one
+    thread by itself, then the whole kernel on one thread and on two, alternating (medians
+    of 7 calls per round). With two threads the kernel takes about as long as its slower
+    group then runs; the ratio of that to the group alone says whether a thread runs
+    slower beside the other than by itself."""
+    import statistics
+    import time
+
+    import numba
+    import numpy as np
+
+    sys.path[:0] = [os.path.join(HERE, "..", "tests"), HERE]
+    from kernels import capture
+
+    from air_embodied import parallel
+    from air_embodied.splat import kernel
+
+    @numba.njit
+    def group(tiles, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
+        cut, box = kernel._footprints(means2d, conics, opacities, width, height)
+        out_feat = np.zeros((height, width, feats.shape[1]), feats.dtype)
+        out_alpha = np.zeros((height, width), feats.dtype)
+        n_used = np.zeros((height, width), np.int32)
+        for t in tiles:
+            kernel._forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used)
+        return out_alpha
+
+    f, _, _ = capture("sphere")
+    offsets = f[4]
+    tiles, off = kernel._balanced_bins(offsets[1:] - offsets[:-1], 2)
+    parts = [tiles[off[i]:off[i + 1]] for i in range(2)]
+
+    def ms(fn):
+        fn()
+        ts = []
+        for _ in range(7):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return 1e3 * statistics.median(ts)
+
+    recs = []
+    for r in range(rounds):
+        parallel.set_threads(1)
+        alone = [ms(lambda p=p: group(p, *f)) for p in parts]
+        one = ms(lambda: kernel.composite_forward(*f))
+        parallel.set_threads(2)
+        two = ms(lambda: kernel.composite_forward(*f))
+        recs.append({"group_alone_ms": alone, "one_thread_ms": one, "two_threads_ms": two})
+        print(f"round {r}: groups alone {alone[0]:.2f} / {alone[1]:.2f} ms; kernel on 1 thread {one:.2f} ms, on 2 {two:.2f} ms "
+              f"({one / two:.2f}x; 2 threads / slower group alone {two / max(alone):.2f})", flush=True)
+    return recs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=15)
     ap.add_argument("--chunks", action="store_true", help="static tiles against dynamic chunks, 1 and 2 threads, in one process")
+    ap.add_argument("--halves", action="store_true", help="each thread's group of tiles in the forward kernel, alone and side by side (episode sizes)")
+    ap.add_argument("--rounds", type=int, default=8, help="--halves: rounds")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--gaussians", type=int, default=20000)
     ap.add_argument("--layers", nargs="+", default=["omp", "workqueue"])
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    if args.halves:
+        recs = halves(args.rounds)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(recs, f, indent=1)
+        return 0
     if args.chunks:
         sys.path.insert(0, HERE)
         recs = chunks(args.size, args.gaussians)

@@ -89,14 +89,11 @@ def halves(rounds: int) -> list[dict]:
     of 7 calls per round). With two threads the kernel takes about as long as its slower
     group then runs; the ratio of that to the group alone says whether a thread runs
     slower beside the other than by itself."""
-    import statistics
-    import time
-
     import numba
     import numpy as np
 
     sys.path[:0] = [os.path.join(HERE, "..", "tests"), HERE]
-    from kernels import capture
+    from kernels import _blocks, capture
 
     from air_embodied import parallel
     from air_embodied.splat import kernel
@@ -116,22 +113,13 @@ def halves(rounds: int) -> list[dict]:
     tiles, off = kernel._balanced_bins(offsets[1:] - offsets[:-1], 2)
     parts = [tiles[off[i]:off[i + 1]] for i in range(2)]
 
-    def ms(fn):
-        fn()
-        ts = []
-        for _ in range(7):
-            t0 = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t0)
-        return 1e3 * statistics.median(ts)
-
     recs = []
     for r in range(rounds):
         parallel.set_threads(1)
-        alone = [ms(lambda p=p: group(p, *f)) for p in parts]
-        one = ms(lambda: kernel.composite_forward(*f))
+        t = _blocks({"a": lambda: group(parts[0], *f), "b": lambda: group(parts[1], *f), "one": lambda: kernel.composite_forward(*f)}, 1, 7)
+        alone, one = [1e3 * t["a"], 1e3 * t["b"]], 1e3 * t["one"]
         parallel.set_threads(2)
-        two = ms(lambda: kernel.composite_forward(*f))
+        two = 1e3 * _blocks({"two": lambda: kernel.composite_forward(*f)}, 1, 7)["two"]
         recs.append({"group_alone_ms": alone, "one_thread_ms": one, "two_threads_ms": two})
         print(f"round {r}: groups alone {alone[0]:.2f} / {alone[1]:.2f} ms; kernel on 1 thread {one:.2f} ms, on 2 {two:.2f} ms "
               f"({one / two:.2f}x; 2 threads / slower group alone {two / max(alone):.2f})", flush=True)

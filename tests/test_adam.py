@@ -3,6 +3,7 @@ dict, and the reason it exists: training never imports torch._dynamo."""
 
 from __future__ import annotations
 
+import copy
 import os
 import subprocess
 import sys
@@ -81,8 +82,6 @@ def test_adam_state_dict_resumes_exactly_and_loads_torch_s():
     saved_p = [p.detach().clone() for p in a]
     saved = oa.state_dict()
     assert sorted(saved["state"]) == [0, 1, 2] and saved["param_groups"][1]["params"] == [1]
-    import copy
-
     saved = copy.deepcopy(saved)
     _steps(oa, a, 8, seed=4)
     b = [p.clone().requires_grad_(True) for p in saved_p]

@@ -208,12 +208,16 @@ class Trainer:
         return stats
 
     # ---------------------------------------------------------------- density control
+    def _density_over(self, s: int) -> bool:
+        """Whether density control is off, or over, at step s."""
+        c = self.cfg
+        return c.densify_every <= 0 or (c.densify_stop is not None and s > c.densify_stop)
+
     def _accumulate_grad_stats(self, out, W: int, H: int) -> None:
         """The per-Gaussian mean screen-space gradient that density control reads; only
         while a later step can still densify (with ``densify_every`` 0, the default, these
         statistics stay zero and the ops are skipped)."""
-        c = self.cfg
-        if c.densify_every <= 0 or (c.densify_stop is not None and self.step >= c.densify_stop):
+        if self._density_over(self.step + 1):  # the step this iteration completes
             return
         m2d = out.meta["means2d"][0]
         if m2d.grad is None:
@@ -226,7 +230,7 @@ class Trainer:
     def _density_control(self) -> None:
         c = self.cfg
         s = self.step
-        if c.densify_every <= 0 or s < c.densify_start or (c.densify_stop is not None and s > c.densify_stop):
+        if self._density_over(s) or s < c.densify_start:
             return
         if s % c.densify_every == 0:
             self.densify_and_prune()

@@ -17,7 +17,7 @@ from air_embodied.agent.mapping import build_map
 from air_embodied.agent.planner import AirNoLoopPlanner
 from air_embodied.agent.reasoner import RuleReasoner, Situation
 from air_embodied.agent.schema import Understanding
-from air_embodied.agent.viewpoints import synthesize_views, w_density, w_kappa
+from air_embodied.agent.viewpoints import option_set, synthesize_views, w_density, w_kappa
 from air_embodied.agent.voxelmap import VoxelMap
 from air_embodied.geometry import axis_angle, look_at, make_pose, pose_error
 from air_embodied.perception import RGBD, estimate_from_points
@@ -241,6 +241,32 @@ def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
     assert not vps and "no reachable viewpoint toward low" in notes[0]
 
 
+
+def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
+    """IK can find a free configuration for a view whose every path collides; asked again
+    from the same joints it fails again. A blocked position is not an option; the next
+    best is picked, and with every option blocked none is."""
+    from air_embodied.agent.mapping import MapState
+
+    c = np.zeros(3)
+    vm = VoxelMap.around(c, 0.4, 0.05)
+    vm.attrs["omega"] = np.exp(3.0 * vm.centers()[:, 0]).reshape(vm.shape).astype(np.float32)
+    state = MapState(vm, c, 0.05, np.zeros((0, 3)), np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, bool), [], np.array([0.0, 0.0, -1.0]))
+    u = np.array([1.0, 0.0, 0.0])
+    cfg = ViewConfig(cone_wide_deg=())
+
+    def pick(blocked):
+        return synthesize_views(state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), lambda p: np.ones(len(p)), -1.0, cfg, (0.2, 0.4), blocked)
+
+    first, _ = pick(None)
+    p0 = first[0].c2w[:3, 3]
+    again, _ = pick(p0[None] + 1e-4)  # within 1 mm of it: the same view
+    assert np.linalg.norm(again[0].c2w[:3, 3] - p0) > 0.01
+    opts = vm.centers()[option_set(vm.centers(), c, u, cfg.cone_deg, 0.2, 0.4) & (vm.centers()[:, 2] > -1.0 + cfg.min_camera_z)]
+    none, notes = pick(opts)
+    assert not none and "no reachable viewpoint" in notes[0]
+
+
 def test_the_closed_loop_cuts_a_2cm_3deg_camera_error_within_two_moves(world):
     from air_embodied.world import SimWorld, WorldConfig
 
@@ -316,11 +342,12 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert [mv["outcome"] for mv in m["manipulations"]] == ["toppled"]
     assert m["registration_error_mm"] < 3 and m["n_views"] == 16
     assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
-    # the test views below the object's centre (seed 0: +0.31 dB; seeds 0-4 at this profile
-    # and budget: +0.20 [-0.13, +0.52], at 12 views -0.06 [-0.27, +0.15]: BENCHMARKS.md) and
-    # those from under it, the only ones that see the face it stood on (+0.88 [+0.64, +1.11])
-    assert m["psnr_below"] > u["psnr_below"], (m["psnr_below"], u["psnr_below"])
+    # from under it, the only views that see the face it stood on, the agent is ahead (seeds
+    # 0-4 at this profile and budget: +0.88 dB [+0.64, +1.11], BENCHMARKS.md); over all the
+    # views below the object's centre it is level with Uniform (+0.20 [-0.13, +0.52]; at
+    # 12 views -0.06 [-0.27, +0.15]), so one seed may fall either side: not far behind
     assert m["psnr_bottom"] > u["psnr_bottom"], (m["psnr_bottom"], u["psnr_bottom"])
+    assert m["psnr_below"] > u["psnr_below"] - 0.3, (m["psnr_below"], u["psnr_below"])
     log = [json.loads(line) for line in (tmp_path / "air/agent/log.jsonl").read_text().splitlines()]
     decisions = [r for r in log if r["event"] == "decision"]
     assert any(r["understanding"]["decision"] == "manipulation" for r in decisions)

@@ -204,6 +204,29 @@ def test_view_validation_messages():
         View(rgb=torch.zeros(4, 4), c2w=torch.eye(4), K=torch.eye(3))
     with pytest.raises(ValueError, match="depth must be"):
         View(rgb=torch.zeros(4, 4, 3), c2w=torch.eye(4), K=torch.eye(3), depth=torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="View.c2w rotation is not a proper rotation"):
+        View(rgb=torch.zeros(4, 4, 3), c2w=torch.diag(torch.tensor([2.0, 2.0, 2.0, 1.0])), K=torch.eye(3))
+    skewed = torch.eye(4)
+    skewed[3, 0] = 0.5
+    with pytest.raises(ValueError, match="View.c2w last row"):
+        View(rgb=torch.zeros(4, 4, 3), c2w=skewed, K=torch.eye(3))
     tr = Trainer(sphere_scene(10))
     with pytest.raises(RuntimeError, match="no views"):
         tr.train(1)
+
+
+def test_camera_centre_against_the_general_inverse():
+    from air_embodied.splat.projection import camera_centre
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(5, 4, generator=g, dtype=torch.float64), dim=-1)
+    w, x, y, z = q.unbind(-1)
+    R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).view(5, 3, 3)
+    c2w = torch.eye(4, dtype=torch.float64).repeat(5, 1, 1)
+    c2w[:, :3, :3] = R
+    c2w[:, :3, 3] = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    viewmats = torch.linalg.inv(c2w)
+    assert torch.allclose(camera_centre(viewmats), c2w[:, :3, 3], atol=1e-12)  # a viewmat's centre is its c2w's translation
+    assert torch.allclose(camera_centre(viewmats[0]), c2w[0, :3, 3], atol=1e-12)  # unbatched
+    viewmats.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: camera_centre(v).square().sum(), (viewmats,))

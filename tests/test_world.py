@@ -402,8 +402,10 @@ def test_an_arm_resting_on_the_table_can_still_leave(world):
         assert world.move_camera(poses[0]).success
         held = world.d.ctrl[world.arm_act].copy()
         q = world.joints()
-        touch = next(d for d in np.linspace(0.05, 1.0, 96) if "table" in (world._collides(q + d * np.eye(6)[1]) or ""))
-        sag = q + (touch + 0.15) * np.eye(6)[1]  # into the table by more than a path step
+        # the first turn of the shoulder or elbow that touches the table (which one depends
+        # on the configuration the arm came to), then further in by more than a path step
+        touch, step = next((d, s * np.eye(6)[j]) for j in (1, 2) for s in (1.0, -1.0) for d in np.linspace(0.05, 1.0, 96) if "table" in (world._collides(q + d * s * np.eye(6)[j]) or ""))
+        sag = q + (touch + 0.15) * step
         world.d.qpos[world.arm_q] = sag  # as if it had sagged onto the table; the servos still hold `held`
         world.d.qvel[:] = 0
         mujoco.mj_forward(world.m, world.d)

@@ -88,6 +88,8 @@ def check_rigid(T, name: str = "pose") -> str | None:
     R = T[:3, :3]
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
         return f"{name} rotation is not a proper rotation matrix"
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        return f"{name} last row must be 0 0 0 1, got {T[3].tolist()}"
     return None
 
 

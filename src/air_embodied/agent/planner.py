@@ -32,7 +32,7 @@ from .schema import Understanding
 from .tools import Toolbox
 from .viewpoints import synthesize_views
 
-_STATE = ("queue", "pending", "failed", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
+_STATE = ("queue", "pending", "failed", "blocked", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
 
 
 def _view_positions(ctx: PlanContext) -> np.ndarray:
@@ -54,6 +54,9 @@ class AirPlanner(Planner):
         self.queue: list[dict] = []  # planned views: c2w (object frame), target, terms
         self.pending = None  # (position, views then, manipulations then) of the last view handed out
         self.failed: list[np.ndarray] = []  # positions of views that could not be executed
+        # those of them that failed since the arm last moved ((views, manipulations) then):
+        # asked again from the same joints they fail again, so they are not options
+        self.blocked: tuple[tuple[int, int], list[np.ndarray]] = ((-1, -1), [])
         self.records: list[dict] = []
         self.exposed: dict | None = None
         self.supplement_left = 0
@@ -71,8 +74,12 @@ class AirPlanner(Planner):
     # ------------------------------------------------------------------ select
     def select(self, ctx: PlanContext, k: int = 1) -> list:
         n = len(ctx.trainer.views)
-        if self.pending is not None and (n, ctx.manipulations_done) == tuple(self.pending[1:]):
+        here = (n, ctx.manipulations_done)
+        if tuple(self.blocked[0]) != here:
+            self.blocked = (here, [])
+        if self.pending is not None and here == tuple(self.pending[1:]):
             self.failed.append(np.asarray(self.pending[0]))
+            self.blocked = (here, self.blocked[1] + [np.asarray(self.pending[0])])
         self.pending = None
         if ctx.manipulations_done > self.seen_manips:
             self._manipulated(ctx)
@@ -193,7 +200,8 @@ class AirPlanner(Planner):
         vc = replace(self.cfg.views, kappa_m=c.min_spacing_m)
         n = min(c.n_views, ctx.budget_left)
         targets = [(t.region, np.asarray(t.direction)) for t in und.targets]
-        vps, notes = synthesize_views(state, targets, n, c.distance_m, self._taken(ctx), ctx.T_world_object, ctx.joint_distance, ctx.table_z, vc, (self.cfg.map.r_min, self.cfg.map.r_max))
+        blocked = np.stack(self.blocked[1]) if self.blocked[1] else np.zeros((0, 3))
+        vps, notes = synthesize_views(state, targets, n, c.distance_m, self._taken(ctx), ctx.T_world_object, ctx.joint_distance, ctx.table_z, vc, (self.cfg.map.r_min, self.cfg.map.r_max), blocked)
         self.queue = [{"c2w": v.c2w, "target": v.target, "terms": v.terms} for v in vps]
         if self.exposed is not None and any(t.region == self.exposed["name"] for t in und.targets):
             self.supplement_left = max(0, self.supplement_left - len(vps))

@@ -65,10 +65,14 @@ class Viewpoint:
 def synthesize_views(
     state: MapState, targets: list[tuple[str, np.ndarray]], n_views: int, distance: float, taken: np.ndarray, T_world_object: np.ndarray,
     joint_distance: Callable[[np.ndarray], np.ndarray] | None, table_z: float, cfg: ViewConfig, r_band: tuple[float, float],
+    blocked: np.ndarray | None = None,
 ) -> tuple[list[Viewpoint], list[str]]:
     """Up to ``n_views`` viewpoints for ``targets`` [(name, unit direction)] taken in turn.
 
     taken [T,3]: camera positions already used, planned or failed (object frame).
+    blocked [B,3]: camera positions (object frame) the motion planner turned down from
+    the arm's current joints; a voxel within 1 mm of one is not an option (IK can find a
+    configuration for a view whose every path collides: asked again, it would fail again).
     Returns the viewpoints and notes on targets that got none.
     """
     centers = state.map.centers()
@@ -79,6 +83,8 @@ def synthesize_views(
     kappa_p = np.linalg.norm(centers - state.center, axis=1)
     wk = w_kappa(kappa_p, distance, cfg.lambda_kappa)
     taken = np.asarray(taken, float).reshape(-1, 3)
+    if blocked is not None and len(blocked):
+        above &= np.linalg.norm(centers[:, None] - np.asarray(blocked, float).reshape(1, -1, 3), axis=2).min(1) > 1e-3
     out: list[Viewpoint] = []
     notes: list[str] = []
     zetas: dict[int, float] = {}  # voxel -> zeta: the joints do not move within one call

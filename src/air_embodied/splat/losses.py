@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -14,7 +15,10 @@ from .ssim_kernel import C1, C2, ssim_value_grad
 from .threads import MIN_PARALLEL_PIXELS, serial_below
 
 
+@functools.lru_cache(maxsize=16)
 def _gauss_1d(size: int, sigma: float, dtype, device) -> Tensor:
+    """The normalised 1D Gaussian window [size] (kept: every SSIM call asks for it; the
+    callers only read it)."""
     x = torch.arange(size, dtype=dtype, device=device) - size // 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
     return g / g.sum()

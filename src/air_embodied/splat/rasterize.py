@@ -26,7 +26,7 @@ from torch import Tensor
 
 from .binning import TileBins, bin_gaussians
 from .kernel import DEPTH_ALPHA_MIN, composite_backward, composite_forward, finish, finish_backward
-from .projection import Projected, project, quat_to_rotmat
+from .projection import Projected, camera_centre, project, quat_to_rotmat
 from .projection_kernel import project_compiled
 from .projection_kernel import quat_to_rotmat as quat_to_rotmat_compiled
 from .reference import composite_reference
@@ -203,7 +203,7 @@ def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_p
     if s.sh_degree is None:
         col = s.colors if s.colors.ndim == 2 else s.colors[ci]
     else:
-        campos = torch.linalg.inv(viewmat)[:3, 3]
+        campos = camera_centre(viewmat)
         sh = eval_sh_compiled if compiled else eval_sh
         col = torch.clamp_min(sh(s.sh_degree, s.colors, s.means - campos) + 0.5, 0.0)
     if not s.all_finite:
@@ -254,7 +254,8 @@ def rasterization(
         colors: [N,D] or [C,N,D] per-Gaussian colours (any D) when ``sh_degree`` is None;
             otherwise [N,K,D] SH coefficients, evaluated per camera and mapped to
             ``max(sh + 0.5, 0)`` as 3DGS does.
-        viewmats: [C,4,4] world-to-camera (OpenCV: x right, y down, z forward).
+        viewmats: [C,4,4] rigid world-to-camera transforms (OpenCV: x right, y down, z
+            forward; the SH view directions take the camera centre as -R^T t).
         Ks: [C,3,3] pinhole intrinsics, pixel centres at (u+0.5, v+0.5).
         width, height: image size in pixels, > 0.
         near_plane, far_plane: Gaussians with camera z outside (near, far) are culled.

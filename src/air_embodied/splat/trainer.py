@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
+from ..geometry import check_rigid
 from .adam import Adam
 from .gaussians import PARAM_NAMES, Gaussians
 from .losses import depth_normal_loss, flatten_loss, ssim, view_l1
@@ -49,6 +50,9 @@ class View:
                 raise ValueError(f"View.{name} must be [H,W]=[{H},{W}] like rgb, got {tuple(t.shape)}")
         if not torch.isfinite(self.c2w).all():
             raise ValueError("View.c2w contains NaN or inf")
+        err = check_rigid(self.c2w.detach().cpu().numpy(), "View.c2w")
+        if err:
+            raise ValueError(f"{err}: a view's pose is a rigid camera-to-world transform (OpenCV)")
 
 
 @dataclass
@@ -148,7 +152,8 @@ class Trainer:
         return math.exp((1 - t) * math.log(c.lr_means * self.scene_scale) + t * math.log(c.lr_means_final * self.scene_scale))
 
     def render(self, c2w: Tensor, K: Tensor, width: int, height: int, *, depth: bool = True, normals: bool = False, features: Tensor | None = None, sh_degree: int | None = None):
-        """Render the current model from one camera (returns ``RenderOutput``)."""
+        """Render the current model from one camera (returns ``RenderOutput``); c2w [4,4]
+        is a rigid camera-to-world pose (OpenCV), as ``View`` checks."""
         a = self.g.activated()
         dt = a["means"].dtype
         viewmat = torch.linalg.inv(c2w.to(torch.float64)).to(dt)[None]

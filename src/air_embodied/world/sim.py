@@ -309,26 +309,36 @@ class SimWorld:
                 return hit
         return None
 
-    def _solutions(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None, seed_current: bool = True) -> tuple[list[np.ndarray], Failure | None, str]:
+    def _solutions(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None, seed_current: bool = True, nearest: bool = False) -> tuple[list[np.ndarray], Failure | None, str]:
         """Collision-free IK solutions for a flange pose (closest to ``q_from`` first), or
         why there are none. The restarts are seeded by the pose (``rng`` overrides): a
         query with fewer restarts and without the descent from the current joints
         (``seed_current=False``, as ``reachable`` asks) tries a subset of the starts a
         full query tries, so what ``reachable`` finds, ``move_camera`` finds too, from
-        wherever the arm is then."""
+        wherever the arm is then (with the closed form both see every solution).
+        ``nearest``: only the collision-free solution nearest ``q_from`` (L2), checking
+        the candidates nearest first and stopping at the first free one."""
         shoulder = self.d.xpos[self.m.body("shoulder_link").id]
         if np.linalg.norm(T_site[:3, 3] - shoulder) > REACH:
             return [], Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
         if rng is None:
             rng = _request_rng(T_site)
-        sols, ep, er = self.ik.solve_all(T_site, q_from, self.d.qpos, rng, extra_seeds=[HOME_Q], restarts=restarts, seed_current=seed_current)
+        # a planning query (not from the current joints) keeps to the branches of the arm's
+        # joints and of home, as descents from those starts do: a configuration on another
+        # branch is often free while every path to it, through the table, is not
+        branches_of = None if seed_current else [q_from, HOME_Q]
+        sols, ep, er = self.ik.solve_all(T_site, q_from, self.d.qpos, rng, extra_seeds=[HOME_Q], restarts=restarts, seed_current=seed_current, branches_of=branches_of)
         if not sols:
             return [], Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
+        if nearest:
+            sols = sorted(sols, key=lambda q: float(np.linalg.norm(q - q_from)))
         free, hit = [], None
         for q in sols:
             h = self._collides(q, ignore_object)
             if h is None:
                 free.append(q)
+                if nearest:
+                    break
             hit = hit or h
         if not free:
             return [], Failure.COLLISION, f"target configuration collides: {hit}"
@@ -356,9 +366,9 @@ class SimWorld:
         q_now = self.joints()
         for i, c2w in enumerate(poses):
             if check_rigid(c2w) is None and c2w[2, 3] > 0.02:
-                sols, _, _ = self._solutions(c2w @ inv, q_now, restarts=restarts, seed_current=False)
+                sols, _, _ = self._solutions(c2w @ inv, q_now, restarts=restarts, seed_current=False, nearest=True)
                 if sols:
-                    out[i] = min(float(np.linalg.norm(q - q_now)) for q in sols)
+                    out[i] = float(np.linalg.norm(sols[0] - q_now))
         return out
 
     # ------------------------------------------------------------------ motion

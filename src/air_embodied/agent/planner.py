@@ -32,7 +32,7 @@ from .schema import Understanding
 from .tools import Toolbox
 from .viewpoints import synthesize_views
 
-_STATE = ("queue", "pending", "failed", "blocked", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
+_STATE = ("queue", "pending", "failed", "moved_at", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
 
 
 def _view_positions(ctx: PlanContext) -> np.ndarray:
@@ -54,9 +54,9 @@ class AirPlanner(Planner):
         self.queue: list[dict] = []  # planned views: c2w (object frame), target, terms
         self.pending = None  # (position, views then, manipulations then) of the last view handed out
         self.failed: list[np.ndarray] = []  # positions of views that could not be executed
-        # those of them that failed since the arm last moved ((views, manipulations) then):
-        # asked again from the same joints they fail again, so they are not options
-        self.blocked: tuple[tuple[int, int], list[np.ndarray]] = ((-1, -1), [])
+        # (views, manipulations) when the arm last moved, and len(failed) then: the views
+        # failed since, asked again from the same joints, fail again, so are not options
+        self.moved_at: tuple[tuple[int, int], int] = ((-1, -1), 0)
         self.records: list[dict] = []
         self.exposed: dict | None = None
         self.supplement_left = 0
@@ -75,11 +75,10 @@ class AirPlanner(Planner):
     def select(self, ctx: PlanContext, k: int = 1) -> list:
         n = len(ctx.trainer.views)
         here = (n, ctx.manipulations_done)
-        if tuple(self.blocked[0]) != here:
-            self.blocked = (here, [])
+        if tuple(self.moved_at[0]) != here:
+            self.moved_at = (here, len(self.failed))
         if self.pending is not None and here == tuple(self.pending[1:]):
             self.failed.append(np.asarray(self.pending[0]))
-            self.blocked = (here, self.blocked[1] + [np.asarray(self.pending[0])])
         self.pending = None
         if ctx.manipulations_done > self.seen_manips:
             self._manipulated(ctx)
@@ -200,7 +199,8 @@ class AirPlanner(Planner):
         vc = replace(self.cfg.views, kappa_m=c.min_spacing_m)
         n = min(c.n_views, ctx.budget_left)
         targets = [(t.region, np.asarray(t.direction)) for t in und.targets]
-        blocked = np.stack(self.blocked[1]) if self.blocked[1] else np.zeros((0, 3))
+        since = self.failed[self.moved_at[1]:]
+        blocked = np.stack(since) if since else np.zeros((0, 3))
         vps, notes = synthesize_views(state, targets, n, c.distance_m, self._taken(ctx), ctx.T_world_object, ctx.joint_distance, ctx.table_z, vc, (self.cfg.map.r_min, self.cfg.map.r_max), blocked)
         self.queue = [{"c2w": v.c2w, "target": v.target, "terms": v.terms} for v in vps]
         if self.exposed is not None and any(t.region == self.exposed["name"] for t in und.targets):

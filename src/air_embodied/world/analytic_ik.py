@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from ..geometry import rotation_angle
+
 _TOL = 1e-7  # geometry checks, m or unit-vector components (solutions are checked by FK)
 _SINGULAR = 1e-6  # |h x z6| below it: the wrist flips are not separable
 
@@ -143,8 +145,6 @@ def solve(ik, chain: URChain, T_des: np.ndarray, tol_pos: float, tol_rot: float)
     singularity; ``complete`` is False when a branch was dropped at a singularity or
     failed its check, so that numerical IK may still find what is missing; when True, the
     list is every solution there is (empty: out of reach)."""
-    from .ik import rotation_error
-
     R_des = T_des[:3, :3]
     P = R_des @ chain.p_site + T_des[:3, 3]
     z6 = R_des @ chain.z6_site
@@ -196,7 +196,7 @@ def solve(ik, chain: URChain, T_des: np.ndarray, tol_pos: float, tol_rot: float)
                 R = _turn(R, z5, q[4])
                 q[5] = _signed_angle(R @ chain.v_site, R_des @ chain.v_site, z6)
                 _, _, T = _frames(ik, q)
-                if np.linalg.norm(T[:3, 3] - T_des[:3, 3]) < tol_pos and np.linalg.norm(rotation_error(R_des, T[:3, :3])) < tol_rot:
+                if np.linalg.norm(T[:3, 3] - T_des[:3, 3]) < tol_pos and rotation_angle(R_des, T[:3, :3]) < tol_rot:
                     sols.append(q)
                     branches.append((b1, b5, b3))
                 else:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import os
 import shutil
 import statistics
@@ -77,9 +78,9 @@ def capture(scene: str):
     captured = {}
     fwd0, bwd0 = R.composite_forward, R.composite_backward
 
-    def grab_f(*a):
+    def grab_f(*a, **kw):
         captured["f"] = a
-        return fwd0(*a)
+        return fwd0(*a, **kw)
 
     def grab_b(*a):
         captured["b"] = a
@@ -92,6 +93,20 @@ def capture(scene: str):
     finally:
         R.composite_forward, R.composite_backward = fwd0, bwd0
     return captured["f"], captured["b"], step
+
+
+def _training_api(mod):
+    """(forward, backward) of a kernel module as the rasterizer calls them in training. A
+    tree from before the forward recorded its pairs takes no ``record`` or ``contribs``:
+    its forward gives None for them and its backward finds the pairs itself."""
+    if "record" in inspect.signature(mod.composite_forward).parameters:
+        return mod.composite_forward, mod.composite_backward
+
+    def forward(*a, record=False):
+        out = mod.composite_forward(*a)
+        return (*out, None) if record else out
+
+    return forward, lambda *a: mod.composite_backward(*a[:14])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,15 +127,16 @@ def main(argv: list[str] | None = None) -> int:
     theirs = _load_copy(other, "kernel_other")
     fwd0, bwd0 = R.composite_forward, R.composite_backward
     f, b, step = capture(args.scene)
-    out_m, out_t = mine.composite_forward(*f), theirs.composite_forward(*f)
-    g_m, g_t = mine.composite_backward(*b), theirs.composite_backward(*b)
+    (fwd_m, bwd_m), (fwd_t, bwd_t) = _training_api(mine), _training_api(theirs)
+    out_m, out_t = fwd_m(*f), fwd_t(*f)
+    g_m, g_t = bwd_m(*b), bwd_t(*b)
     rel = lambda x, y: float(np.abs(x.astype(np.float64) - y).max() / max(np.abs(y).max(), 1e-30))
     print(f"outputs, this vs other: features {rel(out_m[0], out_t[0]):.1e}, alpha {rel(out_m[1], out_t[1]):.1e} (relative max), "
           f"n_used equal: {bool(np.array_equal(out_m[2], out_t[2]))}; gradients " + ", ".join(f"{rel(x, y):.1e}" for x, y in zip(g_m, g_t)))
 
     def pipeline(mod):
         def run():
-            R.composite_forward, R.composite_backward = mod.composite_forward, mod.composite_backward
+            R.composite_forward, R.composite_backward = _training_api(mod)
             try:
                 step()
             finally:
@@ -133,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     whole = "rasterizer fwd+bwd" if args.scene == "raster" else "training iteration"
     for nt in args.threads:
         parallel.set_threads(nt)  # numba nt, torch 1 (as training runs)
-        k = _blocks({"fwd this": lambda: mine.composite_forward(*f), "fwd other": lambda: theirs.composite_forward(*f),
-                     "bwd this": lambda: mine.composite_backward(*b), "bwd other": lambda: theirs.composite_backward(*b)}, args.rounds, 9)
+        # the forwards as training calls them: recording their pairs where they do
+        k = _blocks({"fwd this": lambda: fwd_m(*f, record=True), "fwd other": lambda: fwd_t(*f, record=True),
+                     "bwd this": lambda: bwd_m(*b), "bwd other": lambda: bwd_t(*b)}, args.rounds, 9)
         p = _blocks({"this": pipeline(mine), "other": pipeline(theirs)}, args.rounds, 8)
         print(f"{nt} thread(s): kernels fwd {1e3 * k['fwd other']:.1f} -> {1e3 * k['fwd this']:.1f} ms ({k['fwd other'] / k['fwd this']:.2f}x), "
               f"bwd {1e3 * k['bwd other']:.1f} -> {1e3 * k['bwd this']:.1f} ms ({k['bwd other'] / k['bwd this']:.2f}x); "

@@ -104,8 +104,9 @@ def halves(rounds: int) -> list[dict]:
         out_feat = np.zeros((height, width, feats.shape[1]), feats.dtype)
         out_alpha = np.zeros((height, width), feats.dtype)
         n_used = np.zeros((height, width), np.int32)
-        for t in tiles:
-            kernel._forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used)
+        none = np.zeros(0, np.int64)
+        for t in tiles:  # without recording the pairs
+            kernel._forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, False, 0, none, none, np.zeros(0, np.uint16), np.zeros(0, feats.dtype))
         return out_alpha
 
     f, _, _ = capture("sphere")

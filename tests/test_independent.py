@@ -204,3 +204,40 @@ def test_compiled_ssim_matches_the_torch_ops_and_the_scipy_twin_in_float32():
     finally:
         numba.set_num_threads(before)
     assert float(v1.detach()) == value and torch.equal(g1, grad)
+
+
+@pytest.mark.parametrize("patch", [(20, 44, 25, 40), (0, 6, 0, 9), (50, 64, 70, 80), (31, 32, 40, 41)])
+def test_compiled_ssim_on_images_that_differ_in_a_patch(patch):
+    """The compiled SSIM computes only the crop around the pixels where the images differ
+    (widened by twice the window's radius): value and gradient against the torch-op form
+    on the whole image, for a patch inside, at a corner, at an edge and one pixel; the
+    gradient vanishes beyond 2r = 10 px from the patch."""
+    from air_embodied.splat.losses import _SSIM, _gauss_1d
+
+    i0, i1, j0, j1 = patch
+    g = torch.Generator().manual_seed(5)
+    y = torch.rand(1, 64, 80, 3, generator=g)
+    x = y.clone()
+    x[:, i0:i1, j0:j1] = (x[:, i0:i1, j0:j1] + 0.3 * torch.randn(1, i1 - i0, j1 - j0, 3, generator=g)).clamp(0, 1)
+    xr = x.clone().requires_grad_()
+    value = ssim(xr, y)
+    grad = torch.autograd.grad(value, xr)[0]
+    xt = x.clone().requires_grad_()
+    ref = _SSIM.apply(xt.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), _gauss_1d(11, 1.5, torch.float32, "cpu"))
+    ref_grad = torch.autograd.grad(ref, xt)[0]
+    value, ref = float(value.detach()), float(ref.detach())
+    assert value < 1.0
+    assert value == pytest.approx(ref, abs=2e-6)
+    torch.testing.assert_close(grad, ref_grad, rtol=1e-3, atol=1e-9)
+    far = torch.ones(64, 80, dtype=torch.bool)
+    far[max(i0 - 10, 0) : i1 + 10, max(j0 - 10, 0) : j1 + 10] = False
+    assert torch.all(grad[0][far] == 0)
+    assert torch.any(grad[0][~far] != 0)
+
+
+def test_compiled_ssim_of_equal_images_is_one_with_no_gradient():
+    y = torch.rand(2, 20, 30, 3, generator=torch.Generator().manual_seed(6))
+    xr = y.clone().requires_grad_()
+    value = ssim(xr, y)
+    assert float(value) == 1.0
+    assert torch.all(torch.autograd.grad(value, xr)[0] == 0)

@@ -199,6 +199,10 @@ def test_clear_errors_on_bad_shapes_and_sizes():
         rasterization(means, quats, scales, opac, colors, viewmats, Ks[:, :2], W, H, backend="cpu")
     with pytest.raises(ValueError, match="unknown backend"):
         rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend="vulkan")
+    with pytest.raises(ValueError, match="tile_size=0"):
+        rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend="cpu", tile_size=0)
+    with pytest.raises(ValueError, match="tile_size=300: the CPU kernels take tiles of at most 256 px"):
+        rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend="cpu", tile_size=300)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
@@ -374,6 +378,20 @@ def test_footprint_culling_keeps_every_contribution(dtype):
     w_ref = _brute_force_composite(means, conics, opac, eye, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)[0]
     tol = dict(rtol=1e-9, atol=1e-11) if dtype == "float64" else dict(rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(g_f, np.einsum("hwn,hwk->nk", w_ref, g_feat.astype(np.float64)), **tol)
+    # the forward's record of its pairs: each list entry's pixels are those where the walk
+    # gave its Gaussian a weight, and the backward that takes them gives the same bits
+    f_r, a_r, used_r, rec = composite_forward(*args, record=True)
+    assert np.array_equal(f_r, f) and np.array_equal(a_r, a) and np.array_equal(used_r, used)
+    tile = bins.tile_size
+    for t in range(len(bins.offsets) - 1):
+        x0, y0 = (t % bins.tiles_x) * tile, (t // bins.tiles_x) * tile
+        for e in range(bins.offsets[t], bins.offsets[t + 1]):
+            got = sorted(int(p) for p in rec.rec_p[rec.ent_lo[e] : rec.ent_hi[e]])
+            w_tile = w_ref[y0 : y0 + tile, x0 : x0 + tile, bins.gaussian_ids[e]]
+            want = sorted(int(j * tile + i) for j, i in zip(*np.nonzero(w_tile > 0)))
+            assert got == want, (t, e)
+    for g_rec, g_again in zip(composite_backward(*args, a, used, g_feat, np.ones((height, width), dtype), rec), composite_backward(*args, a, used, g_feat, np.ones((height, width), dtype))):
+        assert np.array_equal(g_rec, g_again)
 
 
 def test_the_depth_sort_is_numpy_s_stable_argsort():

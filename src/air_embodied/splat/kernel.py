@@ -6,9 +6,11 @@ footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/2
 widened by a pixel, once per Gaussian and call; for a needle across the axes, per row of
 it, the span the ellipse crosses), tests each exactly, branch-free (``_footprint_hits``), and composites those
 within it. The forward pass walks front to back and stops a pixel as the per-pixel walk
-does. The backward pass walks back to front from the deepest last contributor of the
-tile's pixels, recovers each pixel's transmittance by division, and sums a Gaussian's
-gradient over the tile's pixels before writing it once. Each pixel sees the same
+does; for training it also records the pairs it composited, each with its falloff
+(``Contributions``). The backward pass walks back to front from the deepest last
+contributor of the tile's pixels over those recorded pairs (no footprint tests, no exp:
+that was about half its time), recovers each pixel's transmittance by division, and sums
+a Gaussian's gradient over the tile's pixels before writing it once. Each pixel sees the same
 Gaussians in the same order as a walk of the tile's whole list at that pixel would, so
 the result is that walk's, to float rounding. Tiles go to threads in groups of about
 equal work (``_balanced_bins``): an object covers a few tiles of the image.
@@ -28,6 +30,8 @@ precision.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -234,8 +238,10 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
 
 
 @numba.njit(cache=True, fastmath=True)
-def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used):
-    """Tile t of ``composite_forward``, written into its pixels of the outputs."""
+def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, pos, ent_lo, ent_hi, rec_p, rec_g):
+    """Tile t of ``composite_forward``, written into its pixels of the outputs; when
+    ``record``, its contributions too, from position ``pos`` of rec_p, rec_g on
+    (``_Contributions``)."""
     K = feats.shape[1]
     dtype = feats.dtype
     start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)
@@ -264,6 +270,8 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
             continue
         o = opacities[g]
         m = _footprint_hits(means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], cut[g], i0, i1, j0, j1, cx, cy, x0, tile, live, 0, hit, sg, 0)
+        if record:
+            ent_lo[start + k] = pos
         for h in range(m):
             p = hit[h]
             alpha = min(ALPHA_MAX, o * sg[h])
@@ -279,6 +287,12 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
                 acc[p, ch] += w * lf[k, ch]
             T[p] = next_T
             last[p] = k + 1
+            if record:
+                rec_p[pos] = p
+                rec_g[pos] = sg[h]
+                pos += 1
+        if record:
+            ent_hi[start + k] = pos
         if n_live == 0:  # every pixel of the tile has stopped
             break
     for j in range(min(tile, height - y0)):
@@ -290,35 +304,87 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
             n_used[y0 + j, x0 + i] = last[p]
 
 
+@numba.njit(parallel=True, cache=True)
+def _box_areas(offsets, ids, box, tiles_x, tile):
+    """Per tile, the sum of its list entries' footprint boxes clipped to it, in pixels: a
+    bound on its contributions."""
+    n_tiles = offsets.shape[0] - 1
+    area = np.zeros(n_tiles, np.int64)
+    for t in prange(n_tiles):
+        start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)
+        s = 0
+        for k in range(n):
+            i0, i1, j0, j1 = _clip(box, ids[start + k], x0, y0, tile)
+            s += max(i1 - i0 + 1, 0) * max(j1 - j0 + 1, 0)
+        area[t] = s
+    return area
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, n_bins):
-    """``composite_forward`` with the tiles in n_bins groups, one per thread."""
+def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, n_bins, record):
+    """``composite_forward`` with the tiles in n_bins groups, one per thread; with
+    ``record``, also the contributions (ent_lo, ent_hi, rec_p, rec_g), else empty arrays.
+    Tile t's contributions start at the sum of the earlier tiles' box areas
+    (``_box_areas``); a tile fills only the front of its stretch, and np.empty's pages
+    that nothing writes take no memory."""
     K = feats.shape[1]
     dtype = feats.dtype
     out_feat = np.zeros((height, width, K), dtype)
     out_alpha = np.zeros((height, width), dtype)
     n_used = np.zeros((height, width), np.int32)
     cut, box = _footprints(means2d, conics, opacities, width, height)
+    n_tiles = offsets.shape[0] - 1
+    base = np.zeros(n_tiles + 1, np.int64)
+    if record:
+        base[1:] = np.cumsum(_box_areas(offsets, ids, box, tiles_x, tile))
+    ent_lo = np.zeros(ids.shape[0] if record else 0, np.int64)
+    ent_hi = np.zeros(ids.shape[0] if record else 0, np.int64)
+    rec_p = np.empty(base[n_tiles], np.uint16)
+    rec_g = np.empty(base[n_tiles], dtype)
     tiles, bin_off = _balanced_bins(offsets[1:] - offsets[:-1], n_bins)
     for b in prange(bin_off.shape[0] - 1):
         for r in range(bin_off[b], bin_off[b + 1]):
-            _forward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used)
-    return out_feat, out_alpha, n_used
+            t = tiles[r]
+            _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base[t], ent_lo, ent_hi, rec_p, rec_g)
+    return out_feat, out_alpha, n_used, ent_lo, ent_hi, rec_p, rec_g
 
 
-def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
+class Contributions(NamedTuple):
+    """The (pixel, Gaussian) pairs that ``composite_forward`` composited, for its backward:
+    list entry e (of ``ids``) contributed at rec_p[ent_lo[e]:ent_hi[e]] (pixels j * tile +
+    i of its tile, in the order the forward took them) with falloffs exp(-sigma)
+    rec_g[ent_lo[e]:ent_hi[e]] (the features' dtype). Recorded, the backward neither
+    tests footprints nor evaluates exp again (about half its time, BENCHMARKS.md)."""
+
+    ent_lo: np.ndarray  # [n_isect] int64
+    ent_hi: np.ndarray  # [n_isect] int64
+    rec_p: np.ndarray  # [n_contrib + unused] uint16
+    rec_g: np.ndarray  # [n_contrib + unused]
+
+
+MAX_TILE = 256  # a contribution's pixel within its tile is a uint16
+
+
+def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=False):
     """Alpha-composite features front to back.
 
     Args:
         means2d [N,2], conics [N,3], opacities [N], feats [N,K] (float32 or float64).
         offsets [n_tiles+1], ids [n_isect] from ``binning.bin_gaussians``.
+        record: also return the contributions, which ``composite_backward`` and
+            ``composite_fisher`` take instead of finding them again.
 
     Returns:
         out_feat [H,W,K] (sum of w_i f_i, no background), out_alpha [H,W] (1 - T_final),
         n_used [H,W] int32 (number of the tile's list entries up to and including the last
-        contributor; 0 = none).
+        contributor; 0 = none), and with ``record`` a ``Contributions``.
     """
-    return _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads())
+    if tile > MAX_TILE:
+        raise ValueError(f"tile_size={tile}: the CPU kernels take tiles of at most {MAX_TILE} px a side; use a smaller tile_size")
+    out_f, out_a, n_used, lo, hi, rp, rg = _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads(), record)
+    if record:
+        return out_f, out_a, n_used, Contributions(lo, hi, rp, rg)
+    return out_f, out_a, n_used
 
 
 DEPTH_ALPHA_MIN = 1e-6  # below it a pixel's expected depth is 0 (no hit)
@@ -379,7 +445,7 @@ def _add_outer(buf, row, v):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, cut, box):
+def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, ent_lo, ent_hi, rec_p, rec_g):
     """Tile t of ``_backward_tiles``: its rows of buf."""
     K = feats.shape[1]
     dtype = feats.dtype
@@ -413,8 +479,6 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
                 for ch in range(K):
                     gpix[j * tile + i, ch] = g_feat[y0 + j, x0 + i, ch]
     cx, cy = _centres(x0, y0, tile, dtype)
-    hit = np.empty(tile * tile, np.int64)
-    sg = np.empty(tile * tile, dtype)
     px_c = np.empty(tile * tile, dtype)  # each pixel's centre, without dividing p by tile
     py_c = np.empty(tile * tile, dtype)
     for j in range(tile):
@@ -425,20 +489,17 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
     v = np.zeros(6 + K, dtype)  # outer: one pair's gradient
     vf = np.zeros(Kp, dtype)  # the features' part of the sum of v over the tile's pixels
     for k in range(kmax - 1, -1, -1):
-        g = ids[start + k]
-        i0, i1, j0, j1 = _clip(box, g, x0, y0, tile)
-        if i0 > i1 or j0 > j1:
+        h0 = ent_lo[start + k]
+        h1 = ent_hi[start + k]
+        if h1 == h0:
             continue
+        g = ids[start + k]
         mx = means2d[g, 0]
         my = means2d[g, 1]
         a = conics[g, 0]
         b = conics[g, 1]
         c = conics[g, 2]
         o = opacities[g]
-        m = _footprint_hits(mx, my, a, b, c, cut[g], i0, i1, j0, j1, cx, cy, x0, tile, last, k, hit, sg, 0)
-        if m == 0:
-            continue
-        hits = 0
         # the geometric part of the sum of v, in registers
         s0 = zero
         s1 = s0
@@ -447,14 +508,11 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
         s4 = s0
         s5 = s0
         vf[:] = 0.0
-        for h in range(m):
-            p = hit[h]
-            G = sg[h]
+        for h in range(h0, h1):  # the pairs the forward composited, in its order
+            p = rec_p[h]
+            G = rec_g[h]
             raw = o * G
             alpha = min(ALPHA_MAX, raw)
-            if alpha < ALPHA_MIN:
-                continue
-            hits += 1
             inv = 1.0 / (1.0 - alpha)
             Tp = T[p] * inv
             T[p] = Tp
@@ -504,7 +562,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
                 s3 += v3
                 s4 += v4
                 s5 += v5
-        if hits > 0 and not outer:
+        if not outer:
             buf[start + k, 0] += s0
             buf[start + k, 1] += s1
             buf[start + k, 2] += s2
@@ -516,7 +574,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, n_bins):
+def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, n_bins, ent_lo, ent_hi, rec_p, rec_g):
     """Walk each tile's Gaussians back to front from its pixels' last contributor; for each
     (pixel, Gaussian) pair, the gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c,
     opacity, feats) [6+K]. Row ``start + k`` of ``buf`` (the pair's entry in the
@@ -525,11 +583,10 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
     numba keys a function-typed argument by the function's address, so every new process
     missed the cache, compiled again and could fail to save it ("underlying object has
     vanished")."""
-    cut, box = _footprints(means2d, conics, opacities, width, height)
     tiles, bin_off = _balanced_bins(_tile_work(n_used, offsets, tiles_x, tile), n_bins)
     for b in prange(bin_off.shape[0] - 1):
         for r in range(bin_off[b], bin_off[b + 1]):
-            _backward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, cut, box)
+            _backward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, ent_lo, ent_hi, rec_p, rec_g)
 
 
 @numba.njit(cache=True)
@@ -542,23 +599,32 @@ def _reduce(ids, buf, n_gauss):
     return out
 
 
-def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha):
+def _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
+    """``contribs``, or when None, those of the forward pass recorded again."""
+    if contribs is None:
+        contribs = composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=True)[3]
+    return contribs
+
+
+def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs=None):
     """Gradients of ``composite_forward`` outputs.
 
     Args: as ``composite_forward`` plus its outputs ``out_alpha, n_used`` and the incoming
-    gradients ``g_feat`` [H,W,K], ``g_alpha`` [H,W].
+    gradients ``g_feat`` [H,W,K], ``g_alpha`` [H,W]; ``contribs``, the forward's
+    ``Contributions`` (``record=True``), or None to record them here (a forward pass more).
 
     Returns:
         (g_means2d [N,2], g_conics [N,3], g_opacities [N], g_feats [N,K]).
     """
     K = feats.shape[1]
+    contribs = _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile)
     buf = np.zeros((ids.shape[0], 6 + K), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, False, numba.get_num_threads())
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, False, numba.get_num_threads(), *contribs)
     red = _reduce(ids, buf, means2d.shape[0])
     return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]
 
 
-def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha):
+def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs=None):
     """Per Gaussian, the sum over pixels of the outer products of the per-pixel gradients.
 
     Where ``composite_backward`` returns sum_p v_p for each Gaussian, with v_p [6+K] the
@@ -572,8 +638,9 @@ def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, hei
         M [N, 6+K, 6+K], symmetric, in the dtype of ``feats``.
     """
     D = 6 + feats.shape[1]
+    contribs = _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile)
     buf = np.zeros((ids.shape[0], D * (D + 1) // 2), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, True, numba.get_num_threads())
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, True, numba.get_num_threads(), *contribs)
     upper = _reduce(ids, buf, means2d.shape[0])
     iu, ju = np.triu_indices(D)
     M = np.zeros((means2d.shape[0], D, D), feats.dtype)

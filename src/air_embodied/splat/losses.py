@@ -12,7 +12,6 @@ from torch import Tensor
 
 from .l1_kernel import view_l1_value_grad
 from .ssim_kernel import C1, C2, ssim_value_grad
-from .threads import MIN_PARALLEL_PIXELS, serial_below
 
 
 @functools.lru_cache(maxsize=16)
@@ -80,9 +79,8 @@ class _SSIMCompiled(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, y, g):
         want = bool(ctx.needs_input_grad[0])
-        xn = np.ascontiguousarray(x.detach().numpy())
-        with serial_below(xn.size, MIN_PARALLEL_PIXELS):
-            value, grad = ssim_value_grad(xn, np.ascontiguousarray(y.detach().numpy(), dtype=xn.dtype), g.numpy(), want)
+        xn = x.detach().numpy()  # may be strided (a render's colour channels): ssim_value_grad copies what it uses
+        value, grad = ssim_value_grad(xn, np.asarray(y.detach().numpy(), dtype=xn.dtype), g.numpy(), want)
         ctx.grad = torch.from_numpy(grad) if want else None
         return torch.tensor(value, dtype=x.dtype)
 
@@ -154,8 +152,8 @@ class _ViewL1Compiled(torch.autograd.Function):
         rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth = consts
         dt = img.detach().numpy().dtype
 
-        def arr(t, absent_dtype):  # a missing [H,W] input is a [0,0] array
-            return np.zeros((0, 0), absent_dtype) if t is None else np.ascontiguousarray(t.detach().numpy())
+        def arr(t, absent_dtype):  # a missing [H,W] input is a [0,0] array; strided ones as they are (the render's channels: no copies)
+            return np.zeros((0, 0), absent_dtype) if t is None else t.detach().numpy()
 
         value, gi, ga, gd, target = view_l1_value_grad(
             arr(img, dt), arr(alpha, dt), arr(depth, dt), arr(rgb, dt), arr(mask, bool), arr(ref_depth, dt), arr(ignore, bool),

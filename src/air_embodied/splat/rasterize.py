@@ -87,13 +87,14 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int, background: np.ndarray, depth_channel: int):
         arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (means2d, conics, opacities, feats)]
-        out_f, out_a, n_used = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size)
+        record = any(ctx.needs_input_grad[:4])  # the backward takes the composited pairs from the forward
+        out_f, out_a, n_used, *contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, record=record)
         background = background.astype(out_f.dtype)
         finish(out_f, out_a, background, depth_channel)
         ctx.arrs = arrs
         ctx.bins = bins
         ctx.size = (width, height)
-        ctx.out = (out_a, n_used)
+        ctx.out = (out_a, n_used, contribs[0] if record else None)
         # a copy: the outputs are views of out_f that a caller may change in place
         ctx.finish = (out_f[:, :, depth_channel].copy() if depth_channel >= 0 else np.zeros((0, 0), out_f.dtype), background, depth_channel)
         return torch.from_numpy(out_f), torch.from_numpy(out_a)
@@ -102,12 +103,12 @@ class _Composite(torch.autograd.Function):
     def backward(ctx, g_feat, g_alpha):
         bins: TileBins = ctx.bins
         width, height = ctx.size
-        out_a, n_used = ctx.out
+        out_a, n_used, contribs = ctx.out
         dt = ctx.arrs[3].dtype
         gf = np.ascontiguousarray(g_feat.numpy(), dtype=dt) if g_feat is not None else np.zeros(out_a.shape + (ctx.arrs[3].shape[1],), dt)
         ga = np.ascontiguousarray(g_alpha.numpy(), dtype=dt) if g_alpha is not None else np.zeros(out_a.shape, dt)
         gf, ga = finish_backward(out_a, gf, ga, *ctx.finish)
-        gm, gc, go, gff = composite_backward(*ctx.arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, out_a, n_used, gf, ga)
+        gm, gc, go, gff = composite_backward(*ctx.arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, out_a, n_used, gf, ga, contribs)
         return torch.from_numpy(gm), torch.from_numpy(gc), torch.from_numpy(go), torch.from_numpy(gff), None, None, None, None, None
 
 
@@ -268,6 +269,8 @@ def rasterization(
     ignored; N = 0 renders the background.
     """
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, features)
+    if int(tile_size) <= 0:
+        raise ValueError(f"tile_size={tile_size}: a tile's side must be a positive number of pixels (16 by default)")
     width, height = int(width), int(height)
     impl = _resolve_backend(backend, means.device)
     if impl == "gsplat":

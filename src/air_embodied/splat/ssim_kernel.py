@@ -19,6 +19,8 @@ import numba
 import numpy as np
 from numba import prange
 
+from .threads import MIN_PARALLEL_PIXELS, serial_below
+
 C1, C2 = 0.01**2, 0.03**2
 
 
@@ -59,13 +61,72 @@ def _factors(mx, my, exx, eyy, exy):
     return 2 * mx * my + C1, 2 * (exy - mx * my) + C2, mx * mx + my * my + C1, (exx - mx * mx) + (eyy - my * my) + C2
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(cache=True)
+def _differing_box(x, y):
+    """The rows i0:i1 and columns j0:j1 (half-open) that hold every pixel where x and y
+    [B,H,W,C] differ, in any image or channel; i0 == i1 when they are equal."""
+    B, H, W, C = x.shape
+    i0, i1, j0, j1 = H, 0, W, 0
+    for b in range(B):
+        for i in range(H):
+            lo = W
+            hi = 0
+            for j in range(W):
+                d = False
+                for c in range(C):
+                    d |= x[b, i, j, c] != y[b, i, j, c]
+                if d:
+                    lo = min(lo, j)
+                    hi = j + 1
+            if hi > 0:
+                i0 = min(i0, i)
+                i1 = max(i1, i + 1)
+                j0 = min(j0, lo)
+                j1 = max(j1, hi)
+    if i1 == 0:
+        return 0, 0, 0, 0
+    return i0, i1, j0, j1
+
+
 def ssim_value_grad(x, y, g, want_grad):
     """Mean SSIM of x against y, both [B,H,W,C] in [0,1], window ``g`` [k] (normalised
     1D Gaussian, odd k); returns (value as float64, dS/dx [B,H,W,C] or an empty array when
-    ``want_grad`` is False). The blurs in the inputs' dtype (``g`` in the same dtype), the
-    per-pixel SSIM terms and the mean in float64. Loops run over whole rows of planes
-    (element-wise indexing of the [B,H,W,C] inputs was 10x slower)."""
+    ``want_grad`` is False).
+
+    Computed on the crop of the pixels where x and y differ, widened by twice the
+    window's radius r (and clipped to the image), which is the same number to rounding: a
+    pixel whose window holds no differing pixel has SSIM exactly 1 (x = y bit for bit
+    there, so A1 = D1 and A2 = D2) and no gradient (s = 1 is its maximum); the pixels
+    within r of a differing one see windows that lie inside the crop (or past the image's
+    edge, zero-padded as before), and no gradient reaches a pixel farther than 2r from
+    one. In training that is the object's neighbourhood: outside the mask the target is
+    the background, and so is the render where no Gaussian reaches."""
+    B, H, W, C = x.shape
+    r = g.shape[0] // 2
+    i0, i1, j0, j1 = _differing_box(x, y)
+    if i0 == i1:
+        return 1.0, (np.zeros(x.shape, x.dtype) if want_grad else np.empty((0, 0, 0, 0), x.dtype))
+    i0, i1, j0, j1 = max(i0 - 2 * r, 0), min(i1 + 2 * r, H), max(j0 - 2 * r, 0), min(j1 + 2 * r, W)
+    n, n_crop = B * H * W * C, B * (i1 - i0) * (j1 - j0) * C
+    xc = np.ascontiguousarray(x[:, i0:i1, j0:j1])
+    yc = np.ascontiguousarray(y[:, i0:i1, j0:j1])
+    with serial_below(n_crop, MIN_PARALLEL_PIXELS):
+        s_sum, grad_c = _ssim_sum(xc, yc, g, want_grad, 1.0 / n)
+    value = (s_sum + (n - n_crop)) / n
+    if n_crop == n or not want_grad:
+        return value, grad_c
+    grad = np.zeros(x.shape, x.dtype)
+    grad[:, i0:i1, j0:j1] = grad_c
+    return value, grad
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _ssim_sum(x, y, g, want_grad, inv_n):
+    """The sum of the SSIM map of x against y [B,H,W,C] (float64), and inv_n times its
+    gradient to x [B,H,W,C] (an empty array when ``want_grad`` is False). The blurs in
+    the inputs' dtype (``g`` in the same dtype), the per-pixel SSIM terms and the sum in
+    float64. Loops run over whole rows of planes (element-wise indexing of the [B,H,W,C]
+    inputs was 10x slower)."""
     B, H, W, C = x.shape
     P = B * C  # planes, p = b C + c
     dt = x.dtype
@@ -82,8 +143,6 @@ def ssim_value_grad(x, y, g, want_grad):
             m3[j] = yv * yv
             m4[j] = xv * yv
     mom = _blur(maps, g)
-    n = P * H * W
-    inv_n = 1.0 / n
     rows = np.zeros(P * H)
     gm = np.empty((3 * P if want_grad else 0, H, W), dt)  # dS/d(mu_x), dS/d(e_xx), dS/d(e_xy)
     for pi in prange(P * H):
@@ -110,7 +169,6 @@ def ssim_value_grad(x, y, g, want_grad):
     value = 0.0
     for q in range(P * H):  # a fixed order, whatever the threads
         value += rows[q]
-    value *= inv_n
     grad = np.empty_like(x) if want_grad else np.empty((0, 0, 0, 0), dt)
     if want_grad:
         bg = _blur(gm, g)

@@ -171,17 +171,12 @@ def test_ssim_gradient_against_finite_differences_of_the_scipy_twin():
         assert analytic.reshape(-1)[i].item() == pytest.approx(fd, rel=1e-5, abs=1e-9), i
 
 
-def test_compiled_ssim_matches_the_torch_ops_and_the_scipy_twin_in_float32():
-    """The compiled SSIM (CPU tensors) against the torch-op form (``_SSIM``, the path CUDA
-    tensors take) on a float32 batch: value and gradient, each image of the batch against
-    the scipy twin, and the same bits whatever numba's thread count."""
-    import numba
-
+def _ssim_against_torch_ops(x, y):
+    """The compiled SSIM of x against y [B,H,W,C] float32 and its gradient, checked against
+    the torch-op form (``_SSIM``, the path CUDA tensors take) on the whole image; returns
+    (value, gradient) of the compiled one."""
     from air_embodied.splat.losses import _SSIM, _gauss_1d
 
-    g = torch.Generator().manual_seed(3)
-    x = torch.rand(2, 33, 47, 3, generator=g)
-    y = (x + 0.15 * torch.randn(2, 33, 47, 3, generator=g)).clamp(0, 1)
     xr = x.clone().requires_grad_()
     value = ssim(xr, y)
     grad = torch.autograd.grad(value, xr)[0]
@@ -191,6 +186,19 @@ def test_compiled_ssim_matches_the_torch_ops_and_the_scipy_twin_in_float32():
     value, ref = float(value.detach()), float(ref.detach())
     assert value == pytest.approx(ref, abs=2e-6)
     torch.testing.assert_close(grad, ref_grad, rtol=1e-3, atol=1e-9)
+    return value, grad
+
+
+def test_compiled_ssim_matches_the_torch_ops_and_the_scipy_twin_in_float32():
+    """The compiled SSIM (CPU tensors) against the torch-op form (``_SSIM``, the path CUDA
+    tensors take) on a float32 batch: value and gradient, each image of the batch against
+    the scipy twin, and the same bits whatever numba's thread count."""
+    import numba
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 33, 47, 3, generator=g)
+    y = (x + 0.15 * torch.randn(2, 33, 47, 3, generator=g)).clamp(0, 1)
+    value, grad = _ssim_against_torch_ops(x, y)
     twin = np.mean([_ssim_twin(x[b].double().numpy(), y[b].double().numpy()) for b in range(2)])
     assert value == pytest.approx(twin, abs=2e-6)
     with torch.no_grad():  # the value alone (no gradient computed) is the same number
@@ -212,23 +220,13 @@ def test_compiled_ssim_on_images_that_differ_in_a_patch(patch):
     (widened by twice the window's radius): value and gradient against the torch-op form
     on the whole image, for a patch inside, at a corner, at an edge and one pixel; the
     gradient vanishes beyond 2r = 10 px from the patch."""
-    from air_embodied.splat.losses import _SSIM, _gauss_1d
-
     i0, i1, j0, j1 = patch
     g = torch.Generator().manual_seed(5)
     y = torch.rand(1, 64, 80, 3, generator=g)
     x = y.clone()
     x[:, i0:i1, j0:j1] = (x[:, i0:i1, j0:j1] + 0.3 * torch.randn(1, i1 - i0, j1 - j0, 3, generator=g)).clamp(0, 1)
-    xr = x.clone().requires_grad_()
-    value = ssim(xr, y)
-    grad = torch.autograd.grad(value, xr)[0]
-    xt = x.clone().requires_grad_()
-    ref = _SSIM.apply(xt.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), _gauss_1d(11, 1.5, torch.float32, "cpu"))
-    ref_grad = torch.autograd.grad(ref, xt)[0]
-    value, ref = float(value.detach()), float(ref.detach())
+    value, grad = _ssim_against_torch_ops(x, y)
     assert value < 1.0
-    assert value == pytest.approx(ref, abs=2e-6)
-    torch.testing.assert_close(grad, ref_grad, rtol=1e-3, atol=1e-9)
     far = torch.ones(64, 80, dtype=torch.bool)
     far[max(i0 - 10, 0) : i1 + 10, max(j0 - 10, 0) : j1 + 10] = False
     assert torch.all(grad[0][far] == 0)

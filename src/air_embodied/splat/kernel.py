@@ -241,7 +241,7 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
 def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, pos, ent_lo, ent_hi, rec_p, rec_g):
     """Tile t of ``composite_forward``, written into its pixels of the outputs; when
     ``record``, its contributions too, from position ``pos`` of rec_p, rec_g on
-    (``_Contributions``)."""
+    (``Contributions``)."""
     K = feats.shape[1]
     dtype = feats.dtype
     start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)

@@ -237,5 +237,5 @@ def test_compiled_ssim_of_equal_images_is_one_with_no_gradient():
     y = torch.rand(2, 20, 30, 3, generator=torch.Generator().manual_seed(6))
     xr = y.clone().requires_grad_()
     value = ssim(xr, y)
-    assert float(value) == 1.0
+    assert float(value.detach()) == 1.0
     assert torch.all(torch.autograd.grad(value, xr)[0] == 0)

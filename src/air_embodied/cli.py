@@ -65,10 +65,34 @@ def _set_threads() -> None:
     parallel.set_threads(parallel.cores())
 
 
+def _first_compile_note() -> str | None:
+    """What to tell the user when numba's disk cache holds no compiled compositing kernel
+    yet: that run compiles every kernel first (the quick start's episode took 93 s in a
+    fresh clone on 2 cores, 8 s once cached: README), with no progress of its own to
+    show. None when the cache is warm, or when this numba keeps its cache in a way we do
+    not know."""
+    from .splat import kernel
+
+    try:
+        index = kernel._forward._cache._cache_file._index_path
+    except AttributeError:
+        return None
+    if os.path.exists(index):
+        return None
+    return f"first run: compiling the CPU kernels (about a minute and a half on 2 cores; cached in {os.path.dirname(index)} for later runs) ..."
+
+
+def _announce_first_compile() -> None:
+    note = _first_compile_note()
+    if note:
+        print(note, flush=True)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, run_episode
 
     _set_threads()
+    _announce_first_compile()
 
     from .agent.planner import AGENT_PLANNERS
 
@@ -128,6 +152,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise ValueError("--ray runs every episode as a Ray task: give --cpus-per-episode, not --workers or --threads")
     if args.cpus_per_episode != 1 and not args.ray:
         raise ValueError("--cpus-per-episode is for --ray; local episodes take --workers and --threads")
+    if not args.ray:  # a Ray node compiles into its own cache
+        _announce_first_compile()
     run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, threads=args.threads,
                           manipulations=args.manipulations, hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), ray=args.ray, cpus_per_episode=args.cpus_per_episode), args.out)
     return 0
@@ -137,6 +163,7 @@ def cmd_rescore(args: argparse.Namespace) -> int:
     from .episode.rescore import RescoreError, episode_dirs, rescore
 
     _set_threads()
+    _announce_first_compile()
     runs = episode_dirs(args.paths)
     print(f"rescore: {len(runs)} finished episode(s); the metrics as run are kept in metrics_asrun.json")
     failed = []

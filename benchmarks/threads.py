@@ -7,7 +7,9 @@ quiet machine and beside one busy process.
     python benchmarks/threads.py --halves [--rounds 8]
 
 Waiting settings: OpenMP's default (threads spin a while before sleeping),
-``OMP_WAIT_POLICY=PASSIVE`` (they sleep at once) and ``GOMP_SPINCOUNT=N`` (spin N times).
+``OMP_WAIT_POLICY=PASSIVE`` (they sleep at once), ``GOMP_SPINCOUNT=N`` (spin N times),
+and passive with each thread bound to a core of its own (``OMP_PROC_BIND=true
+OMP_PLACES=cores``); ``--waits`` picks some.
 
 ``--chunks``: in one process, 1 and 2 threads with static tiles (numba's default) and
 with dynamic chunks of 1, 2 and 4 tiles (``numba.set_parallel_chunksize``), interleaved
@@ -37,15 +39,15 @@ CHILD = (
 )
 
 
-WAITS = ("default", "OMP_WAIT_POLICY=PASSIVE", "GOMP_SPINCOUNT=10000", "GOMP_SPINCOUNT=1000000")
+BIND = "OMP_WAIT_POLICY=PASSIVE,OMP_PROC_BIND=true,OMP_PLACES=cores"  # passive, each OpenMP thread on a core of its own
+WAITS = ("default", "OMP_WAIT_POLICY=PASSIVE", "GOMP_SPINCOUNT=10000", "GOMP_SPINCOUNT=1000000", BIND)
 
 
 def measure(layer: str, threads: int, wait: str, busy: bool, runs: int) -> tuple[str, float]:
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_PROC_BIND", "OMP_PLACES")}
     env.update(NUMBA_THREADING_LAYER=layer, NUMBA_NUM_THREADS="2", OMP_NUM_THREADS=str(threads))
     if wait != "default":
-        k, v = wait.split("=")
-        env[k] = v
+        env.update(kv.split("=") for kv in wait.split(","))
     load = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
     try:
         out = subprocess.run([sys.executable, "-c", CHILD % (HERE, threads, threads, runs)], env=env, capture_output=True, text=True, check=True)
@@ -136,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--gaussians", type=int, default=20000)
     ap.add_argument("--layers", nargs="+", default=["omp", "workqueue"])
+    ap.add_argument("--waits", nargs="+", choices=WAITS, default=list(WAITS), help="the OpenMP waiting settings to measure (several variables: comma-separated)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     if args.halves:
@@ -152,8 +155,8 @@ def main(argv: list[str] | None = None) -> int:
                 json.dump(recs, f, indent=1)
         return 0
     recs = []
-    print(f"{'layer':10s} {'threads':>7s} {'waiting':>24s} {'quiet ms':>9s} {'busy ms':>8s}")
-    for layer, threads, wait in itertools.product(args.layers, (1, 2), WAITS):
+    print(f"{'layer':10s} {'threads':>7s} {'waiting':>60s} {'quiet ms':>9s} {'busy ms':>8s}")
+    for layer, threads, wait in itertools.product(args.layers, (1, 2), ["default", *(w for w in args.waits if w != "default")]):
         if (layer == "workqueue" or threads == 1) and wait != "default":
             continue  # waiting only concerns OpenMP's threads (torch's, numba's omp layer) when there are several
         row = {"layer": layer, "threads": threads, "waiting": wait}
@@ -161,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             got, ms = measure(layer, threads, wait, busy, args.runs)
             row["got_layer"], row["busy_ms" if busy else "quiet_ms"] = got, ms
         recs.append(row)
-        print(f"{layer:10s} {threads:7d} {wait:>24s} {row['quiet_ms']:9.1f} {row['busy_ms']:8.1f}", flush=True)
+        print(f"{layer:10s} {threads:7d} {wait:>60s} {row['quiet_ms']:9.1f} {row['busy_ms']:8.1f}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(recs, f, indent=1)

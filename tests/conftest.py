@@ -9,6 +9,11 @@ from air_embodied.parallel import set_threads  # noqa: E402
 
 set_threads(2)  # numba's kernels on both cores, torch's ops on one (as the command line runs)
 
+from air_embodied import precompile  # noqa: E402
+
+if precompile.cache_is_cold():  # a fresh checkout: the kernels compiled side by side, as a first run does, not one by one in the first tests
+    precompile.precompile(2)
+
 from air_embodied.cli import _setup_env  # noqa: E402
 
 _setup_env()  # MUJOCO_GL and, next to a checkout, MENAGERIE_ROOT=../shared/menagerie

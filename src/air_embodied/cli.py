@@ -65,34 +65,36 @@ def _set_threads() -> None:
     parallel.set_threads(parallel.cores())
 
 
-def _first_compile_note() -> str | None:
-    """What to tell the user when numba's disk cache holds no compiled compositing kernel
-    yet: that run compiles every kernel first (the quick start's episode took 93 s in a
-    fresh clone on 2 cores, 8 s once cached: README), with no progress of its own to
-    show. None when the cache is warm, or when this numba keeps its cache in a way we do
-    not know."""
-    from .splat import kernel
+def _compile_first() -> None:
+    """On a first run (numba's disk cache holds no compiled kernel), compile the CPU
+    kernels before the work, in parallel processes (``precompile``), and say so: the
+    compilation shows no progress of its own. Nothing when the cache is warm."""
+    from . import parallel, precompile
 
-    try:
-        index = kernel._forward._cache._cache_file._index_path
-    except AttributeError:
-        return None
-    if os.path.exists(index):
-        return None
-    return f"first run: compiling the CPU kernels (about a minute and a half on 2 cores; cached in {os.path.dirname(index)} for later runs) ..."
+    if not precompile.cache_is_cold():
+        return
+    n = min(parallel.cores(), len(precompile.PARTS))
+    print(f"first run: compiling the CPU kernels in {n} process{'es' if n > 1 else ''} (about 30 s on 2 cores, 55 s on one; cached in {precompile.cache_dir()} for later runs) ...", flush=True)
+    seconds = precompile.precompile(n, log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(f"compiled in {seconds:.0f} s", flush=True)
 
 
-def _announce_first_compile() -> None:
-    note = _first_compile_note()
-    if note:
-        print(note, flush=True)
+def cmd_compile(args: argparse.Namespace) -> int:
+    from . import parallel, precompile
+
+    n = args.processes or min(parallel.cores(), len(precompile.PARTS))
+    if n < 1:
+        raise ValueError(f"--processes must be at least 1, got {n}")
+    seconds = precompile.precompile(n, log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(f"the CPU kernels are compiled and cached in {precompile.cache_dir()} ({seconds:.1f} s, {n} process{'es' if n > 1 else ''})")
+    return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, run_episode
 
     _set_threads()
-    _announce_first_compile()
+    _compile_first()
 
     from .agent.planner import AGENT_PLANNERS
 
@@ -153,7 +155,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.cpus_per_episode != 1 and not args.ray:
         raise ValueError("--cpus-per-episode is for --ray; local episodes take --workers and --threads")
     if not args.ray:  # a Ray node compiles into its own cache
-        _announce_first_compile()
+        _compile_first()
     run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, threads=args.threads,
                           manipulations=args.manipulations, hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), ray=args.ray, cpus_per_episode=args.cpus_per_episode), args.out)
     return 0
@@ -163,7 +165,7 @@ def cmd_rescore(args: argparse.Namespace) -> int:
     from .episode.rescore import RescoreError, episode_dirs, rescore
 
     _set_threads()
-    _announce_first_compile()
+    _compile_first()
     runs = episode_dirs(args.paths)
     print(f"rescore: {len(runs)} finished episode(s); the metrics as run are kept in metrics_asrun.json")
     failed = []
@@ -248,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("rescore", help="evaluate finished episodes again with this version's evaluation, from their checkpoints")
     s.add_argument("paths", nargs="+", help="episode directories, or a bench's --out (every finished episode below it)")
     s.set_defaults(func=cmd_rescore)
+    k = sub.add_parser("compile", help="compile the CPU kernels into numba's disk cache now, in parallel processes (a first run does it by itself)")
+    k.add_argument("--processes", type=int, default=0, help="processes compiling side by side (default: cores, at most one per part)")
+    k.set_defaults(func=cmd_compile)
     o = sub.add_parser("objects", help="list the built-in procedural objects")
     o.set_defaults(func=cmd_objects)
     return p

@@ -24,16 +24,20 @@ def test_split_puts_each_part_once_onto_the_least_loaded_process():
     assert sorted(len(g) for g in split(parts, 9)) == [1] * 5  # no empty process
 
 
-def test_a_part_that_fails_in_its_process_is_reported_and_left_to_its_first_call(monkeypatch):
-    """The child process does not know the part (it fails with exit 2): precompile says
-    which part failed and why, and returns."""
-    ran = []
-    monkeypatch.setattr(precompile, "PARTS", (Part("here", lambda: ran.append(1), 2.0), Part("no-such-part", _noop, 1.0)))
+def _broken() -> None:
+    raise RuntimeError("a kernel that does not compile")
+
+
+def test_a_part_that_fails_is_reported_and_left_to_its_first_call(monkeypatch):
+    """In a child (which does not know the part: exit 2) and in this process alike,
+    precompile says which part failed and why, and returns."""
+    monkeypatch.setattr(precompile, "PARTS", (Part("here", _broken, 2.0), Part("no-such-part", _noop, 1.0)))
     said: list[str] = []
     precompile.precompile(2, log=said.append)
-    assert ran == [1]
-    assert len(said) == 1 and "no-such-part failed" in said[0] and "exit 2" in said[0] and "first call" in said[0]
-    assert "unknown precompile parts ['no-such-part']" in said[0]
+    assert len(said) == 2
+    assert "here failed (RuntimeError: a kernel that does not compile)" in said[0] and "first call" in said[0]
+    assert "no-such-part failed" in said[1] and "exit 2" in said[1] and "first call" in said[1]
+    assert "unknown precompile parts ['no-such-part']" in said[1]
 
 
 _EPISODES_AFTER_PRECOMPILE = r"""

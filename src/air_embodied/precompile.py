@@ -203,8 +203,9 @@ def run_parts(names: list[str]) -> None:
 
 def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
     """Compile every kernel an episode uses, the parts split among ``processes`` processes
-    (this one and children); returns the wall time in seconds. A child that fails is
-    reported through ``log`` and its kernels are left to their first call."""
+    (this one and children); returns the wall time in seconds. A part that fails, here or
+    in a child, is reported through ``log`` and its kernels are left to their first call;
+    Ctrl-C ends the children too."""
     t0 = time.perf_counter()
     groups = split(PARTS, processes)
     env = {**os.environ, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
@@ -214,12 +215,18 @@ def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
     ]
     try:
         run_parts([p.name for p in groups[0]])
-    finally:
-        for g, child in children:
-            _, err = child.communicate()
-            if child.returncode != 0:
-                tail = "\n".join(err.strip().splitlines()[-5:])
-                log(f"precompiling {', '.join(p.name for p in g)} failed in a child process (exit {child.returncode}); those kernels compile at their first call instead:\n{tail}")
+    except Exception as e:  # a part that fails costs only time, as in a child
+        log(f"precompiling {', '.join(p.name for p in groups[0])} failed ({type(e).__name__}: {e}); those kernels compile at their first call instead")
+    except BaseException:  # Ctrl-C: the children's work is moot
+        for _, child in children:
+            child.kill()
+            child.communicate()
+        raise
+    for g, child in children:
+        _, err = child.communicate()
+        if child.returncode != 0:
+            tail = "\n".join(err.strip().splitlines()[-5:])
+            log(f"precompiling {', '.join(p.name for p in g)} failed in a child process (exit {child.returncode}); those kernels compile at their first call instead:\n{tail}")
     return time.perf_counter() - t0
 
 

@@ -28,7 +28,9 @@ from torch import Tensor
 _UNSUPPORTED = {"weight_decay": 0.0, "amsgrad": False, "maximize": False}
 
 
-@numba.njit(cache=True)
+# error_model="numpy": no zero-division check on the update's division, which had kept
+# the loop from vectorising (the same bits, 7.5x faster at 45k floats: BENCHMARKS.md)
+@numba.njit(cache=True, error_model="numpy")
 def _update(p, g, m, v, step_size, bc2_sqrt, beta1, beta2, eps):
     """In place, one Adam step of the flat arrays p, m, v [n] with gradient g [n] (one
     dtype), the update's scalars rounded to that dtype so that the loop vectorises."""

@@ -208,7 +208,10 @@ def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
     Ctrl-C ends the children too."""
     t0 = time.perf_counter()
     groups = split(PARTS, processes)
-    env = {**os.environ, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    # the children import this same tree (its kernels' cache is keyed by their source files)
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.pathsep.join(d for d in (here, os.environ.get("PYTHONPATH", "")) if d)
+    env = {**os.environ, "PYTHONPATH": path, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     children = [
         (g, subprocess.Popen([sys.executable, "-m", "air_embodied.precompile", *[p.name for p in g]], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
         for g in groups[1:]

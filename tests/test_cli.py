@@ -6,8 +6,9 @@ import numpy as np
 
 
 def test_a_first_run_compiles_the_kernels_first_and_says_so(tmp_path, monkeypatch, capsys):
-    """With no compiled compositing kernel in numba's disk cache, run/bench/rescore say
-    that they compile first and compile in parallel processes (``precompile``, tested
+    """With no usable compiled compositing kernel in numba's disk cache (none, or one
+    compiled from another version of its source), run/bench/rescore say that they
+    compile first and compile in parallel processes (``precompile``, tested
     in test_precompile.py); once a kernel has been compiled and cached, they do nothing."""
     from air_embodied import cli, parallel, precompile
     from air_embodied.splat import kernel
@@ -23,6 +24,10 @@ def test_a_first_run_compiles_the_kernels_first_and_says_so(tmp_path, monkeypatc
     cli._compile_first()
     assert calls == [] and capsys.readouterr().out == ""
     cache = kernel._forward._cache._cache_file
+    with monkeypatch.context() as m:
+        m.setattr(cache, "_source_stamp", ("another source", 0))  # kernel.py changed since it was cached
+        assert precompile.cache_is_cold()
+    assert not precompile.cache_is_cold()
     monkeypatch.setattr(cache, "_index_path", str(tmp_path / "kernel._forward-1.py311.nbi"))
     assert precompile.cache_is_cold()
     cli._compile_first()

@@ -2,8 +2,8 @@
 
 numba compiles a kernel at its first call, one function at a time per process, and keeps
 it in its disk cache (``NUMBA_CACHE_DIR``, or ``__pycache__`` next to the source). A first
-run on a machine therefore spends most of its time compiling, on one core (85 s of the
-quick start's 93 s on 2 cores: BENCHMARKS.md). ``precompile`` calls every kernel an
+run on a machine therefore spends most of its time compiling, on one core (about 52 s of
+the quick start's 64 s on 2 cores, 2026-12-18: BENCHMARKS.md). ``precompile`` calls every kernel an
 episode uses on tiny inputs, split into parts run side by side: one in this process, the
 others in child processes (``python -m air_embodied.precompile PART ...``), each writing
 what it compiled to the shared cache. Later calls, in this process or any other, load
@@ -28,28 +28,29 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def _index_path() -> str | None:
-    """The disk cache's index file of the compositing kernel; None when this numba keeps
-    its cache in a way we do not know."""
+def _cache_file():
+    """numba's disk cache file of the compositing kernel (its index and data); None when
+    this numba keeps its cache in a way we do not know."""
     from .splat import kernel
 
-    try:
-        return kernel._forward._cache._cache_file._index_path
-    except AttributeError:
-        return None
+    return getattr(getattr(kernel._forward, "_cache", None), "_cache_file", None)
 
 
 def cache_dir() -> str | None:
     """Where numba keeps the compiled kernels (None: unknown)."""
-    index = _index_path()
+    index = getattr(_cache_file(), "_index_path", None)
     return os.path.dirname(index) if index else None
 
 
 def cache_is_cold() -> bool:
-    """Whether the disk cache holds no compiled compositing kernel (a first run); False
-    when that cannot be told."""
-    index = _index_path()
-    return index is not None and not os.path.exists(index)
+    """Whether the disk cache holds no usable compiled compositing kernel: a first run,
+    or the first after the kernels' source changed (numba's index then no longer matches
+    the source's stamp). False when that cannot be told."""
+    cf = _cache_file()
+    try:
+        return not os.path.exists(cf._index_path) or not cf._load_index()
+    except Exception:  # another numba's cache layout, an unreadable index: leave it to numba
+        return False
 
 
 # A tiny scene: N Gaussians 1 m in front of a W x W pinhole camera at the origin (OpenCV).

@@ -69,23 +69,27 @@ def _compile_first() -> None:
     """On a first run (numba's disk cache holds no compiled kernel), compile the CPU
     kernels before the work, in parallel processes (``precompile``), and say so: the
     compilation shows no progress of its own. Nothing when the cache is warm."""
-    from . import parallel, precompile
+    from . import precompile
 
     if not precompile.cache_is_cold():
         return
-    n = min(parallel.cores(), len(precompile.PARTS))
+    n = precompile.default_processes()
     print(f"first run: compiling the CPU kernels in {n} process{'es' if n > 1 else ''} (about 30 s on 2 cores, 55 s on one; cached in {precompile.cache_dir()} for later runs) ...", flush=True)
-    seconds = precompile.precompile(n, log=lambda m: print(m, file=sys.stderr, flush=True))
+    seconds = precompile.precompile(n, log=_warn)
     print(f"compiled in {seconds:.0f} s", flush=True)
 
 
-def cmd_compile(args: argparse.Namespace) -> int:
-    from . import parallel, precompile
+def _warn(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
 
-    n = args.processes or min(parallel.cores(), len(precompile.PARTS))
+
+def cmd_compile(args: argparse.Namespace) -> int:
+    from . import precompile
+
+    n = args.processes or precompile.default_processes()
     if n < 1:
         raise ValueError(f"--processes must be at least 1, got {n}")
-    seconds = precompile.precompile(n, log=lambda m: print(m, file=sys.stderr, flush=True))
+    seconds = precompile.precompile(n, log=_warn)
     print(f"the CPU kernels are compiled and cached in {precompile.cache_dir()} ({seconds:.1f} s, {n} process{'es' if n > 1 else ''})")
     return 0
 

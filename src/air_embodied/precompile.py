@@ -55,6 +55,7 @@ def cache_is_cold() -> bool:
 
 # A tiny scene: N Gaussians 1 m in front of a W x W pinhole camera at the origin (OpenCV).
 _N, _W = 64, 32
+_K = [[40.0, 0.0, _W / 2], [0.0, 40.0, _W / 2], [0.0, 0.0, 1.0]]
 
 
 def _scene(requires_grad: bool):
@@ -69,8 +70,7 @@ def _scene(requires_grad: bool):
     for t in (means, quats, scales, opacities, colors):
         t.requires_grad_(requires_grad)
     viewmat = torch.eye(4)
-    K = torch.tensor([[40.0, 0.0, _W / 2], [0.0, 40.0, _W / 2], [0.0, 0.0, 1.0]])
-    return means, quats, scales, opacities, colors, viewmat, K
+    return means, quats, scales, opacities, colors, viewmat, torch.tensor(_K)
 
 
 def _compositing() -> None:
@@ -162,8 +162,7 @@ def _losses() -> None:
     p = torch.zeros(10, requires_grad=True)
     p.grad = torch.ones(10)
     Adam([{"params": [p], "lr": 1e-3}]).step()
-    K = np.array([[40.0, 0.0, _W / 2], [0.0, 40.0, _W / 2], [0.0, 0.0, 1.0]])
-    tsdf_fusion([np.full((_W, _W), 1.0, np.float32)], [np.eye(4)], K, np.array([0.0, 0.0, 1.0]), 0.1, 0.02)
+    tsdf_fusion([np.full((_W, _W), 1.0, np.float32)], [np.eye(4)], np.array(_K), np.array([0.0, 0.0, 1.0]), 0.1, 0.02)
     threading_layer()
 
 
@@ -200,6 +199,13 @@ def run_parts(names: list[str]) -> None:
         raise ValueError(f"unknown precompile parts {unknown}; choose from {sorted(by_name)}")
     for n in names:
         by_name[n].run()
+
+
+def default_processes() -> int:
+    """One process per core this process may use, at most one per part."""
+    from .parallel import cores
+
+    return min(cores(), len(PARTS))
 
 
 def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:

@@ -34,7 +34,7 @@ import torch
 
 @contextlib.contextmanager
 def _variant(name: str, trainer):
-    from air_embodied.splat import losses, projection, projection_kernel, rasterize, sh, sh_kernel
+    from air_embodied.splat import losses, projection, projection_kernel, rasterize, sh, sh_kernel, ssim_kernel
 
     undo = []  # callables that put each patched piece back
 
@@ -57,7 +57,7 @@ def _variant(name: str, trainer):
     elif name == "small kernels on two threads":
         patch(projection_kernel, "MIN_PARALLEL_GAUSSIANS", 0)
         patch(sh_kernel, "MIN_PARALLEL_GAUSSIANS", 0)
-        patch(losses, "MIN_PARALLEL_PIXELS", 0)
+        patch(ssim_kernel, "MIN_PARALLEL_PIXELS", 0)
     elif name == "torch's fused Adam":
         ours = trainer.opt
         theirs = torch.optim.Adam([{k: v for k, v in g.items() if k != "betas" and k != "eps"} for g in ours.param_groups], eps=ours.param_groups[0]["eps"], fused=True)

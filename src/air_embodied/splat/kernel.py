@@ -107,18 +107,24 @@ def _footprints(means2d, conics, opacities, width, height):
     return cut, box
 
 
+CHUNK = 64  # the forward's list entries whose features a tile holds at once (6 KB at 24 float32 channels)
+
+
 @numba.njit(cache=True, inline="always")
-def _gather_features(feats, ids, start, n):
-    """A tile's n Gaussians' features (list entries start..start+n) as a contiguous [n,Kp]
-    array, K zero-padded to a multiple of 8 so that the channel loops have no remainder."""
-    K = feats.shape[1]
-    Kp = (K + 7) // 8 * 8
-    lf = np.zeros((n, Kp), feats.dtype)
-    for k in range(n):
-        g = ids[start + k]
-        for ch in range(K):
-            lf[k, ch] = feats[g, ch]
-    return lf
+def _feature_rows(feats, n):
+    """Zeros [n, Kp] in the features' dtype for ``_gather_features``, K zero-padded to a
+    multiple of 8 so that the channel loops have no remainder."""
+    return np.zeros((n, (feats.shape[1] + 7) // 8 * 8), feats.dtype)
+
+
+@numba.njit(cache=True, inline="always")
+def _gather_features(feats, ids, start, k0, k1, lf):
+    """The features of a tile's list entries k0..k1-1 (entries start + k) into rows
+    0..k1-k0-1 of lf (``_feature_rows``); its padding columns stay zero."""
+    for q in range(k1 - k0):
+        g = ids[start + k0 + q]
+        for ch in range(feats.shape[1]):
+            lf[q, ch] = feats[g, ch]
 
 
 @numba.njit(cache=True, inline="always")
@@ -247,7 +253,10 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
     start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)
     if n == 0:
         return
-    lf = _gather_features(feats, ids, start, n)
+    # the features of list entries k - k % CHUNK .. of the walk, a chunk at a time: the rows
+    # stay in L1 beside the pixels' arrays, and a tile whose pixels all stop early gathers
+    # no more than it walked (forward 1.09-1.25x at 128^2 / 20k, BENCHMARKS.md)
+    lf = _feature_rows(feats, CHUNK)
     Kp = lf.shape[1]
     # the tile's pixels, p = j * tile + i; live[p] = 1 while pixel p takes Gaussians, 0
     # once it has stopped and for pixels off the image
@@ -264,6 +273,9 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
     hit = np.empty(tile * tile, np.int64)
     sg = np.empty(tile * tile, dtype)
     for k in range(n):
+        kk = k % CHUNK
+        if kk == 0:
+            _gather_features(feats, ids, start, k, min(k + CHUNK, n), lf)
         g = ids[start + k]
         i0, i1, j0, j1 = _clip(box, g, x0, y0, tile)
         if i0 > i1 or j0 > j1:
@@ -284,7 +296,7 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
                 continue
             w = dtype.type(alpha * T[p])  # in the features' precision: the channel loop vectorises
             for ch in range(Kp):
-                acc[p, ch] += w * lf[k, ch]
+                acc[p, ch] += w * lf[kk, ch]
             T[p] = next_T
             last[p] = k + 1
             if record:
@@ -469,7 +481,8 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
             kmax = max(kmax, last[p])
     if kmax == 0:
         return
-    lf = _gather_features(feats, ids, start, kmax)
+    lf = _feature_rows(feats, kmax)
+    _gather_features(feats, ids, start, 0, kmax, lf)
     Kp = lf.shape[1]
     rec = np.zeros((tile * tile, Kp), dtype)
     gpix = np.zeros((tile * tile, Kp), dtype)

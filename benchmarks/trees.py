@@ -29,9 +29,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "src"))
+
+from air_embodied.bench import bootstrap_interval  # noqa: E402
+
 QUALITY = (("psnr", "PSNR", "dB", 1.0), ("chamfer", "Chamfer", "mm", 1000.0), ("fscore", "F-score", "", 1.0))
 
 
@@ -66,13 +68,10 @@ def run_episode(src: str, out: Path, obj: str, seed: int, planner: str, views: i
     return {**json.loads((out / "metrics.json").read_text()), "process_s": wall}
 
 
-def _interval(d: list[float], n_boot: int = 10_000, seed: int = 0) -> tuple[float, float] | None:
-    """Percentile-bootstrap 95% interval of the mean of ``d`` (None below two values)."""
-    if len(d) < 2:
-        return None
-    a = np.asarray(d, np.float64)
-    boot = a[np.random.default_rng(seed).integers(0, len(a), (n_boot, len(a)))].mean(1)
-    return float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+def _interval(d: list[float]) -> tuple[float, float] | None:
+    """The bootstrap 95% interval of the mean of ``d`` (``bench.bootstrap_interval``), None
+    below two values: one pair has no spread to resample."""
+    return bootstrap_interval(d) if len(d) >= 2 else None
 
 
 def report(rows: list[dict]) -> str:

@@ -166,16 +166,23 @@ def summarise(results: list[dict], out: Path, execution: dict | None = None) -> 
 PAIRED = ("psnr", "psnr_below", "psnr_bottom", "chamfer", "fscore", "completeness_bottom", "motion_time_s")
 
 
+def bootstrap_interval(d, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap 95% interval of the mean of ``d`` [n] (n >= 1; the values
+    resampled ``n_boot`` times, fixed seed): (low, high)."""
+    d = np.asarray(d, dtype=np.float64)
+    boot = d[np.random.default_rng(seed).integers(0, len(d), (n_boot, len(d)))].mean(1)
+    return float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+
+
 def paired_differences(results: list[dict], planner: str, key: str, baseline: str = "uniform", n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float, int] | None:
     """Mean over (object, seed) pairs of ``planner`` minus ``baseline`` on ``key``, with a
-    percentile-bootstrap 95% interval (pairs resampled, ``n_boot`` times, fixed seed):
+    percentile-bootstrap 95% interval (pairs resampled, ``bootstrap_interval``):
     (mean, low, high, n pairs), or None without pairs."""
     base = {(r["object"], r["seed"]): r.get(key) for r in results if r["planner"] == baseline}
     d = np.array([r[key] - base[(r["object"], r["seed"])] for r in results if r["planner"] == planner and r.get(key) is not None and base.get((r["object"], r["seed"])) is not None], dtype=np.float64)
     if len(d) == 0:
         return None
-    boot = d[np.random.default_rng(seed).integers(0, len(d), (n_boot, len(d)))].mean(1)
-    return float(d.mean()), float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5)), len(d)
+    return float(d.mean()), *bootstrap_interval(d, n_boot, seed), len(d)
 
 
 def paired_table(results: list[dict], baseline: str = "uniform") -> str:

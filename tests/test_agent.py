@@ -22,6 +22,7 @@ from air_embodied.agent.voxelmap import VoxelMap
 from air_embodied.geometry import axis_angle, look_at, make_pose, pose_error
 from air_embodied.perception import RGBD, estimate_from_points
 from air_embodied.planners.knock import can_topple
+from helpers import benchmark_script
 
 QUIET = dict(progress=False, log=lambda *a: None)
 
@@ -382,12 +383,7 @@ def test_a_killed_air_run_resumes_without_asking_the_reasoner_again(tmp_path, mo
 
 
 def test_repetition_rate_follows_its_definition():
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("repetition", Path(__file__).parents[1] / "benchmarks" / "repetition.py")
-    rep = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rep)
+    rep = benchmark_script("repetition")
     u = lambda *v: np.array(v, float) / np.linalg.norm(v)
     a = np.stack([u(1, 0, 0), u(0, 1, 0), u(0, 0, 1), u(1, 1, 1), u(-1, 0, 0)])
     near = a @ make_pose(axis_angle([0, 0, 1], np.radians(10)))[:3, :3].T  # every view 10 deg off: a repeat

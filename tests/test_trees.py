@@ -1,22 +1,19 @@
 """benchmarks/trees.py: two source trees' episodes side by side (the orchestration and the
 report; the episodes themselves are the CLI's, tested elsewhere)."""
 
-import importlib.util
 import json
 import statistics
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import benchmark_script
 
 SRC = Path(__file__).parents[1] / "src"
 
 
 def _trees():
-    spec = importlib.util.spec_from_file_location("trees", Path(__file__).parents[1] / "benchmarks" / "trees.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_script("trees")
 
 
 def _row(obj, seed, tree, s, psnr, chamfer, f):

@@ -1,15 +1,11 @@
 """benchmarks/workers.py's summary of rounds (the benches themselves are the CLI's, tested
 elsewhere): medians over the rounds both K ran, their ratio, each round's ratio."""
 
-import importlib.util
-from pathlib import Path
+from helpers import benchmark_script
 
 
 def _workers():
-    spec = importlib.util.spec_from_file_location("workers", Path(__file__).parents[1] / "benchmarks" / "workers.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_script("workers")
 
 
 def _rec(profile, busy, r, k, s):

@@ -19,10 +19,16 @@ import pytest
 from helpers import assert_same_run
 
 
-def _threads_seen(_arg) -> dict:
+def _threads_seen(folder: str) -> dict:
+    """The job's threads and process; it waits (up to 60 s) until jobs have started in two
+    processes, so that the bench's own process and its spawned worker each take one."""
     import numba
     import torch
 
+    Path(folder, str(os.getpid())).touch()
+    deadline = time.time() + 60
+    while len(os.listdir(folder)) < 2 and time.time() < deadline:
+        time.sleep(0.05)
     return {"numba": numba.get_num_threads(), "torch": torch.get_num_threads(), "omp_wait": os.environ.get("OMP_WAIT_POLICY"), "pid": os.getpid()}
 
 
@@ -32,16 +38,30 @@ def _fails_on_one(arg: int) -> int:
     return arg * 10
 
 
-def test_local_workers_share_the_cores_and_a_failure_stops_nothing():
+def test_local_workers_share_the_cores_and_a_failure_stops_nothing(tmp_path):
+    import numba
+    import torch
+
     from air_embodied.parallel import run_local
 
-    seen = [p for _, ok, p in run_local(_threads_seen, [0, 1, 2, 3], workers=2) if ok]
-    assert len(seen) == 4 and len({s["pid"] for s in seen}) == 2  # two worker processes
-    assert all(s["numba"] == 1 and s["torch"] == 1 and s["omp_wait"] == "PASSIVE" for s in seen), seen  # 2 cores / 2 workers
-    assert {(s["numba"], s["torch"]) for _, _, s in run_local(_threads_seen, [0], workers=1, threads=2)} == {(2, 1)}  # torch: parallel.TORCH_THREADS
+    before = numba.get_num_threads(), torch.get_num_threads()
+    seen = [p for _, ok, p in run_local(_threads_seen, [str(tmp_path)] * 4, workers=2) if ok]
+    lanes = {int(p) for p in os.listdir(tmp_path)}
+    assert len(seen) == 4 and {s["pid"] for s in seen} == lanes and len(lanes) == 2 and os.getpid() in lanes  # this process and one spawned worker
+    assert all(s["numba"] == 1 and s["torch"] == 1 for s in seen), seen  # 2 cores / 2 workers
+    assert all(s["omp_wait"] == "PASSIVE" for s in seen if s["pid"] != os.getpid()), seen  # set before the worker imported torch
+    assert (numba.get_num_threads(), torch.get_num_threads()) == before  # the bench's own threads, as they were
+    one = tmp_path / "one"
+    one.mkdir()
+    (one / "peer").touch()  # one process: nothing to wait for
+    assert {(s["numba"], s["torch"]) for _, _, s in run_local(_threads_seen, [str(one)], workers=1, threads=2)} == {(2, 1)}  # torch: parallel.TORCH_THREADS
     got = {i: (ok, p) for i, ok, p in run_local(_fails_on_one, [0, 1, 2], workers=2, threads=1)}
     assert got[0] == (True, 0) and got[2] == (True, 20)
     assert got[1][0] is False and "job one is broken" in got[1][1]
+    runs = run_local(_fails_on_one, [0, 2, 3, 4, 5], workers=2, threads=1)
+    first = next(runs)
+    runs.close()  # a caller that stops reading (Ctrl-C) ends the pool; nothing hangs
+    assert first[1] and (numba.get_num_threads(), torch.get_num_threads()) == before
 
 
 def test_bench_reports_failed_episodes_and_keeps_the_rest(tmp_path):
@@ -150,8 +170,9 @@ def test_local_workers_end_when_the_bench_process_is_killed(tmp_path):
         deadline = time.time() + 120
         while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
             time.sleep(0.5)
-        workers = [int(p) for p in pids.read_text().split()]
-        assert len(workers) == 2
+        lanes = [int(p) for p in pids.read_text().split()]
+        workers = [p for p in lanes if p != parent.pid]  # the bench's own process runs a job too
+        assert len(lanes) == 2 and len(workers) == 1, lanes
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait(10)
         deadline = time.time() + 15

@@ -240,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--views", type=int, default=20)
     b.add_argument("--manipulations", type=int, default=2)
     b.add_argument("--profile", choices=["smoke", "default"], default="default")
-    b.add_argument("--workers", type=int, default=1, help="episodes in parallel local processes")
+    b.add_argument("--workers", type=int, default=1, help="episodes at a time: this process runs them too, beside workers - 1 spawned ones")
     b.add_argument("--threads", type=int, default=0, help="numba's threads per local episode (default: cores / workers); torch's ops run on one (docs/sweeps.md)")
     b.add_argument("--ray", default="", metavar="ADDRESS", help="run every episode as a task on this Ray cluster (host:port, or auto); the --out must be shared by all nodes (docs/sweeps.md)")
     b.add_argument("--cpus-per-episode", type=int, default=1, help="CPUs (and threads) of each Ray task")

@@ -10,9 +10,13 @@ torch's (``set_threads``), so that K parallel jobs on C cores use C threads in a
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import multiprocessing as mp
 import os
+import queue
 import socket
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -116,22 +120,75 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def run_local(fn: Callable[[Any], Any], args: list, workers: int = 1, threads: int = 0) -> Iterator[tuple[int, bool, Any]]:
-    """Jobs in this process (``workers`` = 1) or in ``workers`` spawned processes, each
-    with ``threads`` threads (default: cores / workers); in order of completion. Worker
-    processes end within ``PARENT_POLL_S`` of this process's death."""
+    """Jobs, ``workers`` at a time, each with ``threads`` threads (default: cores /
+    workers); in order of completion. This process runs jobs itself, beside workers - 1
+    spawned processes that take the next job as they finish one (none for ``workers`` =
+    1). A spawned worker first pays ~3 s of CPU for its imports and more to load the
+    compiled kernels; sparing one of them brought K = 2 level with K = 1 for short
+    episodes beside a busy process (BENCHMARKS.md, "The bench's own process as a worker").
+    A worker's result that comes in while this process runs a job is yielded after that
+    job. Spawned workers end within ``PARENT_POLL_S`` of this process's death."""
     n = threads_per_job(workers, threads)
-    packed = [(fn, i, a, n) for i, a in enumerate(args)]
-    if workers == 1:  # OpenMP read its environment when torch was imported (cli sets the wait policy first)
-        yield from map(_local_job, packed)
-        return
+    todo = collections.deque((fn, i, a, n) for i, a in enumerate(args))
+    spawned = min(workers, len(todo)) - 1
+    with _threads_kept():
+        if spawned < 1:  # OpenMP read its environment when torch was imported (cli sets the wait policy first)
+            yield from map(_local_job, todo)
+        else:
+            yield from _with_spawned(todo, spawned, n)
+
+
+@contextlib.contextmanager
+def _threads_kept() -> Iterator[None]:
+    """This process's numba and torch thread counts, as they were, after the block."""
+    import torch
+
+    saved = numba.get_num_threads(), torch.get_num_threads()
+    try:
+        yield
+    finally:
+        numba.set_num_threads(saved[0])
+        torch.set_num_threads(saved[1])
+
+
+def _with_spawned(todo: collections.deque, spawned: int, n: int) -> Iterator[tuple[int, bool, Any]]:
+    """``run_local``'s jobs ``todo`` in this process and in ``spawned`` worker processes."""
     env = thread_env(n)
     # spawn: a fresh interpreter per worker (no forked numba / OpenMP / EGL state); the
     # environment is in place before the worker imports torch
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
+    lock = threading.Lock()
+    finished: queue.SimpleQueue = queue.SimpleQueue()
+
+    def take() -> tuple | None:
+        with lock:
+            return todo.popleft() if todo else None
+
     try:
-        with mp.get_context("spawn").Pool(workers, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
-            yield from pool.imap_unordered(_local_job, packed)
+        with mp.get_context("spawn").Pool(spawned, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+
+            def submit() -> None:  # also from the pool's result thread, as a worker frees up
+                job = take()
+                if job is None:
+                    return
+                i = job[1]
+                try:
+                    pool.apply_async(_local_job, (job,), callback=done, error_callback=lambda e: done((i, False, "".join(traceback.format_exception(e)))))
+                except ValueError:  # the pool is closing: the caller stopped reading (Ctrl-C)
+                    pass
+
+            def done(result: tuple) -> None:
+                finished.put(result)
+                submit()
+
+            left = len(todo)
+            for _ in range(spawned):
+                submit()
+            while left:
+                job = None if not finished.empty() else take()
+                left -= 1
+                yield finished.get() if job is None else _local_job(job)
     finally:
         for k, v in saved.items():
             if v is None:

@@ -207,7 +207,12 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     to the quadratic form's terms (large for needles). Other footprints test whole rows of
     the box: a span's root costs more than the few pixels it saves there (BENCHMARKS.md).
     The test is exact and branch-free: about half of a box's pixels pass, in no pattern a
-    branch predictor learns."""
+    branch predictor learns.
+
+    Indices in the loops per pixel and per hit are cast to unsigned (np.uintp, here and in
+    ``_forward_tile``): numba wraps a negative signed index around, a test and an add per
+    access that LLVM does not prove away; without them the forward ran 1.2-1.5x faster
+    (BENCHMARKS.md, "Against C++"). None of them is ever negative."""
     a64 = np.float64(a)
     b64 = np.float64(b)
     det = a64 * np.float64(c) - b64 * b64
@@ -228,11 +233,11 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
             hi = min(hi, int(np.floor(min(xm + r, tile + 0.0))))
         for i in range(lo, hi + 1):
             p = j * tile + i
-            dx = mx - cx[i]
+            dx = mx - cx[np.uintp(i)]
             sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
-            hit[m] = p
-            sg[m] = sigma
-            m += (sigma >= 0.0) & (sigma <= s_cut) & (lim[p] > k)
+            hit[np.uintp(m)] = p
+            sg[np.uintp(m)] = sigma
+            m += (sigma >= 0.0) & (sigma <= s_cut) & (lim[np.uintp(p)] > k)
     fall = sg[m0:m]  # indices from 0: without a possible negative index the loop vectorises
     if sg.itemsize == 4:
         for h in range(fall.shape[0]):
@@ -285,8 +290,8 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
         if record:
             ent_lo[start + k] = pos
         for h in range(m):
-            p = hit[h]
-            alpha = min(ALPHA_MAX, o * sg[h])
+            p = np.uintp(hit[np.uintp(h)])
+            alpha = min(ALPHA_MAX, o * sg[np.uintp(h)])
             if alpha < ALPHA_MIN:
                 continue
             next_T = T[p] * (1.0 - alpha)
@@ -300,8 +305,8 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
             T[p] = next_T
             last[p] = k + 1
             if record:
-                rec_p[pos] = p
-                rec_g[pos] = sg[h]
+                rec_p[np.uintp(pos)] = p
+                rec_g[np.uintp(pos)] = sg[np.uintp(h)]
                 pos += 1
         if record:
             ent_hi[start + k] = pos

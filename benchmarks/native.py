@@ -2,8 +2,8 @@
 
     python benchmarks/native.py [--scene raster|sphere] [--rounds 10] [--cxx g++]
 
-The issue that asked for the kernels near their compute floor set the rule: keep numba
-if it is within 1.3x of C++, because it needs no compiler at install. This measures it:
+The kernels stay in numba while they are within 1.3x of C++, because numba needs no
+compiler at install (docs/splat.md). This measures it:
 ``native/kernels.cpp`` is the forward (recording its pairs, as training calls it) and the
 backward (with the per-Gaussian reduction) of ``splat/kernel.py``, ported line by line to
 C++, compiled here with ``--cxx -O3 -march=native -ffast-math`` into a temporary folder and
@@ -20,11 +20,9 @@ import argparse
 import ctypes
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
 import numpy as np
 
@@ -103,30 +101,18 @@ def native_backward(lib, b: tuple):
     return run
 
 
-def _medians(fns: dict, rounds: int, per_block: int = 9) -> dict:
-    """Median seconds of each callable, in blocks of ``per_block`` calls whose order
-    reverses from round to round."""
-    times = {k: [] for k in fns}
-    for r in range(rounds):
-        for k in (list(fns) if r % 2 == 0 else list(fns)[::-1]):
-            fns[k]()
-            for _ in range(per_block):
-                t0 = time.perf_counter()
-                fns[k]()
-                times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", choices=["raster", "sphere"], default="raster")
     ap.add_argument("--rounds", type=int, default=10, help="0: only check that both compute the same outputs")
     ap.add_argument("--cxx", default=os.environ.get("CXX", "g++"))
     args = ap.parse_args(argv)
+    if args.rounds < 0:
+        ap.error(f"--rounds {args.rounds}: give 0 (check only) or more")
     lib = build(args.cxx)
     sys.path.insert(0, HERE)
     import numba
-    from kernels import capture
+    from kernels import _blocks, capture
 
     from air_embodied.splat import kernel
 
@@ -148,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if args.rounds == 0:
         return 0
-    fwd = _medians({"numba": nb_fwd, "C++": c_fwd}, args.rounds)
-    bwd = _medians({"numba": nb_bwd, "C++": c_bwd}, args.rounds)
+    fwd = _blocks({"numba": nb_fwd, "C++": c_fwd}, args.rounds, 9)
+    bwd = _blocks({"numba": nb_bwd, "C++": c_bwd}, args.rounds, 9)
     for name, m in (("forward", fwd), ("backward", bwd)):
         print(f"{args.scene}, one thread: {name} numba {1e3 * m['numba']:.2f} ms, C++ {1e3 * m['C++']:.2f} ms, numba / C++ {m['numba'] / m['C++']:.2f}x")
     tot_n, tot_c = fwd["numba"] + bwd["numba"], fwd["C++"] + bwd["C++"]

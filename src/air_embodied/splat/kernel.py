@@ -211,7 +211,7 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
 
     Indices in the loops per pixel and per hit are cast to unsigned (np.uintp, here and in
     ``_forward_tile``): numba wraps a negative signed index around, a test and an add per
-    access that LLVM does not prove away; without them the forward ran 1.2-1.5x faster
+    access that LLVM does not prove away; without them the forward ran 1.10-1.17x faster
     (BENCHMARKS.md, "Against C++"). None of them is ever negative."""
     a64 = np.float64(a)
     b64 = np.float64(b)

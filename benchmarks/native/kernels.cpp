@@ -26,7 +26,7 @@ extern "C" void footprints(const float* m2, const float* con, const float* op, i
     int64_t* bx = box + 4*g; bx[0] = 0; bx[1] = W-1; bx[2] = 0; bx[3] = H-1;
     if (s < 0) { bx[0] = 1; bx[1] = 0; }
     else if (a > 0 && c > 0 && det > 0) {
-      double rx = std::sqrt(2.0*s*c/det) + 1.0, ry = std::sqrt(2.0*s*a/det) + 1.0, mx = m2[2*g], my = m2[2*g+1];
+      double s_m = s*(1.0+1e-3)+1e-3, rx = std::sqrt(2.0*s_m*c/det) + 0.01, ry = std::sqrt(2.0*s_m*a/det) + 0.01, mx = m2[2*g], my = m2[2*g+1];
       bx[0] = std::max<int64_t>((int64_t)std::ceil(std::max(mx - rx - 0.5, -1.0)), 0);
       bx[1] = std::min<int64_t>((int64_t)std::floor(std::min(mx + rx - 0.5, (double)W)), W-1);
       bx[2] = std::max<int64_t>((int64_t)std::ceil(std::max(my - ry - 0.5, -1.0)), 0);
@@ -124,8 +124,10 @@ static void tile_back(int64_t t, const float* m2, const float* con, const float*
   float T[P], T_final[P], ga[P]; int64_t kmax = 0;
   for (int i = 0; i < P; i++) { T[i] = 1.f; T_final[i] = 1.f; ga[i] = 0.f; }
   int jh = std::min<int64_t>(tile, H - y0), iw = std::min<int64_t>(tile, W - x0);
-  alignas(64) static thread_local float rec[P][KP], gpix[P][KP];
-  std::memset(rec, 0, sizeof rec); std::memset(gpix, 0, sizeof gpix);
+  float rec[P];  // per pixel, the features behind (sum of f alpha prod(1 - alpha)) dotted with its incoming gradient
+  for (int i = 0; i < P; i++) rec[i] = 0.f;
+  alignas(64) static thread_local float gpix[P][KP];
+  std::memset(gpix, 0, sizeof gpix);
   for (int j = 0; j < jh; j++) for (int i = 0; i < iw; i++) {
     int p = j*tile + i; int64_t q = (y0+j)*W + x0 + i;
     int64_t last = n_used[q]; T_final[p] = 1.f - out_alpha[q]; T[p] = T_final[p]; ga[p] = g_alpha[q]; kmax = std::max(kmax, last);
@@ -143,9 +145,10 @@ static void tile_back(int64_t t, const float* m2, const float* con, const float*
     float s0 = 0, s1 = 0, s2 = 0, s3 = 0, s4 = 0, s5 = 0; alignas(64) float vf[KP] = {0};
     for (int64_t h = h0; h < h1; h++) {
       int p = rec_p[h]; float G = rec_g[h], raw = o * G, alpha = std::min(ALPHA_MAX_F, raw);
-      float inv = 1.f / (1.f - alpha), Tp = T[p] * inv; T[p] = Tp; float w = alpha * Tp, d_alpha = 0.f;
-      for (int ch = 0; ch < KP; ch++) { float gc = gpix[p][ch], fr = lf[ch] - rec[p][ch]; d_alpha += fr * gc; rec[p][ch] += alpha * fr; vf[ch] += w * gc; }
-      d_alpha = d_alpha * Tp + ga[p] * T_final[p] * inv;
+      float inv = 1.f / (1.f - alpha), Tp = T[p] * inv; T[p] = Tp; float w = alpha * Tp, fg = 0.f;
+      for (int ch = 0; ch < KP; ch++) { float gc = gpix[p][ch]; fg += lf[ch] * gc; vf[ch] += w * gc; }
+      float fr = fg - rec[p]; rec[p] += alpha * fr;
+      float d_alpha = fr * Tp + ga[p] * T_final[p] * inv;
       float dx = mx - pxc[p], dy = my - pyc[p], d_sigma, d_op;
       if (raw > ALPHA_MAX_F) { d_sigma = 0; d_op = 0; } else { d_sigma = -raw * d_alpha; d_op = G * d_alpha; }
       s0 += d_sigma * (a*dx + b*dy); s1 += d_sigma * (c*dy + b*dx); s2 += d_sigma * 0.5f * dx*dx; s3 += d_sigma * dx*dy; s4 += d_sigma * 0.5f * dy*dy; s5 += d_op;

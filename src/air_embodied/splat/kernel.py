@@ -2,10 +2,10 @@
 
 Per 16x16 tile, its pixels' state lives in small local arrays, and the tile's Gaussian
 list is walked once, in depth order; each Gaussian visits only the pixels of its
-footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/255,
-widened by a pixel, once per Gaussian and call; for a needle across the axes, per row of
-it, the span the ellipse crosses), tests each exactly, branch-free (``_footprint_hits``), and composites those
-within it. The forward pass walks front to back and stops a pixel as the per-pixel walk
+footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/255, with
+a margin for float32's rounding, once per Gaussian and call; for a needle across the
+axes, per row of it, the span the ellipse crosses), tests each exactly, branch-free
+(``_footprint_hits``), and composites those within it. The forward pass walks front to back and stops a pixel as the per-pixel walk
 does; for training it also records the pairs it composited, each with its falloff
 (``Contributions``). The backward pass walks back to front from the deepest last
 contributor of the tile's pixels over those recorded pairs (no footprint tests, no exp:
@@ -51,6 +51,16 @@ def _sigma_cutoff(opacity):
     return np.log(opacity / ALPHA_MIN) + 1e-3
 
 
+@numba.njit(cache=True, inline="always")
+def _raised_cutoff(s_cut):
+    """The cutoff whose ellipse bounds a footprint, in float64: a superset of the pixels that
+    pass the float32 test sigma <= s_cut, whose rounding is relative to the quadratic form's
+    terms (large for needles). Footprints are widened by FOOTPRINT_PAD px beyond it."""
+    return np.float64(s_cut) * (1.0 + 1e-3) + 1e-3
+
+
+FOOTPRINT_PAD = 0.01  # px, beyond the ellipse of _raised_cutoff
+
 EXP_S_MAX = 8.0  # _exp_neg's range; a hit's sigma is at most log(255) + 1e-3 < 5.55
 
 
@@ -75,8 +85,12 @@ def _footprints(means2d, conics, opacities, width, height):
     """Per Gaussian, once per call rather than once per tile it touches: its sigma cutoff
     cut [N] and its footprint box [N,4] (first x, last x, first y, last y; inclusive
     pixel indices within the image): the pixels whose centres the bounding box of its
-    cutoff ellipse, widened by a pixel, holds. Empty (first > last) for zero opacity or
-    off the image; the whole image for a conic that is not positive definite."""
+    cutoff ellipse holds, for the cutoff raised by 0.1% (+ 1e-3) and widened by 0.01 px as
+    ``_footprint_hits``' spans are, which keeps it a superset of the pixels the float32
+    test lets through. Empty (first > last) for zero opacity or off the image; the whole
+    image for a conic that is not positive definite. (It was widened by a whole pixel, a
+    margin left from the 4x4 blocks: 1.37x the pixel tests at 128^2 / 20k and 1.67x on an
+    episode's sphere, BENCHMARKS.md.)"""
     n = means2d.shape[0]
     cut = np.empty(n, means2d.dtype)
     box = np.empty((n, 4), np.int64)
@@ -95,8 +109,9 @@ def _footprints(means2d, conics, opacities, width, height):
             box[g, 0] = 1
             box[g, 1] = 0
         elif a > 0.0 and c > 0.0 and det > 0.0:
-            rx = np.sqrt(2.0 * np.float64(s) * c / det) + 1.0
-            ry = np.sqrt(2.0 * np.float64(s) * a / det) + 1.0
+            s_m = _raised_cutoff(s)
+            rx = np.sqrt(2.0 * s_m * c / det) + FOOTPRINT_PAD
+            ry = np.sqrt(2.0 * s_m * a / det) + FOOTPRINT_PAD
             mx = np.float64(means2d[g, 0])
             my = np.float64(means2d[g, 1])
             # clamped before the conversion to integers: a needle's radius can be huge
@@ -201,10 +216,9 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
 
     For an ellipse that fills less than about half its box (b^2 > a c / 2: a needle
     across the axes; it fills pi/4 sqrt(1 - b^2 / (a c)) of it), only the span of each row
-    where the ellipse sigma = s_cut (1 + 1e-3) + 1e-3 crosses it is tested (float64 roots
-    of the quadratic in x, widened by 0.01 px). The margin in sigma keeps the span a
-    superset of the pixels that pass the exact test in float32, whose rounding is relative
-    to the quadratic form's terms (large for needles). Other footprints test whole rows of
+    where the ellipse of ``_raised_cutoff`` crosses it is tested (float64 roots of the
+    quadratic in x, widened by FOOTPRINT_PAD), a superset of the pixels that pass the exact test
+    in float32, as the box of ``_footprints`` is. Other footprints test whole rows of
     the box: a span's root costs more than the few pixels it saves there (BENCHMARKS.md).
     The test is exact and branch-free: about half of a box's pixels pass, in no pattern a
     branch predictor learns.
@@ -224,10 +238,10 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
         hi = i1
         if spans:
             dy64 = np.float64(dy)
-            disc = 2.0 * a64 * (np.float64(s_cut) * (1.0 + 1e-3) + 1e-3) - det * dy64 * dy64
+            disc = 2.0 * a64 * _raised_cutoff(s_cut) - det * dy64 * dy64
             if disc < 0.0:
                 continue
-            r = np.sqrt(disc) / a64 + 0.01
+            r = np.sqrt(disc) / a64 + FOOTPRINT_PAD
             xm = np.float64(mx) + b64 * dy64 / a64 - x0 - 0.5  # the span's centre, tile-local index
             lo = max(lo, int(np.ceil(max(xm - r, -1.0))))
             hi = min(hi, int(np.floor(min(xm + r, tile + 0.0))))
@@ -470,7 +484,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
     if n == 0:
         return
     # the tile's pixels, p = j * tile + i: transmittance (recovered back to front), the
-    # features behind (rec), the incoming gradients
+    # features behind dotted with the pixel's incoming gradient (rec), the incoming gradients
     T = np.ones(tile * tile, dtype)
     T_final = np.ones(tile * tile, dtype)
     ga = np.zeros(tile * tile, dtype)
@@ -489,7 +503,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
     lf = _feature_rows(feats, kmax)
     _gather_features(feats, ids, start, 0, kmax, lf)
     Kp = lf.shape[1]
-    rec = np.zeros((tile * tile, Kp), dtype)
+    rec = np.zeros(tile * tile, dtype)
     gpix = np.zeros((tile * tile, Kp), dtype)
     for j in range(min(tile, height - y0)):
         for i in range(min(tile, width - x0)):
@@ -535,20 +549,21 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
             Tp = T[p] * inv
             T[p] = Tp
             w = alpha * Tp
-            d_alpha = zero
-            # one pass over the channels, in the features' precision so that it vectorises:
-            # dC/dalpha (uses the Gaussians behind k), the update of rec = sum over
-            # Gaussians behind of f_j alpha_j prod(1 - alpha), and the features' gradient
-            # summed over the tile
-            alpha_c = dtype.type(alpha)
+            # dC/dalpha = T (f_k - r) . g with r = sum over the Gaussians behind k of f_j
+            # alpha_j prod(1 - alpha) [K], which follows r <- r + alpha (f_k - r): since g is
+            # the pixel's own, rec[p] carries r . g, a scalar, and the channel loop only dots
+            # f_k with g and sums the features' gradient over the tile, in the features'
+            # precision so that it vectorises (no K-wide r to load and store per pair:
+            # the backward 1.10-1.13x at 128^2 / 20k, BENCHMARKS.md)
+            fg = zero
             w_c = dtype.type(w)
             for ch in range(Kp):
                 gc = gpix[p, ch]
-                fr = lf[k, ch] - rec[p, ch]
-                d_alpha += fr * gc
-                rec[p, ch] += alpha_c * fr
+                fg += lf[k, ch] * gc
                 vf[ch] += w_c * gc
-            d_alpha = d_alpha * Tp + ga[p] * T_final[p] * inv
+            fr = fg - rec[p]
+            rec[p] += alpha * fr
+            d_alpha = fr * Tp + ga[p] * T_final[p] * inv
             dx = mx - px_c[p]
             dy = my - py_c[p]
             if raw > ALPHA_MAX:  # clamped: alpha does not depend on the geometry

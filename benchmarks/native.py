@@ -93,6 +93,7 @@ def native_backward(lib, b: tuple):
     n, k = feats.shape
 
     def run():
+        # buf: room for a row per list entry; the port takes one per entry with pairs, as numba does
         buf, out = np.empty((ids.shape[0], 6 + k), np.float32), np.empty((n, 6 + k), np.float32)
         lib.backward(_ptr(means2d), _ptr(conics), _ptr(opac), _ptr(feats), _i(n), _i(k), _ptr(offsets), _i(offsets.shape[0] - 1), _ptr(ids), _i(ids.shape[0]), _i(width), _i(height), _i(tiles_x),
                      _ptr(out_alpha), _ptr(n_used), _ptr(g_feat), _ptr(g_alpha), _ptr(contribs.ent_lo), _ptr(contribs.ent_hi), _ptr(contribs.rec_p), _ptr(contribs.rec_g), _ptr(buf), _ptr(out))

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <vector>
 
 // Channels are padded to a block of 8 or 24 (native.py passes at most 24); tiles are 16 px.
 
@@ -117,7 +118,7 @@ static const float ALPHA_MAX_F = 0.999f;
 template <int KP>
 static void tile_back(int64_t t, const float* m2, const float* con, const float* op, const float* feats, int64_t K, const int64_t* offsets, const int64_t* ids,
                       int64_t W, int64_t H, int64_t tiles_x, const float* out_alpha, const int32_t* n_used, const float* g_feat, const float* g_alpha,
-                      float* buf, const int64_t* ent_lo, const int64_t* ent_hi, const uint16_t* rec_p, const float* rec_g) {
+                      float* buf, const int64_t* rows, const int64_t* ent_lo, const int64_t* ent_hi, const uint16_t* rec_p, const float* rec_g) {
   const int tile = 16, P = 256; const int64_t D = 6 + K;
   int64_t start = offsets[t], n = offsets[t+1] - start, ty = t / tiles_x, x0 = (t - ty*tiles_x)*tile, y0 = ty*tile;
   if (n == 0) return;
@@ -153,7 +154,7 @@ static void tile_back(int64_t t, const float* m2, const float* con, const float*
       if (raw > ALPHA_MAX_F) { d_sigma = 0; d_op = 0; } else { d_sigma = -raw * d_alpha; d_op = G * d_alpha; }
       s0 += d_sigma * (a*dx + b*dy); s1 += d_sigma * (c*dy + b*dx); s2 += d_sigma * 0.5f * dx*dx; s3 += d_sigma * dx*dy; s4 += d_sigma * 0.5f * dy*dy; s5 += d_op;
     }
-    float* r = buf + (start+k)*D; r[0] += s0; r[1] += s1; r[2] += s2; r[3] += s3; r[4] += s4; r[5] += s5;
+    float* r = buf + rows[start+k]*D; r[0] += s0; r[1] += s1; r[2] += s2; r[3] += s3; r[4] += s4; r[5] += s5;
     for (int64_t ch = 0; ch < K; ch++) r[6+ch] += vf[ch];
   }
 }
@@ -161,11 +162,17 @@ extern "C" void backward(const float* m2, const float* con, const float* op, con
                          int64_t W, int64_t H, int64_t tiles_x, const float* out_alpha, const int32_t* n_used, const float* g_feat, const float* g_alpha,
                          const int64_t* ent_lo, const int64_t* ent_hi, const uint16_t* rec_p, const float* rec_g, float* buf, float* out) {
   const int64_t D = 6 + K;
-  std::memset(buf, 0, sizeof(float)*n_isect*D);
+  // a row of buf per entry that composited a pair (kernel._buffer_rows)
+  std::vector<int64_t> rows(n_isect); int64_t n_rows = 0;
+  for (int64_t e = 0; e < n_isect; e++) rows[e] = ent_hi[e] > ent_lo[e] ? n_rows++ : -1;
+  std::memset(buf, 0, sizeof(float)*n_rows*D);
   for (int64_t t = 0; t < n_tiles; t++) {
-    if (K <= 8) tile_back<8>(t, m2, con, op, feats, K, offsets, ids, W, H, tiles_x, out_alpha, n_used, g_feat, g_alpha, buf, ent_lo, ent_hi, rec_p, rec_g);
-    else tile_back<24>(t, m2, con, op, feats, K, offsets, ids, W, H, tiles_x, out_alpha, n_used, g_feat, g_alpha, buf, ent_lo, ent_hi, rec_p, rec_g);
+    if (K <= 8) tile_back<8>(t, m2, con, op, feats, K, offsets, ids, W, H, tiles_x, out_alpha, n_used, g_feat, g_alpha, buf, rows.data(), ent_lo, ent_hi, rec_p, rec_g);
+    else tile_back<24>(t, m2, con, op, feats, K, offsets, ids, W, H, tiles_x, out_alpha, n_used, g_feat, g_alpha, buf, rows.data(), ent_lo, ent_hi, rec_p, rec_g);
   }
   std::memset(out, 0, sizeof(float)*N*D);
-  for (int64_t r = 0; r < n_isect; r++) { float* o = out + ids[r]*D; const float* s = buf + r*D; for (int64_t j = 0; j < D; j++) o[j] += s[j]; }
+  for (int64_t e = 0; e < n_isect; e++) {
+    if (rows[e] < 0) continue;
+    float* o = out + ids[e]*D; const float* s = buf + rows[e]*D; for (int64_t j = 0; j < D; j++) o[j] += s[j];
+  }
 }

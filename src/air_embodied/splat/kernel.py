@@ -15,8 +15,8 @@ Gaussians in the same order as a walk of the tile's whole list at that pixel wou
 the result is that walk's, to float rounding. Tiles go to threads in groups of about
 equal work (``_balanced_bins``): an object covers a few tiles of the image.
 
-The backward pass writes each tile's gradient into its own rows of a per-intersection
-buffer, reduced afterwards in a fixed order, so results are bit-identical run to run
+The backward pass writes each tile's gradient into its own rows of a buffer with a row
+per list entry that composited a pair (``_buffer_rows``), reduced afterwards in a fixed order, so results are bit-identical run to run
 whatever the thread count. Per (pixel, Gaussian) pair the backward's gradient is
 v = d(pixel . g)/d(mean x, mean y, conic a, b, c, opacity, feats); training takes the sum
 of v over pixels (``composite_backward``), the Fisher diagonal the sum of v v^T
@@ -476,7 +476,7 @@ def _add_outer(buf, row, v):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, ent_lo, ent_hi, rec_p, rec_g):
+def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, ent_lo, ent_hi, rec_p, rec_g):
     """Tile t of ``_backward_tiles``: its rows of buf."""
     K = feats.shape[1]
     dtype = feats.dtype
@@ -526,6 +526,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
         if h1 == h0:
             continue
         g = ids[start + k]
+        row = rows[start + k]
         mx = means2d[g, 0]
         my = means2d[g, 1]
         a = conics[g, 0]
@@ -587,7 +588,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
                 v[5] = v5
                 for ch in range(K):
                     v[6 + ch] = w * gpix[p, ch]
-                _add_outer(buf, start + k, v)
+                _add_outer(buf, row, v)
             else:
                 s0 += v0
                 s1 += v1
@@ -596,22 +597,22 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
                 s4 += v4
                 s5 += v5
         if not outer:
-            buf[start + k, 0] += s0
-            buf[start + k, 1] += s1
-            buf[start + k, 2] += s2
-            buf[start + k, 3] += s3
-            buf[start + k, 4] += s4
-            buf[start + k, 5] += s5
+            buf[row, 0] += s0
+            buf[row, 1] += s1
+            buf[row, 2] += s2
+            buf[row, 3] += s3
+            buf[row, 4] += s4
+            buf[row, 5] += s5
             for ch in range(K):
-                buf[start + k, 6 + ch] += vf[ch]
+                buf[row, 6 + ch] += vf[ch]
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, n_bins, ent_lo, ent_hi, rec_p, rec_g):
+def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, n_bins, ent_lo, ent_hi, rec_p, rec_g):
     """Walk each tile's Gaussians back to front from its pixels' last contributor; for each
     (pixel, Gaussian) pair, the gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c,
-    opacity, feats) [6+K]. Row ``start + k`` of ``buf`` (the pair's entry in the
-    intersection list) gets the sum of v over the tile's pixels, or when ``outer`` the sum
+    opacity, feats) [6+K]. Row ``rows[start + k]`` of ``buf`` (``_buffer_rows``, for the
+    pair's entry in the intersection list) gets the sum of v over the tile's pixels, or when ``outer`` the sum
     of the upper triangles of v v^T (``_add_outer``). A flag, not a function argument:
     numba keys a function-typed argument by the function's address, so every new process
     missed the cache, compiled again and could fail to save it ("underlying object has
@@ -619,7 +620,29 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
     tiles, bin_off = _balanced_bins(_tile_work(n_used, offsets, tiles_x, tile), n_bins)
     for b in prange(bin_off.shape[0] - 1):
         for r in range(bin_off[b], bin_off[b + 1]):
-            _backward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, outer, ent_lo, ent_hi, rec_p, rec_g)
+            _backward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, ent_lo, ent_hi, rec_p, rec_g)
+
+
+@numba.njit(cache=True)
+def _buffer_rows(ids, ent_lo, ent_hi):
+    """Per list entry, its row of the backward's buffer (rows [n_isect], -1 for an entry
+    that composited no pair), and per row its Gaussian (gid [n_rows]), in list order.
+    Only entries with pairs get a row: at 128^2 / 20k 30% of them (66% on an episode's
+    sphere), so the buffer (7 MB there, 104 MB for the Fisher diagonal's outer products),
+    its zeroing and page faults and the serial reduction shrink alike (the backward
+    1.05x on one thread and 1.06-1.08x on two there, BENCHMARKS.md). The reduction's order over a
+    Gaussian's rows is the list's, as before: the same bits."""
+    rows = np.full(ids.shape[0], -1, np.int64)
+    n = 0
+    for e in range(ids.shape[0]):
+        if ent_hi[e] > ent_lo[e]:
+            rows[e] = n
+            n += 1
+    gid = np.empty(n, np.int64)
+    for e in range(ids.shape[0]):
+        if rows[e] >= 0:
+            gid[rows[e]] = ids[e]
+    return rows, gid
 
 
 @numba.njit(cache=True)
@@ -651,9 +674,10 @@ def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, h
     """
     K = feats.shape[1]
     contribs = _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile)
-    buf = np.zeros((ids.shape[0], 6 + K), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, False, numba.get_num_threads(), *contribs)
-    red = _reduce(ids, buf, means2d.shape[0])
+    rows, gid = _buffer_rows(ids, contribs.ent_lo, contribs.ent_hi)
+    buf = np.zeros((gid.shape[0], 6 + K), feats.dtype)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, False, numba.get_num_threads(), *contribs)
+    red = _reduce(gid, buf, means2d.shape[0])
     return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]
 
 
@@ -672,9 +696,10 @@ def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, hei
     """
     D = 6 + feats.shape[1]
     contribs = _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile)
-    buf = np.zeros((ids.shape[0], D * (D + 1) // 2), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, True, numba.get_num_threads(), *contribs)
-    upper = _reduce(ids, buf, means2d.shape[0])
+    rows, gid = _buffer_rows(ids, contribs.ent_lo, contribs.ent_hi)
+    buf = np.zeros((gid.shape[0], D * (D + 1) // 2), feats.dtype)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, True, numba.get_num_threads(), *contribs)
+    upper = _reduce(gid, buf, means2d.shape[0])
     iu, ju = np.triu_indices(D)
     M = np.zeros((means2d.shape[0], D, D), feats.dtype)
     M[:, iu, ju] = upper

@@ -5,8 +5,8 @@ list is walked once, in depth order; each Gaussian visits only the pixels of its
 footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/255, with
 a margin for float32's rounding, once per Gaussian and call; for a needle across the
 axes, per row of it, the span the ellipse crosses), tests each exactly, branch-free
-(``_footprint_hits``), and composites those within it. The forward pass walks front to back and stops a pixel as the per-pixel walk
-does; for training it also records the pairs it composited, each with its falloff
+(``_footprint_hits``), and composites those within it. The forward pass walks front to
+back and stops a pixel as the per-pixel walk does; for training it also records the pairs it composited, each with its falloff
 (``Contributions``). The backward pass walks back to front from the deepest last
 contributor of the tile's pixels over those recorded pairs (no footprint tests, no exp:
 that was about half its time), recovers each pixel's transmittance by division, and sums
@@ -16,8 +16,8 @@ the result is that walk's, to float rounding. Tiles go to threads in groups of a
 equal work (``_balanced_bins``): an object covers a few tiles of the image.
 
 The backward pass writes each tile's gradient into its own rows of a buffer with a row
-per list entry that composited a pair (``_buffer_rows``), reduced afterwards in a fixed order, so results are bit-identical run to run
-whatever the thread count. Per (pixel, Gaussian) pair the backward's gradient is
+per list entry that composited a pair (``_buffer_rows``), reduced afterwards in a fixed
+order, so results are bit-identical run to run whatever the thread count. Per (pixel, Gaussian) pair the backward's gradient is
 v = d(pixel . g)/d(mean x, mean y, conic a, b, c, opacity, feats); training takes the sum
 of v over pixels (``composite_backward``), the Fisher diagonal the sum of v v^T
 (``composite_fisher``).
@@ -217,8 +217,8 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     For an ellipse that fills less than about half its box (b^2 > a c / 2: a needle
     across the axes; it fills pi/4 sqrt(1 - b^2 / (a c)) of it), only the span of each row
     where the ellipse of ``_raised_cutoff`` crosses it is tested (float64 roots of the
-    quadratic in x, widened by FOOTPRINT_PAD), a superset of the pixels that pass the exact test
-    in float32, as the box of ``_footprints`` is. Other footprints test whole rows of
+    quadratic in x, widened by FOOTPRINT_PAD), a superset of the pixels that pass the
+    exact test in float32, as the box of ``_footprints`` is. Other footprints test whole rows of
     the box: a span's root costs more than the few pixels it saves there (BENCHMARKS.md).
     The test is exact and branch-free: about half of a box's pixels pass, in no pattern a
     branch predictor learns.
@@ -612,8 +612,8 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
     """Walk each tile's Gaussians back to front from its pixels' last contributor; for each
     (pixel, Gaussian) pair, the gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c,
     opacity, feats) [6+K]. Row ``rows[start + k]`` of ``buf`` (``_buffer_rows``, for the
-    pair's entry in the intersection list) gets the sum of v over the tile's pixels, or when ``outer`` the sum
-    of the upper triangles of v v^T (``_add_outer``). A flag, not a function argument:
+    pair's entry in the intersection list) gets the sum of v over the tile's pixels, or
+    when ``outer`` the sum of the upper triangles of v v^T (``_add_outer``). A flag, not a function argument:
     numba keys a function-typed argument by the function's address, so every new process
     missed the cache, compiled again and could fail to save it ("underlying object has
     vanished")."""
@@ -630,19 +630,17 @@ def _buffer_rows(ids, ent_lo, ent_hi):
     Only entries with pairs get a row: at 128^2 / 20k 30% of them (66% on an episode's
     sphere), so the buffer (7 MB there, 104 MB for the Fisher diagonal's outer products),
     its zeroing and page faults and the serial reduction shrink alike (the backward
-    1.05x on one thread and 1.06-1.08x on two there, BENCHMARKS.md). The reduction's order over a
-    Gaussian's rows is the list's, as before: the same bits."""
+    1.05x on one thread and 1.06-1.08x on two there, BENCHMARKS.md). The reduction's
+    order over a Gaussian's rows is the list's, as before: the same bits."""
     rows = np.full(ids.shape[0], -1, np.int64)
+    gid = np.empty(ids.shape[0], np.int64)
     n = 0
     for e in range(ids.shape[0]):
         if ent_hi[e] > ent_lo[e]:
             rows[e] = n
+            gid[n] = ids[e]
             n += 1
-    gid = np.empty(n, np.int64)
-    for e in range(ids.shape[0]):
-        if rows[e] >= 0:
-            gid[rows[e]] = ids[e]
-    return rows, gid
+    return rows, gid[:n]
 
 
 @numba.njit(cache=True)
@@ -655,11 +653,16 @@ def _reduce(ids, buf, n_gauss):
     return out
 
 
-def _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
-    """``contribs``, or when None, those of the forward pass recorded again."""
+def _per_gaussian(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs, n_cols, outer):
+    """``_backward_tiles``' sums ([n_cols] a row: v, or with ``outer`` the upper triangle of
+    v v^T) reduced per Gaussian: [N, n_cols]. ``contribs`` None: the forward's pairs are
+    recorded again first."""
     if contribs is None:
         contribs = composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=True)[3]
-    return contribs
+    rows, gid = _buffer_rows(ids, contribs.ent_lo, contribs.ent_hi)
+    buf = np.zeros((gid.shape[0], n_cols), feats.dtype)
+    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, numba.get_num_threads(), *contribs)
+    return _reduce(gid, buf, means2d.shape[0])
 
 
 def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs=None):
@@ -672,12 +675,7 @@ def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, h
     Returns:
         (g_means2d [N,2], g_conics [N,3], g_opacities [N], g_feats [N,K]).
     """
-    K = feats.shape[1]
-    contribs = _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile)
-    rows, gid = _buffer_rows(ids, contribs.ent_lo, contribs.ent_hi)
-    buf = np.zeros((gid.shape[0], 6 + K), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, False, numba.get_num_threads(), *contribs)
-    red = _reduce(gid, buf, means2d.shape[0])
+    red = _per_gaussian(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs, 6 + feats.shape[1], False)
     return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]
 
 
@@ -695,11 +693,7 @@ def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, hei
         M [N, 6+K, 6+K], symmetric, in the dtype of ``feats``.
     """
     D = 6 + feats.shape[1]
-    contribs = _recorded(contribs, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile)
-    rows, gid = _buffer_rows(ids, contribs.ent_lo, contribs.ent_hi)
-    buf = np.zeros((gid.shape[0], D * (D + 1) // 2), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, True, numba.get_num_threads(), *contribs)
-    upper = _reduce(gid, buf, means2d.shape[0])
+    upper = _per_gaussian(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs, D * (D + 1) // 2, True)
     iu, ju = np.triu_indices(D)
     M = np.zeros((means2d.shape[0], D, D), feats.dtype)
     M[:, iu, ju] = upper

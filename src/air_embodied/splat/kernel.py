@@ -335,13 +335,14 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
             n_used[y0 + j, x0 + i] = last[p]
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(cache=True)
 def _box_areas(offsets, ids, box, tiles_x, tile):
     """Per tile, the sum of its list entries' footprint boxes clipped to it, in pixels: a
-    bound on its contributions."""
+    bound on its contributions. Serial: a few clips per list entry, less than waking a
+    second thread costs."""
     n_tiles = offsets.shape[0] - 1
     area = np.zeros(n_tiles, np.int64)
-    for t in prange(n_tiles):
+    for t in range(n_tiles):
         start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)
         s = 0
         for k in range(n):
@@ -352,12 +353,25 @@ def _box_areas(offsets, ids, box, tiles_x, tile):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
+def _forward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base, ent_lo, ent_hi, rec_p, rec_g, tiles, bin_off):
+    """``_forward``'s tiles, group b (``_balanced_bins``) on a thread of its own; tile t's
+    contributions from position base[t] on."""
+    for b in prange(bin_off.shape[0] - 1):
+        for r in range(bin_off[b], bin_off[b + 1]):
+            t = tiles[r]
+            _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base[t], ent_lo, ent_hi, rec_p, rec_g)
+
+
+@numba.njit(cache=True)
 def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, n_bins, record):
     """``composite_forward`` with the tiles in n_bins groups, one per thread; with
     ``record``, also the contributions (ent_lo, ent_hi, rec_p, rec_g), else empty arrays.
     Tile t's contributions start at the sum of the earlier tiles' box areas
     (``_box_areas``); a tile fills only the front of its stretch, and np.empty's pages
-    that nothing writes take no memory."""
+    that nothing writes take no memory. Not itself parallel: there numba makes each
+    np.zeros and array expression a parallel region, and with passive waiting each wakes
+    the other thread (seven wake-ups, ~0.2 ms a call on an episode's model, BENCHMARKS.md);
+    only the tiles' loop (``_forward_tiles``) is."""
     K = feats.shape[1]
     dtype = feats.dtype
     out_feat = np.zeros((height, width, K), dtype)
@@ -373,10 +387,7 @@ def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, til
     rec_p = np.empty(base[n_tiles], np.uint16)
     rec_g = np.empty(base[n_tiles], dtype)
     tiles, bin_off = _balanced_bins(offsets[1:] - offsets[:-1], n_bins)
-    for b in prange(bin_off.shape[0] - 1):
-        for r in range(bin_off[b], bin_off[b + 1]):
-            t = tiles[r]
-            _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base[t], ent_lo, ent_hi, rec_p, rec_g)
+    _forward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base, ent_lo, ent_hi, rec_p, rec_g, tiles, bin_off)
     return out_feat, out_alpha, n_used, ent_lo, ent_hi, rec_p, rec_g
 
 

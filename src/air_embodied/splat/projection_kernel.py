@@ -97,7 +97,7 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
     means2d = np.empty((N, 2), dtype)
     conics = np.empty((N, 3), dtype)
     depths = np.empty(N, dtype)
-    radii = np.zeros((N, 2), np.int32)
+    radii = np.empty((N, 2), np.int32)  # np.zeros here would be a parallel region of its own
     pts = np.empty((N, 3), dtype)
     normals = np.empty((N, 3), dtype)
     lim_xp, lim_xn, lim_yp, lim_yn = _frustum_limits(fx, fy, cx, cy, width, height)
@@ -139,6 +139,9 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
         if ok and on_screen and fin:
             radii[i, 0] = np.int32(rx)
             radii[i, 1] = np.int32(ry)
+        else:
+            radii[i, 0] = 0
+            radii[i, 1] = 0
     return means2d, conics, depths, radii, pts, normals
 
 
@@ -149,9 +152,10 @@ def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width
     sign are choices, without a gradient, as in the torch version)."""
     N = means.shape[0]
     dtype = means.dtype
-    g_means = np.zeros((N, 3), dtype)
-    g_rot = np.zeros((N, 3, 3), dtype)
-    g_scales = np.zeros((N, 3), dtype)
+    # every entry is written below; np.zeros would add a parallel region each
+    g_means = np.empty((N, 3), dtype)
+    g_rot = np.empty((N, 3, 3), dtype)
+    g_scales = np.empty((N, 3), dtype)
     lim_xp, lim_xn, lim_yp, lim_yn = _frustum_limits(fx, fy, cx, cy, width, height)
     for i in prange(N):
         x, y, z, in_depth, zs = _to_camera(means, i, R, t, near, far, finite[i])

@@ -102,12 +102,14 @@ def _basis_vjp(nb, x, y, z, w):
 def sh_forward(nb, coeffs, dirs):
     """coeffs [N,K,D] (K >= nb), dirs [N,3] -> [N,D] = sum_{k < nb} B_k(u) coeffs[:, k]."""
     N, _, D = coeffs.shape
-    out = np.zeros((N, D), coeffs.dtype)
+    out = np.empty((N, D), coeffs.dtype)  # zeroed in the loop: np.zeros would be a parallel region of its own
     for ch in prange((N + CHUNK - 1) // CHUNK):
         B = np.empty(16)
         for n in range(ch * CHUNK, min(N, (ch + 1) * CHUNK)):
             x, y, z, _, _ = _unit(dirs, n)
             _bases(nb, x, y, z, B)
+            for d in range(D):
+                out[n, d] = 0.0
             for k in range(nb):
                 for d in range(D):
                     out[n, d] += B[k] * coeffs[n, k, d]
@@ -119,12 +121,16 @@ def sh_backward(nb, coeffs, dirs, g):
     """Gradients (coeffs [N,K,D], zero beyond the first nb bases; dirs [N,3]) from that of
     the output g [N,D]."""
     N, K, D = coeffs.shape
-    g_coeffs = np.zeros((N, K, D), coeffs.dtype)
-    g_dirs = np.zeros((N, 3), coeffs.dtype)
+    g_coeffs = np.empty((N, K, D), coeffs.dtype)  # zeroed in the loop, as sh_forward's output
+    g_dirs = np.empty((N, 3), coeffs.dtype)
     for ch in prange((N + CHUNK - 1) // CHUNK):
         B = np.empty(16)
         w = np.empty(16)
         for n in range(ch * CHUNK, min(N, (ch + 1) * CHUNK)):
+            for k in range(nb, K):
+                for d in range(D):
+                    g_coeffs[n, k, d] = 0.0
+            g_dirs[n, 0], g_dirs[n, 1], g_dirs[n, 2] = 0.0, 0.0, 0.0
             x, y, z, raw, nrm = _unit(dirs, n)
             _bases(nb, x, y, z, B)
             for k in range(nb):

@@ -143,7 +143,7 @@ def _ssim_sum(x, y, g, want_grad, inv_n):
             m3[j] = yv * yv
             m4[j] = xv * yv
     mom = _blur(maps, g)
-    rows = np.zeros(P * H)
+    rows = np.empty(P * H)  # each written below (np.zeros would be a parallel region of its own)
     gm = np.empty((3 * P if want_grad else 0, H, W), dt)  # dS/d(mu_x), dS/d(e_xx), dS/d(e_xy)
     for pi in prange(P * H):
         p, i = pi // H, pi % H

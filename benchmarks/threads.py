@@ -12,7 +12,8 @@ and passive with each thread bound to a core of its own (``OMP_PROC_BIND=true
 OMP_PLACES=cores``); ``--waits`` picks some.
 
 ``--chunks``: in one process, 1 and 2 threads with static tiles (numba's default) and
-with dynamic chunks of 1, 2 and 4 tiles (``numba.set_parallel_chunksize``), interleaved
+with chunks of 1, 2 and 4 iterations (``numba.set_parallel_chunksize``; with numba
+0.68.1 here they are handed out in order, not dynamically: docs/sweeps.md), interleaved
 over 3 rounds of 8 calls; the ratio 1 thread / 2 threads is the parallel efficiency.
 ``--halves``: why two threads buy what they do (``halves``).
 

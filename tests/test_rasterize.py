@@ -449,6 +449,54 @@ def test_small_work_runs_on_the_calling_thread_with_the_same_result():
     assert np.array_equal(parallel, serial)
 
 
+def test_parallel_kernels_run_no_parallel_regions_but_their_prange_loops():
+    """numba turns each np.zeros and array expression inside a ``parallel=True`` function
+    into a parallel region of its own, and with passive OpenMP waiting every region wakes
+    the sleeping thread (the forward had eight; two threads were slower than one on an
+    episode's model, BENCHMARKS.md). Each parallel kernel of training, compiled afresh for
+    the signature it ran with, has as many top-level parfors as its source has prange
+    loops."""
+    import inspect
+
+    import numba
+    import numpy as np
+    from numba.parfors.parfor import Parfor
+
+    from air_embodied.splat import kernel, projection_kernel, sh_kernel, ssim_kernel
+    from air_embodied.splat.binning import bin_gaussians
+
+    # a call from Python records a kernel's signature (one from compiled code does not)
+    params = [p.float().requires_grad_(True) for p in random_gaussians(300, seed=3)]
+    viewmats, Ks = _cams(1, torch.float32)
+    _loss(_render("cpu", params, viewmats, Ks), [1.0, 1.0, 1.0, 1.0]).backward()  # the projection, the backward
+    rng = np.random.default_rng(0)
+    m2d = rng.uniform(0, 32, (50, 2)).astype(np.float32)
+    con = np.tile(np.array([[0.2, 0.0, 0.2]], np.float32), (50, 1))
+    b = bin_gaussians(m2d.astype(np.float64), rng.random(50), np.full((50, 2), 6), 32, 32)
+    kernel._forward.py_func(m2d, con, np.full(50, 0.5, np.float32), rng.random((50, 4), dtype=np.float32), b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size, 2, True)
+    x, y = rng.random((1, 24, 24, 3), np.float32), rng.random((1, 24, 24, 3), np.float32)
+    coeffs, dirs = rng.random((40, 4, 3), np.float32), rng.random((40, 3), np.float32)
+    sh_kernel.sh_backward(4, coeffs, dirs, sh_kernel.sh_forward(4, coeffs, dirs))
+    window = np.full(5, 0.2, np.float32)
+    ssim_kernel.ssim_value_grad(x, y, window, True)
+    ssim_kernel._blur(np.ascontiguousarray(x[0].transpose(2, 0, 1)), window)
+    checked = {}
+    for mod in (kernel, projection_kernel, sh_kernel, ssim_kernel):
+        for name, disp in vars(mod).items():
+            if not isinstance(disp, numba.core.registry.CPUDispatcher) or not disp.targetoptions.get("parallel"):
+                continue
+            assert disp.signatures, f"{mod.__name__}.{name} did not run"
+            opts = {k: v for k, v in disp.targetoptions.items() if k not in ("cache", "nopython")}
+            fresh = numba.njit(**opts)(disp.py_func)
+            fresh.compile(disp.signatures[0])
+            diag = fresh.overloads[disp.signatures[0]].metadata["parfor_diagnostics"]
+            top = sum(isinstance(st, Parfor) for blk in diag.func_ir.blocks.values() for st in blk.body)  # nested ones run serially
+            checked[f"{mod.__name__}.{name}"] = (top, inspect.getsource(disp.py_func).count("prange("))
+    assert {"air_embodied.splat.kernel._forward_tiles", "air_embodied.splat.kernel._backward_tiles", "air_embodied.splat.projection_kernel.project_backward", "air_embodied.splat.ssim_kernel._ssim_sum"} <= checked.keys()
+    extra = {k: v for k, v in checked.items() if v[0] != v[1]}
+    assert not extra, f"parallel regions (parfors, prange loops): {extra}"
+
+
 _FRESH_BACKWARD = """
 import numpy as np
 from air_embodied.splat.binning import bin_gaussians

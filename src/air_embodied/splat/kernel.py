@@ -370,8 +370,8 @@ def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, til
     (``_box_areas``); a tile fills only the front of its stretch, and np.empty's pages
     that nothing writes take no memory. Not itself parallel: there numba makes each
     np.zeros and array expression a parallel region, and with passive waiting each wakes
-    the other thread (seven wake-ups, ~0.2 ms a call on an episode's model, BENCHMARKS.md);
-    only the tiles' loop (``_forward_tiles``) is."""
+    the other thread (eight wake-ups with ``_box_areas``' loop, ~0.2 ms a call on an
+    episode's model, BENCHMARKS.md); only the tiles' loop (``_forward_tiles``) is."""
     K = feats.shape[1]
     dtype = feats.dtype
     out_feat = np.zeros((height, width, K), dtype)

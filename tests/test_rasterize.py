@@ -497,6 +497,45 @@ def test_parallel_kernels_run_no_parallel_regions_but_their_prange_loops():
     assert not extra, f"parallel regions (parfors, prange loops): {extra}"
 
 
+def test_the_forward_writes_every_pixel_and_entry_of_its_uninitialised_outputs():
+    """The forward's outputs and the entries' ranges are np.empty, each tile writing all of
+    its own on its thread (BENCHMARKS.md): tiles without Gaussians, partial tiles and the
+    entries a walk skips must still come out zero. A dense render just before leaves its
+    freed blocks to the allocator, so that garbage would show."""
+    import numpy as np
+
+    from air_embodied.splat.binning import bin_gaussians
+    from air_embodied.splat.kernel import composite_forward
+
+    rng = np.random.default_rng(5)
+    w, h, k = 72, 40, 5  # 5 x 3 tiles of 16 px, the last column and row partial
+
+    def scene(m2d, radius):
+        n = m2d.shape[0]
+        b = bin_gaussians(m2d.astype(np.float64), rng.random(n), np.full((n, 2), radius), w, h)
+        con = np.tile(np.array([[0.5, 0.0, 0.5]], np.float32), (n, 1))  # alpha >= 1/255 within 4.7 px
+        return m2d, con, np.full(n, 0.9, np.float32), rng.random((n, k), dtype=np.float32), b.offsets, b.gaussian_ids, w, h, b.tiles_x, b.tile_size
+
+    # A in tile 0; B binned 8 px wide, so it is listed in tile 2 (x >= 32), which its
+    # footprint (x <= 30.7) never reaches: that entry is skipped
+    sparse = scene(np.array([[4.0, 4.0], [26.0, 8.0]], np.float32), 8)
+    offsets = sparse[4]
+    assert offsets[3] - offsets[2] == 1
+    for _ in range(3):
+        dense = composite_forward(*scene(rng.uniform(0, [w, h], (400, 2)).astype(np.float32), 8), record=True)
+        assert (dense[1] > 0).mean() > 0.9
+        del dense
+        out_f, out_a, used, c = composite_forward(*sparse, record=True)
+        assert np.isfinite(out_f).all() and np.isfinite(out_a).all()
+        for a in (out_f, out_a, used):
+            assert (a[16:] == 0).all() and (a[:, 32:] == 0).all() and (a[:, 9:21] == 0).all()
+        assert out_a[4, 4] > 0.5 and used[4, 4] > 0 and out_a[8, 26] > 0.5 and used[8, 26] > 0
+        lens = c.ent_hi - c.ent_lo
+        assert (lens >= 0).all() and c.ent_lo.min() >= 0 and c.ent_hi.max() <= c.rec_p.shape[0]
+        assert lens.sum() == (out_a > 0).sum()  # A and B do not overlap: a pair per lit pixel
+        assert lens[offsets[2]] == 0
+
+
 _FRESH_BACKWARD = """
 import numpy as np
 from air_embodied.splat.binning import bin_gaussians

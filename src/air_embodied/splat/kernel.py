@@ -270,8 +270,18 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
     K = feats.shape[1]
     dtype = feats.dtype
     start, n, x0, y0 = _tile_at(t, offsets, tiles_x, tile)
-    if n == 0:
+    if n == 0:  # the outputs are np.empty (``_forward``): zeros here, on this tile's thread
+        for j in range(min(tile, height - y0)):
+            for i in range(min(tile, width - x0)):
+                for ch in range(K):
+                    out_feat[y0 + j, x0 + i, ch] = 0.0
+                out_alpha[y0 + j, x0 + i] = 0.0
+                n_used[y0 + j, x0 + i] = 0
         return
+    if record:  # entries the walk skips or does not reach record no pairs
+        for k in range(n):
+            ent_lo[start + k] = 0
+            ent_hi[start + k] = 0
     # the features of list entries k - k % CHUNK .. of the walk, a chunk at a time: the rows
     # stay in L1 beside the pixels' arrays, and a tile whose pixels all stop early gathers
     # no more than it walked (forward 1.09-1.25x at 128^2 / 20k, BENCHMARKS.md)
@@ -371,19 +381,22 @@ def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, til
     that nothing writes take no memory. Not itself parallel: there numba makes each
     np.zeros and array expression a parallel region, and with passive waiting each wakes
     the other thread (eight wake-ups with ``_box_areas``' loop, ~0.2 ms a call on an
-    episode's model, BENCHMARKS.md); only the tiles' loop (``_forward_tiles``) is."""
+    episode's model, BENCHMARKS.md); only the tiles' loop (``_forward_tiles``) is. The
+    outputs and the entries' ranges are np.empty, and each tile writes all of its own on
+    its thread (zeroed here on one thread, the 6 MB of features at 256^2 / 23 channels
+    made the forward on two threads 2-4% slower than before, BENCHMARKS.md)."""
     K = feats.shape[1]
     dtype = feats.dtype
-    out_feat = np.zeros((height, width, K), dtype)
-    out_alpha = np.zeros((height, width), dtype)
-    n_used = np.zeros((height, width), np.int32)
+    out_feat = np.empty((height, width, K), dtype)
+    out_alpha = np.empty((height, width), dtype)
+    n_used = np.empty((height, width), np.int32)
     cut, box = _footprints(means2d, conics, opacities, width, height)
     n_tiles = offsets.shape[0] - 1
     base = np.zeros(n_tiles + 1, np.int64)
     if record:
         base[1:] = np.cumsum(_box_areas(offsets, ids, box, tiles_x, tile))
-    ent_lo = np.zeros(ids.shape[0] if record else 0, np.int64)
-    ent_hi = np.zeros(ids.shape[0] if record else 0, np.int64)
+    ent_lo = np.empty(ids.shape[0] if record else 0, np.int64)
+    ent_hi = np.empty(ids.shape[0] if record else 0, np.int64)
     rec_p = np.empty(base[n_tiles], np.uint16)
     rec_g = np.empty(base[n_tiles], dtype)
     tiles, bin_off = _balanced_bins(offsets[1:] - offsets[:-1], n_bins)

@@ -16,6 +16,9 @@ with chunks of 1, 2 and 4 iterations (``numba.set_parallel_chunksize``; with num
 0.68.1 here they are handed out in order, not dynamically: docs/sweeps.md), interleaved
 over 3 rounds of 8 calls; the ratio 1 thread / 2 threads is the parallel efficiency.
 ``--halves``: why two threads buy what they do (``halves``).
+``--per-gaussian``: the compiled projection's and SH's forward+backward on 1 and 2
+threads at several model sizes, interleaved in one process (``per_gaussian``): where
+``splat/threads.py``'s ``MIN_PARALLEL_GAUSSIANS`` should lie.
 
 Every setting of the main table runs in a fresh process (a threading layer is fixed at the first parallel
 call); the busy process is a pure-Python loop started before and killed after each
@@ -130,18 +133,75 @@ def halves(rounds: int) -> list[dict]:
     return recs
 
 
+def per_gaussian(sizes: list[int], rounds: int = 10) -> list[dict]:
+    """Medians of 9 calls per round of the projection's forward+backward (one camera,
+    Gaussians 0.8 m in front of it) and SH's (degree 1, three channels) on 1 and 2 numba
+    threads, called directly (no ``serial_below``), alternating thread counts round by
+    round."""
+    import statistics
+    import time
+
+    import numba
+    import numpy as np
+
+    from air_embodied.splat import projection_kernel as P
+    from air_embodied.splat import sh_kernel as S
+
+    rng = np.random.default_rng(0)
+    recs = []
+    for n in sizes:
+        means = rng.normal(0, 0.05, (n, 3)).astype(np.float32)
+        means[:, 2] += 0.8
+        rot = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0].astype(np.float32)
+        scales = np.exp(rng.normal(-5, 0.3, (n, 3))).astype(np.float32)
+        cam = (np.ones(n, bool), np.eye(3, dtype=np.float32), np.zeros(3, np.float32), 150.0, 150.0, 64.0, 64.0, 128, 128, 0.01, 100.0, 0.3)
+        out = P.project_forward(means, rot, scales, *cam)
+        grads = [rng.normal(size=out[i].shape).astype(np.float32) for i in (0, 1, 2, 5)]
+        coeffs, dirs, g_sh = rng.normal(size=(n, 4, 3)).astype(np.float32), rng.normal(size=(n, 3)).astype(np.float32), rng.normal(size=(n, 3)).astype(np.float32)
+        fns = {
+            "projection": lambda: (P.project_forward(means, rot, scales, *cam), P.project_backward(means, rot, scales, *cam, *grads)),
+            "sh": lambda: (S.sh_forward(4, coeffs, dirs), S.sh_backward(4, coeffs, dirs, g_sh)),
+        }
+        times: dict = {(k, t): [] for k in fns for t in (1, 2)}
+        for t in (1, 2):
+            numba.set_num_threads(t)
+            for fn in fns.values():
+                fn()
+        for r in range(rounds):
+            for t in (1, 2) if r % 2 == 0 else (2, 1):
+                numba.set_num_threads(t)
+                for k, fn in fns.items():
+                    for _ in range(9):
+                        t0 = time.perf_counter()
+                        fn()
+                        times[(k, t)].append(time.perf_counter() - t0)
+        for k in fns:
+            one, two = (1e3 * statistics.median(times[(k, t)]) for t in (1, 2))
+            recs.append({"kernel": k, "n_gaussians": n, "one_thread_ms": one, "two_threads_ms": two})
+            print(f"{n:7d} Gaussians, {k:10s} forward+backward: 1 thread {one:.3f} ms, 2 threads {two:.3f} ms ({one / two:.2f}x)", flush=True)
+    numba.set_num_threads(2)
+    return recs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=15)
     ap.add_argument("--chunks", action="store_true", help="static tiles against dynamic chunks, 1 and 2 threads, in one process")
     ap.add_argument("--halves", action="store_true", help="each thread's group of tiles in the forward kernel, alone and side by side (episode sizes)")
     ap.add_argument("--rounds", type=int, default=8, help="--halves: rounds")
+    ap.add_argument("--per-gaussian", type=int, nargs="*", metavar="N", help="the projection and SH on 1 and 2 threads at these model sizes (default 2500 5000 10000 20000)")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--gaussians", type=int, default=20000)
     ap.add_argument("--layers", nargs="+", default=["omp", "workqueue"])
     ap.add_argument("--waits", nargs="+", choices=WAITS, default=list(WAITS), help="the OpenMP waiting settings to measure (several variables: comma-separated)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    if args.per_gaussian is not None:
+        recs = per_gaussian(args.per_gaussian or [2500, 5000, 10000, 20000])
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(recs, f, indent=1)
+        return 0
     if args.halves:
         recs = halves(args.rounds)
         if args.json:

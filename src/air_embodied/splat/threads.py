@@ -3,10 +3,13 @@ calling thread.
 
 With passive OpenMP waiting (``parallel.thread_env``: what keeps two threads from
 collapsing beside a busy process) every parallel region first wakes its sleeping
-threads, ~0.1-0.2 ms here; on the few thousand Gaussians of an episode's model that is
-more than the second thread saves. Measured (BENCHMARKS.md, "Training's own overhead"):
-SH forward+backward at 5k Gaussians 0.34 ms on one thread, 0.69 ms on two; at 30k 6.3 and
-4.1 ms; the projection's forward and backward cross over between 5k and 30k alike.
+threads; on the smallest models that is more than the second thread saves. Measured
+(``python benchmarks/threads.py --per-gaussian``, four processes, BENCHMARKS.md,
+2026-12-20), forward+backward on two threads against one: the projection 0.89x at 2k,
+1.04-1.06x at 3k, 1.21-1.67x at 5k; SH 0.67-0.69x at 3k, 0.88-1.32x at 5k, 1.13x at
+7.5k. Before each kernel had parallel regions only for its loops (its np.zeros had
+regions of their own), SH at 5k took 0.34 ms on one thread and 0.69 ms on two, and the
+threshold was 10k.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from contextlib import contextmanager
 
 import numba
 
-MIN_PARALLEL_GAUSSIANS = 10_000  # per-Gaussian kernels (projection, SH) below this: one thread
+MIN_PARALLEL_GAUSSIANS = 5_000  # per-Gaussian kernels (projection, SH) below this: one thread
 MIN_PARALLEL_PIXELS = 128 * 128 * 3  # image kernels (SSIM) below this many pixel-channels: one thread
 
 

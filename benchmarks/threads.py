@@ -5,6 +5,7 @@ quiet machine and beside one busy process.
     python benchmarks/threads.py [--runs 15] [--layers omp workqueue] [--json FILE]
     python benchmarks/threads.py --chunks [--size 128 --gaussians 20000]
     python benchmarks/threads.py --halves [--rounds 8]
+    python benchmarks/threads.py --per-gaussian [N ...]
 
 Waiting settings: OpenMP's default (threads spin a while before sleeping),
 ``OMP_WAIT_POLICY=PASSIVE`` (they sleep at once), ``GOMP_SPINCOUNT=N`` (spin N times),

@@ -149,6 +149,7 @@ def per_gaussian(sizes: list[int], rounds: int = 10) -> list[dict]:
     from air_embodied.splat import sh_kernel as S
 
     rng = np.random.default_rng(0)
+    before = numba.get_num_threads()
     recs = []
     for n in sizes:
         means = rng.normal(0, 0.05, (n, 3)).astype(np.float32)
@@ -180,7 +181,24 @@ def per_gaussian(sizes: list[int], rounds: int = 10) -> list[dict]:
             one, two = (1e3 * statistics.median(times[(k, t)]) for t in (1, 2))
             recs.append({"kernel": k, "n_gaussians": n, "one_thread_ms": one, "two_threads_ms": two})
             print(f"{n:7d} Gaussians, {k:10s} forward+backward: 1 thread {one:.3f} ms, 2 threads {two:.3f} ms ({one / two:.2f}x)", flush=True)
-    numba.set_num_threads(2)
+    numba.set_num_threads(before)
+    return recs
+
+
+def table(layers: list[str], waits: list[str], runs: int) -> list[dict]:
+    """The main table: each layer, thread count and waiting setting, quiet and beside a
+    busy process, each in a fresh process (``measure``)."""
+    recs = []
+    print(f"{'layer':10s} {'threads':>7s} {'waiting':>60s} {'quiet ms':>9s} {'busy ms':>8s}")
+    for layer, threads, wait in itertools.product(layers, (1, 2), ["default", *(w for w in waits if w != "default")]):
+        if (layer == "workqueue" or threads == 1) and wait != "default":
+            continue  # waiting only concerns OpenMP's threads (torch's, numba's omp layer) when there are several
+        row = {"layer": layer, "threads": threads, "waiting": wait}
+        for busy in (False, True):
+            got, ms = measure(layer, threads, wait, busy, runs)
+            row["got_layer"], row["busy_ms" if busy else "quiet_ms"] = got, ms
+        recs.append(row)
+        print(f"{layer:10s} {threads:7d} {wait:>60s} {row['quiet_ms']:9.1f} {row['busy_ms']:8.1f}", flush=True)
     return recs
 
 
@@ -199,34 +217,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.per_gaussian is not None:
         recs = per_gaussian(args.per_gaussian or [2500, 5000, 10000, 20000])
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(recs, f, indent=1)
-        return 0
-    if args.halves:
+    elif args.halves:
         recs = halves(args.rounds)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(recs, f, indent=1)
-        return 0
-    if args.chunks:
+    elif args.chunks:
         sys.path.insert(0, HERE)
         recs = chunks(args.size, args.gaussians)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(recs, f, indent=1)
-        return 0
-    recs = []
-    print(f"{'layer':10s} {'threads':>7s} {'waiting':>60s} {'quiet ms':>9s} {'busy ms':>8s}")
-    for layer, threads, wait in itertools.product(args.layers, (1, 2), ["default", *(w for w in args.waits if w != "default")]):
-        if (layer == "workqueue" or threads == 1) and wait != "default":
-            continue  # waiting only concerns OpenMP's threads (torch's, numba's omp layer) when there are several
-        row = {"layer": layer, "threads": threads, "waiting": wait}
-        for busy in (False, True):
-            got, ms = measure(layer, threads, wait, busy, args.runs)
-            row["got_layer"], row["busy_ms" if busy else "quiet_ms"] = got, ms
-        recs.append(row)
-        print(f"{layer:10s} {threads:7d} {wait:>60s} {row['quiet_ms']:9.1f} {row['busy_ms']:8.1f}", flush=True)
+    else:
+        recs = table(args.layers, args.waits, args.runs)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(recs, f, indent=1)

@@ -6,8 +6,8 @@ footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/2
 a margin for float32's rounding, once per Gaussian and call; for a needle across the
 axes, per row of it, the span the ellipse crosses), tests each exactly, branch-free
 (``_footprint_hits``), and composites those within it. The forward pass walks front to
-back and stops a pixel as the per-pixel walk does; for training it also records the pairs it composited, each with its falloff
-(``Contributions``). The backward pass walks back to front from the deepest last
+back and stops a pixel as the per-pixel walk does; for training it also records the
+pairs it composited, each with its falloff (``Contributions``). The backward pass walks back to front from the deepest last
 contributor of the tile's pixels over those recorded pairs (no footprint tests, no exp:
 that was about half its time), recovers each pixel's transmittance by division, and sums
 a Gaussian's gradient over the tile's pixels before writing it once. Each pixel sees the same
@@ -17,7 +17,8 @@ equal work (``_balanced_bins``): an object covers a few tiles of the image.
 
 The backward pass writes each tile's gradient into its own rows of a buffer with a row
 per list entry that composited a pair (``_buffer_rows``), reduced afterwards in a fixed
-order, so results are bit-identical run to run whatever the thread count. Per (pixel, Gaussian) pair the backward's gradient is
+order, so results are bit-identical run to run whatever the thread count. Per (pixel,
+Gaussian) pair the backward's gradient is
 v = d(pixel . g)/d(mean x, mean y, conic a, b, c, opacity, feats); training takes the sum
 of v over pixels (``composite_backward``), the Fisher diagonal the sum of v v^T
 (``composite_fisher``).
@@ -218,8 +219,9 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     across the axes; it fills pi/4 sqrt(1 - b^2 / (a c)) of it), only the span of each row
     where the ellipse of ``_raised_cutoff`` crosses it is tested (float64 roots of the
     quadratic in x, widened by FOOTPRINT_PAD), a superset of the pixels that pass the
-    exact test in float32, as the box of ``_footprints`` is. Other footprints test whole rows of
-    the box: a span's root costs more than the few pixels it saves there (BENCHMARKS.md).
+    exact test in float32, as the box of ``_footprints`` is. Other footprints test whole
+    rows of the box: a span's root costs more than the few pixels it saves there
+    (BENCHMARKS.md).
     The test is exact and branch-free: about half of a box's pixels pass, in no pattern a
     branch predictor learns.
 
@@ -637,10 +639,10 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
     (pixel, Gaussian) pair, the gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c,
     opacity, feats) [6+K]. Row ``rows[start + k]`` of ``buf`` (``_buffer_rows``, for the
     pair's entry in the intersection list) gets the sum of v over the tile's pixels, or
-    when ``outer`` the sum of the upper triangles of v v^T (``_add_outer``). A flag, not a function argument:
-    numba keys a function-typed argument by the function's address, so every new process
-    missed the cache, compiled again and could fail to save it ("underlying object has
-    vanished")."""
+    when ``outer`` the sum of the upper triangles of v v^T (``_add_outer``). A flag, not
+    a function argument: numba keys a function-typed argument by the function's address,
+    so every new process missed the cache, compiled again and could fail to save it
+    ("underlying object has vanished")."""
     tiles, bin_off = _balanced_bins(_tile_work(n_used, offsets, tiles_x, tile), n_bins)
     for b in prange(bin_off.shape[0] - 1):
         for r in range(bin_off[b], bin_off[b + 1]):

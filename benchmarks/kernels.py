@@ -11,7 +11,10 @@ an episode's setting (``iteration.py``'s: a 10 cm sphere of 5000 Gaussians at 0.
 trees' kernels on those same inputs in alternating blocks of 9 calls (kernels alone), and
 the whole step (the rasterizer's forward+backward, or the training iteration) with each
 tree's kernels swapped in (blocks of 8). Threads: numba's as given, torch's 1. Prints
-medians and the ratios, and how far the outputs of the two kernels differ.
+medians and the ratios, and how far the outputs of the two kernels differ. The lists are
+this tree's, cut to the footprint boxes (``binning``); a last line per thread count
+times the other tree's kernels on the lists binned by the radii alone, as trees before
+that cut (2026-12-20) bin them, against this tree's on its own.
 """
 
 from __future__ import annotations
@@ -66,10 +69,11 @@ def _sphere_step():
     return lambda: tr.train(1)
 
 
-def capture(scene: str):
+def capture(scene: str, cut: bool = True):
     """(forward args, backward args, step): the arguments the CPU backend hands to
     ``composite_forward`` and ``composite_backward`` in one step of ``scene`` (``raster`` or
-    ``sphere``, as the module docstring says), and the step as a callable."""
+    ``sphere``, as the module docstring says), and the step as a callable. ``cut`` False:
+    the lists binned by the radii alone (no footprint boxes), as before 2026-12-20."""
     sys.path.insert(0, HERE)
     import raster
 
@@ -87,22 +91,29 @@ def capture(scene: str):
         return bwd0(*a)
 
     step = raster._fwd_bwd("cpu", 128, 128, 20000, "cpu") if scene == "raster" else _sphere_step()
+    boxes0 = R.footprint_boxes
     R.composite_forward, R.composite_backward = grab_f, grab_b
+    if not cut:
+        R.footprint_boxes = lambda *a: None
     try:
         step()
     finally:
-        R.composite_forward, R.composite_backward = fwd0, bwd0
+        R.composite_forward, R.composite_backward, R.footprint_boxes = fwd0, bwd0, boxes0
     return captured["f"], captured["b"], step
 
 
 def _training_api(mod):
     """(forward, backward) of a kernel module as the rasterizer calls them in training. A
-    tree from before the forward recorded its pairs takes no ``record`` or ``contribs``:
-    its forward gives None for them and its backward finds the pairs itself."""
-    if "record" in inspect.signature(mod.composite_forward).parameters:
+    tree from before the binning's footprint boxes takes no ``footprints`` (it finds them
+    itself); one from before the forward recorded its pairs takes no ``record`` or
+    ``contribs``: its forward gives None for them and its backward finds the pairs itself."""
+    params = inspect.signature(mod.composite_forward).parameters
+    if "footprints" in params:
         return mod.composite_forward, mod.composite_backward
+    if "record" in params:
+        return (lambda *a, footprints=None, **kw: mod.composite_forward(*a, **kw)), mod.composite_backward
 
-    def forward(*a, record=False):
+    def forward(*a, record=False, footprints=None):
         out = mod.composite_forward(*a)
         return (*out, None) if record else out
 
@@ -127,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     theirs = _load_copy(other, "kernel_other")
     fwd0, bwd0 = R.composite_forward, R.composite_backward
     f, b, step = capture(args.scene)
+    f_radii, b_radii, _ = capture(args.scene, cut=False)
     (fwd_m, bwd_m), (fwd_t, bwd_t) = _training_api(mine), _training_api(theirs)
     out_m, out_t = fwd_m(*f), fwd_t(*f)
     g_m, g_t = bwd_m(*b), bwd_t(*b)
@@ -156,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{nt} thread(s): kernels fwd {1e3 * k['fwd other']:.1f} -> {1e3 * k['fwd this']:.1f} ms ({k['fwd other'] / k['fwd this']:.2f}x), "
               f"bwd {1e3 * k['bwd other']:.1f} -> {1e3 * k['bwd this']:.1f} ms ({k['bwd other'] / k['bwd this']:.2f}x); "
               f"{whole} {1e3 * p['other']:.1f} -> {1e3 * p['this']:.1f} ms ({p['other'] / p['this']:.2f}x)", flush=True)
+        own = _blocks({"this": lambda: (fwd_m(*f, record=True), bwd_m(*b)), "other": lambda: (fwd_t(*f_radii, record=True), bwd_t(*b_radii))}, args.rounds, 9)
+        print(f"  kernels fwd+bwd, each on its tree's lists ({len(f_radii[5])} entries binned by the radii, {len(f[5])} cut to the boxes): "
+              f"{1e3 * own['other']:.1f} -> {1e3 * own['this']:.1f} ms ({own['other'] / own['this']:.2f}x)", flush=True)
     return 0
 
 

@@ -68,7 +68,7 @@ def native_forward(lib, f: tuple):
     n, k = feats.shape
     n_tiles = offsets.shape[0] - 1
     # the records' stretches as the numba forward lays them out (kernel._forward)
-    _, box = kernel._footprints(means2d, conics, opac, width, height)
+    _, box = kernel.footprint_boxes(means2d, conics, opac, width, height)
     base = np.zeros(n_tiles + 1, np.int64)
     base[1:] = np.cumsum(kernel._box_areas(offsets, ids, box, tiles_x, tile))
 
@@ -121,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     if f[9] != 16 or f[3].dtype != np.float32 or f[3].shape[1] > 24:
         sys.exit(f"the C++ port takes 16 px tiles and at most 24 float32 channels; this scene has tile {f[9]}, {f[3].shape[1]} {f[3].dtype} channels")
     numba.set_num_threads(1)
-    nb_fwd = lambda: kernel._forward(*f[:10], 1, True)  # noqa: E731  (composite_forward's own call, on one thread)
+    # composite_forward's own call, on one thread, with the footprints it finds itself as the C++ does
+    nb_fwd = lambda: kernel._forward(*f[:10], 1, True, *kernel.footprint_boxes(*f[:3], f[6], f[7]))  # noqa: E731
     nb_bwd = lambda: kernel.composite_backward(*b)  # noqa: E731
     c_fwd, c_bwd = native_forward(lib, f), native_backward(lib, b)
     mine, theirs = nb_fwd(), c_fwd()

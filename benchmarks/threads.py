@@ -107,7 +107,7 @@ def halves(rounds: int) -> list[dict]:
 
     @numba.njit
     def group(tiles, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
-        cut, box = kernel._footprints(means2d, conics, opacities, width, height)
+        cut, box = kernel.footprint_boxes(means2d, conics, opacities, width, height)
         out_feat = np.zeros((height, width, feats.shape[1]), feats.dtype)
         out_alpha = np.zeros((height, width), feats.dtype)
         n_used = np.zeros((height, width), np.int32)

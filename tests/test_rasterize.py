@@ -473,7 +473,8 @@ def test_parallel_kernels_run_no_parallel_regions_but_their_prange_loops():
     m2d = rng.uniform(0, 32, (50, 2)).astype(np.float32)
     con = np.tile(np.array([[0.2, 0.0, 0.2]], np.float32), (50, 1))
     b = bin_gaussians(m2d.astype(np.float64), rng.random(50), np.full((50, 2), 6), 32, 32)
-    kernel._forward.py_func(m2d, con, np.full(50, 0.5, np.float32), rng.random((50, 4), dtype=np.float32), b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size, 2, True)
+    op = np.full(50, 0.5, np.float32)
+    kernel._forward.py_func(m2d, con, op, rng.random((50, 4), dtype=np.float32), b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size, 2, True, *kernel.footprint_boxes(m2d, con, op, 32, 32))
     x, y = rng.random((1, 24, 24, 3), np.float32), rng.random((1, 24, 24, 3), np.float32)
     coeffs, dirs = rng.random((40, 4, 3), np.float32), rng.random((40, 3), np.float32)
     sh_kernel.sh_backward(4, coeffs, dirs, sh_kernel.sh_forward(4, coeffs, dirs))
@@ -534,6 +535,70 @@ def test_the_forward_writes_every_pixel_and_entry_of_its_uninitialised_outputs()
         assert (lens >= 0).all() and c.ent_lo.min() >= 0 and c.ent_hi.max() <= c.rec_p.shape[0]
         assert lens.sum() == (out_a > 0).sum()  # A and B do not overlap: a pair per lit pixel
         assert lens[offsets[2]] == 0
+
+
+def test_bins_cut_to_the_footprint_boxes_drop_only_entries_no_pixel_of_their_tile_takes():
+    """``bin_gaussians`` with the kernel's ``footprint_boxes``: each tile's list is the
+    radii-only list without the Gaussians whose alpha stays below 1/255 at every pixel
+    centre of the tile (checked in float64 at each pixel, not by the boxes), in the same
+    order; low opacities cut their 3-sigma radii short, so there are many. Renders,
+    recorded pairs and gradients are the same bits with either list, and the reference
+    composites the same to float32 rounding."""
+    import numpy as np
+
+    from air_embodied.splat.binning import bin_gaussians
+    from air_embodied.splat.kernel import ALPHA_MIN, composite_backward, composite_forward, footprint_boxes
+    from air_embodied.splat.reference import composite_reference
+
+    rng = np.random.default_rng(11)
+    w, h, n, k = 70, 45, 300, 5  # partial tiles at both edges
+    m2d = rng.uniform([-10, -10], [w + 10, h + 10], (n, 2)).astype(np.float32)
+    ang = rng.uniform(0, np.pi, n)
+    sd = rng.uniform(0.5, 6.0, (n, 2))
+    R = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1), np.stack([np.sin(ang), np.cos(ang)], -1)], -2)
+    cov = R @ (np.eye(2)[None] * (sd ** 2)[:, None, :]) @ R.transpose(0, 2, 1)
+    inv = np.linalg.inv(cov)
+    con = np.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1).astype(np.float32)
+    op = rng.uniform(0.005, 0.95, n).astype(np.float32)
+    op[:5] = 0.0
+    radii = np.ceil(3.33 * np.sqrt(np.linalg.eigvalsh(cov)[:, 1]))[:, None].repeat(2, 1).astype(np.int64)  # 3.33 sigma, as the projection's
+    feats = rng.random((n, k), dtype=np.float32)
+    depth = rng.uniform(1, 2, n)
+    loose = bin_gaussians(m2d.astype(np.float64), depth, radii, w, h)
+    fp = footprint_boxes(m2d, con, op, w, h)
+    tight = bin_gaussians(m2d.astype(np.float64), depth, radii, w, h, footprints=fp)
+    assert tight.footprints is fp and loose.footprints is None
+    tile = loose.tile_size
+    dropped = 0
+    for t in range(len(loose.offsets) - 1):
+        full = list(loose.gaussian_ids[loose.offsets[t] : loose.offsets[t + 1]])
+        cut = list(tight.gaussian_ids[tight.offsets[t] : tight.offsets[t + 1]])
+        rest = iter(full)
+        assert all(g in rest for g in cut), t  # a subsequence: the same order
+        x0, y0 = (t % loose.tiles_x) * tile, (t // loose.tiles_x) * tile
+        px, py = np.meshgrid(np.arange(x0, min(x0 + tile, w)) + 0.5, np.arange(y0, min(y0 + tile, h)) + 0.5)
+        for g in set(full) - set(cut):
+            m, c = m2d[g].astype(np.float64), con[g].astype(np.float64)
+            dx, dy = m[0] - px, m[1] - py
+            sigma = 0.5 * (c[0] * dx * dx + c[2] * dy * dy) + c[1] * dx * dy
+            assert (op[g] * np.exp(-sigma) < ALPHA_MIN).all(), (t, g)
+            dropped += 1
+    assert dropped > 0.15 * len(loose.gaussian_ids)
+
+    def args(b):
+        return m2d, con, op, feats, b.offsets, b.gaussian_ids, w, h, b.tiles_x, b.tile_size
+
+    f0, a0, u0, c0 = composite_forward(*args(loose), record=True)
+    f1, a1, u1, c1 = composite_forward(*args(tight), record=True, footprints=fp)
+    assert (a0 > 0.5).mean() > 0.2 and np.array_equal(f0, f1) and np.array_equal(a0, a1)
+    pairs = [[(c.rec_p[c.ent_lo[e] : c.ent_hi[e]].tolist(), c.rec_g[c.ent_lo[e] : c.ent_hi[e]].tolist()) for e in range(len(b.gaussian_ids)) if c.ent_hi[e] > c.ent_lo[e]] for b, c in ((loose, c0), (tight, c1))]
+    assert pairs[0] == pairs[1]
+    g_feat, g_alpha = rng.normal(size=(h, w, k)).astype(np.float32), rng.normal(size=(h, w)).astype(np.float32)
+    for x, y in zip(composite_backward(*args(loose), a0, u0, g_feat, g_alpha, c0), composite_backward(*args(tight), a1, u1, g_feat, g_alpha, c1)):
+        assert np.array_equal(x, y)
+    ref = [composite_reference(*(torch.from_numpy(a) for a in (m2d, con, op, feats)), b, w, h) for b in (loose, tight)]
+    for x, y in zip(*ref):  # its vectorised walk rounds with the list's length
+        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
 
 
 _FRESH_BACKWARD = """

@@ -1,7 +1,12 @@
 """Tile binning: which Gaussians touch which 16x16 tile, front to back.
 
-Not differentiable (integer bookkeeping). Deterministic: Gaussians are ordered by a
-stable sort on depth (ties broken by index; ``stable_argsort``, a radix sort: numpy's
+Not differentiable (integer bookkeeping). A Gaussian goes to the tiles its screen-space
+radii reach, cut, when the caller gives them, to those its footprint box holds pixels
+of (``kernel.footprint_boxes``: the pixels where its alpha can reach 1/255). The radii
+are 3.33 sigma whatever the opacity; the boxes drop the (tile, Gaussian) entries that no
+pixel of the tile could take (19% of them at 128^2 / 20k, 18% on an episode's sphere),
+and with them the kernels' time on them (BENCHMARKS.md). Deterministic: Gaussians are
+ordered by a stable sort on depth (ties broken by index; ``stable_argsort``, a radix sort: numpy's
 stable argsort took 3.6x its time at 5k Gaussians, BENCHMARKS.md), then bucketed per tile
 with a counting sort.
 """
@@ -21,6 +26,8 @@ class TileBins:
     offsets: [n_tiles+1] int64; tile t owns ``gaussian_ids[offsets[t]:offsets[t+1]]``.
     gaussian_ids: [n_isect] int64 Gaussian indices, front to back within each tile.
     tiles_x, tiles_y: tile grid size; tile_size: tile edge in pixels.
+    footprints: (cut [N], box [N,4]) of ``kernel.footprint_boxes`` that the lists were cut
+        to, for the compositing kernel to reuse; None when binned by the radii alone.
     """
 
     offsets: np.ndarray
@@ -28,6 +35,7 @@ class TileBins:
     tiles_x: int
     tiles_y: int
     tile_size: int
+    footprints: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @numba.njit(cache=True)
@@ -73,7 +81,7 @@ def stable_argsort(keys):
 
 
 @numba.njit(cache=True)
-def _bin(order, mx, my, radii, tiles_x, tiles_y, tile):
+def _bin(order, mx, my, radii, boxes, tiles_x, tiles_y, tile):
     n = order.shape[0]
     n_tiles = tiles_x * tiles_y
     x0 = np.zeros(n, np.int64)
@@ -94,6 +102,14 @@ def _bin(order, mx, my, radii, tiles_x, tiles_y, tile):
         x1[g] = min(max(b, 0), tiles_x)
         y0[g] = min(max(c, 0), tiles_y)
         y1[g] = min(max(d, 0), tiles_y)
+        if boxes.shape[0]:  # inclusive pixel ranges; the tiles holding them
+            if boxes[g, 0] > boxes[g, 1] or boxes[g, 2] > boxes[g, 3]:
+                x1[g] = x0[g]  # no pixel: no tile (the second pass reads these ranges)
+                continue
+            x0[g] = max(x0[g], boxes[g, 0] // tile)
+            x1[g] = min(x1[g], boxes[g, 1] // tile + 1)
+            y0[g] = max(y0[g], boxes[g, 2] // tile)
+            y1[g] = min(y1[g], boxes[g, 3] // tile + 1)
         for ty in range(y0[g], y1[g]):
             for tx in range(x0[g], x1[g]):
                 counts[ty * tiles_x + tx + 1] += 1
@@ -113,13 +129,27 @@ def _bin(order, mx, my, radii, tiles_x, tiles_y, tile):
     return counts, ids
 
 
-def bin_gaussians(means2d: np.ndarray, depths: np.ndarray, radii: np.ndarray, width: int, height: int, tile_size: int = 16) -> TileBins:
+def bin_gaussians(
+    means2d: np.ndarray,
+    depths: np.ndarray,
+    radii: np.ndarray,
+    width: int,
+    height: int,
+    tile_size: int = 16,
+    footprints: tuple[np.ndarray, np.ndarray] | None = None,
+) -> TileBins:
     """Bin Gaussians into tiles.
 
     Args:
         means2d: [N,2] pixel centres. depths: [N] camera z (sort key).
         radii: [N,2] int pixel half-extents (x, y); 0 = culled.
+        footprints: (cut [N], box [N,4] int64 inclusive pixel ranges x0, x1, y0, y1) of
+            ``kernel.footprint_boxes`` for the arrays the kernel will composite, or None.
+            With them, a Gaussian goes only to the tiles both its radii and its box reach.
     """
+    boxes = np.zeros((0, 4), np.int64) if footprints is None else np.ascontiguousarray(footprints[1], dtype=np.int64)
+    if boxes.shape[0] not in (0, len(depths)) or boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise ValueError(f"footprints' boxes must be [N,4] for N = {len(depths)} Gaussians, got {boxes.shape}")
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     order = stable_argsort(np.ascontiguousarray(depths, dtype=np.float64))
@@ -128,8 +158,9 @@ def bin_gaussians(means2d: np.ndarray, depths: np.ndarray, radii: np.ndarray, wi
         np.ascontiguousarray(means2d[:, 0], dtype=np.float64),
         np.ascontiguousarray(means2d[:, 1], dtype=np.float64),
         np.ascontiguousarray(radii, dtype=np.int64),
+        boxes,
         tiles_x,
         tiles_y,
         tile_size,
     )
-    return TileBins(offsets=offsets, gaussian_ids=ids, tiles_x=tiles_x, tiles_y=tiles_y, tile_size=tile_size)
+    return TileBins(offsets=offsets, gaussian_ids=ids, tiles_x=tiles_x, tiles_y=tiles_y, tile_size=tile_size, footprints=footprints)

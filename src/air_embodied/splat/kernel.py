@@ -2,18 +2,19 @@
 
 Per 16x16 tile, its pixels' state lives in small local arrays, and the tile's Gaussian
 list is walked once, in depth order; each Gaussian visits only the pixels of its
-footprint (``_footprints``: the bounding box of its cutoff ellipse, alpha >= 1/255, with
-a margin for float32's rounding, once per Gaussian and call; for a needle across the
-axes, per row of it, the span the ellipse crosses), tests each exactly, branch-free
+footprint (``footprint_boxes``: the bounding box of its cutoff ellipse, alpha >= 1/255,
+with a margin for float32's rounding, once per Gaussian and call; for a needle across
+the axes, per row of it, the span the ellipse crosses), tests each exactly, branch-free
 (``_footprint_hits``), and composites those within it. The forward pass walks front to
 back and stops a pixel as the per-pixel walk does; for training it also records the
-pairs it composited, each with its falloff (``Contributions``). The backward pass walks back to front from the deepest last
-contributor of the tile's pixels over those recorded pairs (no footprint tests, no exp:
-that was about half its time), recovers each pixel's transmittance by division, and sums
-a Gaussian's gradient over the tile's pixels before writing it once. Each pixel sees the same
-Gaussians in the same order as a walk of the tile's whole list at that pixel would, so
-the result is that walk's, to float rounding. Tiles go to threads in groups of about
-equal work (``_balanced_bins``): an object covers a few tiles of the image.
+pairs it composited, each with its falloff (``Contributions``). The backward pass walks
+back to front from the deepest last contributor of the tile's pixels over those
+recorded pairs (no footprint tests, no exp: that was about half its time), recovers
+each pixel's transmittance by division, and sums a Gaussian's gradient over the tile's
+pixels before writing it once. Each pixel sees the same Gaussians in the same order as
+a walk of the tile's whole list at that pixel would, so the result is that walk's, to
+float rounding. Tiles go to threads in groups of about equal work (``_balanced_bins``):
+an object covers a few tiles of the image.
 
 The backward pass writes each tile's gradient into its own rows of a buffer with a row
 per list entry that composited a pair (``_buffer_rows``), reduced afterwards in a fixed
@@ -82,7 +83,7 @@ def _exp_neg(s):
 
 
 @numba.njit(cache=True)
-def _footprints(means2d, conics, opacities, width, height):
+def footprint_boxes(means2d, conics, opacities, width, height):
     """Per Gaussian, once per call rather than once per tile it touches: its sigma cutoff
     cut [N] and its footprint box [N,4] (first x, last x, first y, last y; inclusive
     pixel indices within the image): the pixels whose centres the bounding box of its
@@ -219,7 +220,7 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     across the axes; it fills pi/4 sqrt(1 - b^2 / (a c)) of it), only the span of each row
     where the ellipse of ``_raised_cutoff`` crosses it is tested (float64 roots of the
     quadratic in x, widened by FOOTPRINT_PAD), a superset of the pixels that pass the
-    exact test in float32, as the box of ``_footprints`` is. Other footprints test whole
+    exact test in float32, as the box of ``footprint_boxes`` is. Other footprints test whole
     rows of the box: a span's root costs more than the few pixels it saves there
     (BENCHMARKS.md).
     The test is exact and branch-free: about half of a box's pixels pass, in no pattern a
@@ -232,7 +233,7 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     a64 = np.float64(a)
     b64 = np.float64(b)
     det = a64 * np.float64(c) - b64 * b64
-    spans = a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)  # positive definite, as _footprints decides, and a needle
+    spans = a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)  # positive definite, as footprint_boxes decides, and a needle
     m0 = m
     for j in range(j0, j1 + 1):
         dy = my - cy[j]
@@ -375,24 +376,24 @@ def _forward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heigh
 
 
 @numba.njit(cache=True)
-def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, n_bins, record):
-    """``composite_forward`` with the tiles in n_bins groups, one per thread; with
-    ``record``, also the contributions (ent_lo, ent_hi, rec_p, rec_g), else empty arrays.
-    Tile t's contributions start at the sum of the earlier tiles' box areas
-    (``_box_areas``); a tile fills only the front of its stretch, and np.empty's pages
-    that nothing writes take no memory. Not itself parallel: there numba makes each
-    np.zeros and array expression a parallel region, and with passive waiting each wakes
-    the other thread (eight wake-ups with ``_box_areas``' loop, ~0.2 ms a call on an
-    episode's model, BENCHMARKS.md); only the tiles' loop (``_forward_tiles``) is. The
-    outputs and the entries' ranges are np.empty, and each tile writes all of its own on
-    its thread (zeroed here on one thread, the 6 MB of features at 256^2 / 23 channels
-    made the forward on two threads 2-4% slower than before, BENCHMARKS.md)."""
+def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, n_bins, record, cut, box):
+    """``composite_forward`` with the Gaussians' ``footprint_boxes`` (cut, box) and the
+    tiles in n_bins groups, one per thread; with ``record``, also the contributions
+    (ent_lo, ent_hi, rec_p, rec_g), else empty arrays. Tile t's contributions start at
+    the sum of the earlier tiles' box areas (``_box_areas``); a tile fills only the front
+    of its stretch, and np.empty's pages that nothing writes take no memory. Not itself
+    parallel: there numba makes each np.zeros and array expression a parallel region,
+    and with passive waiting each wakes the other thread (eight wake-ups with
+    ``_box_areas``' loop, ~0.2 ms a call on an episode's model, BENCHMARKS.md); only the
+    tiles' loop (``_forward_tiles``) is. The outputs and the entries' ranges are
+    np.empty, and each tile writes all of its own on its thread (zeroed here on one
+    thread, the 6 MB of features at 256^2 / 23 channels made the forward on two threads
+    2-4% slower than before, BENCHMARKS.md)."""
     K = feats.shape[1]
     dtype = feats.dtype
     out_feat = np.empty((height, width, K), dtype)
     out_alpha = np.empty((height, width), dtype)
     n_used = np.empty((height, width), np.int32)
-    cut, box = _footprints(means2d, conics, opacities, width, height)
     n_tiles = offsets.shape[0] - 1
     base = np.zeros(n_tiles + 1, np.int64)
     if record:
@@ -422,7 +423,7 @@ class Contributions(NamedTuple):
 MAX_TILE = 256  # a contribution's pixel within its tile is a uint16
 
 
-def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=False):
+def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=False, footprints=None):
     """Alpha-composite features front to back.
 
     Args:
@@ -430,6 +431,9 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
         offsets [n_tiles+1], ids [n_isect] from ``binning.bin_gaussians``.
         record: also return the contributions, which ``composite_backward`` and
             ``composite_fisher`` take instead of finding them again.
+        footprints: ``footprint_boxes(means2d, conics, opacities, width, height)`` of these
+            very arrays when the caller has it (the binning cut its lists to the boxes,
+            ``TileBins.footprints``), or None to compute it here (~0.25 ms at 20k).
 
     Returns:
         out_feat [H,W,K] (sum of w_i f_i, no background), out_alpha [H,W] (1 - T_final),
@@ -438,7 +442,8 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
     """
     if tile > MAX_TILE:
         raise ValueError(f"tile_size={tile}: the CPU kernels take tiles of at most {MAX_TILE} px a side; use a smaller tile_size")
-    out_f, out_a, n_used, lo, hi, rp, rg = _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads(), record)
+    cut, box = footprint_boxes(means2d, conics, opacities, width, height) if footprints is None else footprints
+    out_f, out_a, n_used, lo, hi, rp, rg = _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads(), record, cut, box)
     if record:
         return out_f, out_a, n_used, Contributions(lo, hi, rp, rg)
     return out_f, out_a, n_used

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from .binning import TileBins, bin_gaussians
-from .kernel import DEPTH_ALPHA_MIN, composite_backward, composite_forward, finish, finish_backward
+from .kernel import DEPTH_ALPHA_MIN, composite_backward, composite_forward, finish, finish_backward, footprint_boxes
 from .projection import Projected, camera_centre, project, quat_to_rotmat
 from .projection_kernel import project_compiled
 from .projection_kernel import quat_to_rotmat as quat_to_rotmat_compiled
@@ -88,7 +88,7 @@ class _Composite(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int, background: np.ndarray, depth_channel: int):
         arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (means2d, conics, opacities, feats)]
         record = any(ctx.needs_input_grad[:4])  # the backward takes the composited pairs from the forward
-        out_f, out_a, n_used, *contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, record=record)
+        out_f, out_a, n_used, *contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, record=record, footprints=bins.footprints)
         background = background.astype(out_f.dtype)
         finish(out_f, out_a, background, depth_channel)
         ctx.arrs = arrs
@@ -197,7 +197,9 @@ def sanitise(means, quats, scales, opacities, colors, features, sh_degree, compi
 
 def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled):
     """Everything the compositing kernel needs for camera ``ci``: the projection, the
-    colours [N,D], the blended channels [N,D(+1)(+3)(+F)] and the tile bins."""
+    colours [N,D], the blended channels [N,D(+1)(+3)(+F)] and the tile bins, cut to the
+    Gaussians' footprint boxes (``kernel.footprint_boxes``, of the very arrays
+    ``_Composite`` hands the kernel, which reuses them)."""
     fin3 = s.finite[:, None]
     project_fn = project_compiled if compiled else project
     proj: Projected = project_fn(s.means, s.rotmats, s.scales, s.finite, viewmat, K, width, height, near_plane, far_plane, eps2d)
@@ -219,7 +221,8 @@ def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_p
         parts.append(f if s.all_finite else torch.where(fin3, f, torch.zeros_like(f)))
     feats = torch.cat(parts, dim=-1)
     with torch.no_grad():
-        bins = bin_gaussians(proj.means2d.detach().cpu().double().numpy(), proj.depths.detach().cpu().double().numpy(), proj.radii.cpu().numpy(), width, height, tile_size)
+        fp = footprint_boxes(*(np.ascontiguousarray(t.detach().numpy()) for t in (proj.means2d, proj.conics, s.opacities)), width, height)
+        bins = bin_gaussians(proj.means2d.detach().cpu().double().numpy(), proj.depths.detach().cpu().double().numpy(), proj.radii.cpu().numpy(), width, height, tile_size, fp)
     return proj, col, feats, bins
 
 

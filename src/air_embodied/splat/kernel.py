@@ -548,7 +548,13 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
         for i in range(tile):
             px_c[j * tile + i] = cx[i]
             py_c[j * tile + i] = cy[j]
+    # the pairs' arithmetic in the features' precision, as gsplat's backward: with float64
+    # constants numba took alpha, 1 / (1 - alpha) and the gradients to float64 (the
+    # backward 1.09-1.12x faster at 4 channels, 0.96-1.08x at 23, BENCHMARKS.md)
     zero = np.zeros(1, dtype)[0]
+    one = dtype.type(1.0)
+    half = dtype.type(0.5)
+    amax = dtype.type(ALPHA_MAX)
     v = np.zeros(6 + K, dtype)  # outer: one pair's gradient
     vf = np.zeros(Kp, dtype)  # the features' part of the sum of v over the tile's pixels
     for k in range(kmax - 1, -1, -1):
@@ -576,8 +582,8 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
             p = rec_p[h]
             G = rec_g[h]
             raw = o * G
-            alpha = min(ALPHA_MAX, raw)
-            inv = 1.0 / (1.0 - alpha)
+            alpha = min(amax, raw)
+            inv = one / (one - alpha)
             Tp = T[p] * inv
             T[p] = Tp
             w = alpha * Tp
@@ -598,7 +604,7 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
             d_alpha = fr * Tp + ga[p] * T_final[p] * inv
             dx = mx - px_c[p]
             dy = my - py_c[p]
-            if raw > ALPHA_MAX:  # clamped: alpha does not depend on the geometry
+            if raw > amax:  # clamped: alpha does not depend on the geometry
                 d_sigma = zero
                 d_op = zero
             else:
@@ -606,9 +612,9 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
                 d_op = G * d_alpha
             v0 = d_sigma * (a * dx + b * dy)
             v1 = d_sigma * (c * dy + b * dx)
-            v2 = d_sigma * 0.5 * dx * dx
+            v2 = d_sigma * half * dx * dx
             v3 = d_sigma * dx * dy
-            v4 = d_sigma * 0.5 * dy * dy
+            v4 = d_sigma * half * dy * dy
             v5 = d_op
             if outer:
                 v[0] = v0

@@ -541,7 +541,7 @@ def test_bins_cut_to_the_footprint_boxes_drop_only_entries_no_pixel_of_their_til
     """``bin_gaussians`` with the kernel's ``footprint_boxes``: each tile's list is the
     radii-only list without the Gaussians whose alpha stays below 1/255 at every pixel
     centre of the tile (checked in float64 at each pixel, not by the boxes), in the same
-    order; low opacities cut their 3-sigma radii short, so there are many. Renders,
+    order; low opacities cut their 3.33-sigma radii short, so there are many. Renders,
     recorded pairs and gradients are the same bits with either list, and the reference
     composites the same to float32 rounding."""
     import numpy as np

@@ -568,6 +568,8 @@ def test_bins_cut_to_the_footprint_boxes_drop_only_entries_no_pixel_of_their_til
     fp = footprint_boxes(m2d, con, op, w, h)
     tight = bin_gaussians(m2d.astype(np.float64), depth, radii, w, h, footprints=fp)
     assert tight.footprints is fp and loose.footprints is None
+    with pytest.raises(ValueError, match="footprints"):
+        bin_gaussians(m2d.astype(np.float64), depth, radii, w, h, footprints=(fp[0][:-1], fp[1][:-1]))
     tile = loose.tile_size
     dropped = 0
     for t in range(len(loose.offsets) - 1):
@@ -590,6 +592,8 @@ def test_bins_cut_to_the_footprint_boxes_drop_only_entries_no_pixel_of_their_til
 
     f0, a0, u0, c0 = composite_forward(*args(loose), record=True)
     f1, a1, u1, c1 = composite_forward(*args(tight), record=True, footprints=fp)
+    with pytest.raises(ValueError, match="footprints"):  # another model's boxes would index past the arrays
+        composite_forward(*args(tight), footprints=(fp[0][:-1], fp[1][:-1]))
     assert (a0 > 0.5).mean() > 0.2 and np.array_equal(f0, f1) and np.array_equal(a0, a1)
     pairs = [[(c.rec_p[c.ent_lo[e] : c.ent_hi[e]].tolist(), c.rec_g[c.ent_lo[e] : c.ent_hi[e]].tolist()) for e in range(len(b.gaussian_ids)) if c.ent_hi[e] > c.ent_lo[e]] for b, c in ((loose, c0), (tight, c1))]
     assert pairs[0] == pairs[1]

@@ -148,8 +148,8 @@ def bin_gaussians(
             With them, a Gaussian goes only to the tiles both its radii and its box reach.
     """
     boxes = np.zeros((0, 4), np.int64) if footprints is None else np.ascontiguousarray(footprints[1], dtype=np.int64)
-    if boxes.shape[0] not in (0, len(depths)) or boxes.ndim != 2 or boxes.shape[1] != 4:
-        raise ValueError(f"footprints' boxes must be [N,4] for N = {len(depths)} Gaussians, got {boxes.shape}")
+    if footprints is not None and boxes.shape != (len(depths), 4):
+        raise ValueError(f"footprints: the boxes must be [N,4] for the N = {len(depths)} Gaussians binned, got {boxes.shape}")
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     order = stable_argsort(np.ascontiguousarray(depths, dtype=np.float64))

@@ -442,7 +442,13 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
     """
     if tile > MAX_TILE:
         raise ValueError(f"tile_size={tile}: the CPU kernels take tiles of at most {MAX_TILE} px a side; use a smaller tile_size")
-    cut, box = footprint_boxes(means2d, conics, opacities, width, height) if footprints is None else footprints
+    if footprints is None:
+        cut, box = footprint_boxes(means2d, conics, opacities, width, height)
+    else:
+        cut, box = footprints
+        n = means2d.shape[0]
+        if cut.shape != (n,) or box.shape != (n, 4) or box.dtype != np.int64 or cut.dtype != means2d.dtype:
+            raise ValueError(f"footprints: expected footprint_boxes' (cut [{n}] {means2d.dtype}, box [{n},4] int64) for these {n} Gaussians, got cut {cut.shape} {cut.dtype}, box {box.shape} {box.dtype}")
     out_f, out_a, n_used, lo, hi, rp, rg = _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads(), record, cut, box)
     if record:
         return out_f, out_a, n_used, Contributions(lo, hi, rp, rg)

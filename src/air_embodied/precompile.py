@@ -94,7 +94,7 @@ def _compositing() -> None:
                 (out_f.sum() + out_a.sum()).backward()
     with torch.no_grad():
         arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (proj.means2d, proj.conics, s.opacities, col)]
-        _, out_a, n_used, contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, _W, _W, bins.tiles_x, bins.tile_size, record=True)
+        _, out_a, n_used, contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, _W, _W, bins.tiles_x, bins.tile_size, record=True, footprints=bins.footprints)
         g_feat = np.ones((_W, _W, 3), np.float32)
         g_alpha = np.full((_W, _W), -3.0, np.float32)
         composite_fisher(*arrs, bins.offsets, bins.gaussian_ids, _W, _W, bins.tiles_x, bins.tile_size, out_a, n_used, g_feat, g_alpha, contribs)

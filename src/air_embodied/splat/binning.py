@@ -6,9 +6,9 @@ of (``kernel.footprint_boxes``: the pixels where its alpha can reach 1/255). The
 are 3.33 sigma whatever the opacity; the boxes drop the (tile, Gaussian) entries that no
 pixel of the tile could take (19% of them at 128^2 / 20k, 18% on an episode's sphere),
 and with them the kernels' time on them (BENCHMARKS.md). Deterministic: Gaussians are
-ordered by a stable sort on depth (ties broken by index; ``stable_argsort``, a radix sort: numpy's
-stable argsort took 3.6x its time at 5k Gaussians, BENCHMARKS.md), then bucketed per tile
-with a counting sort.
+ordered by a stable sort on depth (ties broken by index; ``stable_argsort``, a radix
+sort: numpy's stable argsort took 3.6x its time at 5k Gaussians, BENCHMARKS.md), then
+bucketed per tile with a counting sort.
 """
 
 from __future__ import annotations

@@ -83,7 +83,7 @@ def _exact(leaves, params, sh_degree, vm: Tensor, K: Tensor, width: int, height:
         rows.append([torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, inputs)])
     arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (proj.means2d, proj.conics, s.opacities, col)]
     dt = arrs[3].dtype
-    _, out_a, n_used, contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, record=True)
+    _, out_a, n_used, contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, record=True, footprints=bins.footprints)
     g_feat = np.ones((height, width, col.shape[1]), dt)
     g_alpha = np.full((height, width), -float(background.sum()), dt)  # d(sum_c I_c)/d alpha
     M = torch.from_numpy(composite_fisher(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, out_a, n_used, g_feat, g_alpha, contribs))

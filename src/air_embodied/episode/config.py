@@ -61,6 +61,7 @@ class EpisodeConfig:
     candidate_elev_deg: tuple[float, float] = (-75.0, 75.0)
     fscore_tau: float = 0.005  # m
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # hidden camera calibration error (m, deg); see world/sim.py
+    verify_registration: bool = True  # render the model into the re-perception views to check a registration; refuse to merge an untrusted one
     reasoner: str = "rule"  # the agent's reasoner: rule | openai | replay (air planners only)
     llm: dict = field(default_factory=dict)  # agent.llm.LLMConfig fields (never the API key), or {"replay": RUN_DIR}
 

@@ -40,7 +40,7 @@ from ..dataset import DatasetWriter, as_stored
 from ..eval.images import average_contribution_rate
 from ..fileio import atomic_write, write_jsonl
 from ..geometry import farthest_point_order, inverse, look_at, sphere_poses
-from ..perception import RGBD, estimate_object, observed_points, register, voxel_downsample
+from ..perception import RGBD, AcceptPolicy, RegistrationResult, Verdict, check_registration, estimate_object, observed_points, register, voxel_downsample
 from ..planners import ManipulationAction, PlanContext, ViewAction, make_planner
 from ..splat.ply import save_ply
 from ..splat.trainer import Trainer, View
@@ -56,9 +56,10 @@ SURVEY_HEIGHT = 0.45  # m: the first view looks straight down from this high abo
 BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profile's n_candidates
 
 
-OBSERVED_OUTCOME = ("kind", "at_view", "executed", "outcome", "tilt_deg", "displacement_m", "registration_fitness")  # what planners may see of a manipulation
+OBSERVED_OUTCOME = ("kind", "at_view", "executed", "outcome", "tilt_deg", "displacement_m", "registration_fitness", "registration_refused", "refusal_reason")  # what planners may see of a manipulation
 MAX_REJECTED = 20  # picks per decision the motion planner may turn down before one is executed regardless
 MAX_CORRECTIONS = 2  # corrective moves per view, whatever a planner asks
+EXTRA_REPERCEPTION = 2  # views taken beyond the re-perception views when a registration is not trusted, before it is refused
 
 
 class EpisodeError(RuntimeError):
@@ -132,6 +133,7 @@ class Episode:
         self.rejected_picks = 0
         self.rejected = np.zeros(0, bool)  # per candidate, set with the candidates
         self.stop_reason: str | None = None
+        self.accept = AcceptPolicy()  # when a registration is trusted (perception.render_check)
         self.t_start = time.perf_counter()
 
     # ---------------------------------------------------------------- journal
@@ -435,34 +437,77 @@ class Episode:
         # re-perceive: find the object, view it, register the views to the model
         T_prev = self.T_wo
         budget = min(cfg.reperception_views, cfg.views - len(self.views))
-        found = self._reperceive(a, T_prev, budget) if budget > 0 else []
-        if not found:
+        found = self._reperceive(a, T_prev, budget) if budget > 0 else ([], [])
+        if not found[0]:
             summary["outcome"] = "lost" if budget > 0 else "not_perceived"
             self.stop_reason = "the object was not found after the manipulation (it fell off the table or out of reach)" if budget > 0 else "no view left to re-perceive the object"
             self.manipulations.append(summary)
             self._add_step({**rec, "outcome": summary["outcome"]})
             return
-        src, src_col = observed_points([RGBD.of(o) for o in found])
-        tgt, tgt_col = observed_points([RGBD.of(v) for v in self.views])
-        tgt, tgt_col = voxel_downsample(tgt, 0.002, tgt_col)
-        up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
-        reg = self._journaled("registration", lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed, expected_up=up))
+        found, spare = found
+        reg, verdict = self._register(a, found)
+        extra = min(EXTRA_REPERCEPTION, cfg.views - len(self.views) - len(found), len(spare))
+        if verdict is not None and not verdict.accepted and extra > 0:
+            self.log(f"  registration not trusted ({verdict.reason}); {extra} more view(s) of the object")
+            for pose in spare:
+                if extra <= 0:
+                    break
+                o = self._move(pose)
+                if _sees_object(o):
+                    found.append(o)
+                    extra -= 1
+            reg, verdict = self._register(a, found, again=True)
+        truth = [dict(zip(("error_mm", "error_deg"), self.eval.registration_error(inverse(f.T)))) for f in reg.alternatives]  # ground truth: logged, never used
+        if verdict is not None and not verdict.accepted:
+            self._refuse(a, rec, summary, reg, verdict, truth, found)
+            return
         self.T_wo = inverse(reg.T)
         label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
         err_mm, err_deg = self.eval.registration_error(self.T_wo)  # ground truth: logged, never used
         self._refresh_reach()
         if not self.available.any():
             label = "out_of_reach"
-        summary.update(outcome=label, tilt_deg=tilt, displacement_m=disp, registration_fitness=reg.fitness, registration_error_mm=err_mm, registration_error_deg=err_deg,
+        summary.update(outcome=label, tilt_deg=tilt, displacement_m=disp, registration_fitness=reg.fitness, registration_refused=False,
+                       registration_check=verdict.score if verdict else None, registration_error_mm=err_mm, registration_error_deg=err_deg,
                        true_tilt_deg=rec["true_tilt_deg"], true_displacement_m=rec["true_displacement_m"])
         self.manipulations.append(summary)
-        self.log(f"  outcome: {label} (tilt {tilt:.0f} deg, moved {disp * 1000:.0f} mm); registration fitness {reg.fitness:.2f}, error {err_mm:.1f} mm / {err_deg:.2f} deg")
-        self._add_step({**rec, **{k: v for k, v in summary.items() if k != "kind"}, "registration": reg.summary()})
+        checked = f", {verdict.reason}" if verdict else ""
+        self.log(f"  outcome: {label} (tilt {tilt:.0f} deg, moved {disp * 1000:.0f} mm); registration fitness {reg.fitness:.2f}{checked}; error {err_mm:.1f} mm / {err_deg:.2f} deg")
+        self._add_step({**rec, **{k: v for k, v in summary.items() if k != "kind"}, "registration": reg.summary(), "registration_verdict": verdict.summary() if verdict else None,
+                        "alternatives_truth": truth})
         for o in found:
             self._integrate([self._commit(o, "reperception")], {"kind": "reperception", "select_s": 0.0, "cost": o.cost.as_dict(), "achieved": o.c2w.tolist()})
         self._perceive(self.views)
         self._record_estimate("registration", registration=reg.summary(), outcome=label)
         self._journaled("replan", lambda: self.planner.object_moved(self._context()))
+
+    def _register(self, a: ManipulationAction, found: list[Observation], again: bool = False) -> tuple[RegistrationResult, Verdict | None]:
+        """Register the captures ``found`` (world frame) to the model's points and, unless
+        switched off, check the fits by rendering the model into them (``check_registration``)."""
+        cfg = self.cfg
+        src, src_col = observed_points([RGBD.of(o) for o in found])
+        tgt, tgt_col = observed_points([RGBD.of(v) for v in self.views])
+        tgt, tgt_col = voxel_downsample(tgt, 0.002, tgt_col)
+        up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
+        kind = "registration_again" if again else "registration"
+        reg = self._journaled(kind, lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed, expected_up=up))
+        if not cfg.verify_registration:
+            return reg, None
+        self._ensure_trainer()
+        frames = [RGBD.of(o) for o in found]
+        return self._journaled(kind + "_check", lambda: check_registration(reg, frames, self.model.render, self.accept))
+
+    def _refuse(self, a: ManipulationAction, rec: dict, summary: dict, reg: RegistrationResult, verdict: Verdict, truth: list[dict], found: list[Observation]) -> None:
+        """Keep the model as it was before the manipulation: the new views are not merged (a
+        wrong merge would corrupt it), the object's pose is unknown, so the episode ends."""
+        summary.update(outcome="unknown", registration_refused=True, refusal_reason=verdict.reason, registration_fitness=reg.fitness, registration_check=verdict.score,
+                       registration_error_mm=truth[0]["error_mm"], registration_error_deg=truth[0]["error_deg"],
+                       true_tilt_deg=rec["true_tilt_deg"], true_displacement_m=rec["true_displacement_m"])
+        self.manipulations.append(summary)
+        self.stop_reason = f"registration refused after the {a.kind} ({verdict.reason}): the model is kept as it was before it, and the {len(found)} views taken since are not merged"
+        self.log(f"  registration refused: {verdict.reason}; the model stays as it was before the {a.kind} (true error of the refused fit {truth[0]['error_mm']:.1f} mm / {truth[0]['error_deg']:.1f} deg)")
+        self._add_step({**rec, **{k: v for k, v in summary.items() if k != "kind"}, "registration": reg.summary(), "registration_verdict": verdict.summary(),
+                        "alternatives_truth": truth, "unmerged_views": len(found)})
 
     def _pose_error_summary(self) -> dict:
         """Mean true camera errors over the planner's views (ground truth, mm / deg): where
@@ -471,9 +516,10 @@ class Episode:
         mean = lambda k: float(np.mean([s[k] for s in v])) if v else None
         return {k + "_mean": mean(k) for k in ("camera_error_mm", "camera_error_deg", "train_pose_error_mm", "train_pose_error_deg")}
 
-    def _reperceive(self, a: ManipulationAction, T_prev: np.ndarray, budget: int) -> list[Observation]:
+    def _reperceive(self, a: ManipulationAction, T_prev: np.ndarray, budget: int) -> tuple[list[Observation], list[np.ndarray]]:
         """Captures that see the object after a manipulation: the first search view that
-        finds it, then views on a ring around where it was found (at most ``budget``)."""
+        finds it, then views on a ring around where it was found (at most ``budget``), and
+        the reachable poses of the ring (and of a higher one) not yet visited, world frame."""
         est_w = self.estimate.transformed(T_prev, support_z=self.world.table_z)
         ws = np.array([*self.cfg.workspace_xy, self.world.table_z])
         pred = rp.predicted_center(est_w.center, est_w.height, a.direction)
@@ -484,18 +530,20 @@ class Episode:
                 found.append(o)
                 break
         if not found:
-            return []
+            return [], []
         seen = estimate_object([RGBD.of(found[0])], support_z=self.world.table_z)
         long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
         ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, towards=rp.fall_direction(a.direction, a.expected_tilt_deg)))
-        ok = self.world.reachable(ring)
-        for pose in ring[ok]:
+        high = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, elev_deg=65.0))
+        ring = np.concatenate([ring, high])
+        ring = ring[self.world.reachable(ring)]
+        for k, pose in enumerate(ring):
             if len(found) >= budget:
-                break
+                return found, list(ring[k:])
             o = self._move(pose)
             if _sees_object(o):
                 found.append(o)
-        return found
+        return found, []
 
     # ---------------------------------------------------------------- evaluation
     def finish(self) -> dict:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -39,7 +39,9 @@ class ICPConfig:
     docs/perception.md; a half-turn of ``tall_box`` won on RGB alone). The selection
     criterion is the share of source points that match both ways (``fitness``): geometry
     alone cannot tell apart the symmetric poses of a box or a can, and parts the model has
-    not yet seen match nothing in any pose.
+    not yet seen match nothing in any pose. symmetry_partners: also refit the best fit
+    turned by half a turn about each of the model's principal axes (``half_turns``), so
+    that the pose a near-symmetric shape confuses with it is among the alternatives.
     """
 
     coarse_points: int = 800
@@ -53,6 +55,7 @@ class ICPConfig:
     chroma_tol: float = 0.02
     shading_ratio: float = 2.0
     normal_k: int = 12
+    symmetry_partners: bool = True
 
 
 @dataclass
@@ -62,7 +65,9 @@ class RegistrationResult:
     criterion that picked this fit among ``n_hypotheses``); geometric_fitness: share within
     ``inlier_dist``; rmse (m) and colour_error (median absolute RGB difference) over those;
     hypothesis: index of the winning start; runner_up_fitness: the best fit at another pose (how
-    clear the choice was)."""
+    clear the choice was); alternatives: every refined fit at a distinct pose, best first
+    (``Fit``; the first is this one), for a check that can tell them apart better
+    (``render_check``)."""
 
     T: np.ndarray
     fitness: float
@@ -74,11 +79,42 @@ class RegistrationResult:
     inlier_dist: float
     time_s: float
     runner_up_fitness: float
+    alternatives: list["Fit"] = field(default_factory=list)
 
     def summary(self) -> dict:
         d = asdict(self)
         d["T"] = self.T.tolist()
+        d["alternatives"] = [a.summary() for a in self.alternatives]
         return d
+
+    def choose(self, i: int) -> "RegistrationResult":
+        """This registration with ``alternatives[i]`` as the chosen fit (the others, in
+        their order, as its alternatives); the runner-up fitness is then the best other
+        pose's."""
+        a = self.alternatives[i]
+        rest = [b for j, b in enumerate(self.alternatives) if j != i]
+        others = [b.fitness for b in rest if not _same_pose(b.T, a.T)]
+        return replace(
+            self, T=a.T, fitness=a.fitness, geometric_fitness=a.geometric_fitness, rmse=a.rmse, colour_error=a.colour_error, hypothesis=a.hypothesis,
+            runner_up_fitness=max(others, default=0.0), alternatives=[a, *rest],
+        )
+
+
+@dataclass
+class Fit:
+    """One refined ICP fit: T [4,4] source -> model, its scores (as ``RegistrationResult``),
+    the hypothesis it started from and whether it agrees with the motion's prior."""
+
+    T: np.ndarray
+    fitness: float
+    geometric_fitness: float
+    rmse: float
+    colour_error: float
+    hypothesis: int
+    plausible: bool
+
+    def summary(self) -> dict:
+        return {**asdict(self), "T": self.T.tolist()}
 
 
 def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
@@ -138,6 +174,19 @@ def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 12) -> np.ndarray:
     # a motion maps model (target) points to the new (source) ones: the registration
     # rotation source -> target is its inverse
     return np.stack([R.T for R in out])
+
+
+def half_turns(points: np.ndarray) -> list[np.ndarray]:
+    """[4,4] half-turns (180 deg) about each principal axis of ``points`` [N,3] through
+    their centroid: the symmetries of a box, and of a cylinder or a flattened bottle up to
+    a spin about its axis."""
+    c = points.mean(0)
+    _, vec = np.linalg.eigh(np.cov((points - c).T))
+    out = []
+    for k in range(3):
+        R = axis_angle(vec[:, k], math.pi)
+        out.append(make_pose(R, c - R @ c))
+    return out
 
 
 def colour_match(a: np.ndarray, b: np.ndarray, cfg: ICPConfig) -> np.ndarray:
@@ -235,10 +284,21 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     for _, h, T in distinct:
         T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
         best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
+    if cfg.symmetry_partners and best:
+        # the half-turns about the model's principal axes: the poses a near-symmetric shape
+        # cannot tell from the best one, which only appearance can (``render_check``)
+        top = min(best, key=lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0]))
+        for F in half_turns(tgt):
+            T = fit(src, F @ top[1], cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
+            best.append((top[0], T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
     best.sort(key=lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0]))
-    h, T, fit, geo, rmse, col = best[0]
-    others = [b[2] for b in best[1:] if not _same_pose(b[1], T)]
+    alternatives: list[Fit] = []  # refits from different starts may meet at one pose: keep each pose once
+    for h, T, f, geo, rmse, col in best:
+        if not any(_same_pose(T, a.T) for a in alternatives):
+            alternatives.append(Fit(T, f, geo, rmse, col, int(h), _plausible(T, expected_up, prior_deg)))
+    a = alternatives[0]
     return RegistrationResult(
-        T=T, fitness=fit, geometric_fitness=geo, rmse=rmse, colour_error=col, hypothesis=int(h), n_hypotheses=len(hyps), inlier_dist=inlier,
-        time_s=time.perf_counter() - t0, runner_up_fitness=float(others[0]) if others else 0.0,
+        T=a.T, fitness=a.fitness, geometric_fitness=a.geometric_fitness, rmse=a.rmse, colour_error=a.colour_error, hypothesis=a.hypothesis,
+        n_hypotheses=len(hyps), inlier_dist=inlier, time_s=time.perf_counter() - t0,
+        runner_up_fitness=float(alternatives[1].fitness) if len(alternatives) > 1 else 0.0, alternatives=alternatives,
     )

@@ -128,13 +128,29 @@ def atlas_uv(vertices: np.ndarray, faces: np.ndarray, tiles: tuple[int, int] = (
     return V, np.arange(len(V)).reshape(-1, 3), np.stack([uu, vv], 1)
 
 
-def _finish(name: str, mesh, seed: int, mass: float) -> TexturedMesh:
+def plain_texture(colours, seed: int, size: int = 512, tiles: tuple[int, int] = (3, 2), noise: float = 0.03) -> np.ndarray:
+    """An atlas (``atlas_uv``'s tile order: +x, -x, +y, -y, +z, -z) of flat colours, one
+    per tile (RGB in [0,1]), with a faint smooth noise of amplitude ``noise``: the
+    low-texture surfaces that registration by appearance finds hard. Returns
+    [size,size,3] uint8."""
+    rng = np.random.default_rng(seed)
+    cols, rows = tiles
+    th, tw = size // rows, size // cols
+    img = np.zeros((size, size, 3))
+    for t, c in enumerate(colours):
+        r, k = divmod(t, cols)
+        img[r * th : (r + 1) * th, k * tw : (k + 1) * tw] = np.asarray(c, float) + noise * (_smooth_noise(th, tw, rng, octaves=2) - 0.5)
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def _finish(name: str, mesh, seed: int, mass: float, texture: np.ndarray | None = None) -> TexturedMesh:
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
     lo, hi = v.min(0), v.max(0)
     v = v - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
     V, F, UV = atlas_uv(v, f)
-    return TexturedMesh(name=name, vertices=V, faces=F, uv=UV, texture=procedural_texture(seed), mass=mass, source=f"procedural:{name}")
+    tex = procedural_texture(seed) if texture is None else texture
+    return TexturedMesh(name=name, vertices=V, faces=F, uv=UV, texture=tex, mass=mass, source=f"procedural:{name}")
 
 
 def _cup(radius: float, height: float, wall: float, sections: int = 48):
@@ -157,6 +173,8 @@ def procedural_object(name: str) -> TexturedMesh:
         mesh = mesh.subdivide().subdivide()
     elif kind == "cylinder":
         mesh = trimesh.creation.cylinder(radius=args[0], height=args[1], sections=48)
+        if len(args) > 2:  # flattened: an elliptic section, args[2] times as deep as wide
+            mesh.apply_scale([1.0, args[2], 1.0])
     elif kind == "ellipsoid":
         mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
         mesh.apply_scale(args)
@@ -167,10 +185,13 @@ def procedural_object(name: str) -> TexturedMesh:
         mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
     else:  # pragma: no cover - table is static
         raise AssertionError(kind)
-    return _finish(name, mesh, seed, mass)
+    tex = plain_texture(PLAIN_TEXTURES[name], seed) if name in PLAIN_TEXTURES else None
+    return _finish(name, mesh, seed, mass, tex)
 
 
-# name: (shape, parameters (m), texture seed, mass kg)
+# name: (shape, parameters (m), texture seed, mass kg). The last four are hard cases for
+# registration after a knock-over (docs/perception.md): near-symmetric shapes whose sides
+# differ only in appearance, a thin tube that rolls when it falls, a surface with no texture.
 PROCEDURAL_OBJECTS: dict[str, tuple[str, tuple, int, float]] = {
     "block": ("box", (0.09, 0.07, 0.05), 1, 0.20),  # squat: slides when pushed
     "tall_box": ("box", (0.05, 0.04, 0.16), 2, 0.15),  # tall: topples when knocked
@@ -178,6 +199,17 @@ PROCEDURAL_OBJECTS: dict[str, tuple[str, tuple, int, float]] = {
     "ball": ("ellipsoid", (0.04, 0.035, 0.03), 4, 0.10),
     "cup": ("cup", (0.04, 0.09, 0.006), 5, 0.12),  # concave
     "bar": ("capsule", (0.02, 0.12), 6, 0.08),  # long, lying down
+    "flat_bottle": ("cylinder", (0.035, 0.16, 0.45), 7, 0.15),  # flattened: front and back look alike in shape, not in texture
+    "two_tone_box": ("box", (0.05, 0.035, 0.16), 8, 0.15),  # front and back differ only in colour (PLAIN_TEXTURES)
+    "thin_tube": ("cylinder", (0.012, 0.16), 9, 0.05),  # rolls after it falls
+    "plain_can": ("cylinder", (0.03, 0.13), 10, 0.18),  # one flat colour all over (PLAIN_TEXTURES)
+}
+
+_GREY = (0.55, 0.55, 0.52)
+# flat colours per atlas tile (+x, -x, +y, -y, +z, -z) for the objects that have no pattern
+PLAIN_TEXTURES: dict[str, tuple[tuple[float, float, float], ...]] = {
+    "two_tone_box": (_GREY, _GREY, (0.75, 0.2, 0.15), (0.15, 0.3, 0.7), _GREY, _GREY),
+    "plain_can": ((0.35, 0.6, 0.4),) * 6,
 }
 
 

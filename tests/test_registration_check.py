@@ -1,0 +1,156 @@
+"""A registration is checked against the model before the new views are merged: the model
+rendered at each fit into the captures ranks the fits (texture tells apart the poses a
+near-symmetric shape confuses), and a fit it does not trust is refused, leaving the model
+as it was."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from air_embodied.episode import Episode, EpisodeConfig
+from air_embodied.geometry import axis_angle, inverse, look_at, make_pose, pose_error
+from air_embodied.perception import AcceptPolicy, RenderAgreement, RGBD, check_registration, observed_points, register, render_agreement
+from air_embodied.perception.render_check import judge, local_ncc
+from air_embodied.world.objects import PLAIN_TEXTURES, procedural_object
+from test_episode import QUIET
+
+
+@pytest.fixture(scope="module")
+def two_tone(tmp_path_factory):
+    """A model of ``two_tone_box`` (red front, blue back, grey elsewhere: the same shape
+    after a half-turn about the vertical) from the episode's 4 initial views, and 3 new
+    captures of the unmoved box from around it (world frame = object frame)."""
+    ep = Episode(EpisodeConfig(object="two_tone_box", planner="uniform", views=6, profile="smoke"), tmp_path_factory.mktemp("tt"), **QUIET)
+    ep.initial_views()
+    c = ep.estimate.center
+    frames = []
+    for az in (20.0, 140.0, 260.0):
+        a = math.radians(az)
+        c2w = look_at(c + 0.25 * np.array([math.cos(a) * 0.8, math.sin(a) * 0.8, 0.6]), c)
+        rgb, depth, mask = ep.world.render_from(c2w)
+        frames.append(RGBD(rgb, depth, mask, ep.K, c2w))
+    yield ep, frames
+    ep.world.close()
+
+
+def _half_turn(c) -> np.ndarray:
+    R = axis_angle((0, 0, 1), math.pi)
+    return make_pose(R, c - R @ c)
+
+
+def test_the_render_check_ranks_a_half_turned_two_tone_box_below_the_right_pose(two_tone):
+    ep, frames = two_tone
+    right = render_agreement(frames, np.eye(4), ep.model.render)
+    turned = render_agreement(frames, _half_turn(ep.estimate.center), ep.model.render)
+    # the shape fits both ways: depth agrees as well at the half-turn...
+    assert turned.depth_share > 0.8 * right.depth_share, (right, turned)
+    # ... but red lands on blue: the colour does not
+    assert right.colour_share > turned.colour_share + 0.2, (right, turned)
+    assert right.score > turned.score + 0.15, (right, turned)
+    far = render_agreement(frames, make_pose(np.eye(3), [0.05, 0.0, 0.0]), ep.model.render)  # 5 cm off: the silhouettes part
+    assert far.silhouette_iou < 0.6 * right.silhouette_iou and far.score < 0.5 * right.score, (right, far)
+
+
+def test_a_registration_started_half_a_turn_off_is_corrected_by_the_render_check(two_tone):
+    ep, frames = two_tone
+    src, src_col = observed_points(frames)
+    tgt, tgt_col = observed_points([RGBD.of(v) for v in ep.views])
+    # ICP started only from the wrong half-turn; its symmetry partners bring the right pose in
+    start = axis_angle((0, 0, 1), math.pi)[None]
+    reg = register(src, src_col, tgt, tgt_col, hypotheses=start)
+    errs = [math.degrees(pose_error(inverse(a.T), np.eye(4), at=ep.estimate.center)[1]) for a in reg.alternatives]
+    assert min(errs) < 3.0, errs  # the right pose is among the alternatives
+    chosen, verdict = check_registration(reg, frames, ep.model.render)
+    e_mm, e_rad = pose_error(inverse(chosen.T), np.eye(4), at=ep.estimate.center)
+    assert e_mm < 0.005 and math.degrees(e_rad) < 3.0, (e_mm, math.degrees(e_rad), verdict.reason)
+    assert verdict.accepted, verdict.reason
+    assert chosen.alternatives[0].T is chosen.T and len(chosen.alternatives) == len(reg.alternatives)
+
+
+def _agreement(score):
+    return RenderAgreement(score, score, score, 1.0, None, 1000)
+
+
+def test_the_verdict_refuses_a_low_fitness_a_low_score_and_a_near_tie():
+    p = AcceptPolicy(min_score=0.3, min_margin=0.05, min_fitness=0.3)
+    assert judge([True, True], [0.8, 0.3], [_agreement(0.5), _agreement(0.2)], p).accepted
+    v = judge([True], [0.1], [_agreement(0.5)], p)
+    assert not v.accepted and "ICP fitness 0.10" in v.reason
+    v = judge([True, True], [0.8, 0.3], [_agreement(0.2), _agreement(0.1)], p)
+    assert not v.accepted and "explains 20%" in v.reason
+    v = judge([True, True], [0.8, 0.7], [_agreement(0.5), _agreement(0.48)], p)
+    assert not v.accepted and "nearly as much" in v.reason
+    # a pose the motion's prior rules out is no rival, and never chosen over one it allows
+    v = judge([True, False], [0.8, 0.9], [_agreement(0.5), _agreement(0.55)], p)
+    assert v.accepted and v.chosen == 0, v.reason
+
+
+def test_local_cross_correlation_ignores_a_brightness_gain_and_sees_a_pattern_swap():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 1, (32, 32))
+    w = np.ones_like(a, bool)
+    ncc, sa, sb = local_ncc(a, 0.6 * a + 0.1, w, 5)  # shading: a gain and an offset
+    assert ncc[4:-4, 4:-4].min() > 0.99 and sa.mean() > 0.1
+    ncc, _, _ = local_ncc(a, a[::-1, ::-1], w, 5)  # the pattern turned over
+    assert abs(ncc[4:-4, 4:-4].mean()) < 0.2
+
+
+def test_the_hard_objects_look_alike_in_shape_and_differ_in_appearance():
+    tt = procedural_object("two_tone_box")
+    front, back = PLAIN_TEXTURES["two_tone_box"][2:4]
+    assert np.abs(np.subtract(front, back)).max() > 0.4
+    assert tt.texture.std(axis=(0, 1)).max() > 0.1  # the faces differ
+    assert np.allclose(tt.extents, (0.05, 0.035, 0.16))
+    fb = procedural_object("flat_bottle")
+    assert fb.extents[1] < 0.5 * fb.extents[0] and fb.extents[2] > 2 * fb.extents[0]
+    y = fb.vertices[:, 1]  # centred on its box
+    assert np.abs(np.sort(y) - np.sort(-y)).max() < 1e-9  # front and back mirror each other in shape
+    tube = procedural_object("thin_tube")
+    assert tube.extents[2] > 6 * tube.extents[0]
+    plain = procedural_object("plain_can")
+    assert plain.texture.reshape(-1, 3).std(0).max() < 0.03 * 255
+
+
+def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_before(tmp_path, monkeypatch):
+    """The failure seen on a held-out tube (130 mm / 39 deg at fitness 0.09): forced here by
+    an ICP that returns such a fit. The check refuses it, no view after the knock-over is
+    merged, and the final model is the checkpoint from before the knock-over."""
+    import air_embodied.episode.loop as loop
+
+    real = loop.register
+
+    def bad(src, src_col, tgt, tgt_col, **kw):
+        reg = real(src, src_col, tgt, tgt_col, **kw)
+        off = make_pose(axis_angle((1, 0, 0), math.radians(39)), [0.13, 0.0, 0.0]) @ reg.T
+        alt = type(reg.alternatives[0])(off, 0.09, 0.2, 0.004, 0.2, 0, True)
+        return type(reg)(**{**reg.__dict__, "T": off, "fitness": 0.09, "alternatives": [alt]})
+
+    monkeypatch.setattr(loop, "register", bad)
+    lines = []
+    cfg = EpisodeConfig(object="tall_box", planner="uniform-knock", views=12, profile="smoke", seed=0)
+    ep = Episode(cfg, tmp_path, progress=False, log=lines.append)
+    try:
+        m = ep.run()
+    finally:
+        ep.world.close()
+    [mv] = m["manipulations"]
+    assert mv["registration_refused"] and "ICP fitness 0.09" in mv["refusal_reason"], mv
+    assert mv["registration_error_mm"] > 100  # it was wrong (ground truth, logged only)
+    assert m["n_views"] == mv["at_view"] and "registration refused" in m["stop_reason"]
+    assert any("registration refused" in line for line in lines), lines
+    # the model at the end is the one from before the knock-over, bit for bit
+    before = torch.load(tmp_path / "checkpoints" / f"model_{mv['at_view'] - cfg.n_initial:03d}.pt", weights_only=False)
+    assert not (tmp_path / "checkpoints" / f"model_{mv['at_view'] - cfg.n_initial + 1:03d}.pt").exists()
+    g = ep.model.current(ep.radius).gaussians
+    assert torch.equal(g.means, before["params"]["means"]) and torch.equal(g.sh0, before["params"]["sh0"])
+    steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
+    manip = [s for s in steps if s["kind"] == "manipulation"][0]
+    assert manip["registration_refused"] and manip["unmerged_views"] >= cfg.reperception_views
+    assert "reperception" not in [s["kind"] for s in steps]
+    # the planner sees the refusal as an observation
+    assert ep._context().last_manipulation["registration_refused"] is True

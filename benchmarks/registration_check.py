@@ -32,7 +32,7 @@ class _Done(Exception):
 
 
 def _rows(objects, planners, seeds, profile, views, full):
-    from air_embodied.episode import Episode, EpisodeConfig
+    from air_embodied.episode import Episode, EpisodeConfig, EpisodeError
     from air_embodied.geometry import inverse
     from air_embodied.perception import AcceptPolicy
 
@@ -64,9 +64,12 @@ def _rows(objects, planners, seeds, profile, views, full):
                         ep.run()
                     except _Done:
                         pass
+                    except EpisodeError as e:  # e.g. an object too small for the profile's images
+                        print(f"{obj} {planner} seed {seed}: {e}", file=sys.stderr, flush=True)
                     finally:
                         ep.world.close()
-                print(f"{rows[-1]['object'] if rows else obj} {planner} seed {seed}: {sum(1 for r in rows if r['seed'] == seed and r['planner'] == planner)} registration(s)", file=sys.stderr, flush=True)
+                name = os.path.basename(str(obj).rstrip("/"))
+                print(f"{name} {planner} seed {seed}: {sum(1 for r in rows if (r['object'], r['planner'], r['seed']) == (name, planner, seed))} registration(s)", file=sys.stderr, flush=True)
     return rows
 
 
@@ -136,15 +139,24 @@ def main(argv=None) -> int:
 
     _setup_env()
     from air_embodied.perception import AcceptPolicy
+    from air_embodied.world import ObjectError, get_object
 
+    for o in [] if args.rows else args.objects:
+        try:
+            get_object(o)
+        except ObjectError as e:
+            ap.error(f"--objects: {e}")
     if args.rows:
         rows = json.loads(open(args.rows).read())["rows"]
     else:
         rows = _rows(args.objects, args.planners, args.seeds, args.profile, args.views, args.full)
-    summary = report(rows, AcceptPolicy())
+    from air_embodied.episode import PROFILES
+
+    policy = AcceptPolicy(min_score=PROFILES[args.profile].registration_min_score)
+    summary = report(rows, policy)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary, "policy": AcceptPolicy().__dict__}, f, indent=1)
+            json.dump({"rows": rows, "summary": summary, "policy": policy.__dict__, "args": vars(args)}, f, indent=1)
     return 0
 
 

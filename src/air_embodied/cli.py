@@ -115,7 +115,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         llm = {k: v for k, v in {"model": args.model, "base_url": args.base_url, "vision": args.vision}.items() if v}
         cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations,
-                            hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), reasoner=args.reasoner, llm=llm)
+                            hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), reasoner=args.reasoner, llm=llm,
+                            shading_degree=args.shading, lighting=args.lighting)
     viewer = None
     if args.viewer:
         from .viewer import Viewer
@@ -223,6 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
     r.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg in the world")
+    r.add_argument("--shading", type=int, choices=[0, 1, 2], default=0, help="the model's world shading, so that colours stay right after the object turns under the room's lights: 0 off, 1 or 2 the degree of the lighting model (docs/splat.md; default 0)")
+    r.add_argument("--lighting", choices=["world", "headlight"], default="world", help="the world's lights: the room's (default) or only a light on the camera (a probe, docs/world.md)")
     r.add_argument("--reasoner", choices=["rule", "openai"], default="rule", help="the agent's reasoner: rule (offline) or an OpenAI-compatible endpoint")
     r.add_argument("--model", default="", help="model name on the endpoint (--reasoner openai)")
     r.add_argument("--base-url", default="", help="endpoint, e.g. http://127.0.0.1:8080/v1 (default: OPENAI_BASE_URL)")

@@ -45,6 +45,7 @@ from ..planners import ManipulationAction, PlanContext, ViewAction, make_planner
 from ..splat.ply import save_ply
 from ..splat.trainer import Trainer, View
 from ..world import CameraConfig, SimWorld, WorldConfig
+from ..world.scene import SceneConfig
 from ..world.base import MotionCost, Observation
 from . import reperception as rp
 from .config import PROFILES, EpisodeConfig
@@ -81,7 +82,7 @@ def _sees_object(obs: Observation) -> bool:
 def episode_world(cfg: EpisodeConfig) -> SimWorld:
     """The simulated world an episode of ``cfg`` runs in (reset it to the object yourself)."""
     res = PROFILES[cfg.profile].resolution
-    return SimWorld(WorldConfig(camera=CameraConfig(res, res), pose_error=cfg.pose_error, hand_eye_error=cfg.hand_eye_error, hand_eye_seed=cfg.seed))
+    return SimWorld(WorldConfig(camera=CameraConfig(res, res), scene=SceneConfig(lights=cfg.lighting), pose_error=cfg.pose_error, hand_eye_error=cfg.hand_eye_error, hand_eye_seed=cfg.seed))
 
 
 class Episode:
@@ -101,8 +102,12 @@ class Episode:
         cfg_path = self.out / "config.json"
         if cfg_path.exists():
             old = json.loads(cfg_path.read_text())
-            if old != json.loads(json.dumps(asdict(cfg))):
-                raise ValueError(f"{cfg_path}: this directory holds a different run ({old}); choose another --out or delete it")
+            new = json.loads(json.dumps(asdict(cfg)))
+            differ = {k: (old.get(k, "(not set)"), v) for k, v in new.items() if old.get(k, v) != v}  # a setting added since takes its default
+            differ.update({k: (v, "(unknown)") for k, v in old.items() if k not in new})
+            if differ:
+                said = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in differ.items())
+                raise ValueError(f"{cfg_path}: this directory holds a different run ({said}); choose another --out or delete it")
         else:
             cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
         res = self.p.resolution
@@ -122,7 +127,7 @@ class Episode:
         # what the robot knows (object frame unless named otherwise)
         self.T_wo = np.eye(4)
         self.estimate = None
-        self.model = Reconstruction(self.p, cfg.seed, self.K, self.out / "checkpoints", cfg.n_initial)
+        self.model = Reconstruction(self.p, cfg.seed, self.K, self.out / "checkpoints", cfg.n_initial, shading_degree=cfg.shading_degree)
         self.committed = 0
         self.steps: list[dict] = []
         self.estimates: list[dict] = []
@@ -133,7 +138,7 @@ class Episode:
         self.rejected_picks = 0
         self.rejected = np.zeros(0, bool)  # per candidate, set with the candidates
         self.stop_reason: str | None = None
-        self.accept = AcceptPolicy()  # when a registration is trusted (perception.render_check)
+        self.accept = AcceptPolicy(min_score=self.p.registration_min_score)  # when a registration is trusted (perception.render_check)
         self.t_start = time.perf_counter()
 
     # ---------------------------------------------------------------- journal
@@ -209,6 +214,7 @@ class Episode:
         return View(
             rgb=torch.as_tensor(rgb), c2w=torch.as_tensor(c2w), K=torch.as_tensor(self.K, dtype=torch.float32), depth=torch.as_tensor(depth),
             mask=torch.as_tensor(obs.mask), ignore=torch.as_tensor(np.asarray(obs.robot_mask, bool) & ~np.asarray(obs.mask)),
+            R_world=torch.as_tensor(self.T_wo[:3, :3]),
         )
 
     # ---------------------------------------------------------------- candidates
@@ -495,7 +501,7 @@ class Episode:
             return reg, None
         self._ensure_trainer()
         frames = [RGBD.of(o) for o in found]
-        return self._journaled(kind + "_check", lambda: check_registration(reg, frames, self.model.render, self.accept))
+        return self._journaled(kind + "_check", lambda: check_registration(reg, frames, self.model.render, self.accept, model_points=tgt))
 
     def _refuse(self, a: ManipulationAction, rec: dict, summary: dict, reg: RegistrationResult, verdict: Verdict, truth: list[dict], found: list[Observation]) -> None:
         """Keep the model as it was before the manipulation: the new views are not merged (a

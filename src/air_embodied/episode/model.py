@@ -26,8 +26,9 @@ class Reconstruction:
     """views: every training view so far; trainer: the model (None before the first unit,
     or stale after replayed units until ``current`` loads the last checkpoint)."""
 
-    def __init__(self, profile: Profile, seed: int, K: np.ndarray, folder: Path, n_initial: int) -> None:
+    def __init__(self, profile: Profile, seed: int, K: np.ndarray, folder: Path, n_initial: int, shading_degree: int = 0) -> None:
         self.p, self.seed, self.K, self.folder, self.n_initial = profile, seed, K, Path(folder), n_initial
+        self.shading_degree = shading_degree  # world shading (splat/shading.py), 0: off
         self.folder.mkdir(parents=True, exist_ok=True)
         self.views: list[View] = []
         self.trainer: Trainer | None = None
@@ -43,7 +44,7 @@ class Reconstruction:
         pts, cols = observed_points([RGBD.of(v) for v in views])
         sel = np.random.default_rng(self.seed).permutation(len(pts))[: self.p.init_points]
         g = from_points(pts[sel], cols[sel], sh_degree=self.p.sh_degree, opacity=0.3)
-        return Trainer(g, TrainConfig(seed=self.seed, sh_degree_interval=200), scene_scale=radius)
+        return Trainer(g, TrainConfig(seed=self.seed, sh_degree_interval=200, shading_degree=self.shading_degree), scene_scale=radius)
 
     def current(self, radius: float) -> Trainer:
         """The trainer as of the last unit (loaded from its checkpoint after replayed units)."""

@@ -20,12 +20,14 @@ how they were measured.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
 import numpy as np
 from scipy.ndimage import uniform_filter
 
+from ..geometry import axis_angle, make_pose
 from .object import RGBD
 from .registration import Fit, ICPConfig, RegistrationResult, colour_match
 
@@ -140,16 +142,17 @@ class AcceptPolicy:
     ``min_fitness`` (ICP's fitness of the chosen fit). Values measured:
     docs/perception.md."""
 
-    min_score: float = 0.5
-    min_margin: float = 0.05
+    min_score: float = 0.55
+    min_margin: float = 0.1
     min_fitness: float = 0.3
 
 
 @dataclass
 class Verdict:
     """The render check of a registration: accepted or not and why, the chosen
-    alternative (index into ``RegistrationResult.alternatives`` as registered), its score
-    and lead, and every alternative's ``RenderAgreement`` (in the registration's order)."""
+    alternative (an index into the alternatives judged; 0 once ``check_registration`` has
+    put the chosen first), its score and lead, and every alternative's
+    ``RenderAgreement`` in that order."""
 
     accepted: bool
     reason: str
@@ -187,11 +190,89 @@ def judge(plausible: list[bool], fitness: list[float], agreements: list[RenderAg
     return Verdict(ok, reason, best, score, margin, fitness[best], agreements)
 
 
-def check_registration(reg: RegistrationResult, frames: list[RGBD], render: Renderer, policy: AcceptPolicy | None = None, cfg: RenderCheckConfig | None = None) -> tuple[RegistrationResult, Verdict]:
-    """Render the model at each of ``reg``'s alternatives into ``frames``, rank them and
-    decide whether the best is trusted (``judge``). Returns the registration with the
-    chosen fit (``RegistrationResult.choose``) and the ``Verdict``."""
-    alts = reg.alternatives or [Fit(reg.T, reg.fitness, reg.geometric_fitness, reg.rmse, reg.colour_error, reg.hypothesis, True)]
+def _circle(xy: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares circle through 2D points [n,2] (Kasa's algebraic fit): (centre [2],
+    radius, coefficient of variation of the points' distances from the centre)."""
+    A = np.column_stack([2 * xy, np.ones(len(xy))])
+    sol, *_ = np.linalg.lstsq(A, (xy**2).sum(1), rcond=None)
+    centre = sol[:2]
+    r = np.linalg.norm(xy - centre, axis=1)
+    R = float(r.mean())
+    return centre, R, float(r.std() / max(R, 1e-9))
+
+
+def revolution_axis(points: np.ndarray, max_cv: float = 0.05, slices: int = 8) -> tuple[np.ndarray, np.ndarray] | None:
+    """(axis direction [3] unit, a point on it [3]), model frame, about which ``points``
+    [N,3] are nearly a body of revolution, or None. Each principal axis is tried: in each
+    of ``slices`` slices along it a circle is fitted to the points as seen along the axis,
+    and the body is round about it if the median coefficient of variation of the points'
+    distances from the circles' centres is below ``max_cv`` (measured on observed clouds
+    at 64 px: 1% for `can`, 13% for `tall_box`). The roundest axis wins. An observed
+    cloud covers one side more than the other, so its centroid is off the axis: the
+    circles' centres locate it."""
+    c = points.mean(0)
+    q = points - c
+    _, vec = np.linalg.eigh(np.cov(q.T))
+    best = None
+    for k in range(3):
+        a, u, v = vec[:, k], vec[:, (k + 1) % 3], vec[:, (k + 2) % 3]
+        t = q @ a
+        edges = np.quantile(t, np.linspace(0, 1, slices + 1))
+        fits = [_circle(np.column_stack([q[m] @ u, q[m] @ v])) for lo, hi in zip(edges[:-1], edges[1:]) if (m := (t >= lo) & (t <= hi)).sum() >= 20]
+        if not fits:
+            continue
+        cv = float(np.median([f[2] for f in fits]))
+        if cv < max_cv and (best is None or cv < best[0]):
+            centre = np.median([f[0] for f in fits], axis=0)
+            best = (cv, a, c + centre[0] * u + centre[1] * v)
+    return None if best is None else (best[1], best[2])
+
+
+def refine_by_render(frames: list[RGBD], T: np.ndarray, render: Renderer, model_points: np.ndarray, steps_deg=(16.0, 8.0, 4.0, 2.0), min_gain: float = 0.03, cfg: RenderCheckConfig | None = None) -> tuple[np.ndarray, RenderAgreement]:
+    """The roll that geometry leaves free, found by texture: for a model that is nearly a
+    body of revolution (``revolution_axis``: a can, a bottle, a tube lying on the table),
+    turn the fit T [4,4] (frames -> model) about that axis
+    while the model rendered at it explains more of the frames (coordinate ascent with the
+    steps ``steps_deg``, both ways). ICP keeps such a roll wherever its start put it (the
+    hypotheses are 30 deg apart). Other shapes are returned as they are: their rotation
+    is fixed by geometry, and the render score, computed on a model still blurred where it
+    saw little, would pull them off by degrees (measured at 64 px: 0.2 -> 3.8 deg on
+    ``tall_box``). A turn is kept only if it gains ``min_gain`` in score over the start.
+    Returns the refined T and its ``RenderAgreement``."""
+    start = render_agreement(frames, T, render, cfg)
+    found = revolution_axis(model_points)
+    if found is None:
+        return np.asarray(T, np.float64), start
+    axis, c = found
+    best, score = np.asarray(T, np.float64), start
+    for step in steps_deg:
+        improved = True
+        while improved:
+            improved = False
+            for sign in (1.0, -1.0):
+                R = axis_angle(axis, sign * math.radians(step))
+                cand = make_pose(R, c - R @ c) @ best
+                a = render_agreement(frames, cand, render, cfg)
+                if a.score > score.score + 1e-4:
+                    best, score, improved = cand, a, True
+    if score.score < start.score + min_gain:
+        return np.asarray(T, np.float64), start
+    return best, score
+
+
+def check_registration(reg: RegistrationResult, frames: list[RGBD], render: Renderer, policy: AcceptPolicy | None = None, cfg: RenderCheckConfig | None = None, model_points: np.ndarray | None = None) -> tuple[RegistrationResult, Verdict]:
+    """Render the model at each of ``reg``'s alternatives into ``frames``, rank them, refine
+    the best by rendering (``refine_by_render``, given the model's points) and decide
+    whether it is trusted (``judge``). Returns the registration with the chosen fit
+    (``RegistrationResult.choose``) and the ``Verdict``."""
+    alts = list(reg.alternatives) or [Fit(reg.T, reg.fitness, reg.geometric_fitness, reg.rmse, reg.colour_error, reg.hypothesis, True)]
     agreements = [render_agreement(frames, a.T, render, cfg) for a in alts]
     v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
-    return (reg.choose(v.chosen) if reg.alternatives else reg), v
+    if model_points is not None and len(model_points) >= 3:
+        T, agreements[v.chosen] = refine_by_render(frames, alts[v.chosen].T, render, model_points, cfg=cfg)
+        alts[v.chosen] = replace(alts[v.chosen], T=T)
+        v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
+    reg = replace(reg, alternatives=alts).choose(v.chosen)
+    # the verdict in the order of the returned registration's alternatives (chosen first)
+    order = [v.chosen] + [i for i in range(len(alts)) if i != v.chosen]
+    return reg, replace(v, chosen=0, agreements=[agreements[i] for i in order])

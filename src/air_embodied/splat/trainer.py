@@ -20,6 +20,7 @@ from .adam import Adam
 from .gaussians import PARAM_NAMES, Gaussians
 from .losses import depth_normal_loss, flatten_loss, ssim, view_l1
 from .rasterize import Backend, rasterization
+from .shading import basis_size, gaussian_normals, shade_sh, shading_factor
 
 
 @dataclass
@@ -29,6 +30,9 @@ class View:
     rgb [H,W,3] float32 in [0,1]; c2w [4,4] camera-to-world (OpenCV); K [3,3];
     depth [H,W] metric planar z (0 = no data) or None; mask [H,W] bool (object pixels) or None;
     ignore [H,W] bool: pixels left out of every loss (e.g. the robot's own gripper in view).
+    R_world [3,3]: the object-to-world rotation of the pose the object was in for this view
+    (the model's frame is the object's as first seen), for world shading (``shading``);
+    None: the first pose (identity).
     """
 
     rgb: Tensor
@@ -37,6 +41,7 @@ class View:
     depth: Tensor | None = None
     mask: Tensor | None = None
     ignore: Tensor | None = None
+    R_world: Tensor | None = None
 
     def __post_init__(self) -> None:
         H, W = self.rgb.shape[:2]
@@ -90,6 +95,10 @@ class TrainConfig:
     max_gaussians: int = 50_000
     seed: int = 0
     backend: Backend = "auto"
+    # world shading (splat/shading.py): 0 off (plain SH colours), 1 or 2 the degree of the
+    # lighting polynomial in the world-frame normal, fitted jointly at lr_shading
+    shading_degree: int = 0
+    lr_shading: float = 1e-3
 
 
 @dataclass
@@ -113,6 +122,7 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(self.cfg.seed)
         self.density_log: list[dict] = []  # one record per densify_and_prune round (not checkpointed)
         self.g = Gaussians(**{k: v.detach().clone().requires_grad_(True) for k, v in gaussians.params().items()})
+        self.light = torch.zeros(basis_size(self.cfg.shading_degree), dtype=means.dtype, requires_grad=True)
         self._make_optimizer()
         self._reset_stats()
 
@@ -131,6 +141,8 @@ class Trainer:
     def _make_optimizer(self) -> None:
         lrs = self._lrs()
         self.opt = Adam([{"params": [getattr(self.g, k)], "lr": lrs[k], "name": k} for k in PARAM_NAMES], eps=1e-15)
+        # the lights are no Gaussian parameter: their own optimizer, untouched by density control
+        self.light_opt = Adam([{"params": [self.light], "lr": self.cfg.lr_shading, "name": "light"}], eps=1e-15) if len(self.light) else None
 
     def _reset_stats(self) -> None:
         n = len(self.g)
@@ -151,10 +163,16 @@ class Trainer:
         t = min(self.step / max(c.lr_decay_steps, 1), 1.0)
         return math.exp((1 - t) * math.log(c.lr_means * self.scene_scale) + t * math.log(c.lr_means_final * self.scene_scale))
 
-    def render(self, c2w: Tensor, K: Tensor, width: int, height: int, *, depth: bool = True, normals: bool = False, features: Tensor | None = None, sh_degree: int | None = None):
+    def render(self, c2w: Tensor, K: Tensor, width: int, height: int, *, depth: bool = True, normals: bool = False, features: Tensor | None = None, sh_degree: int | None = None, R_world: Tensor | None = None):
         """Render the current model from one camera (returns ``RenderOutput``); c2w [4,4]
-        is a rigid camera-to-world pose (OpenCV), as ``View`` checks."""
+        is a rigid camera-to-world pose (OpenCV), as ``View`` checks. ``R_world`` [3,3]:
+        the object's rotation for world shading (``View.R_world``; None: the first pose)."""
         a = self.g.activated()
+        if len(self.light):
+            n = gaussian_normals(a["means"], a["quats"], a["scales"], c2w[:3, 3])
+            if R_world is not None:
+                n = n @ R_world.to(n.dtype).T
+            a["colors"] = shade_sh(a["colors"], shading_factor(n, self.light.to(n.dtype), self.cfg.shading_degree))
         dt = a["means"].dtype
         viewmat = torch.linalg.inv(c2w.to(torch.float64)).to(dt)[None]
         deg = self.active_sh_degree if sh_degree is None else sh_degree
@@ -187,7 +205,7 @@ class Trainer:
                     group["lr"] = self._means_lr()
             use_depth = c.depth_weight > 0 and v.depth is not None
             use_normals = c.normal_weight > 0
-            out = self.render(v.c2w, v.K, W, H, depth=use_depth or use_normals, normals=use_normals)
+            out = self.render(v.c2w, v.K, W, H, depth=use_depth or use_normals, normals=use_normals, R_world=v.R_world)
             img = out.colors[0]
             alpha = out.alphas[0, ..., 0]
             bg = torch.tensor(c.background, dtype=img.dtype)
@@ -202,9 +220,13 @@ class Trainer:
             if use_normals:
                 loss = loss + c.normal_weight * depth_normal_loss(out.depths[0, ..., 0], out.normals[0], v.K.to(img.dtype), alpha.detach())
             self.opt.zero_grad(set_to_none=True)
+            if self.light_opt is not None:
+                self.light_opt.zero_grad(set_to_none=True)
             loss.backward()
             self._accumulate_grad_stats(out, W, H)
             self.opt.step()
+            if self.light_opt is not None:
+                self.light_opt.step()
             self.step += 1
             self._density_control()
             stats.append(StepStats(self.step, float(loss.detach()), len(self.g)))
@@ -345,14 +367,20 @@ class Trainer:
             "grad_accum": self.grad_accum.clone(),
             "grad_count": self.grad_count.clone(),
             "config": asdict(self.cfg),
+            "light": self.light.detach().clone(),
+            "light_optimizer": copy.deepcopy(self.light_opt.state_dict()) if self.light_opt is not None else None,
         }
 
     def load_state_dict(self, state: dict) -> None:
         self.g = Gaussians(**{k: v.clone().requires_grad_(True) for k, v in state["params"].items()})
+        if "light" in state:  # (checkpoints from before world shading have none)
+            self.light = state["light"].clone().requires_grad_(True)
         self.step = int(state["step"])
         self.scene_scale = float(state["scene_scale"])
         self._make_optimizer()
         self.opt.load_state_dict(state["optimizer"])
+        if self.light_opt is not None and state.get("light_optimizer"):
+            self.light_opt.load_state_dict(state["light_optimizer"])
         self.gen.set_state(state["generator"])
         self.grad_accum = state["grad_accum"].clone()
         self.grad_count = state["grad_count"].clone()

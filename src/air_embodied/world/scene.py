@@ -31,6 +31,14 @@ class SceneConfig:
     gravity_compensation: bool = False  # True: servos hold the commanded pose exactly
     timestep: float = 0.002  # s
     friction: float = 0.8
+    # "world": the room's two directional lights besides the camera's headlight; "headlight":
+    # the headlight alone (lighting that turns with the camera, not the world: a probe of how
+    # much a manipulation's loss is shading, or a camera-mounted ring light)
+    lights: str = "world"
+
+    def __post_init__(self) -> None:
+        if self.lights not in ("world", "headlight"):
+            raise ValueError(f"SceneConfig.lights must be 'world' or 'headlight', got {self.lights!r}")
 
 
 class MenagerieError(RuntimeError):
@@ -96,14 +104,16 @@ def _common_visual(spec: mujoco.MjSpec) -> None:
     spec.stat.center = [0.4, 0.0, 0.2]
 
 
-def _add_lights(spec: mujoco.MjSpec) -> None:
+def _add_lights(spec: mujoco.MjSpec, lights: str = "world") -> None:
     """The world's two directional lights (world frame, no shadows), besides the headlight.
 
     The capture world and the ground-truth scene share them, so a test view shows the
     object as a camera at that pose in the robot's world would see it. (Until 2026-12-16
     the ground-truth scene had its own key light and a fill light from below that the
     world does not have: the faces a knock-over exposes were scored against a lighting no
-    capture could reproduce.)"""
+    capture could reproduce.) ``lights="headlight"``: none (``SceneConfig.lights``)."""
+    if lights == "headlight":
+        return
     directional = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
     spec.worldbody.add_light(name="key", pos=[0.8, -0.6, 1.5], dir=[-0.4, 0.3, -1], type=directional, diffuse=[0.5, 0.5, 0.5], castshadow=False)
     spec.worldbody.add_light(name="fill", pos=[-0.2, 0.8, 1.2], dir=[0.3, -0.5, -1], type=directional, diffuse=[0.25, 0.25, 0.25], castshadow=False)
@@ -147,19 +157,20 @@ def build_scene(obj: TexturedMesh, cam: CameraConfig, cfg: SceneConfig) -> mujoc
     tx, ty = cfg.table_size
     table = spec.worldbody.add_body(name="table", pos=[tx / 2 - 0.15, 0, -0.025])
     table.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[tx / 2, ty / 2, 0.025], rgba=[0.55, 0.45, 0.35, 1], friction=[cfg.friction, 0.005, 0.0001])
-    _add_lights(spec)
+    _add_lights(spec, cfg.lights)
     add_object(spec, obj, friction=cfg.friction)
     add_free_camera(spec, cam)
     return spec
 
 
-def build_object_scene(obj: TexturedMesh, cam: CameraConfig) -> mujoco.MjSpec:
-    """The object alone (a mocap body) and a free camera: for ground-truth test renders."""
+def build_object_scene(obj: TexturedMesh, cam: CameraConfig, lights: str = "world") -> mujoco.MjSpec:
+    """The object alone (a mocap body) and a free camera: for ground-truth test renders,
+    under the world's ``lights`` (``SceneConfig.lights``)."""
     spec = mujoco.MjSpec()
     _common_visual(spec)
     spec.visual.map.znear = cam.znear / spec.stat.extent
     spec.visual.map.zfar = cam.zfar / spec.stat.extent
-    _add_lights(spec)
+    _add_lights(spec, lights)
     add_object(spec, obj, mocap=True)
     add_free_camera(spec, cam)
     return spec

@@ -697,7 +697,7 @@ class SimWorld:
         fixed background: a list of (rgb, depth, mask), one per camera pose [N,4,4]."""
         self._require()
         if self._obj_scene is None:
-            m = compile_spec(build_object_scene(self.obj, self.cfg.camera))
+            m = compile_spec(build_object_scene(self.obj, self.cfg.camera, self.cfg.scene.lights))
             d = mujoco.MjData(m)
             r = _renderer(m, self.cfg.camera)
             self._obj_scene = (m, d, r, m.body_mocapid[m.body("object").id], m.body_mocapid[m.body("free_cam_body").id], m.camera("free_cam").id, m.geom("object_geom").id)

@@ -7,8 +7,8 @@ what the render check scores them, which it accepts.
 Each episode runs until its first registration (``--full``: to its end, every
 manipulation counted) with the render check scoring every alternative fit but refusing
 none, and the simulator's true motion scores each fit (mm at the object's centre, deg).
-Printed: per registration the chosen fit's error by ICP's ranking and by the render
-check's, its score and lead; then, for the shipped ``AcceptPolicy``, the share of
+Printed: per registration the error of ICP's own pick (what was merged before the check)
+and of the render check's pick, its score and lead; then, for the shipped ``AcceptPolicy``, the share of
 registrations within 5 mm / 3 deg, the share refused, and the accepted ones outside
 5 mm / 3 deg (the silent failures, which must be none). The rows in ``--json`` let a new
 policy be tried without running again (``--rows FILE``).
@@ -36,7 +36,17 @@ def _rows(objects, planners, seeds, profile, views, full):
     from air_embodied.geometry import inverse
     from air_embodied.perception import AcceptPolicy
 
+    import air_embodied.episode.loop as loop
+
     rows = []
+    seen = {}
+    real_check = loop.check_registration
+
+    def check(reg, *a, **k):  # keep ICP's own pick (before the render check reorders and refines)
+        seen["icp"] = reg.alternatives[0].T
+        return real_check(reg, *a, **k)
+
+    loop.check_registration = check
     for obj in objects:
         for planner in planners:
             for seed in seeds:
@@ -46,12 +56,12 @@ def _rows(objects, planners, seeds, profile, views, full):
                         reg, verdict = super()._register(a, found, again)
                         self.n_registered = getattr(self, "n_registered", 0) + (not again)
                         truth = [self.eval.registration_error(inverse(f.T)) for f in reg.alternatives]
-                        icp_first = min(range(len(reg.alternatives)), key=lambda i: (not reg.alternatives[i].plausible, -reg.alternatives[i].fitness, i))
+                        icp = self.eval.registration_error(inverse(seen["icp"]))
                         rows.append({
                             "object": os.path.basename(str(obj).rstrip("/")), "planner": planner, "seed": seed, "again": again, "kind": a.kind, "manipulation": self.n_registered,
                             "fits": [{"fitness": f.fitness, "plausible": f.plausible, "error_mm": t[0], "error_deg": t[1], **g.summary()}
                                      for f, t, g in zip(reg.alternatives, truth, verdict.agreements)],
-                            "icp_choice": icp_first, "verdict": {k: v for k, v in verdict.summary().items() if k != "agreements"},
+                            "icp_error_mm": icp[0], "icp_error_deg": icp[1], "verdict": {k: v for k, v in verdict.summary().items() if k != "agreements"},
                         })
                         if not full:
                             raise _Done
@@ -70,6 +80,7 @@ def _rows(objects, planners, seeds, profile, views, full):
                         ep.world.close()
                 name = os.path.basename(str(obj).rstrip("/"))
                 print(f"{name} {planner} seed {seed}: {sum(1 for r in rows if (r['object'], r['planner'], r['seed']) == (name, planner, seed))} registration(s)", file=sys.stderr, flush=True)
+    loop.check_registration = real_check
     return rows
 
 
@@ -97,7 +108,7 @@ def report(rows, policy) -> dict:
     print(f"{'object':>22} {'planner':>14} {'seed':>4} {'ICP pick mm/deg':>18} {'render pick mm/deg':>19} {'score':>6} {'lead':>6}  verdict")
     n_ok = n_ref = n_bad = 0
     for r in final:
-        ic = r["fits"][r["icp_choice"]]
+        ic = {"error_mm": r["icp_error_mm"], "error_deg": r["icp_error_deg"]}
         acc, ch = decide(r, policy)
         good = _ok(ch)
         n_ok += good and acc

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -60,16 +61,29 @@ def test_a_registration_started_half_a_turn_off_is_corrected_by_the_render_check
     ep, frames = two_tone
     src, src_col = observed_points(frames)
     tgt, tgt_col = observed_points([RGBD.of(v) for v in ep.views])
-    # ICP started only from the wrong half-turn; its symmetry partners bring the right pose in
+    # ICP started only from the wrong half-turn; its symmetry partners bring the right pose
+    # in. The box did not move, so its up axis is known to point up: the half-turn about a
+    # horizontal axis that leaves red in front (the top and bottom are both grey) is ruled
+    # out by that prior, not by appearance
     start = axis_angle((0, 0, 1), math.pi)[None]
-    reg = register(src, src_col, tgt, tgt_col, hypotheses=start)
+    reg = register(src, src_col, tgt, tgt_col, hypotheses=start, expected_up=np.array([0.0, 0.0, 1.0]))
     errs = [math.degrees(pose_error(inverse(a.T), np.eye(4), at=ep.estimate.center)[1]) for a in reg.alternatives]
     assert min(errs) < 3.0, errs  # the right pose is among the alternatives
-    chosen, verdict = check_registration(reg, frames, ep.model.render)
+    chosen, verdict = check_registration(reg, frames, ep.model.render, AcceptPolicy(min_score=ep.p.registration_min_score))
     e_mm, e_rad = pose_error(inverse(chosen.T), np.eye(4), at=ep.estimate.center)
     assert e_mm < 0.005 and math.degrees(e_rad) < 3.0, (e_mm, math.degrees(e_rad), verdict.reason)
     assert verdict.accepted, verdict.reason
     assert chosen.alternatives[0].T is chosen.T and len(chosen.alternatives) == len(reg.alternatives)
+    # the render check, not ICP's fitness, decides: with the wrong half-turn ranked first by
+    # ICP (a higher fitness), the right pose is still chosen
+    right = min(range(len(reg.alternatives)), key=lambda i: errs[i])
+    wrong = max(range(len(reg.alternatives)), key=lambda i: errs[i] if reg.alternatives[i].plausible else -1)
+    assert errs[wrong] > 170
+    fits = [replace(reg.alternatives[wrong], fitness=0.95), replace(reg.alternatives[right], fitness=0.5)]
+    rigged = replace(reg, T=fits[0].T, fitness=0.95, alternatives=fits)
+    chosen, verdict = check_registration(rigged, frames, ep.model.render, AcceptPolicy(min_score=ep.p.registration_min_score))
+    assert np.allclose(chosen.T, fits[1].T, atol=1e-9) and verdict.accepted, verdict.reason
+    assert verdict.agreements[0].score > verdict.agreements[1].score + 0.15
 
 
 def _agreement(score):
@@ -113,7 +127,7 @@ def test_the_hard_objects_look_alike_in_shape_and_differ_in_appearance():
     tube = procedural_object("thin_tube")
     assert tube.extents[2] > 6 * tube.extents[0]
     plain = procedural_object("plain_can")
-    assert plain.texture.reshape(-1, 3).std(0).max() < 0.03 * 255
+    assert plain.texture[:256, :170].reshape(-1, 3).std(0).max() < 0.03 * 255  # one tile of the atlas: a flat colour
 
 
 def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_before(tmp_path, monkeypatch):

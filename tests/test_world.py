@@ -193,9 +193,13 @@ def test_simulation_is_deterministic():
 
 
 def test_procedural_objects_have_distinct_bottoms_and_a_cup():
+    from air_embodied.world.objects import PLAIN_TEXTURES
+
     for name in PROCEDURAL_OBJECTS:
         o = procedural_object(name)
         assert o.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-9)
+        if name in PLAIN_TEXTURES:  # flat colours by design (registration's hard cases)
+            continue
         assert o.texture.std() > 20  # textured, not flat
         # distinct: the texture under the bottom faces differs from the one under the top faces
         # (colour histograms 8 bins per channel, total-variation distance; measured 0.66-0.93)

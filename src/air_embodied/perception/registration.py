@@ -59,51 +59,12 @@ class ICPConfig:
 
 
 @dataclass
-class RegistrationResult:
-    """T [4,4] maps source points onto the target (model) frame. fitness: share of source
-    points within ``inlier_dist`` of the model that match its colour (``colour_match``; the
-    criterion that picked this fit among ``n_hypotheses``); geometric_fitness: share within
-    ``inlier_dist``; rmse (m) and colour_error (median absolute RGB difference) over those;
-    hypothesis: index of the winning start; runner_up_fitness: the best fit at another pose (how
-    clear the choice was); alternatives: every refined fit at a distinct pose, best first
-    (``Fit``; the first is this one), for a check that can tell them apart better
-    (``render_check``)."""
-
-    T: np.ndarray
-    fitness: float
-    geometric_fitness: float
-    rmse: float
-    colour_error: float
-    hypothesis: int
-    n_hypotheses: int
-    inlier_dist: float
-    time_s: float
-    runner_up_fitness: float
-    alternatives: list["Fit"] = field(default_factory=list)
-
-    def summary(self) -> dict:
-        d = asdict(self)
-        d["T"] = self.T.tolist()
-        d["alternatives"] = [a.summary() for a in self.alternatives]
-        return d
-
-    def choose(self, i: int) -> "RegistrationResult":
-        """This registration with ``alternatives[i]`` as the chosen fit (the others, in
-        their order, as its alternatives); the runner-up fitness is then the best other
-        pose's."""
-        a = self.alternatives[i]
-        rest = [b for j, b in enumerate(self.alternatives) if j != i]
-        others = [b.fitness for b in rest if not _same_pose(b.T, a.T)]
-        return replace(
-            self, T=a.T, fitness=a.fitness, geometric_fitness=a.geometric_fitness, rmse=a.rmse, colour_error=a.colour_error, hypothesis=a.hypothesis,
-            runner_up_fitness=max(others, default=0.0), alternatives=[a, *rest],
-        )
-
-
-@dataclass
 class Fit:
-    """One refined ICP fit: T [4,4] source -> model, its scores (as ``RegistrationResult``),
-    the hypothesis it started from and whether it agrees with the motion's prior."""
+    """One refined ICP fit. T [4,4] maps source points onto the target (model) frame.
+    fitness: share of source points within ``inlier_dist`` of the model that match its
+    colour (``colour_match``); geometric_fitness: share within ``inlier_dist``; rmse (m) and
+    colour_error (median absolute RGB difference) over those; hypothesis: index of the
+    start it came from; plausible: whether it agrees with the motion's prior."""
 
     T: np.ndarray
     fitness: float
@@ -115,6 +76,35 @@ class Fit:
 
     def summary(self) -> dict:
         return {**asdict(self), "T": self.T.tolist()}
+
+
+@dataclass
+class RegistrationResult(Fit):
+    """The chosen fit (``Fit``'s fields; fitness is the criterion that picked it among
+    ``n_hypotheses`` starts) and how the choice was made: runner_up_fitness, the best fit at
+    another pose (how clear the choice was); alternatives, every refined fit at a distinct
+    pose, best first (the first is this one), for a check that can tell them apart better
+    (``render_check``)."""
+
+    n_hypotheses: int
+    inlier_dist: float
+    time_s: float
+    runner_up_fitness: float
+    alternatives: list[Fit] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        d = super().summary()
+        d["alternatives"] = [a.summary() for a in self.alternatives]
+        return d
+
+    def choose(self, i: int) -> "RegistrationResult":
+        """This registration with ``alternatives[i]`` as the chosen fit (the others, in
+        their order, as its alternatives); the runner-up fitness is then the best other
+        pose's."""
+        a = self.alternatives[i]
+        rest = [b for j, b in enumerate(self.alternatives) if j != i]
+        others = [b.fitness for b in rest if not _same_pose(b.T, a.T)]
+        return replace(self, **{k: getattr(a, k) for k in Fit.__dataclass_fields__}, runner_up_fitness=max(others, default=0.0), alternatives=[a, *rest])
 
 
 def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
@@ -298,7 +288,6 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
             alternatives.append(Fit(T, f, geo, rmse, col, int(h), _plausible(T, expected_up, prior_deg)))
     a = alternatives[0]
     return RegistrationResult(
-        T=a.T, fitness=a.fitness, geometric_fitness=a.geometric_fitness, rmse=a.rmse, colour_error=a.colour_error, hypothesis=a.hypothesis,
-        n_hypotheses=len(hyps), inlier_dist=inlier, time_s=time.perf_counter() - t0,
+        **{k: getattr(a, k) for k in Fit.__dataclass_fields__}, n_hypotheses=len(hyps), inlier_dist=inlier, time_s=time.perf_counter() - t0,
         runner_up_fitness=float(alternatives[1].fitness) if len(alternatives) > 1 else 0.0, alternatives=alternatives,
     )

@@ -21,6 +21,7 @@ how they were measured.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
@@ -161,6 +162,7 @@ class Verdict:
     margin: float
     fitness: float
     agreements: list[RenderAgreement]
+    time_s: float = 0.0  # the check's own time (renders and refinement)
 
     def summary(self) -> dict:
         return {**{k: v for k, v in asdict(self).items() if k != "agreements"}, "agreements": [a.summary() for a in self.agreements]}
@@ -265,7 +267,8 @@ def check_registration(reg: RegistrationResult, frames: list[RGBD], render: Rend
     the best by rendering (``refine_by_render``, given the model's points) and decide
     whether it is trusted (``judge``). Returns the registration with the chosen fit
     (``RegistrationResult.choose``) and the ``Verdict``."""
-    alts = list(reg.alternatives) or [Fit(reg.T, reg.fitness, reg.geometric_fitness, reg.rmse, reg.colour_error, reg.hypothesis, True)]
+    t0 = time.perf_counter()
+    alts = list(reg.alternatives) or [Fit(**{k: getattr(reg, k) for k in Fit.__dataclass_fields__})]
     agreements = [render_agreement(frames, a.T, render, cfg) for a in alts]
     v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
     if model_points is not None and len(model_points) >= 3:
@@ -275,4 +278,4 @@ def check_registration(reg: RegistrationResult, frames: list[RGBD], render: Rend
     reg = replace(reg, alternatives=alts).choose(v.chosen)
     # the verdict in the order of the returned registration's alternatives (chosen first)
     order = [v.chosen] + [i for i in range(len(alts)) if i != v.chosen]
-    return reg, replace(v, chosen=0, agreements=[agreements[i] for i in order])
+    return reg, replace(v, chosen=0, agreements=[agreements[i] for i in order], time_s=time.perf_counter() - t0)

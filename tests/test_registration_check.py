@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from air_embodied.episode import Episode, EpisodeConfig
-from air_embodied.geometry import axis_angle, inverse, look_at, make_pose, pose_error
+from air_embodied.geometry import axis_angle, inverse, look_at, make_pose, pose_error, rotation_about
 from air_embodied.perception import AcceptPolicy, RenderAgreement, RGBD, check_registration, observed_points, register, render_agreement
 from air_embodied.perception.render_check import judge, local_ncc
 from air_embodied.world.objects import PLAIN_TEXTURES, procedural_object
@@ -39,15 +39,10 @@ def two_tone(tmp_path_factory):
     ep.world.close()
 
 
-def _half_turn(c) -> np.ndarray:
-    R = axis_angle((0, 0, 1), math.pi)
-    return make_pose(R, c - R @ c)
-
-
 def test_the_render_check_ranks_a_half_turned_two_tone_box_below_the_right_pose(two_tone):
     ep, frames = two_tone
     right = render_agreement(frames, np.eye(4), ep.model.render)
-    turned = render_agreement(frames, _half_turn(ep.estimate.center), ep.model.render)
+    turned = render_agreement(frames, rotation_about((0, 0, 1), math.pi, ep.estimate.center), ep.model.render)
     # the shape fits both ways: depth agrees as well at the half-turn...
     assert turned.depth_share > 0.8 * right.depth_share, (right, turned)
     # ... but red lands on blue: the colour does not

@@ -43,6 +43,20 @@ def axis_angle(axis, angle: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
 
 
+def rotation_about(axis, angle: float, point) -> np.ndarray:
+    """[4,4] rotation by ``angle`` rad about the line through ``point`` [3] along ``axis``."""
+    R = axis_angle(axis, angle)
+    p = np.asarray(point, dtype=np.float64)
+    return make_pose(R, p - R @ p)
+
+
+def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid [3], axes [3,3]) of ``points`` [N,3]: the covariance's unit eigenvectors as
+    columns, in order of increasing spread."""
+    c = points.mean(0)
+    return c, np.linalg.eigh(np.cov((points - c).T))[1]
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector [3] (rad)."""
     th = float(np.linalg.norm(w))

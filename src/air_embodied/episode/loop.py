@@ -443,14 +443,13 @@ class Episode:
         # re-perceive: find the object, view it, register the views to the model
         T_prev = self.T_wo
         budget = min(cfg.reperception_views, cfg.views - len(self.views))
-        found = self._reperceive(a, T_prev, budget) if budget > 0 else ([], [])
-        if not found[0]:
+        found, spare = self._reperceive(a, T_prev, budget) if budget > 0 else ([], [])
+        if not found:
             summary["outcome"] = "lost" if budget > 0 else "not_perceived"
             self.stop_reason = "the object was not found after the manipulation (it fell off the table or out of reach)" if budget > 0 else "no view left to re-perceive the object"
             self.manipulations.append(summary)
             self._add_step({**rec, "outcome": summary["outcome"]})
             return
-        found, spare = found
         reg, verdict = self._register(a, found)
         extra = min(EXTRA_REPERCEPTION, cfg.views - len(self.views) - len(found), len(spare))
         if verdict is not None and not verdict.accepted and extra > 0:
@@ -469,7 +468,7 @@ class Episode:
             return
         self.T_wo = inverse(reg.T)
         label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
-        err_mm, err_deg = self.eval.registration_error(self.T_wo)  # ground truth: logged, never used
+        err_mm, err_deg = truth[0]["error_mm"], truth[0]["error_deg"]  # of the chosen fit
         self._refresh_reach()
         if not self.available.any():
             label = "out_of_reach"

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry import axis_angle, make_pose, rotation_angle, so3_exp
+from ..geometry import axis_angle, make_pose, principal_axes, rotation_about, rotation_angle, so3_exp
 
 
 @dataclass(frozen=True)
@@ -170,13 +170,8 @@ def half_turns(points: np.ndarray) -> list[np.ndarray]:
     """[4,4] half-turns (180 deg) about each principal axis of ``points`` [N,3] through
     their centroid: the symmetries of a box, and of a cylinder or a flattened bottle up to
     a spin about its axis."""
-    c = points.mean(0)
-    _, vec = np.linalg.eigh(np.cov((points - c).T))
-    out = []
-    for k in range(3):
-        R = axis_angle(vec[:, k], math.pi)
-        out.append(make_pose(R, c - R @ c))
-    return out
+    c, axes = principal_axes(points)
+    return [rotation_about(axes[:, k], math.pi, c) for k in range(3)]
 
 
 def colour_match(a: np.ndarray, b: np.ndarray, cfg: ICPConfig) -> np.ndarray:
@@ -274,14 +269,15 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     for _, h, T in distinct:
         T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
         best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
+    rank = lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0])  # prior first, then fitness
     if cfg.symmetry_partners and best:
         # the half-turns about the model's principal axes: the poses a near-symmetric shape
         # cannot tell from the best one, which only appearance can (``render_check``)
-        top = min(best, key=lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0]))
+        top = min(best, key=rank)
         for F in half_turns(tgt):
             T = fit(src, F @ top[1], cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
             best.append((top[0], T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
-    best.sort(key=lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0]))
+    best.sort(key=rank)
     alternatives: list[Fit] = []  # refits from different starts may meet at one pose: keep each pose once
     for h, T, f, geo, rmse, col in best:
         if not any(_same_pose(T, a.T) for a in alternatives):

@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 from scipy.ndimage import uniform_filter
 
-from ..geometry import axis_angle, make_pose
+from ..geometry import principal_axes, rotation_about
 from .object import RGBD
 from .registration import Fit, ICPConfig, RegistrationResult, colour_match
 
@@ -117,11 +117,11 @@ def render_agreement(frames: list[RGBD], T: np.ndarray, render: Renderer, cfg: R
         tol = np.maximum(cfg.depth_tol, cfg.depth_rel * f.depth)
         dok = both & (np.abs(depth - f.depth) < tol)
         depth_ok_n += int(dok.sum())
+        seen, model = np.asarray(f.rgb, np.float64), np.asarray(rgb, np.float64)
         col = np.zeros_like(dok)
-        col[dok] = _colour_match(np.asarray(f.rgb, np.float64)[dok], np.asarray(rgb, np.float64)[dok], cfg)
+        col[dok] = _colour_match(seen[dok], model[dok], cfg)
         colour_n += int(col.sum())
-        ga, gb = np.asarray(f.rgb, np.float64).mean(-1), np.asarray(rgb, np.float64).mean(-1)
-        ncc, sa, sb = local_ncc(ga, gb, dok, cfg.ncc_window)
+        ncc, sa, sb = local_ncc(seen.mean(-1), model.mean(-1), dok, cfg.ncc_window)
         textured = dok & (sa > cfg.texture_std) & (sb > cfg.texture_std)
         pattern = ~textured | (ncc > cfg.ncc_min)
         agree += int((col & pattern).sum())
@@ -212,9 +212,8 @@ def revolution_axis(points: np.ndarray, max_cv: float = 0.05, slices: int = 8) -
     at 64 px: 1% for `can`, 13% for `tall_box`). The roundest axis wins. An observed
     cloud covers one side more than the other, so its centroid is off the axis: the
     circles' centres locate it."""
-    c = points.mean(0)
+    c, vec = principal_axes(points)
     q = points - c
-    _, vec = np.linalg.eigh(np.cov(q.T))
     best = None
     for k in range(3):
         a, u, v = vec[:, k], vec[:, (k + 1) % 3], vec[:, (k + 2) % 3]
@@ -230,7 +229,7 @@ def revolution_axis(points: np.ndarray, max_cv: float = 0.05, slices: int = 8) -
     return None if best is None else (best[1], best[2])
 
 
-def refine_by_render(frames: list[RGBD], T: np.ndarray, render: Renderer, model_points: np.ndarray, steps_deg=(16.0, 8.0, 4.0, 2.0), min_gain: float = 0.03, cfg: RenderCheckConfig | None = None) -> tuple[np.ndarray, RenderAgreement]:
+def refine_by_render(frames: list[RGBD], T: np.ndarray, start: RenderAgreement, render: Renderer, model_points: np.ndarray, steps_deg=(16.0, 8.0, 4.0, 2.0), min_gain: float = 0.03, cfg: RenderCheckConfig | None = None) -> tuple[np.ndarray, RenderAgreement]:
     """The roll that geometry leaves free, found by texture: for a model that is nearly a
     body of revolution (``revolution_axis``: a can, a bottle, a tube lying on the table),
     turn the fit T [4,4] (frames -> model) about that axis
@@ -239,9 +238,8 @@ def refine_by_render(frames: list[RGBD], T: np.ndarray, render: Renderer, model_
     hypotheses are 30 deg apart). Other shapes are returned as they are: their rotation
     is fixed by geometry, and the render score, computed on a model still blurred where it
     saw little, would pull them off by degrees (measured at 64 px: 0.2 -> 3.8 deg on
-    ``tall_box``). A turn is kept only if it gains ``min_gain`` in score over the start.
-    Returns the refined T and its ``RenderAgreement``."""
-    start = render_agreement(frames, T, render, cfg)
+    ``tall_box``). A turn is kept only if it gains ``min_gain`` in score over ``start``
+    (T's own ``RenderAgreement``). Returns the refined T and its ``RenderAgreement``."""
     found = revolution_axis(model_points)
     if found is None:
         return np.asarray(T, np.float64), start
@@ -252,8 +250,7 @@ def refine_by_render(frames: list[RGBD], T: np.ndarray, render: Renderer, model_
         while improved:
             improved = False
             for sign in (1.0, -1.0):
-                R = axis_angle(axis, sign * math.radians(step))
-                cand = make_pose(R, c - R @ c) @ best
+                cand = rotation_about(axis, sign * math.radians(step), c) @ best
                 a = render_agreement(frames, cand, render, cfg)
                 if a.score > score.score + 1e-4:
                     best, score, improved = cand, a, True
@@ -272,7 +269,7 @@ def check_registration(reg: RegistrationResult, frames: list[RGBD], render: Rend
     agreements = [render_agreement(frames, a.T, render, cfg) for a in alts]
     v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
     if model_points is not None and len(model_points) >= 3:
-        T, agreements[v.chosen] = refine_by_render(frames, alts[v.chosen].T, render, model_points, cfg=cfg)
+        T, agreements[v.chosen] = refine_by_render(frames, alts[v.chosen].T, agreements[v.chosen], render, model_points, cfg=cfg)
         alts[v.chosen] = replace(alts[v.chosen], T=T)
         v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
     reg = replace(reg, alternatives=alts).choose(v.chosen)

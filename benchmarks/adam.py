@@ -29,11 +29,17 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from air_embodied.splat.adam import _update
 
-    variants = {"python error model": numba.njit(error_model="python")(_update.py_func), "numpy error model (ours)": numba.njit(error_model="numpy")(_update.py_func)}
+    variants = {
+        "python error model": numba.njit(error_model="python")(_update.py_func),
+        "numpy error model (ours)": numba.njit(error_model="numpy")(_update.py_func),
+    }
 
     def inputs():
         r = np.random.default_rng(1)
-        return [r.standard_normal(args.n).astype(np.float32) for _ in range(2)] + [np.zeros(args.n, np.float32), np.abs(r.standard_normal(args.n)).astype(np.float32)]
+        return [r.standard_normal(args.n).astype(np.float32) for _ in range(2)] + [
+            np.zeros(args.n, np.float32),
+            np.abs(r.standard_normal(args.n)).astype(np.float32),
+        ]
 
     results = {}
     for name, f in variants.items():
@@ -54,7 +60,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Adam update of {args.n} float32 parameters; same bits: {same}")
     for name, f in variants.items():
         asm = next(iter(f.inspect_asm().values()))
-        print(f"  {name:26s} {statistics.median(times[name]):7.1f} us per call (rounds {', '.join(f'{x:.1f}' for x in times[name])}); packed sqrt: {'vsqrtps' in asm}")
+        print(
+            f"  {name:26s} {statistics.median(times[name]):7.1f} us per call (rounds "
+            f"{', '.join(f'{x:.1f}' for x in times[name])}); packed sqrt: {'vsqrtps' in asm}"
+        )
     base, ours = (statistics.median(v) for v in times.values())
     print(f"  ratio {base / ours:.2f}x")
     return 0

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import cProfile
+import importlib.util
 import io
 import json
 import os
@@ -39,7 +39,12 @@ def episode(planner: str, views: int, profile: str, top: int = 0) -> dict:
         t0 = time.perf_counter()
         if pr:
             pr.enable()
-        m = run_episode(EpisodeConfig(object="tall_box", planner=planner, views=views, profile=profile), out, progress=False, log=lambda *a: None)
+        m = run_episode(
+            EpisodeConfig(object="tall_box", planner=planner, views=views, profile=profile),
+            out,
+            progress=False,
+            log=lambda *a: None,
+        )
         if pr:
             pr.disable()
         wall = time.perf_counter() - t0
@@ -79,9 +84,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--projection", choices=["compiled", "both"], default="compiled")
     ap.add_argument("--top", type=int, default=15)
     ap.add_argument("--threads", type=int, default=0, help="numba's threads (0: this process's cores)")
-    ap.add_argument("--torch-threads", type=int, nargs="+", default=[1], help="torch's intra-op threads; several: one episode with each, alternating (before/after, one run)")
+    ap.add_argument(
+        "--torch-threads",
+        type=int,
+        nargs="+",
+        default=[1],
+        help="torch's intra-op threads; several: one episode with each, alternating (before/after, one run)",
+    )
     ap.add_argument("--rounds", type=int, default=1, help="with several --torch-threads: this many alternating rounds")
-    ap.add_argument("--ik", nargs="+", choices=["auto", "dls"], default=["auto"], help="the arm's IK; several: one episode with each, alternating")
+    ap.add_argument(
+        "--ik",
+        nargs="+",
+        choices=["auto", "dls"],
+        default=["auto"],
+        help="the arm's IK; several: one episode with each, alternating",
+    )
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     sys.path.insert(0, HERE)
@@ -97,13 +114,24 @@ def main(argv: list[str] | None = None) -> int:
         for tt in args.torch_threads:
             for ik in args.ik:
                 eff = parallel.set_threads(args.threads or parallel.cores(), tt)
-                key = f"compiled, numba threads {eff['numba_threads']}, torch threads {eff['torch_threads']}" + (f", IK {ik}" if len(args.ik) > 1 else "") + (f", round {r + 1}" if args.rounds > 1 else "")
+                key = (
+                    f"compiled, numba threads {eff['numba_threads']}, torch threads {eff['torch_threads']}"
+                    + (f", IK {ik}" if len(args.ik) > 1 else "")
+                    + (f", round {r + 1}" if args.rounds > 1 else "")
+                )
                 with _ik_method(ik):
                     recs[key] = dict(episode(args.planner, args.views, args.profile), **eff)
                     if args.projection == "both":
-                        recs[key.replace("compiled", "torch")] = dict(_with_torch_projection(episode)(args.planner, args.views, args.profile), **eff)
+                        recs[key.replace("compiled", "torch")] = dict(
+                            _with_torch_projection(episode)(args.planner, args.views, args.profile), **eff
+                        )
     for k, r in recs.items():
-        print(f"{args.planner} on tall_box, {args.views} views, {args.profile}, {k.replace('compiled', 'compiled projection').replace('torch,', 'torch projection,')}: {r['wall_s']:.1f} s, PSNR {r['psnr']:.2f} dB", flush=True)
+        print(
+            f"{args.planner} on tall_box, {args.views} views, {args.profile}, "
+            f"{k.replace('compiled', 'compiled projection').replace('torch,', 'torch projection,')}: {r['wall_s']:.1f} "
+            f"s, PSNR {r['psnr']:.2f} dB",
+            flush=True,
+        )
     if args.top:
         recs["profiled"] = episode(args.planner, args.views, args.profile, args.top)
         print(f"under cProfile: {recs['profiled']['wall_s']:.1f} s\n{recs['profiled']['profile']}")

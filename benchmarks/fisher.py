@@ -75,12 +75,26 @@ def _probe_planner(probes: list[int], records: list[dict]):
                 t_exact.append(time.perf_counter() - t0)
                 for n in probes:
                     t0 = time.perf_counter()
-                    hutch[n].append(fisher_diagonal(g, vm, ctx.K, ctx.width, ctx.height, params=self.params, method="hutchinson", n_samples=n, generator=gen))
+                    hutch[n].append(
+                        fisher_diagonal(
+                            g,
+                            vm,
+                            ctx.K,
+                            ctx.width,
+                            ctx.height,
+                            params=self.params,
+                            method="hutchinson",
+                            n_samples=n,
+                            generator=gen,
+                        )
+                    )
                     t_hutch[n].append(time.perf_counter() - t0)
             nv = len(views)
 
             def flat(H, params, act="exact"):
-                return torch.cat([(H[p] / deriv[p] if act == "fisherrf" and p in deriv else H[p]).reshape(-1) for p in params])
+                return torch.cat(
+                    [(H[p] / deriv[p] if act == "fisherrf" and p in deriv else H[p]).reshape(-1) for p in params]
+                )
 
             def scores(diags, lam_rel=None, lam=1e-6):
                 tr = torch.stack(diags[:nv]).sum(0)
@@ -112,7 +126,15 @@ def _probe_planner(probes: list[int], records: list[dict]):
             # what the variant's pick is worth under the default's scores, against the default's best
             rec["regret"] = {name: float((d.max() - d[int(np.argmax(v))]) / d.max()) for name, v in variants.items()}
             records.append(rec)
-            print(f"  step {ctx.step}: " + ", ".join(f"{n}={'=' if rec['picks'][n] == rec['picks']['default'] else 'x'}" for n in variants if n != "default"), flush=True)
+            print(
+                f"  step {ctx.step}: "
+                + ", ".join(
+                    f"{n}={'=' if rec['picks'][n] == rec['picks']['default'] else 'x'}"
+                    for n in variants
+                    if n != "default"
+                ),
+                flush=True,
+            )
             return super().select(ctx, k)
 
     return FisherProbe
@@ -138,7 +160,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{obj}, seed {args.seed}:", flush=True)
         start = len(records)
         with tempfile.TemporaryDirectory() as out:
-            run_episode(EpisodeConfig(object=obj, planner="fisherrf-probe", views=args.views, profile=args.profile, seed=args.seed), out, progress=False, log=lambda *a: None)
+            run_episode(
+                EpisodeConfig(
+                    object=obj, planner="fisherrf-probe", views=args.views, profile=args.profile, seed=args.seed
+                ),
+                out,
+                progress=False,
+                log=lambda *a: None,
+            )
         for r in records[start:]:
             r["object"] = obj
     names = list(records[0]["picks"])
@@ -150,8 +179,13 @@ def main(argv: list[str] | None = None) -> int:
         reg = [r["regret"][n] for r in records]
         print(f"{n:22s} {same:>4d}/{len(records):<5d} {rho:9.3f} {statistics.median(reg):>12.3f}, {max(reg):.3f}")
     for n in args.probes:
-        print(f"hutchinson-{n}: median relative error of an entry {statistics.median(r[f'entry_err_{n}'] for r in records):.3f}, of a candidate's score {statistics.median(r[f'score_err_{n}'] for r in records):.3f}; "
-              f"time per view {statistics.median(r[f't_hutch_{n}'] for r in records) * 1e3:.1f} ms against {statistics.median(r['t_exact'] for r in records) * 1e3:.1f} ms exact (all six parameters)")
+        print(
+            f"hutchinson-{n}: median relative error of an entry "
+            f"{statistics.median(r[f'entry_err_{n}'] for r in records):.3f}, of a candidate's score "
+            f"{statistics.median(r[f'score_err_{n}'] for r in records):.3f}; "
+            f"time per view {statistics.median(r[f't_hutch_{n}'] for r in records) * 1e3:.1f} ms against "
+            f"{statistics.median(r['t_exact'] for r in records) * 1e3:.1f} ms exact (all six parameters)"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"args": vars(args), "records": records}, f, indent=1)

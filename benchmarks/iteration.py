@@ -44,6 +44,7 @@ def _variant(name: str, trainer):
         setattr(obj, attr, value)
 
     if name == "SSIM as torch ops":
+
         class TorchOps:  # the torch-op form on the same [B,H,W,C] inputs
             @staticmethod
             def apply(x, y, g):
@@ -60,7 +61,11 @@ def _variant(name: str, trainer):
         patch(ssim_kernel, "MIN_PARALLEL_PIXELS", 0)
     elif name == "torch's fused Adam":
         ours = trainer.opt
-        theirs = torch.optim.Adam([{k: v for k, v in g.items() if k != "betas" and k != "eps"} for g in ours.param_groups], eps=ours.param_groups[0]["eps"], fused=True)
+        theirs = torch.optim.Adam(
+            [{k: v for k, v in g.items() if k != "betas" and k != "eps"} for g in ours.param_groups],
+            eps=ours.param_groups[0]["eps"],
+            fused=True,
+        )
         theirs.load_state_dict(copy.deepcopy(ours.state_dict()))
         trainer.opt = theirs
 
@@ -74,7 +79,9 @@ def _variant(name: str, trainer):
     elif name == "gradient statistics gathered":  # as before they were skipped with density control off
         cfg = trainer.cfg
         undo.append(lambda: setattr(trainer, "cfg", cfg))
-        trainer.cfg = dataclasses.replace(cfg, densify_every=10**9, opacity_reset_every=0)  # on, but no round within the run
+        trainer.cfg = dataclasses.replace(
+            cfg, densify_every=10**9, opacity_reset_every=0
+        )  # on, but no round within the run
     elif name == "torch on two threads":
         n = torch.get_num_threads()
         undo.append(lambda: torch.set_num_threads(n))
@@ -86,7 +93,16 @@ def _variant(name: str, trainer):
             fn()
 
 
-VARIANTS = ("defaults", "SSIM as torch ops", "SH as torch ops", "rotations as torch ops", "small kernels on two threads", "torch's fused Adam", "gradient statistics gathered", "torch on two threads")
+VARIANTS = (
+    "defaults",
+    "SSIM as torch ops",
+    "SH as torch ops",
+    "rotations as torch ops",
+    "small kernels on two threads",
+    "torch's fused Adam",
+    "gradient statistics gathered",
+    "torch on two threads",
+)
 
 
 def sphere_trainer(n_gaussians: int = 5000, size: int = 128):
@@ -100,7 +116,10 @@ def sphere_trainer(n_gaussians: int = 5000, size: int = 128):
     gt = sphere_scene(n_gaussians)
     gt.scales = gt.scales + math.log(math.sqrt(300 / n_gaussians))
     gt.shN = torch.zeros(n_gaussians, 3, 3)  # SH degree 1, as the default profile
-    views = [View(v.rgb, v.c2w, v.K, depth=v.depth, mask=v.depth > 0) for v in render_views(gt, ring_cameras(16, dist=0.8), size, size)]
+    views = [
+        View(v.rgb, v.c2w, v.K, depth=v.depth, mask=v.depth > 0)
+        for v in render_views(gt, ring_cameras(16, dist=0.8), size, size)
+    ]
     tr = Trainer(perturbed(gt), TrainConfig(sh_degree_interval=1))
     tr.add_views(views)
     return tr
@@ -112,7 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--block", type=int, default=50, help="iterations per timed block")
-    ap.add_argument("--variants", nargs="+", choices=VARIANTS[1:], default=list(VARIANTS[1:]), help="which variants to time against the defaults")
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        choices=VARIANTS[1:],
+        default=list(VARIANTS[1:]),
+        help="which variants to time against the defaults",
+    )
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     variants = ("defaults", *args.variants)
@@ -133,8 +158,18 @@ def main(argv: list[str] | None = None) -> int:
                 tr.train(args.block)
                 times[name].append((time.perf_counter() - t0) / args.block * 1e3)
     base = statistics.median(times["defaults"])
-    rec = {"size": args.size, "n_gaussians": args.gaussians, "block": args.block, "rounds": args.rounds, **eff, "ms_per_iteration": {}}
-    print(f"{args.size}^2, {args.gaussians} Gaussians, SH degree 1, numba {eff['numba_threads']} / torch {eff['torch_threads']} threads; medians of {args.rounds} blocks of {args.block} iterations")
+    rec = {
+        "size": args.size,
+        "n_gaussians": args.gaussians,
+        "block": args.block,
+        "rounds": args.rounds,
+        **eff,
+        "ms_per_iteration": {},
+    }
+    print(
+        f"{args.size}^2, {args.gaussians} Gaussians, SH degree 1, numba {eff['numba_threads']} / torch "
+        f"{eff['torch_threads']} threads; medians of {args.rounds} blocks of {args.block} iterations"
+    )
     for name in variants:
         m = statistics.median(times[name])
         rec["ms_per_iteration"][name] = m

@@ -30,7 +30,6 @@ import tempfile
 import time
 
 import numpy as np
-import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -131,9 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     if not os.path.isfile(other):
         ap.error(f"--against: no air_embodied/splat/kernel.py under {args.against}")
 
-    from air_embodied.splat import rasterize as R
-
     from air_embodied.splat import kernel as mine
+    from air_embodied.splat import rasterize as R
 
     theirs = _load_copy(other, "kernel_other")
     fwd0, bwd0 = R.composite_forward, R.composite_backward
@@ -143,8 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     out_m, out_t = fwd_m(*f), fwd_t(*f)
     g_m, g_t = bwd_m(*b), bwd_t(*b)
     rel = lambda x, y: float(np.abs(x.astype(np.float64) - y).max() / max(np.abs(y).max(), 1e-30))
-    print(f"outputs, this vs other: features {rel(out_m[0], out_t[0]):.1e}, alpha {rel(out_m[1], out_t[1]):.1e} (relative max), "
-          f"n_used equal: {bool(np.array_equal(out_m[2], out_t[2]))}; gradients " + ", ".join(f"{rel(x, y):.1e}" for x, y in zip(g_m, g_t)))
+    print(
+        f"outputs, this vs other: features {rel(out_m[0], out_t[0]):.1e}, alpha {rel(out_m[1], out_t[1]):.1e} "
+        "(relative max), "
+        f"n_used equal: {bool(np.array_equal(out_m[2], out_t[2]))}; gradients "
+        + ", ".join(f"{rel(x, y):.1e}" for x, y in zip(g_m, g_t))
+    )
 
     def pipeline(mod):
         def run():
@@ -162,15 +164,38 @@ def main(argv: list[str] | None = None) -> int:
     for nt in args.threads:
         parallel.set_threads(nt)  # numba nt, torch 1 (as training runs)
         # the forwards as training calls them: recording their pairs where they do
-        k = _blocks({"fwd this": lambda: fwd_m(*f, record=True), "fwd other": lambda: fwd_t(*f, record=True),
-                     "bwd this": lambda: bwd_m(*b), "bwd other": lambda: bwd_t(*b)}, args.rounds, 9)
+        k = _blocks(
+            {
+                "fwd this": lambda: fwd_m(*f, record=True),
+                "fwd other": lambda: fwd_t(*f, record=True),
+                "bwd this": lambda: bwd_m(*b),
+                "bwd other": lambda: bwd_t(*b),
+            },
+            args.rounds,
+            9,
+        )
         p = _blocks({"this": pipeline(mine), "other": pipeline(theirs)}, args.rounds, 8)
-        print(f"{nt} thread(s): kernels fwd {1e3 * k['fwd other']:.1f} -> {1e3 * k['fwd this']:.1f} ms ({k['fwd other'] / k['fwd this']:.2f}x), "
-              f"bwd {1e3 * k['bwd other']:.1f} -> {1e3 * k['bwd this']:.1f} ms ({k['bwd other'] / k['bwd this']:.2f}x); "
-              f"{whole} {1e3 * p['other']:.1f} -> {1e3 * p['this']:.1f} ms ({p['other'] / p['this']:.2f}x)", flush=True)
-        own = _blocks({"this": lambda: (fwd_m(*f, record=True), bwd_m(*b)), "other": lambda: (fwd_t(*f_radii, record=True), bwd_t(*b_radii))}, args.rounds, 9)
-        print(f"  kernels fwd+bwd, each on its tree's lists ({len(f_radii[5])} entries binned by the radii, {len(f[5])} cut to the boxes): "
-              f"{1e3 * own['other']:.1f} -> {1e3 * own['this']:.1f} ms ({own['other'] / own['this']:.2f}x)", flush=True)
+        print(
+            f"{nt} thread(s): kernels fwd {1e3 * k['fwd other']:.1f} -> {1e3 * k['fwd this']:.1f} ms "
+            f"({k['fwd other'] / k['fwd this']:.2f}x), "
+            f"bwd {1e3 * k['bwd other']:.1f} -> {1e3 * k['bwd this']:.1f} ms ({k['bwd other'] / k['bwd this']:.2f}x); "
+            f"{whole} {1e3 * p['other']:.1f} -> {1e3 * p['this']:.1f} ms ({p['other'] / p['this']:.2f}x)",
+            flush=True,
+        )
+        own = _blocks(
+            {
+                "this": lambda: (fwd_m(*f, record=True), bwd_m(*b)),
+                "other": lambda: (fwd_t(*f_radii, record=True), bwd_t(*b_radii)),
+            },
+            args.rounds,
+            9,
+        )
+        print(
+            f"  kernels fwd+bwd, each on its tree's lists ({len(f_radii[5])} entries binned by the radii, {len(f[5])} "
+            "cut to the boxes): "
+            f"{1e3 * own['other']:.1f} -> {1e3 * own['this']:.1f} ms ({own['other'] / own['this']:.2f}x)",
+            flush=True,
+        )
     return 0
 
 

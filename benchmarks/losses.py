@@ -1,6 +1,7 @@
 """What each training loss term costs and buys over the episode's real schedule.
 
-    python benchmarks/losses.py --objects PATH/glue_2 PATH/blue_cup [--seeds 0 1 2] [--variants ...] [--workers 2] [--out runs/losses]
+    python benchmarks/losses.py --objects PATH/glue_2 PATH/blue_cup [--seeds 0 1 2] \
+        [--variants ...] [--workers 2] [--out runs/losses]
 
 Every job is a default-profile ``uniform`` episode (20 views; Uniform's picks do not depend
 on the model, so every variant trains on the same views) with the episode's TrainConfig
@@ -34,7 +35,12 @@ VARIANTS: dict[str, dict] = {
     "no-flatten": {"flatten_weight": 0.0},
     "colour-only": {"mask_weight": 0.0, "depth_weight": 0.0, "flatten_weight": 0.0},
     "black-bg": {"background": (0.0, 0.0, 0.0)},
-    "colour-only-black": {"mask_weight": 0.0, "depth_weight": 0.0, "flatten_weight": 0.0, "background": (0.0, 0.0, 0.0)},
+    "colour-only-black": {
+        "mask_weight": 0.0,
+        "depth_weight": 0.0,
+        "flatten_weight": 0.0,
+        "background": (0.0, 0.0, 0.0),
+    },
 }
 
 
@@ -49,8 +55,21 @@ def _job(spec: dict) -> dict:
     out = Path(spec["out"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "variant.json").write_text(json.dumps({"variant": spec["variant"], "train_config": over}))
-    m = run_episode(EpisodeConfig(object=spec["object"], planner="uniform", views=spec["views"], profile=spec["profile"], seed=spec["seed"]), out, progress=False, log=lambda *a: None)
-    return {**m, "planner": spec["variant"], "object": spec["object"], "object_name": spec["name"], "seed": spec["seed"]}
+    m = run_episode(
+        EpisodeConfig(
+            object=spec["object"], planner="uniform", views=spec["views"], profile=spec["profile"], seed=spec["seed"]
+        ),
+        out,
+        progress=False,
+        log=lambda *a: None,
+    )
+    return {
+        **m,
+        "planner": spec["variant"],
+        "object": spec["object"],
+        "object_name": spec["name"],
+        "seed": spec["seed"],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,14 +91,30 @@ def main(argv: list[str] | None = None) -> int:
 
     if "default" not in args.variants:
         args.variants = ["default"] + args.variants
-    specs = [{"variant": v, "object": path, "name": name, "seed": s, "views": args.views, "profile": args.profile, "out": str(Path(args.out) / v / name / f"seed{s}")}
-             for name, path in resolve_objects(args.objects) for s in args.seeds for v in args.variants]
+    specs = [
+        {
+            "variant": v,
+            "object": path,
+            "name": name,
+            "seed": s,
+            "views": args.views,
+            "profile": args.profile,
+            "out": str(Path(args.out) / v / name / f"seed{s}"),
+        }
+        for name, path in resolve_objects(args.objects)
+        for s in args.seeds
+        for v in args.variants
+    ]
     results, failed = [], []
     for i, ok, res in run_local(_job, specs, workers=args.workers):
         sp = specs[i]
         if ok:
             results.append(res)
-            print(f"{sp['variant']:18s} {sp['name']:14s} seed {sp['seed']}: PSNR {res['psnr']:.2f} dB, Chamfer {res['chamfer'] * 1000:.2f} mm, F-score {res['fscore']:.3f} ({res['wall_s']:.0f} s)", flush=True)
+            print(
+                f"{sp['variant']:18s} {sp['name']:14s} seed {sp['seed']}: PSNR {res['psnr']:.2f} dB, Chamfer "
+                f"{res['chamfer'] * 1000:.2f} mm, F-score {res['fscore']:.3f} ({res['wall_s']:.0f} s)",
+                flush=True,
+            )
         else:
             failed.append((sp, res))
             print(f"{sp['variant']} {sp['name']} seed {sp['seed']} FAILED:\n{res}", flush=True)

@@ -39,8 +39,21 @@ def build(cxx: str) -> ctypes.CDLL:
     # compiled with -ffast-math but linked without it: linked with it, g++ adds crtfastmath.o,
     # whose constructor sets flush-to-zero for the whole process when the library loads
     # (it crashed scipy's cKDTree in a later test of the same process)
-    for cmd in ([cxx, "-O3", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC", "-c", "-o", obj, os.path.join(HERE, "native", "kernels.cpp")],
-                [cxx, "-shared", "-o", lib, obj]):
+    for cmd in (
+        [
+            cxx,
+            "-O3",
+            "-march=native",
+            "-ffast-math",
+            "-fno-finite-math-only",
+            "-fPIC",
+            "-c",
+            "-o",
+            obj,
+            os.path.join(HERE, "native", "kernels.cpp"),
+        ],
+        [cxx, "-shared", "-o", lib, obj],
+    ):
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
             sys.exit(f"{' '.join(cmd)} failed:\n{done.stderr}")
@@ -78,8 +91,30 @@ def native_forward(lib, f: tuple):
         n_used = np.empty((height, width), np.int32)
         lo, hi = np.zeros(ids.shape[0], np.int64), np.zeros(ids.shape[0], np.int64)
         rp, rg = np.empty(base[n_tiles], np.uint16), np.empty(base[n_tiles], np.float32)
-        lib.forward(_ptr(means2d), _ptr(conics), _ptr(opac), _ptr(feats), _i(n), _i(k), _ptr(offsets), _i(n_tiles), _ptr(ids), _i(width), _i(height), _i(tiles_x), _ptr(base),
-                    _ptr(cut), _ptr(box), _ptr(out_f), _ptr(out_a), _ptr(n_used), _ptr(lo), _ptr(hi), _ptr(rp), _ptr(rg))
+        lib.forward(
+            _ptr(means2d),
+            _ptr(conics),
+            _ptr(opac),
+            _ptr(feats),
+            _i(n),
+            _i(k),
+            _ptr(offsets),
+            _i(n_tiles),
+            _ptr(ids),
+            _i(width),
+            _i(height),
+            _i(tiles_x),
+            _ptr(base),
+            _ptr(cut),
+            _ptr(box),
+            _ptr(out_f),
+            _ptr(out_a),
+            _ptr(n_used),
+            _ptr(lo),
+            _ptr(hi),
+            _ptr(rp),
+            _ptr(rg),
+        )
         return out_f, out_a, n_used, lo, hi, rp, rg
 
     return run
@@ -88,15 +123,54 @@ def native_forward(lib, f: tuple):
 def native_backward(lib, b: tuple):
     """The C++ backward and reduction on ``composite_backward``'s arguments ``b``: [N, 6+K],
     the columns of (g_means2d, g_conics, g_opacities, g_feats)."""
-    means2d, conics, opac, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs = b
+    (
+        means2d,
+        conics,
+        opac,
+        feats,
+        offsets,
+        ids,
+        width,
+        height,
+        tiles_x,
+        tile,
+        out_alpha,
+        n_used,
+        g_feat,
+        g_alpha,
+        contribs,
+    ) = b
     g_feat, g_alpha = np.ascontiguousarray(g_feat), np.ascontiguousarray(g_alpha)
     n, k = feats.shape
 
     def run():
         # buf: room for a row per list entry; the port takes one per entry with pairs, as numba does
         buf, out = np.empty((ids.shape[0], 6 + k), np.float32), np.empty((n, 6 + k), np.float32)
-        lib.backward(_ptr(means2d), _ptr(conics), _ptr(opac), _ptr(feats), _i(n), _i(k), _ptr(offsets), _i(offsets.shape[0] - 1), _ptr(ids), _i(ids.shape[0]), _i(width), _i(height), _i(tiles_x),
-                     _ptr(out_alpha), _ptr(n_used), _ptr(g_feat), _ptr(g_alpha), _ptr(contribs.ent_lo), _ptr(contribs.ent_hi), _ptr(contribs.rec_p), _ptr(contribs.rec_g), _ptr(buf), _ptr(out))
+        lib.backward(
+            _ptr(means2d),
+            _ptr(conics),
+            _ptr(opac),
+            _ptr(feats),
+            _i(n),
+            _i(k),
+            _ptr(offsets),
+            _i(offsets.shape[0] - 1),
+            _ptr(ids),
+            _i(ids.shape[0]),
+            _i(width),
+            _i(height),
+            _i(tiles_x),
+            _ptr(out_alpha),
+            _ptr(n_used),
+            _ptr(g_feat),
+            _ptr(g_alpha),
+            _ptr(contribs.ent_lo),
+            _ptr(contribs.ent_hi),
+            _ptr(contribs.rec_p),
+            _ptr(contribs.rec_g),
+            _ptr(buf),
+            _ptr(out),
+        )
         return out
 
     return run
@@ -119,29 +193,48 @@ def main(argv: list[str] | None = None) -> int:
 
     f, b, _ = capture(args.scene)
     if f[9] != 16 or f[3].dtype != np.float32 or f[3].shape[1] > 24:
-        sys.exit(f"the C++ port takes 16 px tiles and at most 24 float32 channels; this scene has tile {f[9]}, {f[3].shape[1]} {f[3].dtype} channels")
+        sys.exit(
+            f"the C++ port takes 16 px tiles and at most 24 float32 channels; this scene has tile {f[9]}, "
+            f"{f[3].shape[1]} {f[3].dtype} channels"
+        )
     numba.set_num_threads(1)
     # composite_forward's own call, on one thread, with the footprints it finds itself as the C++ does
     nb_fwd = lambda: kernel._forward(*f[:10], 1, True, *kernel.footprint_boxes(*f[:3], f[6], f[7]))  # noqa: E731
     nb_bwd = lambda: kernel.composite_backward(*b)  # noqa: E731
     c_fwd, c_bwd = native_forward(lib, f), native_backward(lib, b)
     mine, theirs = nb_fwd(), c_fwd()
-    used = np.concatenate([np.arange(lo, hi) for lo, hi in zip(mine[3], mine[4]) if hi > lo])  # the records' filled positions
-    same = all(np.array_equal(x, y) for x, y in zip(mine[:5], theirs[:5])) and all(np.array_equal(x[used], y[used]) for x, y in zip(mine[5:], theirs[5:]))
+    used = np.concatenate(
+        [np.arange(lo, hi) for lo, hi in zip(mine[3], mine[4]) if hi > lo]
+    )  # the records' filled positions
+    same = all(np.array_equal(x, y) for x, y in zip(mine[:5], theirs[:5])) and all(
+        np.array_equal(x[used], y[used]) for x, y in zip(mine[5:], theirs[5:])
+    )
     g = np.concatenate([x.reshape(x.shape[0], -1) for x in nb_bwd()], axis=1)
     rel = float(np.abs(c_bwd() - g).max() / np.abs(g).max())
-    print(f"outputs: forward {'the same bits' if same else 'DIFFERENT'} (features, alpha, n_used, the recorded pairs); backward within {rel:.1e} (relative max)")
+    print(
+        f"outputs: forward {'the same bits' if same else 'DIFFERENT'} (features, alpha, n_used, the recorded pairs); "
+        f"backward within {rel:.1e} (relative max)"
+    )
     if not same or not rel <= BACKWARD_RTOL:
-        print(f"the C++ port does not compute what splat/kernel.py computes (backward tolerance {BACKWARD_RTOL:g}); port the change to native/kernels.cpp")
+        print(
+            f"the C++ port does not compute what splat/kernel.py computes (backward tolerance {BACKWARD_RTOL:g}); port "
+            "the change to native/kernels.cpp"
+        )
         return 1
     if args.rounds == 0:
         return 0
     fwd = _blocks({"numba": nb_fwd, "C++": c_fwd}, args.rounds, 9)
     bwd = _blocks({"numba": nb_bwd, "C++": c_bwd}, args.rounds, 9)
     for name, m in (("forward", fwd), ("backward", bwd)):
-        print(f"{args.scene}, one thread: {name} numba {1e3 * m['numba']:.2f} ms, C++ {1e3 * m['C++']:.2f} ms, numba / C++ {m['numba'] / m['C++']:.2f}x")
+        print(
+            f"{args.scene}, one thread: {name} numba {1e3 * m['numba']:.2f} ms, C++ {1e3 * m['C++']:.2f} ms, numba / "
+            f"C++ {m['numba'] / m['C++']:.2f}x"
+        )
     tot_n, tot_c = fwd["numba"] + bwd["numba"], fwd["C++"] + bwd["C++"]
-    print(f"{args.scene}, one thread: forward+backward numba {1e3 * tot_n:.2f} ms, C++ {1e3 * tot_c:.2f} ms, numba / C++ {tot_n / tot_c:.2f}x")
+    print(
+        f"{args.scene}, one thread: forward+backward numba {1e3 * tot_n:.2f} ms, C++ {1e3 * tot_c:.2f} ms, numba / C++ "
+        f"{tot_n / tot_c:.2f}x"
+    )
     return 0
 
 

@@ -41,14 +41,21 @@ def main(argv=None) -> int:
     from air_embodied.world.objects import PROCEDURAL_OBJECTS
 
     shared = Path(__file__).resolve().parents[2] / "shared" / "objects"
-    objects = args.objects or list(PROCEDURAL_OBJECTS) + ([str(p) for p in sorted(shared.iterdir()) if p.is_dir()] if shared.is_dir() else [])
+    objects = args.objects or list(PROCEDURAL_OBJECTS) + (
+        [str(p) for p in sorted(shared.iterdir()) if p.is_dir()] if shared.is_dir() else []
+    )
     rows = []
     for res in args.resolution:
         PROFILES[f"bench{res}"] = Profile(f"bench{res}", res, 1, 1, 24, 1000, 100, 0.004, 2, 1, 32, 0.004, 0)
         print(f"\n{res} px: | object | centre err (mm) | size err (mm) | height err (mm) | mask IoU |")
         for obj in objects:
             with tempfile.TemporaryDirectory() as d:
-                ep = Episode(EpisodeConfig(object=obj, planner="uniform", views=6, profile=f"bench{res}"), d, progress=False, log=lambda *a: None)
+                ep = Episode(
+                    EpisodeConfig(object=obj, planner="uniform", views=6, profile=f"bench{res}"),
+                    d,
+                    progress=False,
+                    log=lambda *a: None,
+                )
                 ep.initial_views()
                 lo, hi = ep.world.object_mesh_world().bounds
                 est = ep.estimate
@@ -59,10 +66,20 @@ def main(argv=None) -> int:
                     _, _, true = ep.world.render_from(c2w)
                     m = est.mask(ep.K, c2w, res, res)
                     ious.append(float((m & true).sum() / max((m | true).sum(), 1)))
-                r = {"object": Path(obj).name, "resolution": res, "center_mm": float(np.abs(est.center - c).max() * 1000), "size_mm": float(np.abs(est.extent - (hi - lo)).max() * 1000),
-                     "height_mm": float(abs(est.height - (hi - lo)[2]) * 1000), "mask_iou": float(np.mean(ious))}
+                r = {
+                    "object": Path(obj).name,
+                    "resolution": res,
+                    "center_mm": float(np.abs(est.center - c).max() * 1000),
+                    "size_mm": float(np.abs(est.extent - (hi - lo)).max() * 1000),
+                    "height_mm": float(abs(est.height - (hi - lo)[2]) * 1000),
+                    "mask_iou": float(np.mean(ious)),
+                }
                 rows.append(r)
-                print(f"| {r['object']} | {r['center_mm']:.2f} | {r['size_mm']:.2f} | {r['height_mm']:.2f} | {r['mask_iou']:.3f} |", flush=True)
+                print(
+                    f"| {r['object']} | {r['center_mm']:.2f} | {r['size_mm']:.2f} | {r['height_mm']:.2f} | "
+                    f"{r['mask_iou']:.3f} |",
+                    flush=True,
+                )
                 ep.world.close()
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))

@@ -78,12 +78,14 @@ def _peak_mb(backend: str, width: int, height: int, n: int, device: str) -> floa
         fn()
         torch.cuda.synchronize()
         return (torch.cuda.max_memory_allocated() - base) / 2**20
+    here = os.path.dirname(os.path.abspath(__file__))
     code = (
-        "import gc, sys; sys.path.insert(0, %r); import raster, torch; torch.set_num_threads(%d);"
-        "fn = raster._fwd_bwd(%r, %d, %d, %d, 'cpu'); fn(); fn(); gc.collect();"
+        f"import gc, sys; sys.path.insert(0, {here!r}); import raster, torch;"
+        f"torch.set_num_threads({torch.get_num_threads()});"
+        f"fn = raster._fwd_bwd({backend!r}, {width}, {height}, {n}, 'cpu'); fn(); fn(); gc.collect();"
         "open('/proc/self/clear_refs', 'w').write('5'); base = raster._status_mb('VmRSS'); fn();"
         "print(raster._status_mb('VmHWM') - base)"
-    ) % (os.path.dirname(os.path.abspath(__file__)), torch.get_num_threads(), backend, width, height, n)
+    )
     env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     return float(out.stdout.strip().splitlines()[-1])
@@ -127,7 +129,13 @@ def compare_projection(width: int, height: int, n: int, runs: int) -> dict:
     for _ in range(max(1, runs // 5)):
         a.append(_time(fast, 5))
         b.append(_time(slow, 5))
-    return {"width": width, "height": height, "n_gaussians": n, "compiled_ms": statistics.median(a), "torch_projection_ms": statistics.median(b)}
+    return {
+        "width": width,
+        "height": height,
+        "n_gaussians": n,
+        "compiled_ms": statistics.median(a),
+        "torch_projection_ms": statistics.median(b),
+    }
 
 
 def bench(backend: str, width: int, height: int, n: int, runs: int, device: str) -> dict:
@@ -141,8 +149,14 @@ def bench(backend: str, width: int, height: int, n: int, runs: int, device: str)
 
     fwd_bwd = _fwd_bwd(backend, width, height, n, device)
     rec = {
-        "backend": backend, "width": width, "height": height, "n_gaussians": n, "channels": 3 + 1 + 3 + 16,
-        "fwd_ms": _time(fwd, runs), "fwd_bwd_ms": _time(fwd_bwd, runs), "peak_mb": _peak_mb(backend, width, height, n, device),
+        "backend": backend,
+        "width": width,
+        "height": height,
+        "n_gaussians": n,
+        "channels": 3 + 1 + 3 + 16,
+        "fwd_ms": _time(fwd, runs),
+        "fwd_bwd_ms": _time(fwd_bwd, runs),
+        "peak_mb": _peak_mb(backend, width, height, n, device),
     }
     if backend == "cpu":
         rec["pixel_gaussian_evals_per_s"] = _count_evals(params, viewmat, K, width, height) / (rec["fwd_ms"] / 1e3)
@@ -169,8 +183,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--threads", type=int, default=int(os.environ.get("NUMBA_NUM_THREADS", "2")))
     ap.add_argument("--no-reference", action="store_true", help="skip the slow pure-torch reference")
-    ap.add_argument("--projection", choices=["compiled", "both"], default="compiled", help="both: also time the CPU backend with the torch projection")
-    ap.add_argument("--profile", type=int, default=0, metavar="N", help="only profile N CPU fwd+bwd calls at 128x128 / 20k (cProfile, internal time)")
+    ap.add_argument(
+        "--projection",
+        choices=["compiled", "both"],
+        default="compiled",
+        help="both: also time the CPU backend with the torch projection",
+    )
+    ap.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only profile N CPU fwd+bwd calls at 128x128 / 20k (cProfile, internal time)",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     import numba
@@ -192,7 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     configs = [(128, 128, 20000)] if args.quick else [(128, 128, 5000), (128, 128, 20000), (256, 256, 50000)]
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    backends = (["gsplat"] if device == "cuda" else []) + (["cpu"] if device == "cpu" else []) + ([] if args.no_reference or device == "cuda" else ["torch"])
+    backends = (
+        (["gsplat"] if device == "cuda" else [])
+        + (["cpu"] if device == "cpu" else [])
+        + ([] if args.no_reference or device == "cuda" else ["torch"])
+    )
     if device == "cuda":
         backends = ["gsplat"]
     records = []
@@ -202,14 +231,25 @@ def main(argv: list[str] | None = None) -> int:
             r = bench(b, w, h, n, args.runs, device)
             records.append(r)
             ev = r.get("pixel_gaussian_evals_per_s")
-            print(f"{b:8s} {w}x{h:<5d} {n:7d} {r['fwd_ms']:9.1f} {r['fwd_bwd_ms']:11.1f} {r['peak_mb']:8.1f} {ev / 1e6 if ev else float('nan'):9.1f}", flush=True)
+            print(
+                f"{b:8s} {w}x{h:<5d} {n:7d} {r['fwd_ms']:9.1f} {r['fwd_bwd_ms']:11.1f} {r['peak_mb']:8.1f} "
+                f"{ev / 1e6 if ev else float('nan'):9.1f}",
+                flush=True,
+            )
         byb = {r["backend"]: r for r in records if (r["width"], r["n_gaussians"]) == (w, n)}
         if "cpu" in byb and "torch" in byb:
-            print(f"  speed-up cpu vs torch reference, fwd+bwd: {byb['torch']['fwd_bwd_ms'] / byb['cpu']['fwd_bwd_ms']:.1f}x")
+            print(
+                "  speed-up cpu vs torch reference, fwd+bwd: "
+                f"{byb['torch']['fwd_bwd_ms'] / byb['cpu']['fwd_bwd_ms']:.1f}x"
+            )
         if args.projection == "both" and device == "cpu":
             c = compare_projection(w, h, n, args.runs)
             records.append(c)
-            print(f"  fwd+bwd with the compiled projection {c['compiled_ms']:.1f} ms, with the torch projection {c['torch_projection_ms']:.1f} ms: {c['torch_projection_ms'] / c['compiled_ms']:.2f}x", flush=True)
+            print(
+                f"  fwd+bwd with the compiled projection {c['compiled_ms']:.1f} ms, with the torch projection "
+                f"{c['torch_projection_ms']:.1f} ms: {c['torch_projection_ms'] / c['compiled_ms']:.2f}x",
+                flush=True,
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(records, f, indent=2)

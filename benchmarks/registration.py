@@ -51,14 +51,28 @@ def _cases(objects, seeds, profile):
 
             loop.register = capture
             with tempfile.TemporaryDirectory() as d:
-                ep = Episode(EpisodeConfig(object=obj, planner="uniform-knock", views=10, profile=profile, seed=seed), d, progress=False, log=lambda *a: None)
+                ep = Episode(
+                    EpisodeConfig(object=obj, planner="uniform-knock", views=10, profile=profile, seed=seed),
+                    d,
+                    progress=False,
+                    log=lambda *a: None,
+                )
                 try:
                     ep.run()
                 finally:
                     loop.register = orig
                 if "args" in kept:
                     T_true = ep.world.object_pose() @ inverse(ep.eval.T_world_object0)
-                    cases.append({"object": os.path.basename(obj.rstrip("/")), "seed": seed, "args": kept["args"], "kwargs": kept["kwargs"], "T_true": T_true, "center": ep.eval.center})
+                    cases.append(
+                        {
+                            "object": os.path.basename(obj.rstrip("/")),
+                            "seed": seed,
+                            "args": kept["args"],
+                            "kwargs": kept["kwargs"],
+                            "T_true": T_true,
+                            "center": ep.eval.center,
+                        }
+                    )
                 ep.world.close()
     return cases
 
@@ -87,9 +101,17 @@ def _open3d_icp(colored: bool):
             S = full if use_colour else cloud(src)
             T = T0
             for d in stages:
-                est = reg.TransformationEstimationForColoredICP() if use_colour else reg.TransformationEstimationPointToPlane()
+                est = (
+                    reg.TransformationEstimationForColoredICP()
+                    if use_colour
+                    else reg.TransformationEstimationPointToPlane()
+                )
                 fn = reg.registration_colored_icp if use_colour else reg.registration_icp
-                T = np.asarray(fn(S, T_cloud, float(d), T, est, reg.ICPConvergenceCriteria(max_iteration=max(1, iters // 3))).transformation)
+                T = np.asarray(
+                    fn(
+                        S, T_cloud, float(d), T, est, reg.ICPConvergenceCriteria(max_iteration=max(1, iters // 3))
+                    ).transformation
+                )
             return T
 
         return fit
@@ -102,7 +124,13 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", nargs="+", default=["tall_box", "can"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--profile", default="smoke")
-    ap.add_argument("--grids", nargs="*", default=[], metavar="AxR", help="also ours with topple_hypotheses(A azimuths, R rolls), e.g. 8x4 8x12")
+    ap.add_argument(
+        "--grids",
+        nargs="*",
+        default=[],
+        metavar="AxR",
+        help="also ours with topple_hypotheses(A azimuths, R rolls), e.g. 8x4 8x12",
+    )
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
@@ -118,12 +146,15 @@ def main(argv=None) -> int:
     engines = {"ours": lambda src, sc, tgt, tc, kw: register(src, sc, tgt, tc, **kw).T}
     for g in args.grids:
         na, nr = (int(x) for x in g.split("x"))
-        engines[f"ours {g}"] = lambda src, sc, tgt, tc, kw, H=topple_hypotheses(na, nr): register(src, sc, tgt, tc, **kw, hypotheses=H).T
+        H = topple_hypotheses(na, nr)
+        engines[f"ours {g}"] = lambda src, sc, tgt, tc, kw, H=H: register(src, sc, tgt, tc, **kw, hypotheses=H).T
     try:
         import open3d  # noqa: F401
 
         for name, col in (("open3d", False), ("open3d-colored", True)):
-            engines[name] = lambda src, sc, tgt, tc, kw, col=col: register(src, sc, tgt, tc, **kw, icp=lambda t, n, tr: _open3d_icp(col)(t, n, tr, tc, src, sc)).T
+            engines[name] = lambda src, sc, tgt, tc, kw, col=col: (
+                register(src, sc, tgt, tc, **kw, icp=lambda t, n, tr: _open3d_icp(col)(t, n, tr, tc, src, sc)).T
+            )
     except ImportError:
         print("open3d is not installed: only our ICP runs")
     cases = _cases(args.objects, args.seeds, args.profile)
@@ -135,16 +166,44 @@ def main(argv=None) -> int:
                 T = fn(*c["args"][:4], c["kwargs"])
             except RuntimeError as e:  # Open3D's coloured ICP raises when it loses every correspondence
                 print(f"{c['object']:>10s} seed {c['seed']} {name:>15s}: failed ({str(e).splitlines()[0][-80:]})")
-                rows.append({"object": c["object"], "seed": c["seed"], "engine": name, "error_mm": float("inf"), "error_deg": 180.0, "time_s": time.perf_counter() - t0, "failed": True})
+                rows.append(
+                    {
+                        "object": c["object"],
+                        "seed": c["seed"],
+                        "engine": name,
+                        "error_mm": float("inf"),
+                        "error_deg": 180.0,
+                        "time_s": time.perf_counter() - t0,
+                        "failed": True,
+                    }
+                )
                 continue
             dt = time.perf_counter() - t0
             e_t, e_r = pose_error(inverse(T), c["T_true"], at=c["center"])
-            rows.append({"object": c["object"], "seed": c["seed"], "engine": name, "error_mm": e_t * 1000, "error_deg": float(np.degrees(e_r)), "time_s": dt, "n_src": len(c["args"][0]), "n_model": len(c["args"][2])})
-            print(f"{c['object']:>10s} seed {c['seed']} {name:>15s}: {e_t * 1000:7.2f} mm {np.degrees(e_r):7.2f} deg {dt:6.2f} s ({len(c['args'][0])} new / {len(c['args'][2])} model points)")
+            rows.append(
+                {
+                    "object": c["object"],
+                    "seed": c["seed"],
+                    "engine": name,
+                    "error_mm": e_t * 1000,
+                    "error_deg": float(np.degrees(e_r)),
+                    "time_s": dt,
+                    "n_src": len(c["args"][0]),
+                    "n_model": len(c["args"][2]),
+                }
+            )
+            print(
+                f"{c['object']:>10s} seed {c['seed']} {name:>15s}: {e_t * 1000:7.2f} mm {np.degrees(e_r):7.2f} deg "
+                f"{dt:6.2f} s ({len(c['args'][0])} new / {len(c['args'][2])} model points)"
+            )
     print("\nmedians over", len(cases), "registrations:")
     for name in engines:
         r = [x for x in rows if x["engine"] == name]
-        print(f"  {name:>15s}: {statistics.median(x['error_mm'] for x in r):.2f} mm, {statistics.median(x['error_deg'] for x in r):.2f} deg, {statistics.median(x['time_s'] for x in r):.2f} s; worst {max(x['error_mm'] for x in r):.2f} mm / {max(x['error_deg'] for x in r):.2f} deg")
+        print(
+            f"  {name:>15s}: {statistics.median(x['error_mm'] for x in r):.2f} mm, "
+            f"{statistics.median(x['error_deg'] for x in r):.2f} deg, {statistics.median(x['time_s'] for x in r):.2f} "
+            f"s; worst {max(x['error_mm'] for x in r):.2f} mm / {max(x['error_deg'] for x in r):.2f} deg"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

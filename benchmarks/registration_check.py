@@ -32,11 +32,10 @@ class _Done(Exception):
 
 
 def _rows(objects, planners, seeds, profile, views, full):
+    import air_embodied.episode.loop as loop
     from air_embodied.episode import Episode, EpisodeConfig, EpisodeError
     from air_embodied.geometry import inverse
     from air_embodied.perception import AcceptPolicy
-
-    import air_embodied.episode.loop as loop
 
     rows = []
     seen = {}
@@ -57,18 +56,40 @@ def _rows(objects, planners, seeds, profile, views, full):
                         self.n_registered = getattr(self, "n_registered", 0) + (not again)
                         truth = [self.eval.registration_error(inverse(f.T)) for f in reg.alternatives]
                         icp = self.eval.registration_error(inverse(seen["icp"]))
-                        rows.append({
-                            "object": os.path.basename(str(obj).rstrip("/")), "planner": planner, "seed": seed, "again": again, "kind": a.kind, "manipulation": self.n_registered,
-                            "fits": [{"fitness": f.fitness, "plausible": f.plausible, "error_mm": t[0], "error_deg": t[1], **g.summary()}
-                                     for f, t, g in zip(reg.alternatives, truth, verdict.agreements)],
-                            "icp_error_mm": icp[0], "icp_error_deg": icp[1], "verdict": {k: v for k, v in verdict.summary().items() if k != "agreements"},
-                        })
+                        rows.append(
+                            {
+                                "object": os.path.basename(str(obj).rstrip("/")),
+                                "planner": planner,
+                                "seed": seed,
+                                "again": again,
+                                "kind": a.kind,
+                                "manipulation": self.n_registered,
+                                "fits": [
+                                    {
+                                        "fitness": f.fitness,
+                                        "plausible": f.plausible,
+                                        "error_mm": t[0],
+                                        "error_deg": t[1],
+                                        **g.summary(),
+                                    }
+                                    for f, t, g in zip(reg.alternatives, truth, verdict.agreements)
+                                ],
+                                "icp_error_mm": icp[0],
+                                "icp_error_deg": icp[1],
+                                "verdict": {k: v for k, v in verdict.summary().items() if k != "agreements"},
+                            }
+                        )
                         if not full:
                             raise _Done
                         return reg, verdict
 
                 with tempfile.TemporaryDirectory() as d:
-                    ep = Recording(EpisodeConfig(object=obj, planner=planner, views=views, profile=profile, seed=seed), d, progress=False, log=lambda *a: None)
+                    ep = Recording(
+                        EpisodeConfig(object=obj, planner=planner, views=views, profile=profile, seed=seed),
+                        d,
+                        progress=False,
+                        log=lambda *a: None,
+                    )
                     ep.accept = AcceptPolicy(min_score=0.0, min_margin=-1.0, min_fitness=0.0)
                     try:
                         ep.run()
@@ -79,7 +100,13 @@ def _rows(objects, planners, seeds, profile, views, full):
                     finally:
                         ep.world.close()
                 name = os.path.basename(str(obj).rstrip("/"))
-                print(f"{name} {planner} seed {seed}: {sum(1 for r in rows if (r['object'], r['planner'], r['seed']) == (name, planner, seed))} registration(s)", file=sys.stderr, flush=True)
+                print(
+                    f"{name} {planner} seed {seed}: "
+                    f"{sum(1 for r in rows if (r['object'], r['planner'], r['seed']) == (name, planner, seed))} "
+                    "registration(s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
     loop.check_registration = real_check
     return rows
 
@@ -94,7 +121,12 @@ def decide(row: dict, policy) -> tuple[bool, dict]:
     from air_embodied.perception.render_check import judge
 
     fits = row["fits"]
-    ags = [RenderAgreement(**{k: f[k] for k in ("score", "depth_share", "silhouette_iou", "colour_share", "ncc", "pixels")}) for f in fits]
+    ags = [
+        RenderAgreement(
+            **{k: f[k] for k in ("score", "depth_share", "silhouette_iou", "colour_share", "ncc", "pixels")}
+        )
+        for f in fits
+    ]
     v = judge([f["plausible"] for f in fits], [f["fitness"] for f in fits], ags, policy)
     return v.accepted, {**fits[v.chosen], "margin": v.margin}
 
@@ -105,7 +137,10 @@ def report(rows, policy) -> dict:
     for r in rows:
         last[(r["object"], r["planner"], r["seed"], r.get("manipulation", 0))] = r
     final = list(last.values())
-    print(f"{'object':>22} {'planner':>14} {'seed':>4} {'ICP pick mm/deg':>18} {'render pick mm/deg':>19} {'score':>6} {'lead':>6}  verdict")
+    print(
+        f"{'object':>22} {'planner':>14} {'seed':>4} {'ICP pick mm/deg':>18} {'render pick mm/deg':>19} {'score':>6} "
+        f"{'lead':>6}  verdict"
+    )
     n_ok = n_ref = n_bad = 0
     for r in final:
         ic = {"error_mm": r["icp_error_mm"], "error_deg": r["icp_error_deg"]}
@@ -115,14 +150,30 @@ def report(rows, policy) -> dict:
         n_ref += not acc
         n_bad += acc and not good
         v = "accepted" if acc else "refused"
-        print(f"{r['object']:>22} {r['planner']:>14} {r['seed']:>4} {ic['error_mm']:>9.1f}/{ic['error_deg']:<8.1f} {ch['error_mm']:>9.1f}/{ch['error_deg']:<9.1f} {ch['score']:>6.2f} {ch['margin']:>6.2f}  {v}{'' if good else ' (wrong fit)'}")
+        print(
+            f"{r['object']:>22} {r['planner']:>14} {r['seed']:>4} {ic['error_mm']:>9.1f}/{ic['error_deg']:<8.1f} "
+            f"{ch['error_mm']:>9.1f}/{ch['error_deg']:<9.1f} {ch['score']:>6.2f} {ch['margin']:>6.2f}  "
+            f"{v}{'' if good else ' (wrong fit)'}"
+        )
     n = max(len(final), 1)
     right = [f["score"] for r in final for f in r["fits"] if _ok(f)]
     wrong = [f["score"] for r in final for f in r["fits"] if not _ok(f)]
-    summary = {"registrations": len(final), "within_5mm_3deg_accepted": n_ok / n, "refused": n_ref / n, "accepted_outside": n_bad,
-               "score_right_fits": _quantiles(right), "score_wrong_fits": _quantiles(wrong)}
-    print(f"\n{len(final)} registrations: {n_ok / n:.0%} accepted within {OK_MM:g} mm / {OK_DEG:g} deg, {n_ref / n:.0%} refused, {n_bad} accepted outside")
-    print(f"render score of fits within {OK_MM:g} mm / {OK_DEG:g} deg: {summary['score_right_fits']}; of fits outside: {summary['score_wrong_fits']}")
+    summary = {
+        "registrations": len(final),
+        "within_5mm_3deg_accepted": n_ok / n,
+        "refused": n_ref / n,
+        "accepted_outside": n_bad,
+        "score_right_fits": _quantiles(right),
+        "score_wrong_fits": _quantiles(wrong),
+    }
+    print(
+        f"\n{len(final)} registrations: {n_ok / n:.0%} accepted within {OK_MM:g} mm / {OK_DEG:g} deg, {n_ref / n:.0%} "
+        f"refused, {n_bad} accepted outside"
+    )
+    print(
+        f"render score of fits within {OK_MM:g} mm / {OK_DEG:g} deg: {summary['score_right_fits']}; of fits outside: "
+        f"{summary['score_wrong_fits']}"
+    )
     return summary
 
 
@@ -135,12 +186,26 @@ def _quantiles(x):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--objects", nargs="+", default=["tall_box", "flat_bottle", "two_tone_box", "thin_tube", "plain_can", "can"], help="built-in names or mesh paths")
-    ap.add_argument("--planners", nargs="+", default=["uniform-knock"], help="planners whose knock-overs are registered (default: uniform-knock)")
+    ap.add_argument(
+        "--objects",
+        nargs="+",
+        default=["tall_box", "flat_bottle", "two_tone_box", "thin_tube", "plain_can", "can"],
+        help="built-in names or mesh paths",
+    )
+    ap.add_argument(
+        "--planners",
+        nargs="+",
+        default=["uniform-knock"],
+        help="planners whose knock-overs are registered (default: uniform-knock)",
+    )
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="episode seeds (default: 0 1 2)")
     ap.add_argument("--profile", default="default", help="episode profile (default: default)")
     ap.add_argument("--views", type=int, default=20, help="view budget (default: 20)")
-    ap.add_argument("--full", action="store_true", help="run every episode to its end (every manipulation), not only to its first registration")
+    ap.add_argument(
+        "--full",
+        action="store_true",
+        help="run every episode to its end (every manipulation), not only to its first registration",
+    )
     ap.add_argument("--rows", help="score recorded rows (a --json file) instead of running episodes")
     ap.add_argument("--json", help="write the rows and the summary here")
     args = ap.parse_args(argv)

@@ -63,17 +63,44 @@ def main() -> int:
     from air_embodied.episode import EpisodeConfig, run_episode
 
     llm = {k: v for k, v in {"model": args.model, "base_url": args.base_url}.items() if v}
-    report = {"definition": f">= {SHARE:.0%} of a run's view directions within {ANGLE_DEG} deg of another run's", "reasoner": args.reasoner, "model": args.model, "planners": {}}
+    report = {
+        "definition": f">= {SHARE:.0%} of a run's view directions within {ANGLE_DEG} deg of another run's",
+        "reasoner": args.reasoner,
+        "model": args.model,
+        "planners": {},
+    }
     for pl in args.planners:
         plans, acr = [], []
         for obj in args.objects:
             for s in args.seeds:
                 out = Path(args.out) / args.reasoner / pl / obj / f"seed{s}"
-                m = run_episode(EpisodeConfig(object=obj, planner=pl, views=args.views, seed=s, profile=args.profile, manipulations=0, reasoner=args.reasoner, llm=llm), out, progress=False, log=lambda *x: None)
+                m = run_episode(
+                    EpisodeConfig(
+                        object=obj,
+                        planner=pl,
+                        views=args.views,
+                        seed=s,
+                        profile=args.profile,
+                        manipulations=0,
+                        reasoner=args.reasoner,
+                        llm=llm,
+                    ),
+                    out,
+                    progress=False,
+                    log=lambda *x: None,
+                )
                 plans.append(directions(out))
                 acr.append(m["acr"])
-        report["planners"][pl] = {"runs": len(plans), "repetition_rate": repetition_rate(plans), "acr_mean": float(np.mean(acr))}
-        print(f"{pl:10s} {len(plans)} runs: repetition rate {report['planners'][pl]['repetition_rate']:.2f}, ACR {np.mean(acr):.2f}%", flush=True)
+        report["planners"][pl] = {
+            "runs": len(plans),
+            "repetition_rate": repetition_rate(plans),
+            "acr_mean": float(np.mean(acr)),
+        }
+        print(
+            f"{pl:10s} {len(plans)} runs: repetition rate {report['planners'][pl]['repetition_rate']:.2f}, ACR "
+            f"{np.mean(acr):.2f}%",
+            flush=True,
+        )
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / f"repetition_{args.reasoner}.json").write_text(json.dumps(report, indent=1))
     return 0

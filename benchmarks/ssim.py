@@ -45,7 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     from air_embodied.splat.losses import _SSIM, _gauss_1d, ssim
 
     def torch_ops(img, ref):
-        return _SSIM.apply(img[None].permute(0, 3, 1, 2), ref[None].permute(0, 3, 1, 2), _gauss_1d(11, 1.5, img.dtype, img.device))
+        return _SSIM.apply(
+            img[None].permute(0, 3, 1, 2), ref[None].permute(0, 3, 1, 2), _gauss_1d(11, 1.5, img.dtype, img.device)
+        )
 
     for size in args.sizes:
         g = torch.Generator().manual_seed(0)
@@ -60,9 +62,18 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(10):
                     fn(a, b).backward()
                 res[name].append((time.perf_counter() - t0) / 10 * 1e3)
-        t, o, tops = statistics.median(res["textbook"]), statistics.median(res["ours"]), statistics.median(res["torch ops"])
-        print(f"{size}x{size}: value diff {abs(float(textbook(a, b).detach()) - float(ssim(a, b).detach())):.1e}, gradient max diff {float((ga - gb).abs().max()):.1e} "
-              f"(max |grad| {float(ga.abs().max()):.1e}); fwd+bwd textbook {t:.2f} ms, torch ops {tops:.2f} ms, ours {o:.2f} ms: {t / o:.2f}x and {tops / o:.2f}x", flush=True)
+        t, o, tops = (
+            statistics.median(res["textbook"]),
+            statistics.median(res["ours"]),
+            statistics.median(res["torch ops"]),
+        )
+        print(
+            f"{size}x{size}: value diff {abs(float(textbook(a, b).detach()) - float(ssim(a, b).detach())):.1e}, "
+            f"gradient max diff {float((ga - gb).abs().max()):.1e} "
+            f"(max |grad| {float(ga.abs().max()):.1e}); fwd+bwd textbook {t:.2f} ms, torch ops {tops:.2f} ms, ours "
+            f"{o:.2f} ms: {t / o:.2f}x and {tops / o:.2f}x",
+            flush=True,
+        )
     return 0
 
 

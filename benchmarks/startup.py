@@ -45,10 +45,17 @@ def one(src: str | None) -> dict:
     if src:
         env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", CHILD.format(tests=os.path.join(HERE, "..", "tests"))], env=env, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD.format(tests=os.path.join(HERE, "..", "tests"))],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     wall = time.perf_counter() - t0
     if out.returncode != 0:
-        raise SystemExit(f"startup.py: the child failed ({'tree ' + src if src else 'this tree'}):\n{out.stderr[-2000:]}")
+        raise SystemExit(
+            f"startup.py: the child failed ({'tree ' + src if src else 'this tree'}):\n{out.stderr[-2000:]}"
+        )
     return {**json.loads(out.stdout.strip().splitlines()[-1]), "wall_s": wall}
 
 
@@ -68,10 +75,17 @@ def main(argv: list[str] | None = None) -> int:
         for name, src in trees.items():
             r = one(src)
             recs[name].append(r)
-            print(f"{name}: imports and scene {r['imports_s']:.2f} s, Trainer and its first iteration {r['first_iteration_s']:.2f} s, process {r['wall_s']:.2f} s, peak {r['peak_mb']:.0f} MB", flush=True)
+            print(
+                f"{name}: imports and scene {r['imports_s']:.2f} s, Trainer and its first iteration "
+                f"{r['first_iteration_s']:.2f} s, process {r['wall_s']:.2f} s, peak {r['peak_mb']:.0f} MB",
+                flush=True,
+            )
     for name, rs in recs.items():
         med = {k: statistics.median(r[k] for r in rs) for k in rs[0]}
-        print(f"median, {name}: imports and scene {med['imports_s']:.2f} s, Trainer and its first iteration {med['first_iteration_s']:.2f} s, process {med['wall_s']:.2f} s, peak {med['peak_mb']:.0f} MB")
+        print(
+            f"median, {name}: imports and scene {med['imports_s']:.2f} s, Trainer and its first iteration "
+            f"{med['first_iteration_s']:.2f} s, process {med['wall_s']:.2f} s, peak {med['peak_mb']:.0f} MB"
+        )
     return 0
 
 

@@ -19,7 +19,17 @@ from pathlib import Path
 
 from air_embodied.bench import paired_table, summarise
 
-ORDER = ["air", "air-no-manip", "air-no-loop", "llm-only", "uniform-knock", "random", "uniform", "uncertainty", "fisherrf"]
+ORDER = [
+    "air",
+    "air-no-manip",
+    "air-no-loop",
+    "llm-only",
+    "uniform-knock",
+    "random",
+    "uniform",
+    "uncertainty",
+    "fisherrf",
+]
 
 
 def load(spec: str) -> list[dict]:
@@ -46,14 +56,23 @@ def main() -> None:
             replaced += key in by_key
             by_key[key] = m  # a later folder's re-run of the same episode wins
     res = list(by_key.values())
-    res.sort(key=lambda r: (ORDER.index(r["planner"]) if r["planner"] in ORDER else len(ORDER), r["planner"], r["seed"]))
+    res.sort(
+        key=lambda r: (ORDER.index(r["planner"]) if r["planner"] in ORDER else len(ORDER), r["planner"], r["seed"])
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summarise(res, out)
     md = (out / "results.md").read_text()
-    table = md[md.index("| object | planner"):]
+    table = md[md.index("| object | planner") :]
     print(f"{len(res)} episodes ({replaced} replaced by a later folder's re-run)\n\n" + table[: table.index("\n\n")])
-    rows = [dict(r, object=r.get("object_name") or r["object"].rstrip("/").split("/")[-1], motion_time_s=(r.get("motion_cost") or {}).get("time_s")) for r in res]
+    rows = [
+        dict(
+            r,
+            object=r.get("object_name") or r["object"].rstrip("/").split("/")[-1],
+            motion_time_s=(r.get("motion_cost") or {}).get("time_s"),
+        )
+        for r in res
+    ]
     for b in args.against:
         print("\n" + paired_table(rows, b))
 

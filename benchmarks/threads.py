@@ -49,13 +49,23 @@ WAITS = ("default", "OMP_WAIT_POLICY=PASSIVE", "GOMP_SPINCOUNT=10000", "GOMP_SPI
 
 
 def measure(layer: str, threads: int, wait: str, busy: bool, runs: int) -> tuple[str, float]:
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_PROC_BIND", "OMP_PLACES")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_PROC_BIND", "OMP_PLACES")
+    }
     env.update(NUMBA_THREADING_LAYER=layer, NUMBA_NUM_THREADS="2", OMP_NUM_THREADS=str(threads))
     if wait != "default":
         env.update(kv.split("=") for kv in wait.split(","))
     load = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
     try:
-        out = subprocess.run([sys.executable, "-c", CHILD % (HERE, threads, threads, runs)], env=env, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", CHILD % (HERE, threads, threads, runs)],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
     finally:
         if load is not None:
             load.kill()
@@ -81,7 +91,10 @@ def chunks(size: int, n: int) -> list[dict]:
             numba.set_parallel_chunksize(cs)
             times[(th, cs)].append(raster._time(fn, 8))
     numba.set_parallel_chunksize(0)
-    recs = [{"size": size, "n_gaussians": n, "threads": th, "chunksize": cs, "fwd_bwd_ms": statistics.median(v)} for (th, cs), v in times.items()]
+    recs = [
+        {"size": size, "n_gaussians": n, "threads": th, "chunksize": cs, "fwd_bwd_ms": statistics.median(v)}
+        for (th, cs), v in times.items()
+    ]
     for r in recs:
         how = f"dynamic chunks of {r['chunksize']}" if r["chunksize"] else "static tiles"
         print(f"{size}x{size}/{n}: {r['threads']} thread(s), {how}: {r['fwd_bwd_ms']:.1f} ms", flush=True)
@@ -113,24 +126,59 @@ def halves(rounds: int) -> list[dict]:
         n_used = np.zeros((height, width), np.int32)
         none = np.zeros(0, np.int64)
         for t in tiles:  # without recording the pairs
-            kernel._forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, False, 0, none, none, np.zeros(0, np.uint16), np.zeros(0, feats.dtype))
+            kernel._forward_tile(
+                t,
+                means2d,
+                conics,
+                opacities,
+                feats,
+                offsets,
+                ids,
+                width,
+                height,
+                tiles_x,
+                tile,
+                cut,
+                box,
+                out_feat,
+                out_alpha,
+                n_used,
+                False,
+                0,
+                none,
+                none,
+                np.zeros(0, np.uint16),
+                np.zeros(0, feats.dtype),
+            )
         return out_alpha
 
     f, _, _ = capture("sphere")
     offsets = f[4]
     tiles, off = kernel._balanced_bins(offsets[1:] - offsets[:-1], 2)
-    parts = [tiles[off[i]:off[i + 1]] for i in range(2)]
+    parts = [tiles[off[i] : off[i + 1]] for i in range(2)]
 
     recs = []
     for r in range(rounds):
         parallel.set_threads(1)
-        t = _blocks({"a": lambda: group(parts[0], *f), "b": lambda: group(parts[1], *f), "one": lambda: kernel.composite_forward(*f)}, 1, 7)
+        t = _blocks(
+            {
+                "a": lambda: group(parts[0], *f),
+                "b": lambda: group(parts[1], *f),
+                "one": lambda: kernel.composite_forward(*f),
+            },
+            1,
+            7,
+        )
         alone, one = [1e3 * t["a"], 1e3 * t["b"]], 1e3 * t["one"]
         parallel.set_threads(2)
         two = 1e3 * _blocks({"two": lambda: kernel.composite_forward(*f)}, 1, 7)["two"]
         recs.append({"group_alone_ms": alone, "one_thread_ms": one, "two_threads_ms": two})
-        print(f"round {r}: groups alone {alone[0]:.2f} / {alone[1]:.2f} ms; kernel on 1 thread {one:.2f} ms, on 2 {two:.2f} ms "
-              f"({one / two:.2f}x; 2 threads / slower group alone {two / max(alone):.2f})", flush=True)
+        print(
+            f"round {r}: groups alone {alone[0]:.2f} / {alone[1]:.2f} ms; kernel on 1 thread {one:.2f} ms, on 2 "
+            f"{two:.2f} ms "
+            f"({one / two:.2f}x; 2 threads / slower group alone {two / max(alone):.2f})",
+            flush=True,
+        )
     return recs
 
 
@@ -156,12 +204,32 @@ def per_gaussian(sizes: list[int], rounds: int = 10) -> list[dict]:
         means[:, 2] += 0.8
         rot = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0].astype(np.float32)
         scales = np.exp(rng.normal(-5, 0.3, (n, 3))).astype(np.float32)
-        cam = (np.ones(n, bool), np.eye(3, dtype=np.float32), np.zeros(3, np.float32), 150.0, 150.0, 64.0, 64.0, 128, 128, 0.01, 100.0, 0.3)
+        cam = (
+            np.ones(n, bool),
+            np.eye(3, dtype=np.float32),
+            np.zeros(3, np.float32),
+            150.0,
+            150.0,
+            64.0,
+            64.0,
+            128,
+            128,
+            0.01,
+            100.0,
+            0.3,
+        )
         out = P.project_forward(means, rot, scales, *cam)
         grads = [rng.normal(size=out[i].shape).astype(np.float32) for i in (0, 1, 2, 5)]
-        coeffs, dirs, g_sh = rng.normal(size=(n, 4, 3)).astype(np.float32), rng.normal(size=(n, 3)).astype(np.float32), rng.normal(size=(n, 3)).astype(np.float32)
+        coeffs, dirs, g_sh = (
+            rng.normal(size=(n, 4, 3)).astype(np.float32),
+            rng.normal(size=(n, 3)).astype(np.float32),
+            rng.normal(size=(n, 3)).astype(np.float32),
+        )
         fns = {
-            "projection": lambda: (P.project_forward(means, rot, scales, *cam), P.project_backward(means, rot, scales, *cam, *grads)),
+            "projection": lambda: (
+                P.project_forward(means, rot, scales, *cam),
+                P.project_backward(means, rot, scales, *cam, *grads),
+            ),
             "sh": lambda: (S.sh_forward(4, coeffs, dirs), S.sh_backward(4, coeffs, dirs, g_sh)),
         }
         times: dict = {(k, t): [] for k in fns for t in (1, 2)}
@@ -180,7 +248,11 @@ def per_gaussian(sizes: list[int], rounds: int = 10) -> list[dict]:
         for k in fns:
             one, two = (1e3 * statistics.median(times[(k, t)]) for t in (1, 2))
             recs.append({"kernel": k, "n_gaussians": n, "one_thread_ms": one, "two_threads_ms": two})
-            print(f"{n:7d} Gaussians, {k:10s} forward+backward: 1 thread {one:.3f} ms, 2 threads {two:.3f} ms ({one / two:.2f}x)", flush=True)
+            print(
+                f"{n:7d} Gaussians, {k:10s} forward+backward: 1 thread {one:.3f} ms, 2 threads {two:.3f} ms "
+                f"({one / two:.2f}x)",
+                flush=True,
+            )
     numba.set_num_threads(before)
     return recs
 
@@ -205,14 +277,32 @@ def table(layers: list[str], waits: list[str], runs: int) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=15)
-    ap.add_argument("--chunks", action="store_true", help="static tiles against dynamic chunks, 1 and 2 threads, in one process")
-    ap.add_argument("--halves", action="store_true", help="each thread's group of tiles in the forward kernel, alone and side by side (episode sizes)")
+    ap.add_argument(
+        "--chunks", action="store_true", help="static tiles against dynamic chunks, 1 and 2 threads, in one process"
+    )
+    ap.add_argument(
+        "--halves",
+        action="store_true",
+        help="each thread's group of tiles in the forward kernel, alone and side by side (episode sizes)",
+    )
     ap.add_argument("--rounds", type=int, default=8, help="--halves: rounds")
-    ap.add_argument("--per-gaussian", type=int, nargs="*", metavar="N", help="the projection and SH on 1 and 2 threads at these model sizes (default 2500 5000 10000 20000)")
+    ap.add_argument(
+        "--per-gaussian",
+        type=int,
+        nargs="*",
+        metavar="N",
+        help="the projection and SH on 1 and 2 threads at these model sizes (default 2500 5000 10000 20000)",
+    )
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--gaussians", type=int, default=20000)
     ap.add_argument("--layers", nargs="+", default=["omp", "workqueue"])
-    ap.add_argument("--waits", nargs="+", choices=WAITS, default=list(WAITS), help="the OpenMP waiting settings to measure (several variables: comma-separated)")
+    ap.add_argument(
+        "--waits",
+        nargs="+",
+        choices=WAITS,
+        default=list(WAITS),
+        help="the OpenMP waiting settings to measure (several variables: comma-separated)",
+    )
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     if args.per_gaussian is not None:

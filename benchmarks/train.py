@@ -37,9 +37,25 @@ def main(argv=None) -> int:
     ap.add_argument("--dataset", help="an `air-embodied capture` folder instead of the synthetic sphere")
     ap.add_argument("--iters", type=int, default=300)
     ap.add_argument("--threads", type=int, default=2, help="numba's threads (the compiled kernels)")
-    ap.add_argument("--torch-threads", type=int, default=1, help="torch's intra-op threads (its own ops: losses, Adam, the autograd graph)")
-    ap.add_argument("--densify", type=int, default=0, help="--dataset: run 3DGS density control every N iterations and report, per round, how many Gaussians pass the gradient threshold against the growth cap")
-    ap.add_argument("--projection", choices=["compiled", "both"], default="compiled", help="both: also train with the torch projection in the CPU backend (before/after, one run)")
+    ap.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        help="torch's intra-op threads (its own ops: losses, Adam, the autograd graph)",
+    )
+    ap.add_argument(
+        "--densify",
+        type=int,
+        default=0,
+        help="--dataset: run 3DGS density control every N iterations and report, per round, how many Gaussians pass "
+        "the gradient threshold against the growth cap",
+    )
+    ap.add_argument(
+        "--projection",
+        choices=["compiled", "both"],
+        default="compiled",
+        help="both: also train with the torch projection in the CPU backend (before/after, one run)",
+    )
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     here = os.path.dirname(os.path.abspath(__file__))
@@ -93,7 +109,10 @@ def _dataset(args, n_points: int) -> dict:
     pts, cols = np.concatenate(pts), np.concatenate(cols)
     pick = np.random.default_rng(0).choice(len(pts), n_points, replace=len(pts) < n_points)
     dens = {"densify_every": args.densify} if args.densify else {}
-    tr = Trainer(from_points(pts[pick], cols[pick], sh_degree=3, opacity=0.1), TrainConfig(mask_weight=0.0, depth_weight=0.0, flatten_weight=0.0, **dens))
+    tr = Trainer(
+        from_points(pts[pick], cols[pick], sh_degree=3, opacity=0.1),
+        TrainConfig(mask_weight=0.0, depth_weight=0.0, flatten_weight=0.0, **dens),
+    )
     tr.add_views(train)
     tr.train(10)
     t0 = time.perf_counter()
@@ -102,13 +121,30 @@ def _dataset(args, n_points: int) -> dict:
     H, W = frames[0].rgb.shape[:2]
     with torch.no_grad():
         p = sum(psnr(tr.render(views[i].c2w, views[i].K, W, H).colors[0], views[i].rgb) for i in held) / len(held)
-    rec = {"dataset": args.dataset, "size": [W, H], "n_gaussians": len(tr.gaussians), "train_views": len(train), "iters": args.iters, "it_per_s": args.iters / dt,
-           "held_out_psnr": float(p), "peak_rss_mb": _peak_mb(), "threads": args.threads, "torch_threads": args.torch_threads}
-    print(f"{W}x{H}, {rec['n_gaussians']} Gaussians, {len(train)} views: {rec['it_per_s']:.1f} it/s, peak RSS {rec['peak_rss_mb']:.0f} MB, held-out PSNR {p:.2f} dB", flush=True)
+    rec = {
+        "dataset": args.dataset,
+        "size": [W, H],
+        "n_gaussians": len(tr.gaussians),
+        "train_views": len(train),
+        "iters": args.iters,
+        "it_per_s": args.iters / dt,
+        "held_out_psnr": float(p),
+        "peak_rss_mb": _peak_mb(),
+        "threads": args.threads,
+        "torch_threads": args.torch_threads,
+    }
+    print(
+        f"{W}x{H}, {rec['n_gaussians']} Gaussians, {len(train)} views: {rec['it_per_s']:.1f} it/s, peak RSS "
+        f"{rec['peak_rss_mb']:.0f} MB, held-out PSNR {p:.2f} dB",
+        flush=True,
+    )
     if tr.density_log:
         rec["density"] = tr.density_log
         for d in tr.density_log:
-            print(f"  step {d['step']}: {d['above_threshold']} of {d['n_before']} above the gradient threshold, room {d['room']}; cloned {d['cloned']}, split {d['split']}, pruned {d['pruned']} -> {d['n']}")
+            print(
+                f"  step {d['step']}: {d['above_threshold']} of {d['n_before']} above the gradient threshold, room "
+                f"{d['room']}; cloned {d['cloned']}, split {d['split']}, pruned {d['pruned']} -> {d['n']}"
+            )
     return rec
 
 
@@ -135,7 +171,10 @@ def _synthetic(args, n_gaussians: int) -> dict:
     with torch.no_grad():
         p = sum(psnr(tr.render(v.c2w, v.K, args.size, args.size).colors[0], v.rgb) for v in held) / len(held)
     rec = {"size": args.size, "n_gaussians": n, "iters": args.iters, "it_per_s": args.iters / dt, "held_out_psnr": p}
-    print(f"{args.size}x{args.size}, {n} Gaussians: {rec['it_per_s']:.1f} it/s, held-out PSNR after {args.iters + 10} it: {p:.2f} dB")
+    print(
+        f"{args.size}x{args.size}, {n} Gaussians: {rec['it_per_s']:.1f} it/s, held-out PSNR after {args.iters + 10} "
+        f"it: {p:.2f} dB"
+    )
     return rec
 
 

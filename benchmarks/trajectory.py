@@ -73,14 +73,26 @@ def _toppra(world: SimWorld, q0: np.ndarray, qs: list[np.ndarray]) -> dict:
     ss = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(way, axis=0), axis=1))]
     lim = world.cfg.joint_limits
     path = ta.SplineInterpolator(ss, way)
-    inst = algo.TOPPRA([constraint.JointVelocityConstraint(np.full(6, lim.velocity)), constraint.JointAccelerationConstraint(np.full(6, lim.acceleration))], path,
-                       parametrizer="ParametrizeConstAccel")
+    inst = algo.TOPPRA(
+        [
+            constraint.JointVelocityConstraint(np.full(6, lim.velocity)),
+            constraint.JointAccelerationConstraint(np.full(6, lim.acceleration)),
+        ],
+        path,
+        parametrizer="ParametrizeConstAccel",
+    )
     traj = inst.compute_trajectory()
     spline = path(np.linspace(0, ss[-1], 400))
-    poly = np.concatenate([way[i] + np.linspace(0, 1, 60)[:, None] * (way[i + 1] - way[i]) for i in range(len(way) - 1)])
+    poly = np.concatenate(
+        [way[i] + np.linspace(0, 1, 60)[:, None] * (way[i + 1] - way[i]) for i in range(len(way) - 1)]
+    )
     a, b = _tcp(world, spline), _tcp(world, poly)
     dev = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min(1)
-    return {"duration_s": float(traj.duration) if traj is not None else None, "tcp_deviation_mm": float(dev.max() * 1000), "waypoints": len(way)}
+    return {
+        "duration_s": float(traj.duration) if traj is not None else None,
+        "tcp_deviation_mm": float(dev.max() * 1000),
+        "waypoints": len(way),
+    }
 
 
 def run(objects: list[str], out_json: str | None) -> list[dict]:
@@ -92,7 +104,11 @@ def run(objects: list[str], out_json: str | None) -> list[dict]:
                 for profile in ("linear", "smooth"):
                     w = SimWorld(WorldConfig(camera=CameraConfig(64, 64), manipulation_profile=profile))
                     w.reset(obj)
-                    wps = knock_over_waypoints(w.object_pose(), w.obj.extents, direction) if kind == "knock_over" else push_waypoints(w.object_pose(), w.obj.extents, direction, height=0.3 * w.obj.extents[2])
+                    wps = (
+                        knock_over_waypoints(w.object_pose(), w.obj.extents, direction)
+                        if kind == "knock_over"
+                        else push_waypoints(w.object_pose(), w.obj.extents, direction, height=0.3 * w.obj.extents[2])
+                    )
                     if not w.tcp_reachable(wps):
                         row["skipped"] = "not reachable"
                         w.close()
@@ -109,23 +125,38 @@ def run(objects: list[str], out_json: str | None) -> list[dict]:
                         r = w.execute_trajectory(wps)
                     finally:
                         undo()
-                    row[profile] = {"success": r.success, "tilt_deg": r.tilt_deg, "displacement_mm": 1000 * r.displacement, "toppled": r.tilt_deg > 45, "time_s": r.cost.time_s,
-                                    "peak_arm_acc": max(p[0] for p in peaks), "peak_ref_acc": max(p[1] for p in peaks)}
+                    row[profile] = {
+                        "success": r.success,
+                        "tilt_deg": r.tilt_deg,
+                        "displacement_mm": 1000 * r.displacement,
+                        "toppled": r.tilt_deg > 45,
+                        "time_s": r.cost.time_s,
+                        "peak_arm_acc": max(p[0] for p in peaks),
+                        "peak_ref_acc": max(p[1] for p in peaks),
+                    }
                     w.close()
                 rows.append(row)
                 if "skipped" not in row:
                     lo, sm, tp = row["linear"], row["smooth"], row["toppra"]
-                    print(f"{row['object']:>14} {kind:>10} {str(direction):>11}: linear {'T' if lo['toppled'] else '-'} {lo['tilt_deg']:5.1f} deg {lo['time_s']:.2f} s "
-                          f"acc {lo['peak_arm_acc']:7.0f} | smooth {'T' if sm['toppled'] else '-'} {sm['tilt_deg']:5.1f} deg {sm['time_s']:.2f} s acc {sm['peak_arm_acc']:7.0f} "
-                          f"| toppra {tp['duration_s']:.2f} s dev {tp['tcp_deviation_mm']:.1f} mm", flush=True)
+                    print(
+                        f"{row['object']:>14} {kind:>10} {str(direction):>11}: linear {'T' if lo['toppled'] else '-'} "
+                        f"{lo['tilt_deg']:5.1f} deg {lo['time_s']:.2f} s "
+                        f"acc {lo['peak_arm_acc']:7.0f} | smooth {'T' if sm['toppled'] else '-'} {sm['tilt_deg']:5.1f} "
+                        f"deg {sm['time_s']:.2f} s acc {sm['peak_arm_acc']:7.0f} "
+                        f"| toppra {tp['duration_s']:.2f} s dev {tp['tcp_deviation_mm']:.1f} mm",
+                        flush=True,
+                    )
     done = [r for r in rows if "skipped" not in r]
     summary = {}
     for p in ("linear", "smooth"):
         summary[p] = {k: statistics.median(r[p][k] for r in done) for k in ("time_s", "peak_arm_acc", "peak_ref_acc")}
         summary[p]["toppled_knocks"] = sum(r[p]["toppled"] for r in done if r["kind"] == "knock_over")
         summary[p]["toppled_pushes"] = sum(r[p]["toppled"] for r in done if r["kind"] == "push")
-    summary["toppra"] = {"duration_s": statistics.median(r["toppra"]["duration_s"] for r in done), "tcp_deviation_mm_median": statistics.median(r["toppra"]["tcp_deviation_mm"] for r in done),
-                         "tcp_deviation_mm_max": max(r["toppra"]["tcp_deviation_mm"] for r in done)}
+    summary["toppra"] = {
+        "duration_s": statistics.median(r["toppra"]["duration_s"] for r in done),
+        "tcp_deviation_mm_median": statistics.median(r["toppra"]["tcp_deviation_mm"] for r in done),
+        "tcp_deviation_mm_max": max(r["toppra"]["tcp_deviation_mm"] for r in done),
+    }
     summary["cases"] = len(done)
     summary["knocks"] = sum(r["kind"] == "knock_over" for r in done)
     summary["outcome_agrees"] = sum(r["linear"]["toppled"] == r["smooth"]["toppled"] for r in done)

@@ -68,7 +68,9 @@ def run_once(mode: str, chromium: str | None) -> float:
         for line in proc.stdout:
             lines.append(line)
             if mode.startswith("browser") and th is None and re.search(r"viewer on http://", line):
-                th = threading.Thread(target=_browse, args=(port, stop, mode == "browser-nice", chromium, seen), daemon=True)
+                th = threading.Thread(
+                    target=_browse, args=(port, stop, mode == "browser-nice", chromium, seen), daemon=True
+                )
                 th.start()
         proc.wait()
         stop.set()
@@ -85,12 +87,20 @@ def run_once(mode: str, chromium: str | None) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--modes", nargs="+", default=["off", "on", "browser", "browser-nice"], choices=["off", "on", "browser", "browser-nice"])
+    ap.add_argument(
+        "--modes",
+        nargs="+",
+        default=["off", "on", "browser", "browser-nice"],
+        choices=["off", "on", "browser", "browser-nice"],
+    )
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if any(m.startswith("browser") for m in args.modes) and chromium is None:
-        sys.exit("the browser modes need Chromium (Debian: apt-get install chromium) and playwright (pip install -e '.[viewer]')")
+        sys.exit(
+            "the browser modes need Chromium (Debian: apt-get install chromium) and playwright (pip install -e "
+            "'.[viewer]')"
+        )
     os.environ.setdefault("MUJOCO_GL", "egl")
     walls: dict[str, list[float]] = {m: [] for m in args.modes}
     for r in range(args.runs):

@@ -17,8 +17,6 @@ import statistics
 import sys
 import time
 
-import numpy as np
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -54,7 +52,11 @@ def main(argv=None) -> int:
                 t_move.append((time.perf_counter() - t0) * 1e3)
         rec[f"capture_render_ms_{res}"] = statistics.median(t_render)
         rec[f"capture_with_motion_ms_{res}"] = statistics.median(t_move)
-        print(f"{res}x{res}: capture (render only) {rec[f'capture_render_ms_{res}']:.1f} ms, with arm motion {rec[f'capture_with_motion_ms_{res}']:.1f} ms (median of {len(t_move)})", flush=True)
+        print(
+            f"{res}x{res}: capture (render only) {rec[f'capture_render_ms_{res}']:.1f} ms, with arm motion "
+            f"{rec[f'capture_with_motion_ms_{res}']:.1f} ms (median of {len(t_move)})",
+            flush=True,
+        )
     n = 5000
     t0 = time.perf_counter()
     w.step_physics(n * w.m.opt.timestep)

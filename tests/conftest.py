@@ -11,7 +11,9 @@ set_threads(2)  # numba's kernels on both cores, torch's ops on one (as the comm
 
 from air_embodied import precompile  # noqa: E402
 
-if precompile.cache_is_cold():  # a fresh checkout: the kernels compiled side by side, as a first run does, not one by one in the first tests
+if (
+    precompile.cache_is_cold()
+):  # a fresh checkout: the kernels compiled side by side, as a first run does, not one by one in the first tests
     precompile.precompile(2)
 
 from air_embodied.cli import _setup_env  # noqa: E402
@@ -20,11 +22,11 @@ _setup_env()  # MUJOCO_GL and, next to a checkout, MENAGERIE_ROOT=../shared/mena
 
 
 import socket  # noqa: E402
-from pathlib import Path  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import urllib.request  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -35,7 +37,11 @@ def _serve(args: list[str], what: str):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "air_embodied.agent.llm_server", "--port", str(port), "--threads", "1", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "air_embodied.agent.llm_server", "--port", str(port), "--threads", "1", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         for _ in range(120):
@@ -79,4 +85,14 @@ def vlm_server():
     """The same server with the tiny random-weight vision-language model of
     tests/data/tiny_vlm (model + mmproj), served as ``tiny-vlm``."""
     _need_llm_extra()
-    yield from _serve(["--model", str(TINY_VLM / "tiny-vlm.gguf"), "--mmproj", str(TINY_VLM / "tiny-vlm-mmproj.gguf"), "--alias", "tiny-vlm"], "vision llm")
+    yield from _serve(
+        [
+            "--model",
+            str(TINY_VLM / "tiny-vlm.gguf"),
+            "--mmproj",
+            str(TINY_VLM / "tiny-vlm-mmproj.gguf"),
+            "--alias",
+            "tiny-vlm",
+        ],
+        "vision llm",
+    )

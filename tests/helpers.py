@@ -89,7 +89,19 @@ def render_views(gaussians, cams, width: int, height: int, fov_deg: float = 50.0
     views = []
     with torch.no_grad():
         for c2w in cams:
-            o = rasterization(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], torch.linalg.inv(c2w).float()[None], K[None], width, height, sh_degree=0, backgrounds=torch.ones(1, 3))
+            o = rasterization(
+                a["means"],
+                a["quats"],
+                a["scales"],
+                a["opacities"],
+                a["colors"],
+                torch.linalg.inv(c2w).float()[None],
+                K[None],
+                width,
+                height,
+                sh_degree=0,
+                backgrounds=torch.ones(1, 3),
+            )
             alpha = o.alphas[0, ..., 0]
             views.append(View(rgb=o.colors[0], c2w=c2w, K=K, depth=o.depths[0, ..., 0] * (alpha > 0.5)))
     return views
@@ -116,7 +128,19 @@ def assert_same_run(a: dict, b: dict, dir_a, dir_b) -> None:
 
     from air_embodied.splat.ply import load_ply
 
-    for k in ("psnr", "ssim", "psnr_below", "psnr_bottom", "chamfer", "fscore", "completeness_bottom", "acr", "n_views", "registration_error_mm", "motion_cost"):
+    for k in (
+        "psnr",
+        "ssim",
+        "psnr_below",
+        "psnr_bottom",
+        "chamfer",
+        "fscore",
+        "completeness_bottom",
+        "acr",
+        "n_views",
+        "registration_error_mm",
+        "motion_cost",
+    ):
         assert a[k] == b[k], k
     assert [c["psnr"] for c in a["curve"]] == [c["psnr"] for c in b["curve"]]
     pa, pb = load_ply(dir_a / "gaussians.ply"), load_ply(dir_b / "gaussians.ply")
@@ -124,4 +148,6 @@ def assert_same_run(a: dict, b: dict, dir_a, dir_b) -> None:
         assert torch.equal(v, getattr(pb, k)), k
     fa = json.loads((dir_a / "capture/transforms.json").read_text())["frames"]
     fb = json.loads((dir_b / "capture/transforms.json").read_text())["frames"]
-    assert len(fa) == len(fb) and all(np.array_equal(x["transform_matrix"], y["transform_matrix"]) for x, y in zip(fa, fb))
+    assert len(fa) == len(fb) and all(
+        np.array_equal(x["transform_matrix"], y["transform_matrix"]) for x, y in zip(fa, fb)
+    )

@@ -18,7 +18,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 def _params(seed: int, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
-    return [torch.randn(40, 3, generator=g, dtype=dtype).requires_grad_(True), torch.randn(40, 15, 3, generator=g, dtype=dtype).requires_grad_(True), torch.randn(40, generator=g, dtype=dtype).requires_grad_(True)]
+    return [
+        torch.randn(40, 3, generator=g, dtype=dtype).requires_grad_(True),
+        torch.randn(40, 15, 3, generator=g, dtype=dtype).requires_grad_(True),
+        torch.randn(40, generator=g, dtype=dtype).requires_grad_(True),
+    ]
 
 
 def _rel(a, b) -> float:
@@ -68,7 +72,12 @@ def test_adam_first_step_by_hand():
     opt = A.Adam([{"params": [p], "lr": 0.1}], eps=0.25)
     p.grad = torch.tensor([0.5, -1.0, 0.0], dtype=torch.float64)
     opt.step()
-    assert torch.allclose(p.detach(), torch.tensor([1.0 - 0.1 * 0.5 / 0.75, -2.0 + 0.1 * 1.0 / 1.25, 0.5], dtype=torch.float64), rtol=0, atol=1e-15)
+    assert torch.allclose(
+        p.detach(),
+        torch.tensor([1.0 - 0.1 * 0.5 / 0.75, -2.0 + 0.1 * 1.0 / 1.25, 0.5], dtype=torch.float64),
+        rtol=0,
+        atol=1e-15,
+    )
     st = opt.state[p]
     assert torch.allclose(st["exp_avg"], torch.tensor([0.05, -0.1, 0.0], dtype=torch.float64), atol=1e-15)
     assert torch.allclose(st["exp_avg_sq"], torch.tensor([0.25e-3, 1e-3, 0.0], dtype=torch.float64), atol=1e-15)
@@ -126,12 +135,18 @@ def test_adam_rejects_a_state_it_cannot_continue():
 def test_training_never_imports_torch_dynamo():
     # why the trainer has its own Adam: torch.optim's first call imports torch._dynamo
     code = (
-        "import sys; sys.path.insert(0, %r);"
+        f"import sys; sys.path.insert(0, {HERE!r});"
         "from helpers import perturbed, render_views, ring_cameras, sphere_scene;"
         "from air_embodied.splat.trainer import Trainer;"
         "gt = sphere_scene(300); tr = Trainer(perturbed(gt)); tr.add_views(render_views(gt, ring_cameras(4), 32, 32));"
         "tr.train(3); tr.load_state_dict(tr.state_dict()); tr.train(1);"
         "print(sorted(m for m in ('torch._dynamo', 'sympy') if m in sys.modules))"
-    ) % HERE
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env={**os.environ, "NUMBA_NUM_THREADS": "1"})
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "NUMBA_NUM_THREADS": "1"},
+    )
     assert out.stdout.split("\n")[-2] == "[]", out.stdout

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import benchmark_script
 from pydantic import ValidationError
 
 from air_embodied.agent.closed_loop import ModelSurface, check_view
@@ -22,7 +23,6 @@ from air_embodied.agent.voxelmap import VoxelMap
 from air_embodied.geometry import axis_angle, look_at, make_pose, pose_error
 from air_embodied.perception import RGBD, estimate_from_points
 from air_embodied.planners.knock import can_topple
-from helpers import benchmark_script
 
 QUIET = dict(progress=False, log=lambda *a: None)
 
@@ -80,19 +80,54 @@ def _estimate(name: str):
     return estimate_from_points(pts, np.full_like(pts, 0.5), support_z=0.0)
 
 
-def _situation(est, omega: dict[str, float], observable=lambda d: d[2] > -0.5, seen: dict[str, float] | None = None, **kw) -> Situation:
+def _situation(
+    est, omega: dict[str, float], observable=lambda d: d[2] > -0.5, seen: dict[str, float] | None = None, **kw
+) -> Situation:
     """A standing object: every region 20 deg from a view taken, the contact face 100 deg
     (views are above the table), unless ``seen`` says otherwise."""
     from air_embodied.agent.mapping import region_directions
 
     seen = {"contact": 100.0, **(seen or {})}
     names, dirs = region_directions()
-    regions = [{"name": n, "direction": d.tolist(), "omega": omega.get(n, 0.05), "observable": bool(observable(d)), "n_samples": 2, "seen_deg": seen.get(n, 20.0), "contact": False}
-               for n, d in zip(names, dirs)]
-    regions.append({"name": "contact", "direction": [0.0, 0.0, -1.0], "omega": omega.get("contact", 0.05), "observable": False, "n_samples": 2, "seen_deg": seen["contact"], "contact": True})
+    regions = [
+        {
+            "name": n,
+            "direction": d.tolist(),
+            "omega": omega.get(n, 0.05),
+            "observable": bool(observable(d)),
+            "n_samples": 2,
+            "seen_deg": seen.get(n, 20.0),
+            "contact": False,
+        }
+        for n, d in zip(names, dirs)
+    ]
+    regions.append(
+        {
+            "name": "contact",
+            "direction": [0.0, 0.0, -1.0],
+            "omega": omega.get("contact", 0.05),
+            "observable": False,
+            "n_samples": 2,
+            "seen_deg": seen["contact"],
+            "contact": True,
+        }
+    )
     ok, why = can_topple(est)
-    base = dict(regions=regions, height=est.height, footprint=est.footprint, can_topple=ok, topple_why=why, views_taken=10, views_total=20, manipulations_left=2,
-                manipulation_allowed=True, reperception_views=3, kappa_r=0.3, kappa_m=0.1, n_taken=10)
+    base = dict(
+        regions=regions,
+        height=est.height,
+        footprint=est.footprint,
+        can_topple=ok,
+        topple_why=why,
+        views_taken=10,
+        views_total=20,
+        manipulations_left=2,
+        manipulation_allowed=True,
+        reperception_views=3,
+        kappa_r=0.3,
+        kappa_m=0.1,
+        n_taken=10,
+    )
     return Situation(**{**base, **kw})
 
 
@@ -117,16 +152,24 @@ def test_an_unseen_side_gets_views_toward_it():
 def test_a_flat_map_sends_views_to_the_regions_farthest_from_the_views_taken():
     est = _estimate("block")
     flat = {n: 0.04 for n in ("+x", "-x", "+y", "-y", "+x+y", "-x-y")}
-    u = RuleReasoner().decide(_situation(est, flat, seen={"+x": 5.0, "-x": 80.0, "+y": 10.0, "-y": 60.0, "+x+y": 3.0, "-x-y": 2.0}, views_taken=6))
+    u = RuleReasoner().decide(
+        _situation(
+            est, flat, seen={"+x": 5.0, "-x": 80.0, "+y": 10.0, "-y": 60.0, "+x+y": 3.0, "-x-y": 2.0}, views_taken=6
+        )
+    )
     assert u.decision == "views" and [t.region for t in u.targets] == ["-x", "-y"]
     # a clearly more uncertain region still wins over a slightly less viewed one
-    u = RuleReasoner().decide(_situation(est, {**flat, "+y": 0.5}, seen={"+x": 5.0, "-x": 80.0, "+y": 40.0, "-y": 60.0}, views_taken=6))
+    u = RuleReasoner().decide(
+        _situation(est, {**flat, "+y": 0.5}, seen={"+x": 5.0, "-x": 80.0, "+y": 40.0, "-y": 60.0}, views_taken=6)
+    )
     assert u.targets[0].region == "+y"
 
 
 def test_low_uncertainty_everywhere_stops_early_and_early_knock_waits():
     est = _estimate("tall_box")
-    low = _situation(est, {}, observable=lambda d: True, seen={"contact": 20.0})  # the bottom was seen (after a knock-over)
+    low = _situation(
+        est, {}, observable=lambda d: True, seen={"contact": 20.0}
+    )  # the bottom was seen (after a knock-over)
     for r in low.regions:
         r["omega"] = 0.01
     u = RuleReasoner().decide(low)
@@ -144,17 +187,42 @@ def test_low_uncertainty_everywhere_stops_early_and_early_knock_waits():
 
 
 def test_a_knock_over_that_slid_is_replanned_once_higher():
-    lm = {"kind": "knock_over", "outcome": "slid", "tilt_deg": 3.0, "displacement_m": 0.05, "contact_height": 0.6, "direction": [1.0, 0.0, 0.0]}
-    u = RuleReasoner().decide(_situation(_estimate("tall_box"), {"contact": 0.8}, last_manipulation=lm, replan_left=True, manipulations_left=1))
+    lm = {
+        "kind": "knock_over",
+        "outcome": "slid",
+        "tilt_deg": 3.0,
+        "displacement_m": 0.05,
+        "contact_height": 0.6,
+        "direction": [1.0, 0.0, 0.0],
+    }
+    u = RuleReasoner().decide(
+        _situation(
+            _estimate("tall_box"), {"contact": 0.8}, last_manipulation=lm, replan_left=True, manipulations_left=1
+        )
+    )
     assert u.decision == "manipulation" and u.manipulation.contact_height == pytest.approx(0.75)
-    u2 = RuleReasoner().decide(_situation(_estimate("tall_box"), {"contact": 0.8, "+x": 0.3}, last_manipulation=lm, replan_left=False, manipulations_left=1))
+    u2 = RuleReasoner().decide(
+        _situation(
+            _estimate("tall_box"),
+            {"contact": 0.8, "+x": 0.3},
+            last_manipulation=lm,
+            replan_left=False,
+            manipulations_left=1,
+        )
+    )
     assert "re-plan" not in u2.reason
 
 
 # ------------------------------------------------------------------ the schema
 def test_the_schema_rejects_bad_replies():
-    ok = {"targets": [{"region": "+x", "direction": [2.0, 0.0, 0.0], "cause": "unseen", "omega": 0.5, "observable": True}], "decision": "views", "reason": "r",
-          "constraints": {"n_views": 2, "distance_m": 0.3, "min_spacing_m": 0.1}}
+    ok = {
+        "targets": [
+            {"region": "+x", "direction": [2.0, 0.0, 0.0], "cause": "unseen", "omega": 0.5, "observable": True}
+        ],
+        "decision": "views",
+        "reason": "r",
+        "constraints": {"n_views": 2, "distance_m": 0.3, "min_spacing_m": 0.1},
+    }
     assert Understanding.model_validate(ok).targets[0].direction == [1.0, 0.0, 0.0]  # normalised
     bad = [
         {**ok, "decision": "fly"},
@@ -165,7 +233,11 @@ def test_the_schema_rejects_bad_replies():
         {**ok, "targets": []},  # views without a target
         {**ok, "exec": "import os"},  # no extra fields
         {"decision": "manipulation", "reason": "r", "manipulation": {"kind": "knock_over", "contact_height": 1.5}},
-        {"decision": "manipulation", "reason": "r", "manipulation": {"kind": "knock_over", "direction": [0.0, 0.0, 1.0], "contact_height": 0.6}},  # no horizontal part
+        {
+            "decision": "manipulation",
+            "reason": "r",
+            "manipulation": {"kind": "knock_over", "direction": [0.0, 0.0, 1.0], "contact_height": 0.6},
+        },  # no horizontal part
         {"decision": "manipulation", "reason": "r"},
     ]
     for b in bad:
@@ -204,7 +276,9 @@ def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
     state = build_map(g, c, 0.1, np.eye(4), world.reachable, 0.0, MapConfig())
     for d in ([0.0, -0.6, 0.8], [-0.7, 0.0, 0.7], [0.5, 0.7, 0.5]):
         u = np.asarray(d) / np.linalg.norm(d)
-        vps, notes = synthesize_views(state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), world.joint_distance, 0.0, ViewConfig(), (0.2, 0.4))
+        vps, notes = synthesize_views(
+            state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), world.joint_distance, 0.0, ViewConfig(), (0.2, 0.4)
+        )
         assert vps, notes
         p = vps[0].c2w[:3, 3] - c
         assert np.degrees(np.arccos(p @ u / np.linalg.norm(p))) < 15.0
@@ -223,7 +297,17 @@ def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
     vm = VoxelMap.around(c, 0.4, 0.05)
     z = vm.centers()[:, 2]
     vm.attrs["omega"] = np.exp(-5.0 * z).reshape(vm.shape).astype(np.float32)  # highest low down
-    state = MapState(vm, c, 0.05, np.zeros((0, 3)), np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, bool), [], np.array([0.0, 0.0, -1.0]))
+    state = MapState(
+        vm,
+        c,
+        0.05,
+        np.zeros((0, 3)),
+        np.zeros((0, 4, 4)),
+        np.zeros(0),
+        np.zeros(0, bool),
+        [],
+        np.array([0.0, 0.0, -1.0]),
+    )
     checked = []
 
     def joint_distance(poses):
@@ -231,16 +315,37 @@ def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
         return np.where(poses[:, 2, 3] >= 0.0, 1.0, np.inf)  # reachable only above the centre
 
     u = np.array([1.0, 0.0, 0.0])
-    vps, notes = synthesize_views(state, [("low", u), ("low", u)], 2, 0.3, np.zeros((0, 3)), np.eye(4), joint_distance, -1.0, ViewConfig(shortlist=4), (0.2, 0.4))
+    vps, notes = synthesize_views(
+        state,
+        [("low", u), ("low", u)],
+        2,
+        0.3,
+        np.zeros((0, 3)),
+        np.eye(4),
+        joint_distance,
+        -1.0,
+        ViewConfig(shortlist=4),
+        (0.2, 0.4),
+    )
     assert len(vps) == 2 and not notes
     for v in vps:
         p = v.c2w[:3, 3]
         assert p[2] >= 0.0 and np.degrees(np.arccos(p @ u / np.linalg.norm(p))) <= 15.0 + 1e-6
     assert len(checked) == len(set(checked)) > 4  # past the first chunk, no voxel twice
     # a search cut off before the reachable voxels finds none, and says so
-    vps, notes = synthesize_views(state, [("low", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), joint_distance, -1.0, ViewConfig(shortlist=4, max_ik_checks=4), (0.2, 0.4))
+    vps, notes = synthesize_views(
+        state,
+        [("low", u)],
+        1,
+        0.3,
+        np.zeros((0, 3)),
+        np.eye(4),
+        joint_distance,
+        -1.0,
+        ViewConfig(shortlist=4, max_ik_checks=4),
+        (0.2, 0.4),
+    )
     assert not vps and "no reachable viewpoint toward low" in notes[0]
-
 
 
 def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
@@ -252,18 +357,42 @@ def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
     c = np.zeros(3)
     vm = VoxelMap.around(c, 0.4, 0.05)
     vm.attrs["omega"] = np.exp(3.0 * vm.centers()[:, 0]).reshape(vm.shape).astype(np.float32)
-    state = MapState(vm, c, 0.05, np.zeros((0, 3)), np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, bool), [], np.array([0.0, 0.0, -1.0]))
+    state = MapState(
+        vm,
+        c,
+        0.05,
+        np.zeros((0, 3)),
+        np.zeros((0, 4, 4)),
+        np.zeros(0),
+        np.zeros(0, bool),
+        [],
+        np.array([0.0, 0.0, -1.0]),
+    )
     u = np.array([1.0, 0.0, 0.0])
     cfg = ViewConfig(cone_wide_deg=())
 
     def pick(blocked):
-        return synthesize_views(state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), lambda p: np.ones(len(p)), -1.0, cfg, (0.2, 0.4), blocked)
+        return synthesize_views(
+            state,
+            [("t", u)],
+            1,
+            0.3,
+            np.zeros((0, 3)),
+            np.eye(4),
+            lambda p: np.ones(len(p)),
+            -1.0,
+            cfg,
+            (0.2, 0.4),
+            blocked,
+        )
 
     first, _ = pick(None)
     p0 = first[0].c2w[:3, 3]
     again, _ = pick(p0[None] + 1e-4)  # within 1 mm of it: the same view
     assert np.linalg.norm(again[0].c2w[:3, 3] - p0) > 0.01
-    opts = vm.centers()[option_set(vm.centers(), c, u, cfg.cone_deg, 0.2, 0.4) & (vm.centers()[:, 2] > -1.0 + cfg.min_camera_z)]
+    opts = vm.centers()[
+        option_set(vm.centers(), c, u, cfg.cone_deg, 0.2, 0.4) & (vm.centers()[:, 2] > -1.0 + cfg.min_camera_z)
+    ]
     none, notes = pick(opts)
     assert not none and "no reachable viewpoint" in notes[0]
 
@@ -307,13 +436,17 @@ def test_a_persistent_hand_eye_offset_is_estimated_and_noise_is_not():
 
     rng = np.random.default_rng(3)
     cfg = LoopConfig()
-    noise = lambda n: np.concatenate([rng.normal(0, 0.001, (n, 3)), rng.normal(0, np.radians(0.2), (n, 3))], 1)  # ICP noise per view
+    noise = lambda n: np.concatenate(
+        [rng.normal(0, 0.001, (n, 3)), rng.normal(0, np.radians(0.2), (n, 3))], 1
+    )  # ICP noise per view
     assert offset_estimate(list(noise(12)), cfg) is None  # no offset: the reported poses are kept
     true = np.array([0.004, -0.003, 0.001, *(np.radians(1.0) * np.array([0.6, 0.8, 0.0]))])
     assert offset_estimate(list(true + noise(2)), cfg) is None  # too few views to tell
     E = offset_estimate(list(true + noise(10)), cfg)
     assert E is not None
-    assert np.linalg.norm(E[:3, 3] - true[:3]) < 0.001 and np.degrees(np.linalg.norm(so3_log(E[:3, :3]) - true[3:])) < 0.2
+    assert (
+        np.linalg.norm(E[:3, 3] - true[:3]) < 0.001 and np.degrees(np.linalg.norm(so3_log(E[:3, :3]) - true[3:])) < 0.2
+    )
 
 
 def test_the_hand_eye_error_is_hidden_from_the_robot(world):
@@ -368,12 +501,16 @@ def test_a_killed_air_run_resumes_without_asking_the_reasoner_again(tmp_path, mo
 
     cfg = EpisodeConfig(object="tall_box", planner="air", views=9, profile="smoke", seed=2)
     ref = run_episode(cfg, tmp_path / "ref", **QUIET)
-    n_ref = sum(json.loads(x)["event"] == "decision" for x in (tmp_path / "ref/agent/log.jsonl").read_text().splitlines())
+    n_ref = sum(
+        json.loads(x)["event"] == "decision" for x in (tmp_path / "ref/agent/log.jsonl").read_text().splitlines()
+    )
     restore = _kill_once(monkeypatch, AirPlanner, "verify_view", lambda self, ctx, *a: len(ctx.trainer.views) == 7)
     with pytest.raises(_Killed):
         run_episode(cfg, tmp_path / "run", **QUIET)
     restore()
-    before = sum(json.loads(x)["event"] == "decision" for x in (tmp_path / "run/agent/log.jsonl").read_text().splitlines())
+    before = sum(
+        json.loads(x)["event"] == "decision" for x in (tmp_path / "run/agent/log.jsonl").read_text().splitlines()
+    )
     calls = count_calls(monkeypatch, RuleReasoner, "decide")
     again = run_episode(cfg, tmp_path / "run", **QUIET)
     assert calls["n"] == n_ref - before  # the decisions made before the kill are replayed, not recomputed

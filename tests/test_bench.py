@@ -12,14 +12,30 @@ from air_embodied.cli import main
 
 def _result(obj, planner, seed, psnr, chamfer):
     return {
-        "object": obj, "planner": planner, "seed": seed, "psnr": psnr, "ssim": 0.9, "lpips": None, "accuracy": chamfer,
-        "completeness": chamfer, "chamfer": chamfer, "fscore": 0.8, "fscore_tau": 0.005, "acr": 1.0, "wall_s": 10.0,
-        "select_s_mean": 0.5, "curve": [{"n_views": 4, "psnr": psnr - 1}, {"n_views": 5, "psnr": psnr}],
+        "object": obj,
+        "planner": planner,
+        "seed": seed,
+        "psnr": psnr,
+        "ssim": 0.9,
+        "lpips": None,
+        "accuracy": chamfer,
+        "completeness": chamfer,
+        "chamfer": chamfer,
+        "fscore": 0.8,
+        "fscore_tau": 0.005,
+        "acr": 1.0,
+        "wall_s": 10.0,
+        "select_s_mean": 0.5,
+        "curve": [{"n_views": 4, "psnr": psnr - 1}, {"n_views": 5, "psnr": psnr}],
     }
 
 
 def test_summary_table_is_mean_and_std_over_seeds(tmp_path):
-    results = [_result("cup", "random", 0, 20.0, 0.002), _result("cup", "random", 1, 22.0, 0.004), _result("cup", "uniform", 0, 25.0, 0.001)]
+    results = [
+        _result("cup", "random", 0, 20.0, 0.002),
+        _result("cup", "random", 1, 22.0, 0.004),
+        _result("cup", "uniform", 0, 25.0, 0.001),
+    ]
     table = summarise(results, tmp_path)
     row = next(line for line in table.splitlines() if line.startswith("| cup | random |"))
     assert "21.00 ± 1.00" in row  # PSNR mean ± population std of 20 and 22
@@ -58,7 +74,6 @@ def test_objects_are_named_unambiguously():
 
 def test_a_finished_episode_of_another_config_is_not_reused(tmp_path):
     import json
-
     from dataclasses import asdict
 
     from air_embodied.bench import EpisodeJob, _one
@@ -67,9 +82,19 @@ def test_a_finished_episode_of_another_config_is_not_reused(tmp_path):
     out = tmp_path / "box" / "uniform" / "seed0"
     out.mkdir(parents=True)
     (out / "metrics.json").write_text(json.dumps({"psnr": 30.0}))
-    (out / "config.json").write_text(json.dumps({"object": "scans/mug/textured.obj", "planner": "uniform", "seed": 0, "views": 20, "profile": "default"}))
+    (out / "config.json").write_text(
+        json.dumps(
+            {"object": "scans/mug/textured.obj", "planner": "uniform", "seed": 0, "views": 20, "profile": "default"}
+        )
+    )
     with pytest.raises(ValueError, match="holds a different episode.*object"):
-        _one(EpisodeJob("box", asdict(EpisodeConfig(object="scans/box/textured.obj", planner="uniform", views=20, profile="default")), str(out)))
+        _one(
+            EpisodeJob(
+                "box",
+                asdict(EpisodeConfig(object="scans/box/textured.obj", planner="uniform", views=20, profile="default")),
+                str(out),
+            )
+        )
 
 
 def test_paired_differences_with_a_bootstrap_interval(tmp_path):

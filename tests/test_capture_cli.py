@@ -14,7 +14,21 @@ from air_embodied.world.camera import backproject
 
 def test_capture_writes_a_dataset_whose_depth_lies_on_the_mesh(tmp_path, capsys):
     out = tmp_path / "cap"
-    rc = main(["capture", "--object", "can", "--views", "4", "--resolution", "128", "--out", str(out), "--pose-error", "exact"])
+    rc = main(
+        [
+            "capture",
+            "--object",
+            "can",
+            "--views",
+            "4",
+            "--resolution",
+            "128",
+            "--out",
+            str(out),
+            "--pose-error",
+            "exact",
+        ]
+    )
     assert rc == 0
     data = json.loads((out / "transforms.json").read_text())
     assert len(data["frames"]) == 4 and data["w"] == 128 and data["depth_unit_scale_factor"] == 0.001
@@ -43,11 +57,32 @@ def test_capture_writes_a_dataset_whose_depth_lies_on_the_mesh(tmp_path, capsys)
     assert np.median(d) < 1.5e-3
     assert np.ptp(np.stack([v["red"], v["green"], v["blue"]], 1), axis=0).max() > 50  # coloured, not blank
     # a second capture into the same folder appends frames (and points)
-    assert main(["capture", "--object", "can", "--views", "3", "--resolution", "128", "--out", str(out), "--pose-error", "exact", "--seed", "1"]) == 0
+    assert (
+        main(
+            [
+                "capture",
+                "--object",
+                "can",
+                "--views",
+                "3",
+                "--resolution",
+                "128",
+                "--out",
+                str(out),
+                "--pose-error",
+                "exact",
+                "--seed",
+                "1",
+            ]
+        )
+        == 0
+    )
     data2 = json.loads((out / "transforms.json").read_text())
     assert len(data2["frames"]) == 7 and data2["frames"][:4] == data["frames"]
     assert len(PlyData.read(str(out / "points3D.ply"))["vertex"].data) == 7 * 500
-    assert main(["capture", "--object", "can", "--views", "2", "--resolution", "64", "--out", str(out)]) == 2  # another size is refused
+    assert (
+        main(["capture", "--object", "can", "--views", "2", "--resolution", "64", "--out", str(out)]) == 2
+    )  # another size is refused
     assert "cannot append 64x64" in capsys.readouterr().err
 
 

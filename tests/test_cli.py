@@ -19,7 +19,18 @@ def test_a_first_run_compiles_the_kernels_first_and_says_so(tmp_path, monkeypatc
     means2d = np.array([[8.0, 8.0]], np.float32)  # float32, as training: the suite compiles that one anyway
     bins = bin_gaussians(means2d, np.array([1.0]), np.array([[3, 3]]), 16, 16, 16)
     f32 = lambda *a: np.array(*a, np.float32)
-    kernel.composite_forward(means2d, f32([[0.5, 0.0, 0.5]]), f32([0.5]), f32([[1.0, 1.0, 1.0]]), bins.offsets, bins.gaussian_ids, 16, 16, bins.tiles_x, bins.tile_size)
+    kernel.composite_forward(
+        means2d,
+        f32([[0.5, 0.0, 0.5]]),
+        f32([0.5]),
+        f32([[1.0, 1.0, 1.0]]),
+        bins.offsets,
+        bins.gaussian_ids,
+        16,
+        16,
+        bins.tiles_x,
+        bins.tile_size,
+    )
     assert not precompile.cache_is_cold()  # compiled, and numba saved it
     cli._compile_first()
     assert calls == [] and capsys.readouterr().out == ""

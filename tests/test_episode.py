@@ -7,19 +7,42 @@ import json
 
 import numpy as np
 import pytest
-import torch
-
-from air_embodied.episode import Episode, EpisodeConfig, run_episode
 from helpers import assert_same_run
 
-KEYS = ("psnr", "ssim", "lpips", "psnr_below", "ssim_below", "psnr_bottom", "n_test_bottom", "accuracy", "completeness", "completeness_bottom", "chamfer", "fscore", "acr", "n_views", "wall_s", "curve",
-        "manipulations", "motion_cost", "registration_error_mm", "registration_error_deg", "failed_views", "stop_reason")
+from air_embodied.episode import Episode, EpisodeConfig, run_episode
+
+KEYS = (
+    "psnr",
+    "ssim",
+    "lpips",
+    "psnr_below",
+    "ssim_below",
+    "psnr_bottom",
+    "n_test_bottom",
+    "accuracy",
+    "completeness",
+    "completeness_bottom",
+    "chamfer",
+    "fscore",
+    "acr",
+    "n_views",
+    "wall_s",
+    "curve",
+    "manipulations",
+    "motion_cost",
+    "registration_error_mm",
+    "registration_error_deg",
+    "failed_views",
+    "stop_reason",
+)
 QUIET = dict(progress=False, log=lambda *a: None)
 
 
 @pytest.mark.parametrize("planner", ["random", "uniform", "uncertainty", "fisherrf"])
 def test_smoke_episode_beats_the_initial_views(tmp_path, planner):
-    m = run_episode(EpisodeConfig(object="tall_box", planner=planner, views=8, profile="smoke"), tmp_path / planner, **QUIET)
+    m = run_episode(
+        EpisodeConfig(object="tall_box", planner=planner, views=8, profile="smoke"), tmp_path / planner, **QUIET
+    )
     for k in KEYS:
         assert k in m
     assert m["n_views"] == 8 and m["stop_reason"] is None
@@ -30,7 +53,16 @@ def test_smoke_episode_beats_the_initial_views(tmp_path, planner):
     assert 0 < m["chamfer"] < 0.005 and 0.5 < m["fscore"] <= 1
     assert m["manipulations"] == [] and m["registration_error_mm"] is None
     out = tmp_path / planner
-    for f in ("metrics.json", "gaussians.ply", "curve.png", "renders.png", "capture/transforms.json", "capture/object.json", "steps.jsonl", "estimates.jsonl"):
+    for f in (
+        "metrics.json",
+        "gaussians.ply",
+        "curve.png",
+        "renders.png",
+        "capture/transforms.json",
+        "capture/object.json",
+        "steps.jsonl",
+        "estimates.jsonl",
+    ):
         assert (out / f).exists(), f
     frames = json.loads((out / "capture/transforms.json").read_text())["frames"]
     assert len(frames) == 8
@@ -42,8 +74,12 @@ def test_smoke_episode_beats_the_initial_views(tmp_path, planner):
 
 def test_initial_views_chamfer_is_worse_than_a_full_episode(tmp_path):
     """The episode's geometry figure is sensitive to the added views (not just the start)."""
-    short = run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=5, profile="smoke"), tmp_path / "short", **QUIET)
-    full = run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=10, profile="smoke"), tmp_path / "full", **QUIET)
+    short = run_episode(
+        EpisodeConfig(object="tall_box", planner="uniform", views=5, profile="smoke"), tmp_path / "short", **QUIET
+    )
+    full = run_episode(
+        EpisodeConfig(object="tall_box", planner="uniform", views=10, profile="smoke"), tmp_path / "full", **QUIET
+    )
     assert full["completeness"] < short["completeness"] and full["psnr"] > short["psnr"]
 
 
@@ -91,7 +127,12 @@ def test_killed_run_resumes_to_the_same_final_state(tmp_path, monkeypatch, kill_
     elif kill_in == "window":  # the capture is journaled, its frame not yet in the dataset
         restore = _kill_once(monkeypatch, DatasetWriter, "add", lambda self, *a: len(self) == 5)
     else:  # after 2 of the initial views
-        restore = _kill_once(monkeypatch, SimWorld, "move_camera", lambda self, *a: len(list((tmp_path / "run" / "journal").glob("*capture*"))) == 2)
+        restore = _kill_once(
+            monkeypatch,
+            SimWorld,
+            "move_camera",
+            lambda self, *a: len(list((tmp_path / "run" / "journal").glob("*capture*"))) == 2,
+        )
     with pytest.raises(_Killed):
         run_episode(cfg, tmp_path / "run", **QUIET)
     restore()
@@ -125,7 +166,12 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
 
     try:
         lines = []
-        m = run_episode(EpisodeConfig(object="tall_box", planner="_test_unreachable", views=6, profile="smoke"), tmp_path, progress=False, log=lines.append)
+        m = run_episode(
+            EpisodeConfig(object="tall_box", planner="_test_unreachable", views=6, profile="smoke"),
+            tmp_path,
+            progress=False,
+            log=lines.append,
+        )
     finally:
         REGISTRY.pop("_test_unreachable")
     assert m["n_views"] == 4  # the initial views only: no failed view was counted
@@ -180,7 +226,9 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner)
     rejected = [r for s in steps for r in s.get("rejected", [])]
     assert m["rejected_picks"] == len(rejected) and all(r["failure"] == "collision" for r in rejected)
     assert sum(r["detail"].endswith("(test)") for r in rejected) == 3
-    assert all((r["candidate"] is None) == (planner == "air") for r in rejected)  # the agent's views are free-space ones
+    assert all(
+        (r["candidate"] is None) == (planner == "air") for r in rejected
+    )  # the agent's views are free-space ones
     if planner == "air":  # a turned-down view changes nothing the map is built from: it is not built again
         decisions = [json.loads(line) for line in (tmp_path / "agent" / "log.jsonl").read_text().splitlines()]
         built = [d["n_views"] for d in decisions if d["event"] == "decision" and not d["map_reused"]]

@@ -45,7 +45,22 @@ def _brute_force(g: Gaussians, vm: np.ndarray, activated: bool) -> dict[str, tor
         p = dict(zip(names, xs))
         s = p["scales"] if activated else torch.exp(p["scales"])
         o = p["opacities"] if activated else torch.sigmoid(p["opacities"])
-        out = rasterization(p["means"], p["quats"], s, o, torch.cat([p["sh0"], p["shN"]], 1), vm_t, K_t, W, H, sh_degree=1, backgrounds=torch.tensor([BG], dtype=torch.float64), render_depth=False, render_normals=False, backend="torch")
+        out = rasterization(
+            p["means"],
+            p["quats"],
+            s,
+            o,
+            torch.cat([p["sh0"], p["shN"]], 1),
+            vm_t,
+            K_t,
+            W,
+            H,
+            sh_degree=1,
+            backgrounds=torch.tensor([BG], dtype=torch.float64),
+            render_depth=False,
+            render_normals=False,
+            backend="torch",
+        )
         return out.colors.sum(-1).reshape(-1)  # [H*W]: channels summed, as FisherRF
 
     J = torch.autograd.functional.jacobian(image, tuple(base[k] for k in names))
@@ -69,7 +84,9 @@ def test_exact_diagonal_equals_brute_force_jtj(view):
 def test_fisherrf_activation_multiplies_the_activated_square_once(view):
     g = _scene(seed=1)
     act = _brute_force(g, view, activated=True)
-    got = fisher_diagonal(g, view, K, W, H, params=("scales", "opacities"), background=BG, method="exact", activation="fisherrf")
+    got = fisher_diagonal(
+        g, view, K, W, H, params=("scales", "opacities"), background=BG, method="exact", activation="fisherrf"
+    )
     s = torch.exp(g.scales)
     o = torch.sigmoid(g.opacities)
     torch.testing.assert_close(got["scales"], act["scales"] * s, rtol=1e-10, atol=1e-14)
@@ -80,7 +97,9 @@ def test_hutchinson_estimates_the_same_diagonal(view):
     g = _scene(seed=2)
     exact = fisher_diagonal(g, view, K, W, H, params=("means", "sh0"), background=BG, method="exact")
     gen = torch.Generator().manual_seed(0)
-    est = fisher_diagonal(g, view, K, W, H, params=("means", "sh0"), background=BG, method="hutchinson", n_samples=4000, generator=gen)
+    est = fisher_diagonal(
+        g, view, K, W, H, params=("means", "sh0"), background=BG, method="hutchinson", n_samples=4000, generator=gen
+    )
     for k in ("means", "sh0"):
         big = exact[k] > 0.05 * exact[k].max()
         rel = (est[k][big] - exact[k][big]).abs() / exact[k][big]

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import intrinsics, look_at, random_gaussians
 
 from air_embodied.splat import gsplat_available, rasterization
-from helpers import intrinsics, look_at, random_gaussians
 
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not gsplat_available(), reason="needs an NVIDIA GPU and gsplat")]
 
@@ -29,10 +29,23 @@ def test_gsplat_matches_cpu_backend_outputs_and_gradients(case):
     res = {}
     for backend, dev in (("cpu", "cpu"), ("gsplat", "cuda")):
         leaves = [p.clone().to(dev).requires_grad_() for p in params] + [feats.clone().to(dev).requires_grad_()]
-        out = rasterization(*leaves[:5], vm.to(dev), Ks.to(dev), W, H, sh_degree=sh_degree, features=leaves[5], backgrounds=bg.to(dev), backend=backend)
+        out = rasterization(
+            *leaves[:5],
+            vm.to(dev),
+            Ks.to(dev),
+            W,
+            H,
+            sh_degree=sh_degree,
+            features=leaves[5],
+            backgrounds=bg.to(dev),
+            backend=backend,
+        )
         loss = out.colors.square().sum() + out.depths.sum() + out.normals.sum() + out.features.sum() + out.alphas.sum()
         grads = torch.autograd.grad(loss, leaves)
-        res[backend] = ([t.detach().cpu() for t in (out.colors, out.alphas, out.depths, out.normals, out.features)], [g.cpu() for g in grads])
+        res[backend] = (
+            [t.detach().cpu() for t in (out.colors, out.alphas, out.depths, out.normals, out.features)],
+            [g.cpu() for g in grads],
+        )
     for a, b in zip(res["cpu"][0], res["gsplat"][0]):
         torch.testing.assert_close(a, b, rtol=1e-3, atol=2e-3)
     for a, b in zip(res["cpu"][1], res["gsplat"][1]):
@@ -45,7 +58,14 @@ def test_hutchinson_on_gsplat_estimates_the_cpu_exact_fisher_diagonal():
     from air_embodied.splat.sh import rgb_to_sh0
 
     means, quats, scales, opac, colors = random_gaussians(300, seed=2, dtype=torch.float32)
-    g = Gaussians(means=means, quats=quats, scales=torch.log(scales), opacities=torch.logit(opac.clamp(1e-3, 1 - 1e-3)), sh0=rgb_to_sh0(colors)[:, None, :], shN=torch.zeros(300, 0, 3))
+    g = Gaussians(
+        means=means,
+        quats=quats,
+        scales=torch.log(scales),
+        opacities=torch.logit(opac.clamp(1e-3, 1 - 1e-3)),
+        sh0=rgb_to_sh0(colors)[:, None, :],
+        shN=torch.zeros(300, 0, 3),
+    )
     vm = torch.linalg.inv(look_at((0, -1.2, 0.4), dtype=torch.float32))
     K = intrinsics(W, H, 60, dtype=torch.float32)
     exact = fisher_diagonal(g, vm, K, W, H, params=("means", "sh0"), method="exact")

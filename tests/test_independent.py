@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import intrinsics, look_at, random_gaussians
 
 from air_embodied.splat.losses import ssim
 from air_embodied.splat.projection import project, quat_to_rotmat
 from air_embodied.splat.sh import eval_sh
-from helpers import intrinsics, look_at, random_gaussians
 
 
 def _real_sh_3dgs(l: int, m: int, d: np.ndarray) -> np.ndarray:
@@ -69,14 +69,18 @@ def test_compiled_sh_gradients_against_autograd_and_finite_differences_of_scipy(
             torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=f"degree {degree}")
         if degree == 3:
             g_dirs = got[1][2].numpy()
-    basis = lambda v: np.stack([_real_sh_3dgs(l, m, v / np.linalg.norm(v)[None])[0] for l in range(4) for m in range(-l, l + 1)])
+    basis = lambda v: np.stack(
+        [_real_sh_3dgs(l, m, v / np.linalg.norm(v)[None])[0] for l in range(4) for m in range(-l, l + 1)]
+    )
     colour = lambda i, v: float(basis(v) @ c[i].numpy() @ w[i].numpy())
     eps = 1e-6
     for i, j in ((3, 0), (7, 1), (12, 2), (25, 0), (29, 2)):
         vp, vm = d[i].numpy().copy(), d[i].numpy().copy()
         vp[j] += eps
         vm[j] -= eps
-        assert g_dirs[i, j] == pytest.approx((colour(i, vp[None]) - colour(i, vm[None])) / (2 * eps), rel=1e-5, abs=1e-8)
+        assert g_dirs[i, j] == pytest.approx(
+            (colour(i, vp[None]) - colour(i, vm[None])) / (2 * eps), rel=1e-5, abs=1e-8
+        )
     assert np.abs(g_dirs).max() > 0.1  # the direction matters at degree 3
 
 

@@ -23,10 +23,11 @@ def _situation():
 
 
 def _toolbox():
+    from test_agent import _estimate
+
     from air_embodied.agent.mapping import MapState, Region, region_directions
     from air_embodied.agent.tools import Toolbox
     from air_embodied.agent.voxelmap import VoxelMap
-    from test_agent import _estimate
 
     est = _estimate("tall_box")
     names, dirs = region_directions()
@@ -34,7 +35,17 @@ def _toolbox():
     vm = VoxelMap.around(est.center, 0.4, 0.05)
     vm.attrs["omega"] = np.full(vm.shape, 0.5, np.float32)
     vm.attrs["observable"] = np.ones(vm.shape, np.float32)
-    st = MapState(vm, est.center, 0.1, np.zeros((1, 3)), np.eye(4)[None], np.array([0.5]), np.array([True]), regions, np.array([0, 0, -1.0]))
+    st = MapState(
+        vm,
+        est.center,
+        0.1,
+        np.zeros((1, 3)),
+        np.eye(4)[None],
+        np.array([0.5]),
+        np.array([True]),
+        regions,
+        np.array([0, 0, -1.0]),
+    )
     return Toolbox(st, est, est, None)
 
 
@@ -53,7 +64,9 @@ def test_a_real_reply_is_validated_or_falls_back_with_a_reason(llm_server):
 
 @pytest.mark.llm
 def test_a_tool_call_round_trip(llm_server):
-    r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server, max_tokens=200, require_tool_first=True, max_tool_calls=1))
+    r = OpenAIReasoner(
+        LLMConfig(model="smollm2", base_url=llm_server, max_tokens=200, require_tool_first=True, max_tool_calls=1)
+    )
     tb = _toolbox()
     r.decide(_situation(), tools=tb)
     calls = [e for e in r.transcript if e["event"] == "tool_call"]
@@ -86,12 +99,18 @@ def test_an_air_episode_on_the_server_completes_and_replays_bit_for_bit(llm_serv
     from air_embodied.episode import EpisodeConfig, run_episode
 
     cfg = dict(object="tall_box", planner="air", views=7, profile="smoke", seed=1)
-    m = run_episode(EpisodeConfig(**cfg, reasoner="openai", llm={"model": "smollm2", "base_url": llm_server, "max_tokens": 300}), tmp_path / "llm", **QUIET)
+    m = run_episode(
+        EpisodeConfig(**cfg, reasoner="openai", llm={"model": "smollm2", "base_url": llm_server, "max_tokens": 300}),
+        tmp_path / "llm",
+        **QUIET,
+    )
     assert m["n_views"] <= 7
     log = [json.loads(x) for x in (tmp_path / "llm/agent/log.jsonl").read_text().splitlines()]
     dec = [r for r in log if r["event"] == "decision"]
     assert dec and all(r["llm"] and r["llm"][-1]["event"] in ("validated", "fallback") for r in dec)
-    again = run_episode(EpisodeConfig(**cfg, reasoner="replay", llm={"replay": str(tmp_path / "llm")}), tmp_path / "replay", **QUIET)
+    again = run_episode(
+        EpisodeConfig(**cfg, reasoner="replay", llm={"replay": str(tmp_path / "llm")}), tmp_path / "replay", **QUIET
+    )
     assert_same_run(m, again, tmp_path / "llm", tmp_path / "replay")
 
 
@@ -131,11 +150,16 @@ def test_an_image_reaches_the_vision_model(vlm_server):
     c = OpenAI(base_url=vlm_server, api_key="none")
 
     def ask(content):
-        r = c.chat.completions.create(model="tiny-vlm", max_tokens=8, temperature=0, seed=0, messages=[{"role": "user", "content": content}])
+        r = c.chat.completions.create(
+            model="tiny-vlm", max_tokens=8, temperature=0, seed=0, messages=[{"role": "user", "content": content}]
+        )
         return r.choices[0].message.content, r.usage.prompt_tokens
 
     text, n_text = ask("describe the object")
-    replies = [ask([{"type": "text", "text": "describe the object"}, {"type": "image_url", "image_url": {"url": _png_url(s)}}]) for s in (0, 1, 2, 0)]
+    replies = [
+        ask([{"type": "text", "text": "describe the object"}, {"type": "image_url", "image_url": {"url": _png_url(s)}}])
+        for s in (0, 1, 2, 0)
+    ]
     assert all(n > n_text for _, n in replies)  # the image's tokens are in the prompt
     assert len({r for r, _ in replies[:3]}) > 1  # different images, different replies
     assert replies[3][0] == replies[0][0]
@@ -150,8 +174,14 @@ def test_the_reasoner_sends_images_and_validates_the_reply(vlm_server):
     first = r.transcript[0]
     assert first["event"] == "request"
     parts = first["messages"][-1]["content"]
-    assert [p["type"] for p in parts] == ["text", "image_url", "image_url"] and all("sha256" in p for p in parts[1:])  # logged by hash, not by pixels
-    assert not any(e["event"] == "fallback" and "endpoint failed" in e["reason"] for e in r.transcript)  # the server took the images
+    assert [p["type"] for p in parts] == ["text", "image_url", "image_url"] and all(
+        "sha256" in p for p in parts[1:]
+    )  # logged by hash, not by pixels
+    assert not any(
+        e["event"] == "fallback" and "endpoint failed" in e["reason"] for e in r.transcript
+    )  # the server took the images
     assert r.transcript[-1]["event"] in ("validated", "fallback")
-    if r.transcript[-1]["event"] == "fallback":  # noise from random weights: refused with the validation error as the reason
+    if (
+        r.transcript[-1]["event"] == "fallback"
+    ):  # noise from random weights: refused with the validation error as the reason
         assert "invalid replies" in r.transcript[-1]["reason"]

@@ -8,11 +8,11 @@ import json
 
 import numpy as np
 import pytest
+from test_episode import QUIET, _kill_once, _Killed, assert_same_run, count_calls
 
 from air_embodied.episode import EpisodeConfig, run_episode
 from air_embodied.episode import reperception as rp
 from air_embodied.world import SimWorld
-from test_episode import QUIET, _Killed, _kill_once, assert_same_run, count_calls
 
 KNOCK = EpisodeConfig(object="tall_box", planner="uniform-knock", views=16, profile="smoke", seed=3)
 
@@ -31,17 +31,25 @@ def test_knock_over_topples_registers_and_reveals_the_bottom(knock_runs):
     [mv] = m["manipulations"]
     assert mv["kind"] == "knock_over" and mv["outcome"] == "toppled"
     assert mv["true_tilt_deg"] > 60 and mv["tilt_deg"] > 60
-    assert m["registration_error_mm"] <= 3.0 and m["registration_error_deg"] <= 2.0, (m["registration_error_mm"], m["registration_error_deg"])
+    assert m["registration_error_mm"] <= 3.0 and m["registration_error_deg"] <= 2.0, (
+        m["registration_error_mm"],
+        m["registration_error_deg"],
+    )
     # the newly exposed face is learned and scored
     assert m["psnr_below"] > base["psnr_below"], (m["psnr_below"], base["psnr_below"])
-    assert m["completeness_bottom"] < 0.7 * base["completeness_bottom"], (m["completeness_bottom"], base["completeness_bottom"])
+    assert m["completeness_bottom"] < 0.7 * base["completeness_bottom"], (
+        m["completeness_bottom"],
+        base["completeness_bottom"],
+    )
     assert base["manipulations"] == []
     steps = [json.loads(line) for line in (d / "knock/steps.jsonl").read_text().splitlines()]
     manip = [s for s in steps if s.get("kind") == "manipulation"]
     assert len(manip) == 1 and manip[0]["cost"]["tool_m"] > 0.1 and manip[0]["settled"]
     assert [s["kind"] for s in steps].count("reperception") == KNOCK.reperception_views
     assert manip[0]["cost"]["time_s"] > 1.0 and manip[0]["settle_s"] > 0  # the push and the settling take robot time
-    assert abs(sum(s["cost"]["time_s"] for s in steps if "cost" in s) - m["motion_cost"]["time_s"]) < 1e-6  # every motion counted
+    assert (
+        abs(sum(s["cost"]["time_s"] for s in steps if "cost" in s) - m["motion_cost"]["time_s"]) < 1e-6
+    )  # every motion counted
     est = [json.loads(line) for line in (d / "knock/estimates.jsonl").read_text().splitlines()]
     assert [e["kind"] for e in est] == ["initial", "registration"]
     assert not np.allclose(est[1]["T_world_object"], np.eye(4), atol=0.01)
@@ -109,13 +117,20 @@ def test_frames_after_the_knock_are_stored_in_the_object_frame(knock_runs):
         _, dist, _ = trimesh.proximity.closest_point(mesh, pts[:: max(1, len(pts) // 200)])
         assert np.median(dist) < 0.003, (rec["extra"]["kind"], np.median(dist))
     after = [fr for fr, rec in zip(frames, data["frames"]) if rec["extra"]["kind"] == "reperception"]
-    world = np.asarray(data["frames"][kinds.index("reperception")]["world_transform_matrix"]) @ np.diag([1.0, -1, -1, 1])
+    world = np.asarray(data["frames"][kinds.index("reperception")]["world_transform_matrix"]) @ np.diag(
+        [1.0, -1, -1, 1]
+    )
     assert not np.allclose(world, after[0].c2w, atol=0.01)  # the object moved: the frames differ
 
 
 def test_squat_object_is_not_knocked_over_and_the_log_says_why(tmp_path):
     lines = []
-    m = run_episode(EpisodeConfig(object="block", planner="uniform-knock", views=8, profile="smoke"), tmp_path, progress=False, log=lines.append)
+    m = run_episode(
+        EpisodeConfig(object="block", planner="uniform-knock", views=8, profile="smoke"),
+        tmp_path,
+        progress=False,
+        log=lines.append,
+    )
     assert m["manipulations"] == [] and m["n_views"] == 8
     assert any("squat" in line for line in lines), lines
     steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
@@ -187,9 +202,13 @@ def test_planners_and_episode_never_read_ground_truth(tmp_path, monkeypatch, pla
     from air_embodied.world import CameraConfig, WorldConfig
     from air_embodied.world.objects import TexturedMesh
 
-    cfg = EpisodeConfig(object="tall_box", planner=planner, views=10 if planner == "uniform-knock" else 7, profile="smoke", seed=1)
+    cfg = EpisodeConfig(
+        object="tall_box", planner=planner, views=10 if planner == "uniform-knock" else 7, profile="smoke", seed=1
+    )
     honest = run_episode(cfg, tmp_path / "honest", **QUIET)
-    monkeypatch.setattr(TexturedMesh, "extents", property(lambda self: 2.0 * (self.vertices.max(0) - self.vertices.min(0))))
+    monkeypatch.setattr(
+        TexturedMesh, "extents", property(lambda self: 2.0 * (self.vertices.max(0) - self.vertices.min(0)))
+    )
     ep = Episode(cfg, tmp_path / "lying", world=_LyingWorld(WorldConfig(camera=CameraConfig(64, 64))), **QUIET)
     lied = ep.run()
     ep.world.close()

@@ -48,7 +48,19 @@ def _sphere_depth(c2w, K, W, H, r):
 
 def test_tsdf_fusion_recovers_a_sphere():
     K = np.array([[80.0, 0, 40], [0, 80, 40], [0, 0, 1]])
-    poses = [look_at(0.3 * np.array(p) / np.linalg.norm(p), [0, 0, 0]) for p in [(1, 0, 0.2), (-1, 0, 0.3), (0, 1, -0.2), (0, -1, 0.1), (0.1, 0.2, 1), (0.2, -0.1, -1), (1, 1, 0), (-1, -1, 0.5)]]
+    poses = [
+        look_at(0.3 * np.array(p) / np.linalg.norm(p), [0, 0, 0])
+        for p in [
+            (1, 0, 0.2),
+            (-1, 0, 0.3),
+            (0, 1, -0.2),
+            (0, -1, 0.1),
+            (0.1, 0.2, 1),
+            (0.2, -0.1, -1),
+            (1, 1, 0),
+            (-1, -1, 0.5),
+        ]
+    ]
     depths = [_sphere_depth(c, K, 80, 80, 0.05) for c in poses]
     tsdf, w, origin = tsdf_fusion(depths, poses, K, np.zeros(3), 0.08, 0.002)
     mesh = tsdf_mesh(tsdf, w, origin, 0.002)
@@ -64,7 +76,9 @@ def test_tsdf_fusion_matches_a_voxel_by_voxel_definition():
     running average of clip((d - z) / trunc, -1, 1) over the views whose pixel has depth
     and where the voxel is not more than trunc behind the surface."""
     K = np.array([[40.0, 0, 20], [0, 40, 20], [0, 0, 1]])
-    poses = [look_at(0.3 * np.array(p) / np.linalg.norm(p), [0, 0, 0]) for p in [(1, 0, 0.2), (0, 1, -0.2), (0.1, 0.2, 1)]]
+    poses = [
+        look_at(0.3 * np.array(p) / np.linalg.norm(p), [0, 0, 0]) for p in [(1, 0, 0.2), (0, 1, -0.2), (0.1, 0.2, 1)]
+    ]
     depths = [_sphere_depth(c, K, 40, 40, 0.05) for c in poses]
     depths[1][:, :10] = 0.0  # a strip without data
     tsdf, w, origin = tsdf_fusion(depths, poses, K, np.zeros(3), 0.07, 0.01)
@@ -89,4 +103,6 @@ def test_tsdf_fusion_matches_a_voxel_by_voxel_definition():
 def test_acr_on_a_synthetic_curve():
     assert average_contribution_rate([20.0, 22.0, 22.0, 23.1]) == pytest.approx((10.0 + 0.0 + 5.0) / 3)
     assert average_contribution_rate([20.0]) == 0.0
-    assert math.isnan(average_contribution_rate([20.0, float("inf"), 22.0]))  # not a finite-looking number from a broken curve
+    assert math.isnan(
+        average_contribution_rate([20.0, float("inf"), 22.0])
+    )  # not a finite-looking number from a broken curve

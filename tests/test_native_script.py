@@ -15,9 +15,17 @@ CXX = os.environ.get("CXX", "g++")
 ROOT = Path(__file__).parents[1]
 
 
-@pytest.mark.skipif(shutil.which(CXX) is None, reason=f"benchmarks/native.py needs a C++ compiler ({CXX} is not on PATH)")
+@pytest.mark.skipif(
+    shutil.which(CXX) is None, reason=f"benchmarks/native.py needs a C++ compiler ({CXX} is not on PATH)"
+)
 def test_the_cpp_port_gives_the_numba_kernels_outputs():
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "native.py"), "--scene", "sphere", "--rounds", "0", "--cxx", CXX], capture_output=True, text=True, env=env, timeout=600)
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "native.py"), "--scene", "sphere", "--rounds", "0", "--cxx", CXX],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "forward the same bits" in done.stdout, done.stdout

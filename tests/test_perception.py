@@ -24,7 +24,12 @@ def test_estimate_after_the_initial_views_is_within_5mm(tmp_path, obj):
         if not REAL.is_dir():
             pytest.skip(f"the scanned development objects are not at {REAL.parent}")
         obj = str(REAL)
-    ep = Episode(EpisodeConfig(object=obj, planner="uniform", views=6, profile="smoke"), tmp_path, progress=False, log=lambda *a: None)
+    ep = Episode(
+        EpisodeConfig(object=obj, planner="uniform", views=6, profile="smoke"),
+        tmp_path,
+        progress=False,
+        log=lambda *a: None,
+    )
     ep.initial_views()
     lo, hi = ep.world.object_mesh_world().bounds  # ground truth (test only)
     est = ep.estimate
@@ -78,7 +83,11 @@ def test_the_hypotheses_start_every_lying_roll_within_15_degrees():
     rng = np.random.default_rng(0)
     for _ in range(200):
         az = 2 * math.pi * rng.integers(8) / 8  # the fall's azimuth ICP corrects (the axis is geometry)
-        motion = axis_angle((0, 0, 1), az) @ axis_angle((0, 1, 0), math.pi / 2) @ axis_angle((0, 0, 1), rng.uniform(0, 2 * math.pi))
+        motion = (
+            axis_angle((0, 0, 1), az)
+            @ axis_angle((0, 1, 0), math.pi / 2)
+            @ axis_angle((0, 0, 1), rng.uniform(0, 2 * math.pi))
+        )
         assert min(angle(R, motion.T) for R in H) <= 15.0 + 1e-6  # registration rotations are the motions' inverses
 
 
@@ -133,7 +142,13 @@ def test_estimate_boxes_of_a_rotated_box():
     long_axis = est.obb_pose[:3, 0]
     assert abs(abs(long_axis @ R[:, 0]) - 1) < 1e-3
     assert est.footprint[0] >= est.footprint[1]
-    m = mask_in_view(est.points, np.array([[60.0, 0, 32], [0, 60, 32], [0, 0, 1]]), make_pose(axis_angle((1, 0, 0), math.pi), (0.4, 0.1, 0.5)), 64, 64)
+    m = mask_in_view(
+        est.points,
+        np.array([[60.0, 0, 32], [0, 60, 32], [0, 0, 1]]),
+        make_pose(axis_angle((1, 0, 0), math.pi), (0.4, 0.1, 0.5)),
+        64,
+        64,
+    )
     assert 0 < m.sum() < 64 * 64
 
 

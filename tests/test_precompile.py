@@ -58,7 +58,8 @@ precompile.run_parts([p.name for p in precompile.PARTS])
 before = signatures()
 from air_embodied.episode import EpisodeConfig, run_episode
 for planner in ("fisherrf", "uniform-knock"):
-    run_episode(EpisodeConfig(object="tall_box", planner=planner, views=6, seed=0, profile="smoke"), sys.argv[1] + "/" + planner, progress=False, log=lambda *a: None)
+    cfg = EpisodeConfig(object="tall_box", planner=planner, views=6, seed=0, profile="smoke")
+    run_episode(cfg, sys.argv[1] + "/" + planner, progress=False, log=lambda *a: None)
 after = signatures()
 new = {k: sorted(v - before.get(k, set())) for k, v in after.items() if v - before.get(k, set())}
 print(json.dumps({"compiled_before": sum(bool(v) for v in before.values()), "new": new}))
@@ -70,7 +71,9 @@ def test_episodes_after_precompile_compile_no_kernel_of_their_own(tmp_path):
     manipulation episode use is one that precompile's parts compiled: after the parts, in
     a fresh process, two smoke episodes add no signature to any dispatcher. (Were one
     missing, a first run would compile it in the middle of the episode, on one core.)"""
-    r = subprocess.run([sys.executable, "-c", _EPISODES_AFTER_PRECOMPILE, str(tmp_path)], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-c", _EPISODES_AFTER_PRECOMPILE, str(tmp_path)], capture_output=True, text=True, timeout=600
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["compiled_before"] >= 15  # the parts reached the top-level kernels

@@ -6,9 +6,9 @@ import math
 
 import pytest
 import torch
+from helpers import intrinsics, look_at, random_gaussians
 
 from air_embodied.splat import rasterization
-from helpers import intrinsics, look_at, random_gaussians
 
 W, H = 40, 32
 
@@ -22,7 +22,9 @@ def _cams(n=2, dtype=torch.float64):
 
 def _render(backend, params, viewmats, Ks, features=None, bg=None):
     means, quats, scales, opac, colors = params
-    return rasterization(means, quats, scales, opac, colors, viewmats, Ks, W, H, backend=backend, features=features, backgrounds=bg)
+    return rasterization(
+        means, quats, scales, opac, colors, viewmats, Ks, W, H, backend=backend, features=features, backgrounds=bg
+    )
 
 
 def _loss(out, weights):
@@ -35,8 +37,15 @@ def test_single_gaussian_matches_analytic_value():
     means = torch.tensor([[0.03, -0.02, z]])
     sx, sy = 0.1, 0.05
     out = rasterization(
-        means, torch.tensor([[1.0, 0, 0, 0]]), torch.tensor([[sx, sy, 0.01]]), torch.tensor([0.8]),
-        torch.tensor([[1.0, 0.5, 0.2]]), torch.eye(4)[None], torch.tensor([[[f, 0, 32], [0, f, 32], [0, 0, 1]]]), 64, 64,
+        means,
+        torch.tensor([[1.0, 0, 0, 0]]),
+        torch.tensor([[sx, sy, 0.01]]),
+        torch.tensor([0.8]),
+        torch.tensor([[1.0, 0.5, 0.2]]),
+        torch.eye(4)[None],
+        torch.tensor([[[f, 0, 32], [0, f, 32], [0, 0, 1]]]),
+        64,
+        64,
         backend="cpu",
     )
     mu = (f * 0.03 / z + 32, f * -0.02 / z + 32)
@@ -62,9 +71,17 @@ def test_alpha_is_clamped_at_0999_as_gsplat_does():
     """A nearly opaque Gaussian at a pixel centre: alpha = min(0.999, o), on both CPU paths."""
     for backend in ("cpu", "torch"):
         out = rasterization(
-            torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64), torch.tensor([[0.2, 0.2, 0.01]], dtype=torch.float64),
-            torch.tensor([0.9999], dtype=torch.float64), torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64), torch.eye(4, dtype=torch.float64)[None],
-            torch.tensor([[[50.0, 0, 16.5], [0, 50.0, 16.5], [0, 0, 1]]], dtype=torch.float64), 32, 32, backend=backend, backgrounds=torch.ones(1, 3, dtype=torch.float64),
+            torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64),
+            torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64),
+            torch.tensor([[0.2, 0.2, 0.01]], dtype=torch.float64),
+            torch.tensor([0.9999], dtype=torch.float64),
+            torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64),
+            torch.eye(4, dtype=torch.float64)[None],
+            torch.tensor([[[50.0, 0, 16.5], [0, 50.0, 16.5], [0, 0, 1]]], dtype=torch.float64),
+            32,
+            32,
+            backend=backend,
+            backgrounds=torch.ones(1, 3, dtype=torch.float64),
         )
         a = out.alphas[0, 16, 16, 0].item()  # the Gaussian sits on the centre (16.5, 16.5): sigma = 0
         assert a == pytest.approx(0.999, abs=1e-6), backend
@@ -74,7 +91,9 @@ def test_alpha_is_clamped_at_0999_as_gsplat_does():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_kernel_matches_reference_outputs_and_gradients(dtype):
     params = [p.requires_grad_() for p in random_gaussians(60, seed=1, dtype=dtype)]
-    feats = torch.rand(60, 5, generator=torch.Generator().manual_seed(0), dtype=dtype).requires_grad_()  # seeded: unseeded, 1 draw in 12 put a float32 gradient past the tolerance
+    feats = torch.rand(
+        60, 5, generator=torch.Generator().manual_seed(0), dtype=dtype
+    ).requires_grad_()  # seeded: unseeded, 1 draw in 12 put a float32 gradient past the tolerance
     viewmats, Ks = _cams(2, dtype)
     bg = torch.tensor([[0.2, 0.3, 0.4], [1.0, 1.0, 1.0]], dtype=dtype)
     g = torch.Generator().manual_seed(3)
@@ -159,18 +178,30 @@ def test_bad_gaussians_are_ignored_not_crashing():
     bad_means = torch.cat([means, torch.tensor([[float("nan"), 0, 0], [0, 0, float("inf")]], dtype=torch.float64)])
     extra = lambda t, fill: torch.cat([t, fill.expand(2, *t.shape[1:]).to(t.dtype)])
     bad = rasterization(
-        bad_means, extra(quats, torch.tensor([1.0, 0, 0, 0])), extra(scales, torch.tensor([0.1, 0.1, 0.1])),
-        extra(opac, torch.tensor(0.9)), extra(colors, torch.tensor([1.0, 1.0, 1.0])), viewmats, Ks, W, H, backend="cpu",
+        bad_means,
+        extra(quats, torch.tensor([1.0, 0, 0, 0])),
+        extra(scales, torch.tensor([0.1, 0.1, 0.1])),
+        extra(opac, torch.tensor(0.9)),
+        extra(colors, torch.tensor([1.0, 1.0, 1.0])),
+        viewmats,
+        Ks,
+        W,
+        H,
+        backend="cpu",
     )
     assert torch.equal(clean.colors, bad.colors)
     # Zero quaternion and NaN colour, too
-    q0 = quats.clone(); q0[0] = 0
-    c0 = colors.clone(); c0[1, 0] = float("nan")
+    q0 = quats.clone()
+    q0[0] = 0
+    c0 = colors.clone()
+    c0[1, 0] = float("nan")
     out = rasterization(means, q0, scales, opac, c0, viewmats, Ks, W, H, backend="cpu")
     assert torch.isfinite(out.colors).all()
     # ... and they are dropped: the render is the one without them, exactly
     keep = torch.arange(len(means)) >= 2
-    ref = rasterization(means[keep], quats[keep], scales[keep], opac[keep], colors[keep], viewmats, Ks, W, H, backend="cpu")
+    ref = rasterization(
+        means[keep], quats[keep], scales[keep], opac[keep], colors[keep], viewmats, Ks, W, H, backend="cpu"
+    )
     assert torch.equal(out.colors, ref.colors) and torch.equal(out.alphas, ref.alphas)
 
 
@@ -180,11 +211,35 @@ def test_behind_camera_and_empty_render_background():
     # all Gaussians behind the first camera: mirror the eye through the origin target
     c2w = torch.linalg.inv(viewmats[0])
     means = c2w[:3, 3] * 1.5 + torch.randn(10, 3, dtype=torch.float64) * 0.01  # behind the eye, looking away
-    out = rasterization(means, torch.randn(10, 4, dtype=torch.float64), torch.full((10, 3), 0.05, dtype=torch.float64), torch.full((10,), 0.9, dtype=torch.float64), torch.rand(10, 3, dtype=torch.float64), viewmats, Ks, W, H, backend="cpu", backgrounds=bg)
+    out = rasterization(
+        means,
+        torch.randn(10, 4, dtype=torch.float64),
+        torch.full((10, 3), 0.05, dtype=torch.float64),
+        torch.full((10,), 0.9, dtype=torch.float64),
+        torch.rand(10, 3, dtype=torch.float64),
+        viewmats,
+        Ks,
+        W,
+        H,
+        backend="cpu",
+        backgrounds=bg,
+    )
     assert torch.allclose(out.colors, bg.view(1, 1, 1, 3).expand_as(out.colors))
     assert (out.depths == 0).all() and (out.alphas == 0).all()
     empty = torch.zeros(0, 3, dtype=torch.float64)
-    out = rasterization(empty, torch.zeros(0, 4, dtype=torch.float64), empty, torch.zeros(0, dtype=torch.float64), empty, viewmats, Ks, W, H, backend="cpu", backgrounds=bg)
+    out = rasterization(
+        empty,
+        torch.zeros(0, 4, dtype=torch.float64),
+        empty,
+        torch.zeros(0, dtype=torch.float64),
+        empty,
+        viewmats,
+        Ks,
+        W,
+        H,
+        backend="cpu",
+        backgrounds=bg,
+    )
     assert torch.allclose(out.colors, bg.view(1, 1, 1, 3).expand_as(out.colors))
 
 
@@ -231,10 +286,20 @@ def test_compiled_projection_matches_autograd_of_the_torch_projection(dtype):
     for name, fn in (("torch", project), ("compiled", project_compiled)):
         leaves = [t.clone().requires_grad_() for t in (means, quats, scales)]
         p = fn(leaves[0], quat_to_rotmat(leaves[1]), leaves[2], finite, viewmats[0], Ks[0], W, H, 0.01, 1e10, 0.3)
-        loss = (p.means2d * w2d).sum() + (p.conics * wcon * 1e-3).sum() + (p.depths * wdep).sum() + (p.normals * wnrm).sum()
+        loss = (
+            (p.means2d * w2d).sum()
+            + (p.conics * wcon * 1e-3).sum()
+            + (p.depths * wdep).sum()
+            + (p.normals * wnrm).sum()
+        )
         res[name] = (p, torch.autograd.grad(loss, leaves))
     (pt, gt), (pc, gc) = res["torch"], res["compiled"]
-    assert (pt.radii[:10] == 0).any() and (pt.radii[10:15] == 0).all() and (pt.radii[15:18] == 0).all() and (pt.radii > 0).sum() > 40
+    assert (
+        (pt.radii[:10] == 0).any()
+        and (pt.radii[10:15] == 0).all()
+        and (pt.radii[15:18] == 0).all()
+        and (pt.radii > 0).sum() > 40
+    )
     assert torch.equal(pc.radii, pt.radii)
     tol = dict(rtol=1e-10, atol=1e-12) if dtype == torch.float64 else dict(rtol=2e-5, atol=1e-5)
     for k in ("means2d", "conics", "depths", "normals", "points_cam"):
@@ -285,7 +350,7 @@ def _brute_force_composite(means2d, conics, opacities, feats, ids, offsets, widt
         for px in range(width):
             t = (py // tile) * tiles_x + px // tile
             T = 1.0
-            for k, g in enumerate(ids[offsets[t]:offsets[t + 1]]):
+            for k, g in enumerate(ids[offsets[t] : offsets[t + 1]]):
                 dx, dy = means2d[g, 0] - (px + 0.5), means2d[g, 1] - (py + 0.5)
                 a, b, c = conics[g]
                 sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
@@ -324,7 +389,9 @@ def test_the_kernel_s_exp_is_within_an_ulp_of_the_correctly_rounded_float32():
     assert ulps.max() <= 1 and (ulps == 0).mean() > 0.99
     assert (np.diff(got) <= 0).all()  # monotone, as exp is
     far = many(np.array([EXP_S_MAX, 50.0, 1e30], np.float32))  # beyond its range: exp(-EXP_S_MAX), never growing
-    assert far[0] == far[1] == far[2] and abs(far[0] - math.exp(-EXP_S_MAX)) <= 4 * np.spacing(far[0])  # 2 ulps at s = 8
+    assert far[0] == far[1] == far[2] and abs(far[0] - math.exp(-EXP_S_MAX)) <= 4 * np.spacing(
+        far[0]
+    )  # 2 ulps at s = 8
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
@@ -352,7 +419,7 @@ def test_footprint_culling_keeps_every_contribution(dtype):
     s1[40:43] = 60.0  # larger than the image
     s2[40:43] = 40.0
     R = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1), np.stack([np.sin(ang), np.cos(ang)], -1)], -2)
-    cov = R @ (np.eye(2)[None] * np.stack([s1 ** 2, s2 ** 2], -1)[:, None, :]) @ R.transpose(0, 2, 1)
+    cov = R @ (np.eye(2)[None] * np.stack([s1**2, s2**2], -1)[:, None, :]) @ R.transpose(0, 2, 1)
     inv = np.linalg.inv(cov)
     conics = np.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1)
     conics[43] = [0.5, 1.0, 0.5]  # not positive definite
@@ -363,9 +430,18 @@ def test_footprint_culling_keeps_every_contribution(dtype):
     radii = np.full((n, 2), 64)  # every Gaussian in every tile: the footprints do all the culling
     bins = bin_gaussians(means, rng.uniform(1, 2, n), radii, width, height)
     means, conics, opac, feats = (x.astype(dtype).astype(np.float64) for x in (means, conics, opac, feats))
-    args = [x.astype(dtype) for x in (means, conics, opac, feats)] + [bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size]
+    args = [x.astype(dtype) for x in (means, conics, opac, feats)] + [
+        bins.offsets,
+        bins.gaussian_ids,
+        width,
+        height,
+        bins.tiles_x,
+        bins.tile_size,
+    ]
     f, a, used = composite_forward(*args)
-    f_ref, a_ref, used_ref = _brute_force_composite(means, conics, opac, feats, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)
+    f_ref, a_ref, used_ref = _brute_force_composite(
+        means, conics, opac, feats, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size
+    )
     assert (a_ref > 0.5).mean() > 0.2 and (a_ref < 0.2).mean() > 0.1  # a scene with both full and nearly empty pixels
     tol = dict(rtol=1e-10, atol=1e-12) if dtype == "float64" else dict(rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(f, f_ref, **tol)
@@ -375,7 +451,9 @@ def test_footprint_culling_keeps_every_contribution(dtype):
     _, _, _, g_f = composite_backward(*args, a, used, g_feat, np.zeros((height, width), dtype))
     # d(sum g . pixel)/d f_g = sum over pixels of weight_g(pixel) g(pixel): one-hot features read the weights
     eye = np.eye(n)
-    w_ref = _brute_force_composite(means, conics, opac, eye, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size)[0]
+    w_ref = _brute_force_composite(
+        means, conics, opac, eye, bins.gaussian_ids, bins.offsets, width, height, bins.tile_size
+    )[0]
     tol = dict(rtol=1e-9, atol=1e-11) if dtype == "float64" else dict(rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(g_f, np.einsum("hwn,hwk->nk", w_ref, g_feat.astype(np.float64)), **tol)
     # the forward's record of its pairs: each list entry's pixels are those where the walk
@@ -390,7 +468,10 @@ def test_footprint_culling_keeps_every_contribution(dtype):
             w_tile = w_ref[y0 : y0 + tile, x0 : x0 + tile, bins.gaussian_ids[e]]
             want = sorted(int(j * tile + i) for j, i in zip(*np.nonzero(w_tile > 0)))
             assert got == want, (t, e)
-    for g_rec, g_again in zip(composite_backward(*args, a, used, g_feat, np.ones((height, width), dtype), rec), composite_backward(*args, a, used, g_feat, np.ones((height, width), dtype))):
+    for g_rec, g_again in zip(
+        composite_backward(*args, a, used, g_feat, np.ones((height, width), dtype), rec),
+        composite_backward(*args, a, used, g_feat, np.ones((height, width), dtype)),
+    ):
         assert np.array_equal(g_rec, g_again)
 
 
@@ -404,7 +485,12 @@ def test_the_depth_sort_is_numpy_s_stable_argsort():
     from air_embodied.splat.binning import stable_argsort
 
     rng = np.random.default_rng(1)
-    cases = [np.zeros(0), np.array([3.0]), np.array([-0.0, 0.0, -0.0, 0.0]), np.array([np.nan, 1.0, np.nan, -np.inf, np.inf, -1.0])]
+    cases = [
+        np.zeros(0),
+        np.array([3.0]),
+        np.array([-0.0, 0.0, -0.0, 0.0]),
+        np.array([np.nan, 1.0, np.nan, -np.inf, np.inf, -1.0]),
+    ]
     for trial in range(60):
         n = int(rng.integers(2, 2000))
         x = rng.normal(size=n) * 10.0 ** rng.uniform(-30, 30)
@@ -474,7 +560,21 @@ def test_parallel_kernels_run_no_parallel_regions_but_their_prange_loops():
     con = np.tile(np.array([[0.2, 0.0, 0.2]], np.float32), (50, 1))
     b = bin_gaussians(m2d.astype(np.float64), rng.random(50), np.full((50, 2), 6), 32, 32)
     op = np.full(50, 0.5, np.float32)
-    kernel._forward.py_func(m2d, con, op, rng.random((50, 4), dtype=np.float32), b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size, 2, True, *kernel.footprint_boxes(m2d, con, op, 32, 32))
+    kernel._forward.py_func(
+        m2d,
+        con,
+        op,
+        rng.random((50, 4), dtype=np.float32),
+        b.offsets,
+        b.gaussian_ids,
+        32,
+        32,
+        b.tiles_x,
+        b.tile_size,
+        2,
+        True,
+        *kernel.footprint_boxes(m2d, con, op, 32, 32),
+    )
     x, y = rng.random((1, 24, 24, 3), np.float32), rng.random((1, 24, 24, 3), np.float32)
     coeffs, dirs = rng.random((40, 4, 3), np.float32), rng.random((40, 3), np.float32)
     sh_kernel.sh_backward(4, coeffs, dirs, sh_kernel.sh_forward(4, coeffs, dirs))
@@ -491,9 +591,16 @@ def test_parallel_kernels_run_no_parallel_regions_but_their_prange_loops():
             fresh = numba.njit(**opts)(disp.py_func)
             fresh.compile(disp.signatures[0])
             diag = fresh.overloads[disp.signatures[0]].metadata["parfor_diagnostics"]
-            top = sum(isinstance(st, Parfor) for blk in diag.func_ir.blocks.values() for st in blk.body)  # nested ones run serially
+            top = sum(
+                isinstance(st, Parfor) for blk in diag.func_ir.blocks.values() for st in blk.body
+            )  # nested ones run serially
             checked[f"{mod.__name__}.{name}"] = (top, inspect.getsource(disp.py_func).count("prange("))
-    assert {"air_embodied.splat.kernel._forward_tiles", "air_embodied.splat.kernel._backward_tiles", "air_embodied.splat.projection_kernel.project_backward", "air_embodied.splat.ssim_kernel._ssim_sum"} <= checked.keys()
+    assert {
+        "air_embodied.splat.kernel._forward_tiles",
+        "air_embodied.splat.kernel._backward_tiles",
+        "air_embodied.splat.projection_kernel.project_backward",
+        "air_embodied.splat.ssim_kernel._ssim_sum",
+    } <= checked.keys()
     extra = {k: v for k, v in checked.items() if v[0] != v[1]}
     assert not extra, f"parallel regions (parfors, prange loops): {extra}"
 
@@ -515,7 +622,18 @@ def test_the_forward_writes_every_pixel_and_entry_of_its_uninitialised_outputs()
         n = m2d.shape[0]
         b = bin_gaussians(m2d.astype(np.float64), rng.random(n), np.full((n, 2), radius), w, h)
         con = np.tile(np.array([[0.5, 0.0, 0.5]], np.float32), (n, 1))  # alpha >= 1/255 within 4.7 px
-        return m2d, con, np.full(n, 0.9, np.float32), rng.random((n, k), dtype=np.float32), b.offsets, b.gaussian_ids, w, h, b.tiles_x, b.tile_size
+        return (
+            m2d,
+            con,
+            np.full(n, 0.9, np.float32),
+            rng.random((n, k), dtype=np.float32),
+            b.offsets,
+            b.gaussian_ids,
+            w,
+            h,
+            b.tiles_x,
+            b.tile_size,
+        )
 
     # A in tile 0; B binned 8 px wide, so it is listed in tile 2 (x >= 32), which its
     # footprint (x <= 30.7) never reaches: that entry is skipped
@@ -556,12 +674,14 @@ def test_bins_cut_to_the_footprint_boxes_drop_only_entries_no_pixel_of_their_til
     ang = rng.uniform(0, np.pi, n)
     sd = rng.uniform(0.5, 6.0, (n, 2))
     R = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1), np.stack([np.sin(ang), np.cos(ang)], -1)], -2)
-    cov = R @ (np.eye(2)[None] * (sd ** 2)[:, None, :]) @ R.transpose(0, 2, 1)
+    cov = R @ (np.eye(2)[None] * (sd**2)[:, None, :]) @ R.transpose(0, 2, 1)
     inv = np.linalg.inv(cov)
     con = np.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1).astype(np.float32)
     op = rng.uniform(0.005, 0.95, n).astype(np.float32)
     op[:5] = 0.0
-    radii = np.ceil(3.33 * np.sqrt(np.linalg.eigvalsh(cov)[:, 1]))[:, None].repeat(2, 1).astype(np.int64)  # 3.33 sigma, as the projection's
+    radii = (
+        np.ceil(3.33 * np.sqrt(np.linalg.eigvalsh(cov)[:, 1]))[:, None].repeat(2, 1).astype(np.int64)
+    )  # 3.33 sigma, as the projection's
     feats = rng.random((n, k), dtype=np.float32)
     depth = rng.uniform(1, 2, n)
     loose = bin_gaussians(m2d.astype(np.float64), depth, radii, w, h)
@@ -595,10 +715,20 @@ def test_bins_cut_to_the_footprint_boxes_drop_only_entries_no_pixel_of_their_til
     with pytest.raises(ValueError, match="footprints"):  # another model's boxes would index past the arrays
         composite_forward(*args(tight), footprints=(fp[0][:-1], fp[1][:-1]))
     assert (a0 > 0.5).mean() > 0.2 and np.array_equal(f0, f1) and np.array_equal(a0, a1)
-    pairs = [[(c.rec_p[c.ent_lo[e] : c.ent_hi[e]].tolist(), c.rec_g[c.ent_lo[e] : c.ent_hi[e]].tolist()) for e in range(len(b.gaussian_ids)) if c.ent_hi[e] > c.ent_lo[e]] for b, c in ((loose, c0), (tight, c1))]
+    pairs = [
+        [
+            (c.rec_p[c.ent_lo[e] : c.ent_hi[e]].tolist(), c.rec_g[c.ent_lo[e] : c.ent_hi[e]].tolist())
+            for e in range(len(b.gaussian_ids))
+            if c.ent_hi[e] > c.ent_lo[e]
+        ]
+        for b, c in ((loose, c0), (tight, c1))
+    ]
     assert pairs[0] == pairs[1]
     g_feat, g_alpha = rng.normal(size=(h, w, k)).astype(np.float32), rng.normal(size=(h, w)).astype(np.float32)
-    for x, y in zip(composite_backward(*args(loose), a0, u0, g_feat, g_alpha, c0), composite_backward(*args(tight), a1, u1, g_feat, g_alpha, c1)):
+    for x, y in zip(
+        composite_backward(*args(loose), a0, u0, g_feat, g_alpha, c0),
+        composite_backward(*args(tight), a1, u1, g_feat, g_alpha, c1),
+    ):
         assert np.array_equal(x, y)
     ref = [composite_reference(*(torch.from_numpy(a) for a in (m2d, con, op, feats)), b, w, h) for b in (loose, tight)]
     for x, y in zip(*ref):  # its vectorised walk rounds with the list's length
@@ -617,7 +747,8 @@ op = np.full(n, 0.5, np.float32)
 f = rng.random((n, 4), dtype=np.float32)
 b = bin_gaussians(m2d.astype(np.float64), rng.random(n), np.full((n, 2), 6), 32, 32)
 _, a, used = composite_forward(m2d, con, op, f, b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size)
-composite_backward(m2d, con, op, f, b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size, a, used, np.ones((32, 32, 4), np.float32), np.ones((32, 32), np.float32))
+g_rgba, g_depth = np.ones((32, 32, 4), np.float32), np.ones((32, 32), np.float32)
+composite_backward(m2d, con, op, f, b.offsets, b.gaussian_ids, 32, 32, b.tiles_x, b.tile_size, a, used, g_rgba, g_depth)
 print(sum(_backward_tiles.stats.cache_misses.values()))
 """
 
@@ -633,5 +764,7 @@ def test_a_fresh_process_loads_the_backward_kernel_from_numba_s_cache():
 
     env = dict(os.environ, NUMBA_NUM_THREADS="2")
     for _ in range(2):  # the first may fill a cold cache; the second must find it
-        out = subprocess.run([sys.executable, "-c", _FRESH_BACKWARD], env=env, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", _FRESH_BACKWARD], env=env, capture_output=True, text=True, check=True
+        )
     assert out.stdout.strip() == "0", out.stdout + out.stderr

@@ -12,13 +12,21 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from test_episode import QUIET
 
 from air_embodied.episode import Episode, EpisodeConfig
 from air_embodied.geometry import axis_angle, inverse, look_at, make_pose, pose_error, rotation_about
-from air_embodied.perception import AcceptPolicy, RenderAgreement, RGBD, check_registration, observed_points, register, render_agreement
+from air_embodied.perception import (
+    RGBD,
+    AcceptPolicy,
+    RenderAgreement,
+    check_registration,
+    observed_points,
+    register,
+    render_agreement,
+)
 from air_embodied.perception.render_check import judge, local_ncc
 from air_embodied.world.objects import PLAIN_TEXTURES, procedural_object
-from test_episode import QUIET
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +34,11 @@ def two_tone(tmp_path_factory):
     """A model of ``two_tone_box`` (red front, blue back, grey elsewhere: the same shape
     after a half-turn about the vertical) from the episode's 4 initial views, and 3 new
     captures of the unmoved box from around it (world frame = object frame)."""
-    ep = Episode(EpisodeConfig(object="two_tone_box", planner="uniform", views=6, profile="smoke"), tmp_path_factory.mktemp("tt"), **QUIET)
+    ep = Episode(
+        EpisodeConfig(object="two_tone_box", planner="uniform", views=6, profile="smoke"),
+        tmp_path_factory.mktemp("tt"),
+        **QUIET,
+    )
     ep.initial_views()
     c = ep.estimate.center
     frames = []
@@ -48,7 +60,9 @@ def test_the_render_check_ranks_a_half_turned_two_tone_box_below_the_right_pose(
     # ... but red lands on blue: the colour does not
     assert right.colour_share > turned.colour_share + 0.2, (right, turned)
     assert right.score > turned.score + 0.15, (right, turned)
-    far = render_agreement(frames, make_pose(np.eye(3), [0.05, 0.0, 0.0]), ep.model.render)  # 5 cm off: the silhouettes part
+    far = render_agreement(
+        frames, make_pose(np.eye(3), [0.05, 0.0, 0.0]), ep.model.render
+    )  # 5 cm off: the silhouettes part
     assert far.silhouette_iou < 0.6 * right.silhouette_iou and far.score < 0.5 * right.score, (right, far)
 
 
@@ -64,7 +78,9 @@ def test_a_registration_started_half_a_turn_off_is_corrected_by_the_render_check
     reg = register(src, src_col, tgt, tgt_col, hypotheses=start, expected_up=np.array([0.0, 0.0, 1.0]))
     errs = [math.degrees(pose_error(inverse(a.T), np.eye(4), at=ep.estimate.center)[1]) for a in reg.alternatives]
     assert min(errs) < 3.0, errs  # the right pose is among the alternatives
-    chosen, verdict = check_registration(reg, frames, ep.model.render, AcceptPolicy(min_score=ep.p.registration_min_score))
+    chosen, verdict = check_registration(
+        reg, frames, ep.model.render, AcceptPolicy(min_score=ep.p.registration_min_score)
+    )
     e_mm, e_rad = pose_error(inverse(chosen.T), np.eye(4), at=ep.estimate.center)
     assert e_mm < 0.005 and math.degrees(e_rad) < 3.0, (e_mm, math.degrees(e_rad), verdict.reason)
     assert verdict.accepted, verdict.reason
@@ -76,7 +92,9 @@ def test_a_registration_started_half_a_turn_off_is_corrected_by_the_render_check
     assert errs[wrong] > 170
     fits = [replace(reg.alternatives[wrong], fitness=0.95), replace(reg.alternatives[right], fitness=0.5)]
     rigged = replace(reg, T=fits[0].T, fitness=0.95, alternatives=fits)
-    chosen, verdict = check_registration(rigged, frames, ep.model.render, AcceptPolicy(min_score=ep.p.registration_min_score))
+    chosen, verdict = check_registration(
+        rigged, frames, ep.model.render, AcceptPolicy(min_score=ep.p.registration_min_score)
+    )
     assert np.allclose(chosen.T, fits[1].T, atol=1e-9) and verdict.accepted, verdict.reason
     assert verdict.agreements[0].score > verdict.agreements[1].score + 0.15
 
@@ -169,9 +187,27 @@ def test_the_benchmark_counts_silent_failures_and_refusals_from_recorded_rows(ca
     from helpers import benchmark_script
 
     bench = benchmark_script("registration_check")
-    fit = lambda err, score, fitness=0.9, plausible=True: {"fitness": fitness, "plausible": plausible, "error_mm": err, "error_deg": err, "score": score, "depth_share": score,
-                                                            "silhouette_iou": score, "colour_share": 1.0, "ncc": None, "pixels": 100}
-    row = lambda seed, fits: {"object": "o", "planner": "p", "seed": seed, "manipulation": 1, "fits": fits, "icp_error_mm": 0.0, "icp_error_deg": 0.0}
+    fit = lambda err, score, fitness=0.9, plausible=True: {
+        "fitness": fitness,
+        "plausible": plausible,
+        "error_mm": err,
+        "error_deg": err,
+        "score": score,
+        "depth_share": score,
+        "silhouette_iou": score,
+        "colour_share": 1.0,
+        "ncc": None,
+        "pixels": 100,
+    }
+    row = lambda seed, fits: {
+        "object": "o",
+        "planner": "p",
+        "seed": seed,
+        "manipulation": 1,
+        "fits": fits,
+        "icp_error_mm": 0.0,
+        "icp_error_deg": 0.0,
+    }
     rows = [
         row(0, [fit(0.1, 0.8), fit(90.0, 0.2)]),  # right and trusted
         row(1, [fit(10.0, 0.7), fit(0.1, 0.3)]),  # wrong and trusted: a silent failure
@@ -179,5 +215,10 @@ def test_the_benchmark_counts_silent_failures_and_refusals_from_recorded_rows(ca
         row(3, [fit(0.1, 0.8, fitness=0.1)]),  # ICP fitness too low: refused
     ]
     s = bench.report(rows, AcceptPolicy(min_score=0.5, min_margin=0.1, min_fitness=0.3))
-    assert s["registrations"] == 4 and s["accepted_outside"] == 1 and s["refused"] == 0.5 and s["within_5mm_3deg_accepted"] == 0.25
+    assert (
+        s["registrations"] == 4
+        and s["accepted_outside"] == 1
+        and s["refused"] == 0.5
+        and s["within_5mm_3deg_accepted"] == 0.25
+    )
     assert "1 accepted outside" in capsys.readouterr().out

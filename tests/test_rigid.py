@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from helpers import intrinsics, look_at, random_gaussians, render_views, sphere_scene
 
 from air_embodied.geometry import axis_angle, make_pose
 from air_embodied.splat import rasterization
@@ -14,7 +15,6 @@ from air_embodied.splat.gaussians import Gaussians
 from air_embodied.splat.ops import sh_rotation, transform_moments
 from air_embodied.splat.sh import eval_sh, num_sh_bases
 from air_embodied.splat.trainer import TrainConfig, Trainer
-from helpers import intrinsics, look_at, random_gaussians, render_views, sphere_scene
 
 T_MOVE = make_pose(axis_angle((0.3, -0.5, 0.8), 1.1), (0.12, -0.05, 0.3))
 
@@ -23,14 +23,33 @@ def _model(degree: int, n: int = 150, seed: int = 0) -> Gaussians:
     means, quats, scales, opac, _ = random_gaussians(n, seed=seed, dtype=torch.float64, spread=0.1, scale=0.02)
     g = torch.Generator().manual_seed(seed + 1)
     K = num_sh_bases(degree)
-    return Gaussians(means=means, quats=quats, scales=torch.log(scales), opacities=torch.logit(opac), sh0=torch.randn(n, 1, 3, generator=g, dtype=torch.float64) * 0.5,
-                     shN=torch.randn(n, K - 1, 3, generator=g, dtype=torch.float64) * 0.3)
+    return Gaussians(
+        means=means,
+        quats=quats,
+        scales=torch.log(scales),
+        opacities=torch.logit(opac),
+        sh0=torch.randn(n, 1, 3, generator=g, dtype=torch.float64) * 0.5,
+        shN=torch.randn(n, K - 1, 3, generator=g, dtype=torch.float64) * 0.3,
+    )
 
 
 def _render(g: Gaussians, c2w: torch.Tensor, degree: int, W: int = 48):
     a = g.activated()
     K = intrinsics(W, W, 55.0)
-    return rasterization(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], torch.linalg.inv(c2w)[None], K[None], W, W, sh_degree=degree, backgrounds=torch.ones(1, 3, dtype=torch.float64), render_depth=True).colors[0]
+    return rasterization(
+        a["means"],
+        a["quats"],
+        a["scales"],
+        a["opacities"],
+        a["colors"],
+        torch.linalg.inv(c2w)[None],
+        K[None],
+        W,
+        W,
+        sh_degree=degree,
+        backgrounds=torch.ones(1, 3, dtype=torch.float64),
+        render_depth=True,
+    ).colors[0]
 
 
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
@@ -82,7 +101,9 @@ def test_gradients_move_as_the_moments_do():
 
 def test_trainer_transform_keeps_adam_state_and_trains_on():
     gt = sphere_scene(200)
-    cams = [look_at((0.4 * math.cos(a), 0.4 * math.sin(a), 0.15)) for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)]
+    cams = [
+        look_at((0.4 * math.cos(a), 0.4 * math.sin(a), 0.15)) for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)
+    ]
     views = render_views(gt, cams, 40, 40)
     init = gt.detach()
     init.means = init.means + 0.01

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import intrinsics, perturbed, render_views, ring_cameras, sphere_scene
 
 from air_embodied.splat.losses import depth_to_normals, psnr, ssim
 from air_embodied.splat.trainer import TrainConfig, Trainer, View
-from helpers import intrinsics, perturbed, render_views, ring_cameras, sphere_scene
 
 W = H = 64
 
@@ -117,10 +117,11 @@ def test_density_control_respects_caps_and_splits_sample_the_parent(scene):
 
     R = quat_to_rotmat(gt.quats)
     for half in (slice(0, n), slice(n, 2 * n)):
-        local = (R.transpose(1, 2) @ (tr2.gaussians.means[half] - gt.means)[..., None]).squeeze(-1) / torch.exp(gt.scales)
+        local = (R.transpose(1, 2) @ (tr2.gaussians.means[half] - gt.means)[..., None]).squeeze(-1) / torch.exp(
+            gt.scales
+        )
         assert local.pow(2).sum(-1).mean().item() == pytest.approx(3.0, rel=0.2)
     assert not torch.equal(tr2.gaussians.means[:n], tr2.gaussians.means[n:])
-
 
 
 def test_ssim_and_psnr_hand_values():
@@ -171,7 +172,11 @@ def test_view_l1_hand_values_and_the_compiled_form_against_torch_ops():
         depth = ref + 0.05 * torch.randn(H_, W_, generator=gen, dtype=dtype)
         ignore = torch.rand(H_, W_, generator=gen) > 0.8
         cases = [
-            (mask, ref, ignore), (mask, ref, None), (None, ref, None), (mask, None, ignore), (None, None, None),
+            (mask, ref, ignore),
+            (mask, ref, None),
+            (None, ref, None),
+            (mask, None, ignore),
+            (None, None, None),
             (mask, torch.zeros_like(ref), None),  # no valid depth pixel: no depth term
         ]
         for m, r, ig in cases:
@@ -181,7 +186,10 @@ def test_view_l1_hand_values_and_the_compiled_form_against_torch_ops():
                 v, target = fn(x, a, d if r is not None else None, rgb, m, r, ig, bg.to(dtype), 0.8, 0.1, 0.5 / 0.3)
                 out.append(float(v.detach()))
                 out.append(target)
-                out.extend(g if g is not None else torch.zeros_like(t) for g, t in zip(torch.autograd.grad(v, (x, a, d), allow_unused=True), (x, a, d)))
+                out.extend(
+                    g if g is not None else torch.zeros_like(t)
+                    for g, t in zip(torch.autograd.grad(v, (x, a, d), allow_unused=True), (x, a, d))
+                )
             assert got[0] == pytest.approx(want[0], rel=1e-6), (m is None, r is None, ig is None)
             for g_got, g_want in zip(got[1:], want[1:]):
                 torch.testing.assert_close(g_got, g_want, rtol=1e-6, atol=0)
@@ -221,12 +229,27 @@ def test_camera_centre_against_the_general_inverse():
     g = torch.Generator().manual_seed(0)
     q = torch.nn.functional.normalize(torch.randn(5, 4, generator=g, dtype=torch.float64), dim=-1)
     w, x, y, z = q.unbind(-1)
-    R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).view(5, 3, 3)
+    R = torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).view(5, 3, 3)
     c2w = torch.eye(4, dtype=torch.float64).repeat(5, 1, 1)
     c2w[:, :3, :3] = R
     c2w[:, :3, 3] = torch.randn(5, 3, generator=g, dtype=torch.float64)
     viewmats = torch.linalg.inv(c2w)
-    assert torch.allclose(camera_centre(viewmats), c2w[:, :3, 3], atol=1e-12)  # a viewmat's centre is its c2w's translation
+    assert torch.allclose(
+        camera_centre(viewmats), c2w[:, :3, 3], atol=1e-12
+    )  # a viewmat's centre is its c2w's translation
     assert torch.allclose(camera_centre(viewmats[0]), c2w[0, :3, 3], atol=1e-12)  # unbatched
     viewmats.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda v: camera_centre(v).square().sum(), (viewmats,))

@@ -22,10 +22,15 @@ def _row(obj, seed, tree, s, psnr, chamfer, f):
 
 def test_report_medians_ratio_and_paired_differences():
     t = _trees()
-    rows = [_row("box", 0, "before", 100.0, 20.0, 0.0020, 0.90), _row("box", 0, "after", 40.0, 20.5, 0.0021, 0.91),
-            _row("box", 1, "before", 130.0, 21.0, 0.0030, 0.80), _row("box", 1, "after", 60.0, 20.8, 0.0027, 0.82),
-            _row("box", 2, "before", 90.0, 22.0, 0.0025, 0.85), _row("box", 2, "after", 45.0, 22.1, 0.0025, 0.85),
-            _row("box", 3, "before", 999.0, 0.0, 0.0, 0.0)]  # no "after": not a pair, left out
+    rows = [
+        _row("box", 0, "before", 100.0, 20.0, 0.0020, 0.90),
+        _row("box", 0, "after", 40.0, 20.5, 0.0021, 0.91),
+        _row("box", 1, "before", 130.0, 21.0, 0.0030, 0.80),
+        _row("box", 1, "after", 60.0, 20.8, 0.0027, 0.82),
+        _row("box", 2, "before", 90.0, 22.0, 0.0025, 0.85),
+        _row("box", 2, "after", 45.0, 22.1, 0.0025, 0.85),
+        _row("box", 3, "before", 999.0, 0.0, 0.0, 0.0),
+    ]  # no "after": not a pair, left out
     text = t.report(rows)
     # medians 100 and 45 s (means 106.7 and 48.3): 2.22x
     assert "median wall time over 3 pair(s): 100.0 -> 45.0 s (2.22x)" in text
@@ -34,7 +39,7 @@ def test_report_medians_ratio_and_paired_differences():
     assert "PSNR after - before: mean +0.133 dB" in text and "(each pair: +0.500, -0.200, +0.100)" in text
     assert "Chamfer after - before: mean -0.067 mm" in text
     line = next(x for x in text.splitlines() if x.startswith("F-score"))
-    lo, hi = (float(v) for v in line[line.index("[") + 1:line.index("]")].split(","))
+    lo, hi = (float(v) for v in line[line.index("[") + 1 : line.index("]")].split(","))
     assert lo <= statistics.fmean([0.01, 0.02, 0.0]) <= hi and 0.0 <= lo and hi <= 0.02
     assert "no pair" in t.report(rows[-1:])
 

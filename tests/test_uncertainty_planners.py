@@ -61,8 +61,17 @@ def test_entropy_is_low_on_a_fitted_surface_and_high_where_unobserved():
 
 def _context(trainer, candidates):
     return PlanContext(
-        candidates=np.stack(candidates), available=np.ones(len(candidates), bool), trainer=trainer, K=K, width=64, height=64,
-        center=np.zeros(3), radius=0.06, budget_left=3, rng=np.random.default_rng(0), step=1,
+        candidates=np.stack(candidates),
+        available=np.ones(len(candidates), bool),
+        trainer=trainer,
+        K=K,
+        width=64,
+        height=64,
+        center=np.zeros(3),
+        radius=0.06,
+        budget_left=3,
+        rng=np.random.default_rng(0),
+        step=1,
     )
 
 
@@ -72,7 +81,15 @@ def test_planners_prefer_the_unseen_side_over_a_near_duplicate(planner):
     tr = Trainer(model)
     # the model was trained from three views of the +x side
     for eye in ([0.4, 0.0, 0.0], [0.37, 0.15, 0.05], [0.37, -0.1, -0.12]):
-        tr.add_views([View(rgb=torch.zeros(64, 64, 3), c2w=torch.as_tensor(look_at(eye, [0, 0, 0])), K=torch.as_tensor(K, dtype=torch.float32))])
+        tr.add_views(
+            [
+                View(
+                    rgb=torch.zeros(64, 64, 3),
+                    c2w=torch.as_tensor(look_at(eye, [0, 0, 0])),
+                    K=torch.as_tensor(K, dtype=torch.float32),
+                )
+            ]
+        )
     near_duplicate = look_at([0.39, 0.06, 0.03], [0, 0, 0])
     unseen = look_at([-0.4, 0.02, 0.0], [0, 0, 0])
     p = make_planner(planner)
@@ -85,8 +102,14 @@ def test_greedy_fisherrf_batch_does_not_repeat_a_view():
     model = _cat(_fitted_wall(), _loose_cloud())
     seen = look_at([0.4, 0.0, 0.0], [0, 0, 0])
     tr = Trainer(model)
-    tr.add_views([View(rgb=torch.zeros(64, 64, 3), c2w=torch.as_tensor(seen), K=torch.as_tensor(K, dtype=torch.float32))])
-    cands = [look_at([-0.4, 0.0, 0.0], [0, 0, 0]), look_at([-0.4, 0.01, 0.0], [0, 0, 0]), look_at([0.0, 0.4, 0.0], [0, 0, 0])]
+    tr.add_views(
+        [View(rgb=torch.zeros(64, 64, 3), c2w=torch.as_tensor(seen), K=torch.as_tensor(K, dtype=torch.float32))]
+    )
+    cands = [
+        look_at([-0.4, 0.0, 0.0], [0, 0, 0]),
+        look_at([-0.4, 0.01, 0.0], [0, 0, 0]),
+        look_at([0.0, 0.4, 0.0], [0, 0, 0]),
+    ]
     picks = make_planner("fisherrf").select(_context(tr, cands), k=2)
     assert len({a.candidate for a in picks}) == 2
     # greedy: once one of the two near-identical unseen views is taken, its twin is worth
@@ -97,8 +120,19 @@ def test_greedy_fisherrf_batch_does_not_repeat_a_view():
 def test_random_and_uniform_respect_availability():
     model = _fitted_wall()
     tr = Trainer(model)
-    tr.add_views([View(rgb=torch.zeros(64, 64, 3), c2w=torch.as_tensor(look_at([0.4, 0, 0], [0, 0, 0])), K=torch.as_tensor(K, dtype=torch.float32))])
-    cands = [look_at([0.4 * np.cos(a), 0.4 * np.sin(a), 0.1], [0, 0, 0]) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    tr.add_views(
+        [
+            View(
+                rgb=torch.zeros(64, 64, 3),
+                c2w=torch.as_tensor(look_at([0.4, 0, 0], [0, 0, 0])),
+                K=torch.as_tensor(K, dtype=torch.float32),
+            )
+        ]
+    )
+    cands = [
+        look_at([0.4 * np.cos(a), 0.4 * np.sin(a), 0.1], [0, 0, 0])
+        for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    ]
     ctx = _context(tr, cands)
     ctx.available[[0, 3]] = False
     for name in ("random", "uniform"):
@@ -141,7 +175,10 @@ def test_footprint_normalisation_does_not_favour_close_views():
     g = _loose_cloud(center_x=0.0)
     near, far = look_at([0.25, 0, 0], [0, 0, 0]), look_at([0.5, 0, 0], [0, 0, 0])
     a = [entropy_map(g, c, K, 64, 64, np.zeros(3), 0.05).omega for c in (near, far)]
-    f = [entropy_map(g, c, K, 64, 64, np.zeros(3), 0.05, UncertaintyConfig(normalise="footprint")).omega for c in (near, far)]
+    f = [
+        entropy_map(g, c, K, 64, 64, np.zeros(3), 0.05, UncertaintyConfig(normalise="footprint")).omega
+        for c in (near, far)
+    ]
     assert a[0] > 2 * a[1]
     assert abs(f[0] - f[1]) < 0.25 * max(f)
     with pytest.raises(ValueError, match="normalise"):
@@ -164,7 +201,10 @@ def test_the_box_region_is_the_projection_of_the_box():
         ext = rng.uniform(0.02, 0.12, 3)
         cam = look_at(rng.normal(size=3) * 0.1 + [0.25, -0.1, 0.15], np.zeros(3))
         roi = box_roi(cam, K, 64, 64, pose, ext)
-        corners = np.array([[sx, sy, sz] for sx in (-.5, .5) for sy in (-.5, .5) for sz in (-.5, .5)]) * ext @ axes.T + pose[:3, 3]
+        corners = (
+            np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)]) * ext @ axes.T
+            + pose[:3, 3]
+        )
         w2c = np.linalg.inv(cam)
         q = corners @ w2c[:3, :3].T + w2c[:3, 3]
         uv = (q @ K.T)[:, :2] / q[:, 2:3]
@@ -173,7 +213,9 @@ def test_the_box_region_is_the_projection_of_the_box():
         assert ref.sum() > 20
         assert (roi != ref).sum() <= 2, (roi != ref).sum()  # pixel centres on an edge may go either way
     # a box behind the camera is not seen
-    assert not box_roi(look_at(np.array([0.3, 0, 0]), np.array([0.6, 0, 0])), K, 64, 64, np.eye(4), np.full(3, 0.05)).any()
+    assert not box_roi(
+        look_at(np.array([0.3, 0, 0]), np.array([0.6, 0, 0])), K, 64, 64, np.eye(4), np.full(3, 0.05)
+    ).any()
 
 
 def test_missing_coverage_counts_only_inside_the_estimated_box():

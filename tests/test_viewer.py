@@ -19,7 +19,12 @@ def run_dir(tmp_path_factory):
     from air_embodied.episode import EpisodeConfig, run_episode
 
     out = tmp_path_factory.mktemp("run") / "air"
-    run_episode(EpisodeConfig(object="tall_box", planner="air", views=8, profile="smoke"), out, progress=False, log=lambda *a: None)
+    run_episode(
+        EpisodeConfig(object="tall_box", planner="air", views=8, profile="smoke"),
+        out,
+        progress=False,
+        log=lambda *a: None,
+    )
     return out
 
 
@@ -32,7 +37,9 @@ def _shot(page, path) -> np.ndarray:
 
 def test_the_viewer_draws_the_episode_in_a_real_browser(run_dir, tmp_path):
     pytest.importorskip("viser", reason="the viewer is an extra: pip install -e '.[viewer]'")
-    sync = pytest.importorskip("playwright.sync_api", reason="the browser tests drive Chromium with playwright: pip install -e '.[viewer]'")
+    sync = pytest.importorskip(
+        "playwright.sync_api", reason="the browser tests drive Chromium with playwright: pip install -e '.[viewer]'"
+    )
     if CHROMIUM is None:
         pytest.skip("the browser tests need Chromium (Debian: apt-get install chromium)")
     import json

@@ -19,7 +19,12 @@ def runs(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("runs")
     for planner, views in (("uncertainty", 6), ("uniform-knock", 10)):
-        run_episode(EpisodeConfig(object="tall_box", planner=planner, views=views, profile="smoke"), root / planner, progress=False, log=lambda *a: None)
+        run_episode(
+            EpisodeConfig(object="tall_box", planner=planner, views=views, profile="smoke"),
+            root / planner,
+            progress=False,
+            log=lambda *a: None,
+        )
     return root
 
 
@@ -45,7 +50,9 @@ def test_candidates_are_coloured_by_the_planners_scores(runs):
         assert (cloud.colors[~np.isfinite(scores)] == 110).all()  # not scored: grey
         # commanded poses: one grey frustum per planned view, joined to the achieved camera
         views = [s for s in _steps(run) if s.get("kind") == "view" and "achieved" in s]
-        assert sum(v.server.scene.get_handle_by_name(f"/commanded/{j:03d}") is not None for j in range(len(_steps(run)))) == len(views)
+        assert sum(
+            v.server.scene.get_handle_by_name(f"/commanded/{j:03d}") is not None for j in range(len(_steps(run)))
+        ) == len(views)
         assert len(v.server.scene.get_handle_by_name("/commanded/error").points) == len(views)
     finally:
         v.close()
@@ -60,7 +67,13 @@ def test_failed_attempts_and_the_manipulation_path_follow_the_slider(runs, tmp_p
     k_manip = next(j for j, s in enumerate(steps) if s.get("kind") == "manipulation")
     assert steps[k_manip]["success"] and len(steps[k_manip]["waypoints"]) >= 2
     # a failed attempt just before the last view (as the episode records one)
-    failed = {"kind": "view", "success": False, "failure": "unreachable", "requested": steps[-1]["requested"], "cost": {"joint_rad": 0, "tool_m": 0, "time_s": 0}}
+    failed = {
+        "kind": "view",
+        "success": False,
+        "failure": "unreachable",
+        "requested": steps[-1]["requested"],
+        "cost": {"joint_rad": 0, "tool_m": 0, "time_s": 0},
+    }
     steps.insert(len(steps) - 1, failed)
     (run / "steps.jsonl").write_text("".join(json.dumps(s) + "\n" for s in steps))
     v = Viewer(run, port=0, robot=False)

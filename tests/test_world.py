@@ -61,7 +61,14 @@ def _views(w, n=3):
     return c, [look_at(e, c) for e in eyes]
 
 
-@pytest.mark.parametrize("obj", ["tall_box", "cup", pytest.param("real", marks=pytest.mark.skipif(not REAL.exists(), reason="shared real objects not present"))])
+@pytest.mark.parametrize(
+    "obj",
+    [
+        "tall_box",
+        "cup",
+        pytest.param("real", marks=pytest.mark.skipif(not REAL.exists(), reason="shared real objects not present")),
+    ],
+)
 def test_backprojected_depth_lies_on_the_mesh(obj):
     w = SimWorld(WorldConfig(camera=CameraConfig(256, 256), pose_error="exact"))
     w.reset(str(REAL) if obj == "real" else obj)
@@ -134,7 +141,7 @@ def test_achieved_pose_error_follows_the_configured_model(mode):
     assert np.isfinite(t).all()
     if mode == "exact":
         assert t.max() < 1e-4 and r.max() < 0.01
-    else:  # servos sag under gravity: about a centimetre and 1-2 degrees at these poses (measured 10-18 mm, 1.4-2.0 deg)
+    else:  # servos sag under gravity: about a centimetre and 1-2 degrees here (measured 10-18 mm, 1.4-2.0 deg)
         assert 5e-3 < t.min() and t.max() < 25e-3 and 0.7 < r.min() and r.max() < 3.0, (t, r)
 
 
@@ -408,7 +415,13 @@ def test_an_arm_resting_on_the_table_can_still_leave(world):
         q = world.joints()
         # the first turn of the shoulder or elbow that touches the table (which one depends
         # on the configuration the arm came to), then further in by more than a path step
-        touch, step = next((d, s * np.eye(6)[j]) for j in (1, 2) for s in (1.0, -1.0) for d in np.linspace(0.05, 1.0, 96) if "table" in (world._collides(q + d * s * np.eye(6)[j]) or ""))
+        touch, step = next(
+            (d, s * np.eye(6)[j])
+            for j in (1, 2)
+            for s in (1.0, -1.0)
+            for d in np.linspace(0.05, 1.0, 96)
+            if "table" in (world._collides(q + d * s * np.eye(6)[j]) or "")
+        )
         sag = q + (touch + 0.15) * step
         world.d.qpos[world.arm_q] = sag  # as if it had sagged onto the table; the servos still hold `held`
         world.d.qvel[:] = 0
@@ -427,7 +440,9 @@ def test_an_arm_inside_the_object_clearance_can_leave_without_coming_closer():
     settled toward it): a path away is found, and no point on it comes closer to the object
     than the start, less the 1 mm allowed for the discretisation. Before, every path
     started inside the clearance, so every one "collided" and the arm was stuck."""
-    world = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))  # its own: the search starts from where one view puts the arm
+    world = SimWorld(
+        WorldConfig(camera=CameraConfig(64, 64))
+    )  # its own: the search starts from where one view puts the arm
     world.reset("tall_box")
     try:
         c, poses = _views(world, 2)
@@ -451,7 +466,11 @@ def test_an_arm_inside_the_object_clearance_can_leave_without_coming_closer():
         try:  # a fine path resolution puts the first checked step inside the clearance
             world.cfg = dataclasses.replace(cfg, path_step=0.002)
             assert world._path_collision(near, q) is None  # back out the way it came
-            closer = next(q + s * (near - q) for s in np.linspace(1.0, 1.2, 41)[1:] if world._object_distance(q + s * (near - q), c_full) < d0 - 0.0015)
+            closer = next(
+                q + s * (near - q)
+                for s in np.linspace(1.0, 1.2, 41)[1:]
+                if world._object_distance(q + s * (near - q), c_full) < d0 - 0.0015
+            )
             assert "within" in (world._path_collision(near, closer) or "")  # but not closer
         finally:
             world.cfg = cfg

@@ -20,8 +20,52 @@ from pathlib import Path
 
 import numpy as np
 
-METRICS = ("psnr", "ssim", "lpips", "psnr_below", "psnr_bottom", "accuracy", "completeness", "chamfer", "fscore", "completeness_bottom", "registration_error_mm", "acr", "motion_time_s", "failed_views", "rejected_picks", "n_views", "wall_s", "select_s_mean", "corrective_moves", "camera_error_mm_mean", "train_pose_error_mm_mean")
-HEADERS = ("PSNR↑", "SSIM↑", "LPIPS↓", "PSNR below↑", "PSNR bottom↑", "Acc↓ (mm)", "Comp↓ (mm)", "Chamfer↓ (mm)", "F-score↑", "Comp bottom↓ (mm)", "reg. err (mm)", "ACR↑ (%)", "motion (s)", "failed views", "turned-down picks", "views", "wall (s)", "decision (s/step)", "corrective moves", "camera err (mm)", "trained-pose err (mm)")
+METRICS = (
+    "psnr",
+    "ssim",
+    "lpips",
+    "psnr_below",
+    "psnr_bottom",
+    "accuracy",
+    "completeness",
+    "chamfer",
+    "fscore",
+    "completeness_bottom",
+    "registration_error_mm",
+    "acr",
+    "motion_time_s",
+    "failed_views",
+    "rejected_picks",
+    "n_views",
+    "wall_s",
+    "select_s_mean",
+    "corrective_moves",
+    "camera_error_mm_mean",
+    "train_pose_error_mm_mean",
+)
+HEADERS = (
+    "PSNR↑",
+    "SSIM↑",
+    "LPIPS↓",
+    "PSNR below↑",
+    "PSNR bottom↑",
+    "Acc↓ (mm)",
+    "Comp↓ (mm)",
+    "Chamfer↓ (mm)",
+    "F-score↑",
+    "Comp bottom↓ (mm)",
+    "reg. err (mm)",
+    "ACR↑ (%)",
+    "motion (s)",
+    "failed views",
+    "turned-down picks",
+    "views",
+    "wall (s)",
+    "decision (s/step)",
+    "corrective moves",
+    "camera err (mm)",
+    "trained-pose err (mm)",
+)
 MM = ("accuracy", "completeness", "chamfer", "completeness_bottom")
 
 
@@ -44,7 +88,20 @@ class BenchError(RuntimeError):
     """Some episodes of a bench failed; the others' results were written."""
 
 
-GENERIC = {"textured", "model", "models", "scan", "scene", "mesh", "meshes", "google_16k", "google_64k", "poisson", "tsdf", "untitled"}
+GENERIC = {
+    "textured",
+    "model",
+    "models",
+    "scan",
+    "scene",
+    "mesh",
+    "meshes",
+    "google_16k",
+    "google_64k",
+    "poisson",
+    "tsdf",
+    "untitled",
+}
 
 
 def object_name(spec: str) -> tuple[str, str]:
@@ -72,7 +129,9 @@ def resolve_objects(specs: list[str]) -> list[tuple[str, str]]:
     seen: dict[str, str] = {}
     for name, obj in out:
         if name in seen:
-            raise ValueError(f"--objects: {seen[name]!r} and {obj!r} would both be named {name!r}; name them as NAME=PATH")
+            raise ValueError(
+                f"--objects: {seen[name]!r} and {obj!r} would both be named {name!r}; name them as NAME=PATH"
+            )
         seen[name] = obj
     return out
 
@@ -85,11 +144,16 @@ def _check_reuse(out: Path, expected: dict) -> None:
     """A finished episode is reused only if its recorded config is the one asked for."""
     path = out / "config.json"
     if not path.exists():
-        raise ValueError(f"{out}: has metrics.json but no config.json; it is not an episode of this bench, use another --out")
+        raise ValueError(
+            f"{out}: has metrics.json but no config.json; it is not an episode of this bench, use another --out"
+        )
     old = json.loads(path.read_text())
     diff = {k: (old.get(k), v) for k, v in expected.items() if old.get(k) != v}
     if diff:
-        raise ValueError(f"{out}: holds a different episode ({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, (a, b) in diff.items())}); use another --out")
+        raise ValueError(
+            f"{out}: holds a different episode "
+            f"({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, (a, b) in diff.items())}); use another --out"
+        )
 
 
 @dataclass(frozen=True)
@@ -107,7 +171,10 @@ def _one(job: EpisodeJob) -> dict:
     from .episode import EpisodeConfig
 
     if job.bench_root and not (Path(job.bench_root) / "bench.json").exists():
-        raise RuntimeError(f"{job.bench_root}/bench.json is not visible on {platform.node()}: the bench's --out must be a directory shared by every node (NFS or similar), at the same path")
+        raise RuntimeError(
+            f"{job.bench_root}/bench.json is not visible on {platform.node()}: the bench's --out must be a directory "
+            "shared by every node (NFS or similar), at the same path"
+        )
     cfg = EpisodeConfig(**job.config)
     metrics_path = Path(job.out) / "metrics.json"
     if metrics_path.exists():
@@ -131,7 +198,14 @@ def summarise(results: list[dict], out: Path, execution: dict | None = None) -> 
     """Markdown table + CSV; distances in mm, ACR in %. ``execution``: how the episodes
     ran (workers, threads), stated in results.md."""
     rows = []
-    results = [dict(r, object=r.get("object_name") or _slug(r["object"]), motion_time_s=(r.get("motion_cost") or {}).get("time_s")) for r in results]
+    results = [
+        dict(
+            r,
+            object=r.get("object_name") or _slug(r["object"]),
+            motion_time_s=(r.get("motion_cost") or {}).get("time_s"),
+        )
+        for r in results
+    ]
     objects = sorted({r["object"] for r in results})
     planners = list(dict.fromkeys(r["planner"] for r in results))
     for obj in objects + ["all"]:
@@ -148,15 +222,25 @@ def summarise(results: list[dict], out: Path, execution: dict | None = None) -> 
             cells = [_fmt([r.get(k) for r in rs], k) for k in METRICS]
             lines.append(f"| {obj} | {pl} | " + " | ".join(cells) + " |")
             vals = [[r[k] for r in rs if r.get(k) is not None] for k in METRICS]
-            w.writerow([obj, pl, len(rs)] + [float(np.mean(v)) if v else "" for v in vals] + [float(np.std(v)) if v else "" for v in vals])
+            w.writerow(
+                [obj, pl, len(rs)]
+                + [float(np.mean(v)) if v else "" for v in vals]
+                + [float(np.std(v)) if v else "" for v in vals]
+            )
     table = "\n".join(lines)
     paired = paired_table(results)
     (out / "results.md").write_text(
-        f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test views; PSNR below: test views below the object's centre; "
-        "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration error after a manipulation; motion: robot time; "
-        "failed views: picks whose execution failed (they cost no budget); turned-down picks: picks the motion planner found no path to from where the arm was, set aside before moving; views: views captured (the budget unless an episode stopped short); decision: planner time per pick; "
-        "camera err: true camera position against the commanded pose, trained-pose err: the pose a view is trained with against the truth (ground truth, mean over the planner's views). "
-        "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x seeds).\n\n"
+        f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test "
+        "views; PSNR below: test views below the object's centre; "
+        "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration "
+        "error after a manipulation; motion: robot time; "
+        "failed views: picks whose execution failed (they cost no budget); turned-down picks: picks the motion planner "
+        "found no path to from where the arm was, set aside before moving; views: views captured (the budget unless an "
+        "episode stopped short); decision: planner time per pick; "
+        "camera err: true camera position against the commanded pose, trained-pose err: the pose a view is trained "
+        "with against the truth (ground truth, mean over the planner's views). "
+        "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x "
+        "seeds).\n\n"
         + (f"Ran as: {', '.join(f'{k} {v}' for k, v in execution.items())}.\n\n" if execution else "")
         + f"{table}\n\n{paired}\n"
     )
@@ -174,12 +258,21 @@ def bootstrap_interval(d, n_boot: int = 10_000, seed: int = 0) -> tuple[float, f
     return float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
 
 
-def paired_differences(results: list[dict], planner: str, key: str, baseline: str = "uniform", n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float, int] | None:
+def paired_differences(
+    results: list[dict], planner: str, key: str, baseline: str = "uniform", n_boot: int = 10_000, seed: int = 0
+) -> tuple[float, float, float, int] | None:
     """Mean over (object, seed) pairs of ``planner`` minus ``baseline`` on ``key``, with a
     percentile-bootstrap 95% interval (pairs resampled, ``bootstrap_interval``):
     (mean, low, high, n pairs), or None without pairs."""
     base = {(r["object"], r["seed"]): r.get(key) for r in results if r["planner"] == baseline}
-    d = np.array([r[key] - base[(r["object"], r["seed"])] for r in results if r["planner"] == planner and r.get(key) is not None and base.get((r["object"], r["seed"])) is not None], dtype=np.float64)
+    d = np.array(
+        [
+            r[key] - base[(r["object"], r["seed"])]
+            for r in results
+            if r["planner"] == planner and r.get(key) is not None and base.get((r["object"], r["seed"])) is not None
+        ],
+        dtype=np.float64,
+    )
     if len(d) == 0:
         return None
     return float(d.mean()), *bootstrap_interval(d, n_boot, seed), len(d)
@@ -192,8 +285,13 @@ def paired_table(results: list[dict], baseline: str = "uniform") -> str:
     planners = [p for p in dict.fromkeys(r["planner"] for r in results) if p != baseline]
     if not planners or not any(r["planner"] == baseline for r in results):
         return ""
-    lines = [f"Paired differences from `{baseline}` (same object and seed): mean [bootstrap 95% interval], * = the interval excludes 0; distances in mm.", "",
-             "| planner | pairs | " + " | ".join(f"Δ {HEADERS[METRICS.index(k)]}" for k in PAIRED) + " |", "|" + "---|" * (2 + len(PAIRED))]
+    lines = [
+        f"Paired differences from `{baseline}` (same object and seed): mean [bootstrap 95% interval], * = the interval "
+        "excludes 0; distances in mm.",
+        "",
+        "| planner | pairs | " + " | ".join(f"Δ {HEADERS[METRICS.index(k)]}" for k in PAIRED) + " |",
+        "|" + "---|" * (2 + len(PAIRED)),
+    ]
     for pl in planners:
         cells, n = [], 0
         for k in PAIRED:
@@ -238,9 +336,25 @@ def jobs_of(cfg: BenchConfig, out: Path) -> list[EpisodeJob]:
     from .episode import EpisodeConfig
 
     return [
-        EpisodeJob(n, asdict(EpisodeConfig(object=o, planner=p, views=cfg.views, seed=s, profile=cfg.profile, manipulations=cfg.manipulations, hand_eye_error=tuple(cfg.hand_eye_error))),
-                   str(out / n / p / f"seed{s}"), str(out) if cfg.ray else "")
-        for n, o in resolve_objects(cfg.objects) for p in cfg.planners for s in cfg.seeds
+        EpisodeJob(
+            n,
+            asdict(
+                EpisodeConfig(
+                    object=o,
+                    planner=p,
+                    views=cfg.views,
+                    seed=s,
+                    profile=cfg.profile,
+                    manipulations=cfg.manipulations,
+                    hand_eye_error=tuple(cfg.hand_eye_error),
+                )
+            ),
+            str(out / n / p / f"seed{s}"),
+            str(out) if cfg.ray else "",
+        )
+        for n, o in resolve_objects(cfg.objects)
+        for p in cfg.planners
+        for s in cfg.seeds
     ]
 
 
@@ -249,9 +363,25 @@ def _execution(cfg: BenchConfig) -> dict:
     from . import parallel
 
     if cfg.ray:
-        return {"runner": "ray", "address": cfg.ray, "cpus_per_episode": cfg.cpus_per_episode, "threads_per_episode": cfg.cpus_per_episode, "torch_threads": parallel.TORCH_THREADS, "retries": parallel.RAY_RETRIES}
+        return {
+            "runner": "ray",
+            "address": cfg.ray,
+            "cpus_per_episode": cfg.cpus_per_episode,
+            "threads_per_episode": cfg.cpus_per_episode,
+            "torch_threads": parallel.TORCH_THREADS,
+            "retries": parallel.RAY_RETRIES,
+        }
     n = parallel.threads_per_job(cfg.workers, cfg.threads)
-    return {"runner": "local", "workers": cfg.workers, "threads_per_episode": n, "torch_threads": min(parallel.TORCH_THREADS, n), "cores": parallel.cores(), "numba_threading_layer": parallel.threading_layer(), **parallel.thread_env(n), "host": platform.node()}
+    return {
+        "runner": "local",
+        "workers": cfg.workers,
+        "threads_per_episode": n,
+        "torch_threads": min(parallel.TORCH_THREADS, n),
+        "cores": parallel.cores(),
+        "numba_threading_layer": parallel.threading_layer(),
+        **parallel.thread_env(n),
+        "host": platform.node(),
+    }
 
 
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
@@ -265,7 +395,12 @@ def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     jobs = jobs_of(cfg, out)
     execution = _execution(cfg)
-    record = {"config": asdict(cfg), "execution": execution, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "failed": {}}
+    record = {
+        "config": asdict(cfg),
+        "execution": execution,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "failed": {},
+    }
     (out / "bench.json").write_text(json.dumps(record, indent=1))
     if cfg.ray:
         env = {k: os.environ[k] for k in ("MENAGERIE_ROOT", "MUJOCO_GL") if k in os.environ}
@@ -273,7 +408,9 @@ def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
         print(f"bench: {len(jobs)} episodes as Ray tasks on {cfg.ray}, {cfg.cpus_per_episode} CPU(s) each")
     else:
         runs = parallel.run_local(_one, jobs, cfg.workers, cfg.threads)
-        print(f"bench: {len(jobs)} episodes, {cfg.workers} at a time, {execution['threads_per_episode']} thread(s) each")
+        print(
+            f"bench: {len(jobs)} episodes, {cfg.workers} at a time, {execution['threads_per_episode']} thread(s) each"
+        )
     results: dict[int, dict] = {}
     for i, ok, payload in tqdm(runs, total=len(jobs), desc="bench", unit="episode"):
         if ok:
@@ -289,5 +426,8 @@ def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
         plot_curves(done, out)
         print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'curves.png'}, {out / 'bench.json'}")
     if record["failed"]:
-        raise BenchError(f"{len(record['failed'])} of {len(jobs)} episodes failed (tracebacks in {out / 'bench.json'}): {', '.join(record['failed'])}; run the same command again to retry them")
+        raise BenchError(
+            f"{len(record['failed'])} of {len(jobs)} episodes failed (tracebacks in {out / 'bench.json'}): "
+            f"{', '.join(record['failed'])}; run the same command again to retry them"
+        )
     return done

@@ -36,7 +36,13 @@ def cmd_capture(args: argparse.Namespace) -> int:
     world = SimWorld(WorldConfig(camera=CameraConfig(args.resolution, args.resolution), pose_error=args.pose_error))
     world.reset(args.object, seed=args.seed)
     poses = spread_views(world, args.views, seed=args.seed)
-    writer = DatasetWriter(out, world.cfg.camera.K, args.resolution, args.resolution, meta={"object": world.obj.name, "generator": "air-embodied capture"})
+    writer = DatasetWriter(
+        out,
+        world.cfg.camera.K,
+        args.resolution,
+        args.resolution,
+        meta={"object": world.obj.name, "generator": "air-embodied capture"},
+    )
     (out / "object.json").write_text(json.dumps(world.object_record(out), indent=1))
     failed = 0
     errs = []
@@ -51,7 +57,10 @@ def cmd_capture(args: argparse.Namespace) -> int:
     e = np.array(errs) if errs else np.zeros((0, 2))
     print(f"wrote {len(writer)} views to {out / 'transforms.json'} ({failed} failed)")
     if len(e):
-        print(f"pose error commanded vs achieved: median {np.median(e[:, 0]) * 1000:.1f} mm, {np.degrees(np.median(e[:, 1])):.2f} deg")
+        print(
+            f"pose error commanded vs achieved: median {np.median(e[:, 0]) * 1000:.1f} mm, "
+            f"{np.degrees(np.median(e[:, 1])):.2f} deg"
+        )
     return 0 if len(writer) else 1
 
 
@@ -74,7 +83,11 @@ def _compile_first() -> None:
     if not precompile.cache_is_cold():
         return
     n = precompile.default_processes()
-    print(f"first run: compiling the CPU kernels in {n} process{'es' if n > 1 else ''} (about 30 s on 2 cores, 55 s on one; cached in {precompile.cache_dir()} for later runs) ...", flush=True)
+    print(
+        f"first run: compiling the CPU kernels in {n} process{'es' if n > 1 else ''} (about 30 s on 2 cores, 55 s on "
+        f"one; cached in {precompile.cache_dir()} for later runs) ...",
+        flush=True,
+    )
     seconds = precompile.precompile(n, log=_warn)
     print(f"compiled in {seconds:.0f} s", flush=True)
 
@@ -90,7 +103,10 @@ def cmd_compile(args: argparse.Namespace) -> int:
     if n < 1:
         raise ValueError(f"--processes must be at least 1, got {n}")
     seconds = precompile.precompile(n, log=_warn)
-    print(f"the CPU kernels are compiled and cached in {precompile.cache_dir()} ({seconds:.1f} s, {n} process{'es' if n > 1 else ''})")
+    print(
+        f"the CPU kernels are compiled and cached in {precompile.cache_dir()} ({seconds:.1f} s, {n} "
+        f"process{'es' if n > 1 else ''})"
+    )
     return 0
 
 
@@ -103,26 +119,47 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .agent.planner import AGENT_PLANNERS
 
     if args.api_key:
-        os.environ["OPENAI_API_KEY"] = args.api_key  # the client reads it there; it is never written to the run directory
+        os.environ["OPENAI_API_KEY"] = (
+            args.api_key
+        )  # the client reads it there; it is never written to the run directory
     if (args.reasoner != "rule" or args.model or args.base_url or args.vision) and args.planner not in AGENT_PLANNERS:
-        raise ValueError(f"--reasoner, --model, --base-url and --vision configure the agent; planner {args.planner!r} does not use a reasoner (use --planner air)")
+        raise ValueError(
+            f"--reasoner, --model, --base-url and --vision configure the agent; planner {args.planner!r} does not use "
+            "a reasoner (use --planner air)"
+        )
     if args.replay:
         src = Path(args.replay) / "config.json"
         if not src.exists():
-            raise ValueError(f"--replay {args.replay}: no config.json there; give the directory of a finished or running air episode")
+            raise ValueError(
+                f"--replay {args.replay}: no config.json there; give the directory of a finished or running air episode"
+            )
         old = json.loads(src.read_text())
         cfg = EpisodeConfig(**{**old, "reasoner": "replay", "llm": {"replay": str(args.replay)}})
     else:
         llm = {k: v for k, v in {"model": args.model, "base_url": args.base_url, "vision": args.vision}.items() if v}
-        cfg = EpisodeConfig(object=args.object, planner=args.planner, views=args.views, seed=args.seed, profile=args.profile, pose_error=args.pose_error, manipulations=args.manipulations,
-                            hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), reasoner=args.reasoner, llm=llm,
-                            shading_degree=args.shading, lighting=args.lighting)
+        cfg = EpisodeConfig(
+            object=args.object,
+            planner=args.planner,
+            views=args.views,
+            seed=args.seed,
+            profile=args.profile,
+            pose_error=args.pose_error,
+            manipulations=args.manipulations,
+            hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0),
+            reasoner=args.reasoner,
+            llm=llm,
+            shading_degree=args.shading,
+            lighting=args.lighting,
+        )
     viewer = None
     if args.viewer:
         from .viewer import Viewer
 
         viewer = Viewer(args.out, port=args.port, live=True, cfg=json.loads(json.dumps(asdict(cfg))))
-        print(f"viewer on http://127.0.0.1:{viewer.port} (over SSH: ssh -L {viewer.port}:127.0.0.1:{viewer.port} HOST)", flush=True)
+        print(
+            f"viewer on http://127.0.0.1:{viewer.port} (over SSH: ssh -L {viewer.port}:127.0.0.1:{viewer.port} HOST)",
+            flush=True,
+        )
     try:
         m = run_episode(cfg, args.out, progress=not args.quiet)
     finally:
@@ -130,18 +167,30 @@ def cmd_run(args: argparse.Namespace) -> int:
             viewer.refresh()
     lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
     print(
-        f"{m['planner']} on {m['object']} ({m['n_views']} views, {m['wall_s']:.0f} s): PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.3f}, LPIPS {lp}, "
-        f"Chamfer {m['chamfer'] * 1000:.2f} mm, F-score@{m['fscore_tau'] * 1000:.0f}mm {m['fscore']:.3f}, ACR {m['acr']:.2f}%"
+        f"{m['planner']} on {m['object']} ({m['n_views']} views, {m['wall_s']:.0f} s): PSNR {m['psnr']:.2f} dB, SSIM "
+        f"{m['ssim']:.3f}, LPIPS {lp}, "
+        f"Chamfer {m['chamfer'] * 1000:.2f} mm, F-score@{m['fscore_tau'] * 1000:.0f}mm {m['fscore']:.3f}, ACR "
+        f"{m['acr']:.2f}%"
     )
     for mv in m["manipulations"]:
-        err = "" if mv.get("registration_error_mm") is None else f", registration error {mv['registration_error_mm']:.1f} mm / {mv['registration_error_deg']:.2f} deg"
+        err = (
+            ""
+            if mv.get("registration_error_mm") is None
+            else f", registration error {mv['registration_error_mm']:.1f} mm / {mv['registration_error_deg']:.2f} deg"
+        )
         print(f"{mv['kind']} after {mv['at_view']} views: {mv['outcome']}{err}")
     if m["psnr_below"] is not None:
         bottom = f", from under it {m['psnr_bottom']:.2f} dB" if m.get("psnr_bottom") is not None else ""
-        print(f"from below the object's centre: PSNR {m['psnr_below']:.2f} dB{bottom}; Completeness of the bottom faces {m['completeness_bottom'] * 1000:.2f} mm; motion {m['motion_cost']['time_s']:.0f} s of robot time")
+        print(
+            f"from below the object's centre: PSNR {m['psnr_below']:.2f} dB{bottom}; Completeness of the bottom faces "
+            f"{m['completeness_bottom'] * 1000:.2f} mm; motion {m['motion_cost']['time_s']:.0f} s of robot time"
+        )
     if m["stop_reason"]:
         print(f"stopped early: {m['stop_reason']}")
-    print(f"results in {args.out}: metrics.json, steps.jsonl, estimates.jsonl, gaussians.ply, mesh.ply, curve.png, renders.png")
+    print(
+        f"results in {args.out}: metrics.json, steps.jsonl, estimates.jsonl, gaussians.ply, mesh.ply, curve.png, "
+        "renders.png"
+    )
     return 0
 
 
@@ -161,8 +210,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise ValueError("--cpus-per-episode is for --ray; local episodes take --workers and --threads")
     if not args.ray:  # a Ray node compiles into its own cache
         _compile_first()
-    run_bench(BenchConfig(objects=args.objects, planners=args.planners, seeds=args.seeds, views=args.views, profile=args.profile, workers=args.workers, threads=args.threads,
-                          manipulations=args.manipulations, hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0), ray=args.ray, cpus_per_episode=args.cpus_per_episode), args.out)
+    run_bench(
+        BenchConfig(
+            objects=args.objects,
+            planners=args.planners,
+            seeds=args.seeds,
+            views=args.views,
+            profile=args.profile,
+            workers=args.workers,
+            threads=args.threads,
+            manipulations=args.manipulations,
+            hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0),
+            ray=args.ray,
+            cpus_per_episode=args.cpus_per_episode,
+        ),
+        args.out,
+    )
     return 0
 
 
@@ -182,7 +245,10 @@ def cmd_rescore(args: argparse.Namespace) -> int:
             failed.append(str(e))
             print(f"[{i}/{len(runs)}] skipped: {e}", file=sys.stderr)
             continue
-        print(f"[{i}/{len(runs)}] {run}: PSNR {old['psnr']:.2f} -> {m['psnr']:.2f} dB, below {_db(old.get('psnr_below'))} -> {_db(m.get('psnr_below'))}")
+        print(
+            f"[{i}/{len(runs)}] {run}: PSNR {old['psnr']:.2f} -> {m['psnr']:.2f} dB, below "
+            f"{_db(old.get('psnr_below'))} -> {_db(m.get('psnr_below'))}"
+        )
     if len(failed) < len(runs):
         print("run the bench command again (same --out) to rewrite its tables from the rescored metrics")
     if failed:
@@ -204,35 +270,84 @@ def cmd_objects(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="air-embodied", description="Active 3D Gaussian Splatting reconstruction with a simulated UR5e.")
+    p = argparse.ArgumentParser(
+        prog="air-embodied", description="Active 3D Gaussian Splatting reconstruction with a simulated UR5e."
+    )
     sub = p.add_subparsers(dest="command", required=True)
-    c = sub.add_parser("capture", help="capture N reachable RGB-D views around an object into a nerfstudio-style dataset")
-    c.add_argument("--object", default="tall_box", help="built-in object name (see `air-embodied objects`) or path to a textured mesh / dataset folder")
+    c = sub.add_parser(
+        "capture", help="capture N reachable RGB-D views around an object into a nerfstudio-style dataset"
+    )
+    c.add_argument(
+        "--object",
+        default="tall_box",
+        help="built-in object name (see `air-embodied objects`) or path to a textured mesh / dataset folder",
+    )
     c.add_argument("--views", type=int, default=12)
     c.add_argument("--resolution", type=int, default=256, help="image side in pixels (64-640)")
     c.add_argument("--out", required=True, help="output directory (an existing capture is continued)")
     c.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
     c.add_argument("--seed", type=int, default=0)
     c.set_defaults(func=cmd_capture)
-    r = sub.add_parser("run", help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation")
-    r.add_argument("--object", default="tall_box", help="built-in object name or path to a textured mesh / dataset folder")
-    r.add_argument("--planner", default="air", help="air | air-no-manip | air-no-loop | llm-only | random | uniform | uniform-knock | uncertainty | uncertainty-footprint | fisherrf (default air: the agent)")
-    r.add_argument("--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views")
+    r = sub.add_parser(
+        "run", help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation"
+    )
+    r.add_argument(
+        "--object", default="tall_box", help="built-in object name or path to a textured mesh / dataset folder"
+    )
+    r.add_argument(
+        "--planner",
+        default="air",
+        help="air | air-no-manip | air-no-loop | llm-only | random | uniform | uniform-knock | uncertainty | "
+        "uncertainty-footprint | fisherrf (default air: the agent)",
+    )
+    r.add_argument(
+        "--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views"
+    )
     r.add_argument("--manipulations", type=int, default=2, help="manipulation budget (separate from the views)")
     r.add_argument("--out", default="runs/demo", help="run directory (an interrupted run here is resumed)")
     r.add_argument("--profile", choices=["smoke", "default"], default="smoke")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
-    r.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg in the world")
-    r.add_argument("--shading", type=int, choices=[0, 1, 2], default=0, help="the model's world shading, so that colours stay right after the object turns under the room's lights: 0 off, 1 or 2 the degree of the lighting model (docs/splat.md; default 0)")
-    r.add_argument("--lighting", choices=["world", "headlight"], default="world", help="the world's lights: the room's (default) or only a light on the camera (a probe, docs/world.md)")
-    r.add_argument("--reasoner", choices=["rule", "openai"], default="rule", help="the agent's reasoner: rule (offline) or an OpenAI-compatible endpoint")
+    r.add_argument(
+        "--calibration-error",
+        action="store_true",
+        help="a hidden hand-eye calibration error of 5 mm / 1 deg in the world",
+    )
+    r.add_argument(
+        "--shading",
+        type=int,
+        choices=[0, 1, 2],
+        default=0,
+        help="the model's world shading, so that colours stay right after the object turns under the room's lights: 0 "
+        "off, 1 or 2 the degree of the lighting model (docs/splat.md; default 0)",
+    )
+    r.add_argument(
+        "--lighting",
+        choices=["world", "headlight"],
+        default="world",
+        help="the world's lights: the room's (default) or only a light on the camera (a probe, docs/world.md)",
+    )
+    r.add_argument(
+        "--reasoner",
+        choices=["rule", "openai"],
+        default="rule",
+        help="the agent's reasoner: rule (offline) or an OpenAI-compatible endpoint",
+    )
     r.add_argument("--model", default="", help="model name on the endpoint (--reasoner openai)")
     r.add_argument("--base-url", default="", help="endpoint, e.g. http://127.0.0.1:8080/v1 (default: OPENAI_BASE_URL)")
-    r.add_argument("--api-key", default="", help="API key (default: OPENAI_API_KEY; never written to the run directory)")
+    r.add_argument(
+        "--api-key", default="", help="API key (default: OPENAI_API_KEY; never written to the run directory)"
+    )
     r.add_argument("--vision", action="store_true", help="send renders of the model as images")
-    r.add_argument("--replay", default="", metavar="RUN_DIR", help="rerun an air episode from its agent/log.jsonl, without a server")
-    r.add_argument("--viewer", action="store_true", help="watch the episode live in the browser (pip install -e '.[viewer]')")
+    r.add_argument(
+        "--replay",
+        default="",
+        metavar="RUN_DIR",
+        help="rerun an air episode from its agent/log.jsonl, without a server",
+    )
+    r.add_argument(
+        "--viewer", action="store_true", help="watch the episode live in the browser (pip install -e '.[viewer]')"
+    )
     r.add_argument("--port", type=int, default=8080, help="the viewer's port")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_run)
@@ -243,22 +358,53 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--views", type=int, default=20)
     b.add_argument("--manipulations", type=int, default=2)
     b.add_argument("--profile", choices=["smoke", "default"], default="default")
-    b.add_argument("--workers", type=int, default=1, help="episodes at a time: this process runs them too, beside workers - 1 spawned ones")
-    b.add_argument("--threads", type=int, default=0, help="numba's threads per local episode (default: cores / workers); torch's ops run on one (docs/sweeps.md)")
-    b.add_argument("--ray", default="", metavar="ADDRESS", help="run every episode as a task on this Ray cluster (host:port, or auto); the --out must be shared by all nodes (docs/sweeps.md)")
+    b.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="episodes at a time: this process runs them too, beside workers - 1 spawned ones",
+    )
+    b.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="numba's threads per local episode (default: cores / workers); torch's ops run on one (docs/sweeps.md)",
+    )
+    b.add_argument(
+        "--ray",
+        default="",
+        metavar="ADDRESS",
+        help="run every episode as a task on this Ray cluster (host:port, or auto); the --out must be shared by all "
+        "nodes (docs/sweeps.md)",
+    )
     b.add_argument("--cpus-per-episode", type=int, default=1, help="CPUs (and threads) of each Ray task")
-    b.add_argument("--calibration-error", action="store_true", help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike")
+    b.add_argument(
+        "--calibration-error",
+        action="store_true",
+        help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike",
+    )
     b.add_argument("--out", required=True)
     b.set_defaults(func=cmd_bench)
     v = sub.add_parser("view", help="replay a finished or running episode in the browser (viser)")
     v.add_argument("run_dir", help="the --out of `air-embodied run`")
     v.add_argument("--port", type=int, default=8080)
     v.set_defaults(func=cmd_view)
-    s = sub.add_parser("rescore", help="evaluate finished episodes again with this version's evaluation, from their checkpoints")
+    s = sub.add_parser(
+        "rescore", help="evaluate finished episodes again with this version's evaluation, from their checkpoints"
+    )
     s.add_argument("paths", nargs="+", help="episode directories, or a bench's --out (every finished episode below it)")
     s.set_defaults(func=cmd_rescore)
-    k = sub.add_parser("compile", help="compile the CPU kernels into numba's disk cache now, in parallel processes (a first run does it by itself)")
-    k.add_argument("--processes", type=int, default=0, help="processes compiling side by side (default: cores, at most one per part)")
+    k = sub.add_parser(
+        "compile",
+        help="compile the CPU kernels into numba's disk cache now, in parallel processes (a first run does it by "
+        "itself)",
+    )
+    k.add_argument(
+        "--processes",
+        type=int,
+        default=0,
+        help="processes compiling side by side (default: cores, at most one per part)",
+    )
     k.set_defaults(func=cmd_compile)
     o = sub.add_parser("objects", help="list the built-in procedural objects")
     o.set_defaults(func=cmd_objects)

@@ -89,13 +89,23 @@ class DatasetWriter:
         if self.json_path.exists():
             self.data = read_transforms(self.root)
             if (self.data["w"], self.data["h"]) != (width, height):
-                raise DatasetError(f"{self.json_path}: existing dataset is {self.data['w']}x{self.data['h']}, cannot append {width}x{height} frames")
+                raise DatasetError(
+                    f"{self.json_path}: existing dataset is {self.data['w']}x{self.data['h']}, cannot append "
+                    f"{width}x{height} frames"
+                )
         else:
             self.data = {
                 "camera_model": "OPENCV",
-                "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
-                "w": int(width), "h": int(height),
-                "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+                "fl_x": float(K[0, 0]),
+                "fl_y": float(K[1, 1]),
+                "cx": float(K[0, 2]),
+                "cy": float(K[1, 2]),
+                "w": int(width),
+                "h": int(height),
+                "k1": 0.0,
+                "k2": 0.0,
+                "p1": 0.0,
+                "p2": 0.0,
                 "depth_unit_scale_factor": 0.001,
                 "frames": [],
                 **(meta or {}),
@@ -105,7 +115,16 @@ class DatasetWriter:
     def __len__(self) -> int:
         return len(self.data["frames"])
 
-    def add(self, rgb: np.ndarray, depth: np.ndarray | None, mask: np.ndarray | None, c2w: np.ndarray, c2w_commanded: np.ndarray | None = None, extra: dict | None = None, world_c2w: np.ndarray | None = None) -> int:
+    def add(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray | None,
+        mask: np.ndarray | None,
+        c2w: np.ndarray,
+        c2w_commanded: np.ndarray | None = None,
+        extra: dict | None = None,
+        world_c2w: np.ndarray | None = None,
+    ) -> int:
         """Write one frame; returns its index. ``c2w`` is the pose in the dataset's frame;
         ``world_c2w``, when that frame is not the world (an object frame), the world pose
         (written as ``world_transform_matrix``, same convention)."""
@@ -145,13 +164,17 @@ class DatasetWriter:
         cols = encode_rgb(np.asarray(rgb))[sel]
         pick = np.random.default_rng(i).permutation(len(pts))[:POINTS_PER_FRAME]
         path = self.root / "points3D.ply"
-        new = np.empty(len(pick), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+        new = np.empty(
+            len(pick), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        )
         for k, a in zip(("x", "y", "z"), pts[pick].T):
             new[k] = a
         for k, a in zip(("red", "green", "blue"), cols[pick].T):
             new[k] = a
         if self._points is None:  # read once: a continued dataset's points so far
-            self._points = PlyData.read(str(path))["vertex"].data if path.exists() and self.data.get("ply_file_path") else new[:0]
+            self._points = (
+                PlyData.read(str(path))["vertex"].data if path.exists() and self.data.get("ply_file_path") else new[:0]
+            )
         new = np.concatenate([self._points, new])
         if len(new) > MAX_POINTS:  # thin evenly over the frames, deterministically
             new = new[np.random.default_rng(len(new)).permutation(len(new))[:MAX_POINTS]]
@@ -192,5 +215,14 @@ def load_frames(root: str | Path) -> tuple[list[Frame], np.ndarray]:
         except (OSError, KeyError) as e:
             raise DatasetError(f"{root}: frame {i} cannot be read ({e})") from e
         cmd = fr.get("commanded_transform_matrix")
-        frames.append(Frame(rgb, depth, mask, np.asarray(fr["transform_matrix"]) @ _GL, None if cmd is None else np.asarray(cmd) @ _GL, fr.get("extra", {})))
+        frames.append(
+            Frame(
+                rgb,
+                depth,
+                mask,
+                np.asarray(fr["transform_matrix"]) @ _GL,
+                None if cmd is None else np.asarray(cmd) @ _GL,
+                fr.get("extra", {}),
+            )
+        )
     return frames, intrinsics(data)

@@ -9,8 +9,8 @@ from __future__ import annotations
 import io
 import json
 import os
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 
 def atomic_write(path: str | Path, data: bytes | Callable[[io.BufferedIOBase], None]) -> Path:

@@ -153,7 +153,9 @@ def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> tuple[np.ndar
 
 
 # ---------------------------------------------------------------------------------- spheres
-def fibonacci_sphere(n: int, radius: float, center, min_elev_deg: float = -90.0, max_elev_deg: float = 90.0, seed: int | None = None) -> np.ndarray:
+def fibonacci_sphere(
+    n: int, radius: float, center, min_elev_deg: float = -90.0, max_elev_deg: float = 90.0, seed: int | None = None
+) -> np.ndarray:
     """[n,3] points spread evenly on the sphere band between two elevations."""
     lo, hi = math.sin(math.radians(min_elev_deg)), math.sin(math.radians(max_elev_deg))
     i = np.arange(n) + 0.5
@@ -165,7 +167,9 @@ def fibonacci_sphere(n: int, radius: float, center, min_elev_deg: float = -90.0,
     return np.asarray(center) + radius * np.stack([r * np.cos(phi), r * np.sin(phi), zs], 1)
 
 
-def sphere_poses(center, radius: float, n: int, min_elev_deg: float = 10.0, max_elev_deg: float = 75.0, seed: int | None = None) -> np.ndarray:
+def sphere_poses(
+    center, radius: float, n: int, min_elev_deg: float = 10.0, max_elev_deg: float = 75.0, seed: int | None = None
+) -> np.ndarray:
     """[n,4,4] OpenCV camera poses on a sphere band, all looking at ``center``."""
     pts = fibonacci_sphere(n, radius, center, min_elev_deg, max_elev_deg, seed=seed)
     return np.stack([look_at(p, center) for p in pts])

@@ -39,7 +39,9 @@ def cores() -> int:
 def threads_per_job(workers: int, threads: int = 0) -> int:
     """``threads`` if given, else this process's cores shared among ``workers`` (at least 1)."""
     if threads < 0 or workers < 1:
-        raise ValueError(f"workers must be >= 1 and threads >= 0 (0 = cores / workers), got workers={workers}, threads={threads}")
+        raise ValueError(
+            f"workers must be >= 1 and threads >= 0 (0 = cores / workers), got workers={workers}, threads={threads}"
+        )
     return threads or max(1, cores() // workers)
 
 
@@ -119,7 +121,9 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def run_local(fn: Callable[[Any], Any], args: list, workers: int = 1, threads: int = 0) -> Iterator[tuple[int, bool, Any]]:
+def run_local(
+    fn: Callable[[Any], Any], args: list, workers: int = 1, threads: int = 0
+) -> Iterator[tuple[int, bool, Any]]:
     """Jobs, ``workers`` at a time, each with ``threads`` threads (default: cores /
     workers); in order of completion. This process runs jobs itself, beside workers - 1
     spawned processes that take the next job as they finish one (none for ``workers`` =
@@ -174,7 +178,12 @@ def _with_spawned(todo: collections.deque, spawned: int, n: int) -> Iterator[tup
                     return
                 i = job[1]
                 try:
-                    pool.apply_async(_local_job, (job,), callback=done, error_callback=lambda e: done((i, False, "".join(traceback.format_exception(e)))))
+                    pool.apply_async(
+                        _local_job,
+                        (job,),
+                        callback=done,
+                        error_callback=lambda e: done((i, False, "".join(traceback.format_exception(e)))),
+                    )
                 except ValueError:  # the pool is closing: the caller stopped reading (Ctrl-C)
                     pass
 
@@ -212,14 +221,22 @@ def _reachable(address: str, timeout_s: float = 5.0) -> None:
         return
     host, sep, port = address.rpartition(":")
     if not sep or not port.isdigit():
-        raise ValueError(f"--ray {address!r}: give host:port (the head's GCS port, 6379 unless `ray start --port` said otherwise) or auto")
+        raise ValueError(
+            f"--ray {address!r}: give host:port (the head's GCS port, 6379 unless `ray start --port` said otherwise) "
+            "or auto"
+        )
     try:
         socket.create_connection((host, int(port)), timeout=timeout_s).close()
     except OSError as e:
-        raise RuntimeError(f"--ray {address}: nothing answers there ({e}); start the head with `ray start --head --port {port}` (docs/sweeps.md)") from e
+        raise RuntimeError(
+            f"--ray {address}: nothing answers there ({e}); start the head with `ray start --head --port {port}` "
+            "(docs/sweeps.md)"
+        ) from e
 
 
-def run_ray(fn: Callable[[Any], Any], args: list, address: str, cpus_per_job: int = 1, env: dict[str, str] | None = None) -> Iterator[tuple[int, bool, Any]]:
+def run_ray(
+    fn: Callable[[Any], Any], args: list, address: str, cpus_per_job: int = 1, env: dict[str, str] | None = None
+) -> Iterator[tuple[int, bool, Any]]:
     """Each job as a Ray task on the cluster at ``address`` (``auto``: the one this machine
     belongs to) with ``cpus_per_job`` CPUs and as many numba threads; in order of completion.
 
@@ -238,11 +255,17 @@ def run_ray(fn: Callable[[Any], Any], args: list, address: str, cpus_per_job: in
     try:
         ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False)
     except ConnectionError as e:
-        raise RuntimeError(f"--ray {address}: could not connect to a Ray cluster there ({e}); start one with `ray start --head` (docs/sweeps.md)") from e
+        raise RuntimeError(
+            f"--ray {address}: could not connect to a Ray cluster there ({e}); start one with `ray start --head` "
+            "(docs/sweeps.md)"
+        ) from e
     total = ray.cluster_resources().get("CPU", 0)
     if total < cpus_per_job:
         ray.shutdown()
-        raise RuntimeError(f"--ray {address}: the cluster has {total:g} CPUs, fewer than --cpus-per-episode {cpus_per_job}; no episode could be scheduled")
+        raise RuntimeError(
+            f"--ray {address}: the cluster has {total:g} CPUs, fewer than --cpus-per-episode {cpus_per_job}; no "
+            "episode could be scheduled"
+        )
     return _ray_results(ray, fn, args, cpus_per_job)
 
 

@@ -89,15 +89,40 @@ def _compositing() -> None:
         with torch.set_grad_enabled(grad):
             s = sanitise(means, quats, scales, opacities, colors, None, None, compiled=False)
             proj, col, feats, bins = camera_inputs(s, vm, K, _W, _W, 0, 0.01, 1e10, 0.3, depth, normals, 16, False)
-            out_f, out_a = _Composite.apply(proj.means2d, proj.conics, s.opacities, feats, bins, _W, _W, bg, 3 if depth else -1)
+            out_f, out_a = _Composite.apply(
+                proj.means2d, proj.conics, s.opacities, feats, bins, _W, _W, bg, 3 if depth else -1
+            )
             if grad:
                 (out_f.sum() + out_a.sum()).backward()
     with torch.no_grad():
         arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (proj.means2d, proj.conics, s.opacities, col)]
-        _, out_a, n_used, contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, _W, _W, bins.tiles_x, bins.tile_size, record=True, footprints=bins.footprints)
+        _, out_a, n_used, contribs = composite_forward(
+            *arrs,
+            bins.offsets,
+            bins.gaussian_ids,
+            _W,
+            _W,
+            bins.tiles_x,
+            bins.tile_size,
+            record=True,
+            footprints=bins.footprints,
+        )
         g_feat = np.ones((_W, _W, 3), np.float32)
         g_alpha = np.full((_W, _W), -3.0, np.float32)
-        composite_fisher(*arrs, bins.offsets, bins.gaussian_ids, _W, _W, bins.tiles_x, bins.tile_size, out_a, n_used, g_feat, g_alpha, contribs)
+        composite_fisher(
+            *arrs,
+            bins.offsets,
+            bins.gaussian_ids,
+            _W,
+            _W,
+            bins.tiles_x,
+            bins.tile_size,
+            out_a,
+            n_used,
+            g_feat,
+            g_alpha,
+            contribs,
+        )
 
 
 def _projection() -> None:
@@ -134,7 +159,15 @@ def _render_and_target():
     alpha = torch.rand(_W, _W, generator=gen).requires_grad_(True)
     rgb = torch.rand(_W, _W, 3, generator=gen)
     mask = torch.rand(_W, _W, generator=gen) > 0.5
-    return block[..., :3], block[..., 3:4][..., 0], alpha, rgb, mask, torch.rand(_W, _W, generator=gen), torch.zeros(_W, _W, dtype=torch.bool)
+    return (
+        block[..., :3],
+        block[..., 3:4][..., 0],
+        alpha,
+        rgb,
+        mask,
+        torch.rand(_W, _W, generator=gen),
+        torch.zeros(_W, _W, dtype=torch.bool),
+    )
 
 
 def _ssim() -> None:
@@ -176,7 +209,13 @@ class Part:
     seconds: float
 
 
-PARTS = (Part("compositing", _compositing, 20.0), Part("projection", _projection, 11.0), Part("sh", _sh, 6.0), Part("ssim", _ssim, 10.0), Part("losses", _losses, 4.0))
+PARTS = (
+    Part("compositing", _compositing, 20.0),
+    Part("projection", _projection, 11.0),
+    Part("sh", _sh, 6.0),
+    Part("ssim", _ssim, 10.0),
+    Part("losses", _losses, 4.0),
+)
 
 
 def split(parts: tuple[Part, ...], processes: int) -> list[list[Part]]:
@@ -220,13 +259,25 @@ def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
     path = os.pathsep.join(d for d in (here, os.environ.get("PYTHONPATH", "")) if d)
     env = {**os.environ, "PYTHONPATH": path, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     children = [
-        (g, subprocess.Popen([sys.executable, "-m", "air_embodied.precompile", *[p.name for p in g]], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        (
+            g,
+            subprocess.Popen(
+                [sys.executable, "-m", "air_embodied.precompile", *[p.name for p in g]],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            ),
+        )
         for g in groups[1:]
     ]
     try:
         run_parts([p.name for p in groups[0]])
     except Exception as e:  # a part that fails costs only time, as in a child
-        log(f"precompiling {', '.join(p.name for p in groups[0])} failed ({type(e).__name__}: {e}); those kernels compile at their first call instead")
+        log(
+            f"precompiling {', '.join(p.name for p in groups[0])} failed ({type(e).__name__}: {e}); those kernels "
+            "compile at their first call instead"
+        )
     except BaseException:  # Ctrl-C: the children's work is moot
         for _, child in children:
             child.kill()
@@ -236,7 +287,10 @@ def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
         _, err = child.communicate()
         if child.returncode != 0:
             tail = "\n".join(err.strip().splitlines()[-5:])
-            log(f"precompiling {', '.join(p.name for p in g)} failed in a child process (exit {child.returncode}); those kernels compile at their first call instead:\n{tail}")
+            log(
+                f"precompiling {', '.join(p.name for p in g)} failed in a child process (exit {child.returncode}); "
+                f"those kernels compile at their first call instead:\n{tail}"
+            )
     return time.perf_counter() - t0
 
 

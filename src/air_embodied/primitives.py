@@ -9,7 +9,16 @@ from __future__ import annotations
 import numpy as np
 
 
-def push_waypoints(object_pose: np.ndarray, extents: np.ndarray, direction, height: float, travel: float = 0.06, approach: float = 0.1, pitch_deg: float = 40.0, retreat: float = 0.0) -> np.ndarray:
+def push_waypoints(
+    object_pose: np.ndarray,
+    extents: np.ndarray,
+    direction,
+    height: float,
+    travel: float = 0.06,
+    approach: float = 0.1,
+    pitch_deg: float = 40.0,
+    retreat: float = 0.0,
+) -> np.ndarray:
     """TCP poses [3,4,4]: stand-off, contact, and ``travel`` m past the object centre; with
     ``retreat`` > 0 a fourth that lifts the tool by that much (and 5 cm back), clear of
     the object, so that the arm can move on.
@@ -51,8 +60,12 @@ def push_waypoints(object_pose: np.ndarray, extents: np.ndarray, direction, heig
     return np.stack(out)
 
 
-def knock_over_waypoints(object_pose: np.ndarray, extents: np.ndarray, direction, height_fraction: float = 2 / 3, retreat: float = 0.1) -> np.ndarray:
+def knock_over_waypoints(
+    object_pose: np.ndarray, extents: np.ndarray, direction, height_fraction: float = 2 / 3, retreat: float = 0.1
+) -> np.ndarray:
     """Push at ``height_fraction`` of the object's height, far enough past the centre to
     topple it, then lift the tool clear (``retreat`` m)."""
     ext_world = np.abs(np.asarray(object_pose)[:3, :3]) @ np.asarray(extents)
-    return push_waypoints(object_pose, extents, direction, height=float(ext_world[2]) * height_fraction, travel=0.12, retreat=retreat)
+    return push_waypoints(
+        object_pose, extents, direction, height=float(ext_world[2]) * height_fraction, travel=0.12, retreat=retreat
+    )

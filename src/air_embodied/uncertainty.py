@@ -76,11 +76,16 @@ def depth_bins(camera_z: Tensor, near: float, far: float, n_bins: int) -> Tensor
 def _pixel_rays(c2w: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """The camera centre [3] and the unit rays [H*W,3] through the pixel centres (world)."""
     vv, uu = np.mgrid[0:height, 0:width] + 0.5
-    d = np.stack([(uu.ravel() - K[0, 2]) / K[0, 0], (vv.ravel() - K[1, 2]) / K[1, 1], np.ones(uu.size)], 1) @ c2w[:3, :3].T
+    d = (
+        np.stack([(uu.ravel() - K[0, 2]) / K[0, 0], (vv.ravel() - K[1, 2]) / K[1, 1], np.ones(uu.size)], 1)
+        @ c2w[:3, :3].T
+    )
     return c2w[:3, 3], d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def box_roi(c2w: np.ndarray, K: np.ndarray, width: int, height: int, box_pose: np.ndarray, box_extents: np.ndarray) -> np.ndarray:
+def box_roi(
+    c2w: np.ndarray, K: np.ndarray, width: int, height: int, box_pose: np.ndarray, box_extents: np.ndarray
+) -> np.ndarray:
     """[H,W] bool: the pixels whose ray (in front of the camera) meets the box of centre and
     axes ``box_pose`` [4,4] and full side lengths ``box_extents`` [3] (slab test, world frame)."""
     o, d = _pixel_rays(c2w, K, width, height)
@@ -110,7 +115,14 @@ def _roi(c2w: np.ndarray, K: np.ndarray, width: int, height: int, center: np.nda
 
 @torch.no_grad()
 def entropy_map(
-    g: Gaussians, c2w: np.ndarray, K: np.ndarray, width: int, height: int, center: np.ndarray, radius: float, cfg: UncertaintyConfig | None = None,
+    g: Gaussians,
+    c2w: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    center: np.ndarray,
+    radius: float,
+    cfg: UncertaintyConfig | None = None,
     box: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> EntropyMap:
     """Per-pixel depth entropy and Omega of one view.
@@ -132,17 +144,34 @@ def entropy_map(
     feats = depth_bins(z, d - radius, d + radius, cfg.n_bins)
     colors = a["colors"][:, 0, :] * 0  # colours are irrelevant here: degree-0, zero
     out = rasterization(
-        a["means"], a["quats"], a["scales"], a["opacities"], colors, viewmat[None], torch.tensor(K, dtype=dt)[None], width, height,
-        features=feats, render_depth=False, render_normals=False, backend=cfg.backend,
+        a["means"],
+        a["quats"],
+        a["scales"],
+        a["opacities"],
+        colors,
+        viewmat[None],
+        torch.tensor(K, dtype=dt)[None],
+        width,
+        height,
+        features=feats,
+        render_depth=False,
+        render_normals=False,
+        backend=cfg.backend,
     )
     W = out.features[0].cpu().double()
     alpha = out.alphas[0, ..., 0].cpu().double()
     P = torch.cat([W, (1 - alpha)[..., None].clamp_min(0)], -1)
     P = P / P.sum(-1, keepdim=True).clamp_min(1e-12)
     ent = -(P * torch.log(P.clamp_min(1e-12))).sum(-1).numpy()
-    roi = _roi(c2w, K, width, height, np.asarray(center, float), radius) if box is None else box_roi(c2w, K, width, height, *box)
+    roi = (
+        _roi(c2w, K, width, height, np.asarray(center, float), radius)
+        if box is None
+        else box_roi(c2w, K, width, height, *box)
+    )
     alpha_np = alpha.numpy()
     xi_t = cfg.threshold * math.log(cfg.n_bins + 1)
     uncertain = ((ent > xi_t) & (alpha_np > 1e-3)) | (roi & (alpha_np < cfg.min_alpha))
     omega = float(uncertain.mean()) if cfg.normalise == "all" else float(uncertain.sum() / max(int(roi.sum()), 1))
-    return EntropyMap(entropy=ent.astype(np.float32), alpha=alpha_np.astype(np.float32), roi=roi, uncertain=uncertain, omega=omega)
+    return EntropyMap(
+        entropy=ent.astype(np.float32), alpha=alpha_np.astype(np.float32), roi=roi, uncertain=uncertain, omega=omega
+    )

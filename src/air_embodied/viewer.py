@@ -46,7 +46,7 @@ class RunState:
     candidates: np.ndarray | None = None  # [M,4,4] candidate camera poses, object frame
 
     @classmethod
-    def read(cls, run: Path) -> "RunState":
+    def read(cls, run: Path) -> RunState:
         def jsonl(p: Path) -> list[dict]:
             return [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
 
@@ -56,7 +56,15 @@ class RunState:
         log = jsonl(run / "agent" / "log.jsonl")
         cand = run / "candidates.json"
         candidates = np.asarray(json.loads(cand.read_text())["c2w"]) if cand.exists() else None
-        return cls(data["frames"], camera, jsonl(run / "steps.jsonl"), sorted((run / "checkpoints").glob("model_*.pt")), [r for r in log if r.get("event") == "decision"], sorted((run / "agent").glob("map_*.npz")), candidates)
+        return cls(
+            data["frames"],
+            camera,
+            jsonl(run / "steps.jsonl"),
+            sorted((run / "checkpoints").glob("model_*.pt")),
+            [r for r in log if r.get("event") == "decision"],
+            sorted((run / "agent").glob("map_*.npz")),
+            candidates,
+        )
 
     @property
     def units(self) -> list[dict]:
@@ -87,7 +95,12 @@ def splat_arrays(params: dict) -> dict:
     cov = np.einsum("nij,nj,nkj->nik", R, s**2, R)
     rgb = np.clip(0.5 + C0 * params["sh0"][:, 0].double().numpy(), 0, 1)
     op = torch.sigmoid(params["opacities"].double()).numpy()
-    return {"centers": params["means"].double().numpy().astype(np.float32), "covariances": cov.astype(np.float32), "rgbs": rgb.astype(np.float32), "opacities": op[:, None].astype(np.float32)}
+    return {
+        "centers": params["means"].double().numpy().astype(np.float32),
+        "covariances": cov.astype(np.float32),
+        "rgbs": rgb.astype(np.float32),
+        "opacities": op[:, None].astype(np.float32),
+    }
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -118,7 +131,14 @@ class Robot:
         self.w = SimWorld()
         self.w.reset(obj)
         m = self.w.m
-        self.geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] in self.w.robot_bodies and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and m.geom_rgba[g, 3] > 0 and m.geom_group[g] < 3]
+        self.geoms = [
+            g
+            for g in range(m.ngeom)
+            if m.geom_bodyid[g] in self.w.robot_bodies
+            and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+            and m.geom_rgba[g, 3] > 0
+            and m.geom_group[g] < 3
+        ]
         self.meshes = []
         for g in self.geoms:
             k = m.geom_dataid[g]
@@ -143,7 +163,15 @@ class Viewer:
     """A viser server showing ``run`` (see module docstring). ``live``: keep polling;
     ``cfg``: the episode's config (default: the run's config.json)."""
 
-    def __init__(self, run: str | Path, port: int = 8080, host: str = "127.0.0.1", live: bool = False, robot: bool = True, cfg: dict | None = None) -> None:
+    def __init__(
+        self,
+        run: str | Path,
+        port: int = 8080,
+        host: str = "127.0.0.1",
+        live: bool = False,
+        robot: bool = True,
+        cfg: dict | None = None,
+    ) -> None:
         try:
             import viser
         except ImportError as e:
@@ -194,7 +222,9 @@ class Viewer:
             for i, fr in enumerate(st.frames):
                 if i not in self.frustums:
                     self.frustums[i] = self._frustum(i, fr, len(st.frames), st.camera)
-            self.curve.content = "**PSNR vs views**  \n" + "  \n".join(f"{u['n_views']} views: {u['psnr']:.2f} dB" for u in st.units)
+            self.curve.content = "**PSNR vs views**  \n" + "  \n".join(
+                f"{u['n_views']} views: {u['psnr']:.2f} dB" for u in st.units
+            )
         if n and (self.follow.value or self._shown_step < 0):
             self.slider.value = n - 1
             self.show(n - 1)
@@ -203,7 +233,11 @@ class Viewer:
         last = None
         while not self._stop.is_set():
             try:
-                sig = tuple(p.stat().st_mtime_ns for p in (self.run / "steps.jsonl", self.run / "capture" / "transforms.json") if p.exists())
+                sig = tuple(
+                    p.stat().st_mtime_ns
+                    for p in (self.run / "steps.jsonl", self.run / "capture" / "transforms.json")
+                    if p.exists()
+                )
                 if sig != last:
                     last = sig
                     self.refresh()
@@ -224,8 +258,17 @@ class Viewer:
         except OSError:
             pass
         fov, aspect = self._fov_aspect(camera)
-        return self.server.scene.add_camera_frustum(f"/views/{i:03d}", fov=fov, aspect=aspect, scale=0.04, thickness=0.004, color=_step_colour(i, n), image=img,
-                                                    wxyz=_wxyz(c2w[:3, :3]), position=c2w[:3, 3])
+        return self.server.scene.add_camera_frustum(
+            f"/views/{i:03d}",
+            fov=fov,
+            aspect=aspect,
+            scale=0.04,
+            thickness=0.004,
+            color=_step_colour(i, n),
+            image=img,
+            wxyz=_wxyz(c2w[:3, :3]),
+            position=c2w[:3, 3],
+        )
 
     # ------------------------------------------------------------------ one step
     def show(self, k: int, force: bool = False) -> None:
@@ -240,8 +283,14 @@ class Viewer:
             params = torch.load(st.checkpoints[k], weights_only=False)["params"]
             units = st.units
             n_views = units[k]["n_views"] if k < len(units) else len(st.frames)
-            T_wo = np.asarray(st.frames[n_views - 1].get("extra", {}).get("T_world_object", np.eye(4))) if st.frames else np.eye(4)
-            self.server.scene.add_gaussian_splats("/model", **splat_arrays(params), wxyz=_wxyz(T_wo[:3, :3]), position=T_wo[:3, 3])
+            T_wo = (
+                np.asarray(st.frames[n_views - 1].get("extra", {}).get("T_world_object", np.eye(4)))
+                if st.frames
+                else np.eye(4)
+            )
+            self.server.scene.add_gaussian_splats(
+                "/model", **splat_arrays(params), wxyz=_wxyz(T_wo[:3, :3]), position=T_wo[:3, 3]
+            )
             self._show_mesh(st)
             steps = st.steps_until(n_views)
             self._show_commands(steps, st.camera)
@@ -264,27 +313,48 @@ class Viewer:
                     om = z["attr_omega"].reshape(-1)
                     keep = om > 0.5
                     col = np.stack([om, 0.2 * np.ones_like(om), 1 - om], 1)[keep]
-                    self.server.scene.add_point_cloud("/agent/map", points=pts[keep].astype(np.float32), colors=(col * 255).astype(np.uint8), point_size=0.006)
+                    self.server.scene.add_point_cloud(
+                        "/agent/map",
+                        points=pts[keep].astype(np.float32),
+                        colors=(col * 255).astype(np.uint8),
+                        point_size=0.006,
+                    )
                 # the reasoner's target regions: magenta rays from the map's centre (the
                 # object's) along each target direction (object frame), labelled
                 c = pts.mean(0)
                 tg = dec[-1]["understanding"]["targets"]
                 if tg:
                     ends = np.array([c + 0.12 * (T_wo[:3, :3] @ np.asarray(t["direction"], float)) for t in tg])
-                    targets.append(self.server.scene.add_line_segments("/agent/targets", points=np.stack([np.repeat(c[None], len(tg), 0), ends], 1).astype(np.float32), colors=(220, 0, 220), thickness=0.004))
+                    targets.append(
+                        self.server.scene.add_line_segments(
+                            "/agent/targets",
+                            points=np.stack([np.repeat(c[None], len(tg), 0), ends], 1).astype(np.float32),
+                            colors=(220, 0, 220),
+                            thickness=0.004,
+                        )
+                    )
                     for j, (t, e) in enumerate(zip(tg, ends)):
-                        targets.append(self.server.scene.add_label(f"/agent/target_{j}", f"{t['region']} ({t['omega']:.2f})", position=e))
+                        targets.append(
+                            self.server.scene.add_label(
+                                f"/agent/target_{j}", f"{t['region']} ({t['omega']:.2f})", position=e
+                            )
+                        )
             u = units[k] if k < len(units) else {}
             line = f"**step {k}**: {n_views} views, PSNR {u.get('psnr', float('nan')):.2f} dB"
             last = next((s for s in reversed(steps) if s.get("kind") == "view" and "achieved" in s), None)
             if last is not None and "pose_error_m" in last:
-                line += f"  \nlast view: achieved {last['pose_error_m'] * 1000:.1f} mm / {np.degrees(last['pose_error_rad']):.2f} deg from the commanded pose"
+                line += (
+                    f"  \nlast view: achieved {last['pose_error_m'] * 1000:.1f} mm / "
+                    f"{np.degrees(last['pose_error_rad']):.2f} deg from the commanded pose"
+                )
             n_failed = sum(1 for s in steps if s.get("kind") == "view" and not s.get("success", True))
             if n_failed:
                 line += f"  \n{n_failed} failed attempt(s) (red)"
             if dec:
                 d = dec[-1]["understanding"]
-                line += f"  \n**agent**: {d['decision']}: {d['reason']}  \ntargets: " + ", ".join(t["region"] for t in d["targets"])
+                line += f"  \n**agent**: {d['decision']}: {d['reason']}  \ntargets: " + ", ".join(
+                    t["region"] for t in d["targets"]
+                )
             self.text.content = line
             self._shown_step = k
 
@@ -306,7 +376,16 @@ class Viewer:
 
             mesh = trimesh.load(mesh_path, process=False)
             T = np.asarray(st.frames[-1].get("extra", {}).get("T_world_object", np.eye(4)))
-            layer.append(self.server.scene.add_mesh_simple("/mesh", vertices=np.asarray(mesh.vertices, np.float32), faces=np.asarray(mesh.faces, np.uint32), color=(200, 200, 210), wxyz=_wxyz(T[:3, :3]), position=T[:3, 3]))
+            layer.append(
+                self.server.scene.add_mesh_simple(
+                    "/mesh",
+                    vertices=np.asarray(mesh.vertices, np.float32),
+                    faces=np.asarray(mesh.faces, np.uint32),
+                    color=(200, 200, 210),
+                    wxyz=_wxyz(T[:3, :3]),
+                    position=T[:3, 3],
+                )
+            )
 
     def _show_commands(self, steps: list[dict], camera: dict) -> None:
         """Commanded poses (grey frustums, a line to the achieved camera) of the views so
@@ -319,12 +398,38 @@ class Viewer:
                 continue
             req = np.asarray(s["requested"])
             if not s.get("success", True):
-                layer.append(self.server.scene.add_camera_frustum(f"/failed/{j:03d}", fov=fov, aspect=aspect, scale=0.03, thickness=0.004, color=(230, 30, 30), wxyz=_wxyz(req[:3, :3]), position=req[:3, 3]))
+                layer.append(
+                    self.server.scene.add_camera_frustum(
+                        f"/failed/{j:03d}",
+                        fov=fov,
+                        aspect=aspect,
+                        scale=0.03,
+                        thickness=0.004,
+                        color=(230, 30, 30),
+                        wxyz=_wxyz(req[:3, :3]),
+                        position=req[:3, 3],
+                    )
+                )
             elif "achieved" in s:
-                layer.append(self.server.scene.add_camera_frustum(f"/commanded/{j:03d}", fov=fov, aspect=aspect, scale=0.02, thickness=0.002, color=(150, 150, 150), wxyz=_wxyz(req[:3, :3]), position=req[:3, 3]))
+                layer.append(
+                    self.server.scene.add_camera_frustum(
+                        f"/commanded/{j:03d}",
+                        fov=fov,
+                        aspect=aspect,
+                        scale=0.02,
+                        thickness=0.002,
+                        color=(150, 150, 150),
+                        wxyz=_wxyz(req[:3, :3]),
+                        position=req[:3, 3],
+                    )
+                )
                 segs.append([req[:3, 3], np.asarray(s["achieved"])[:3, 3]])
         if segs:
-            layer.append(self.server.scene.add_line_segments("/commanded/error", points=np.asarray(segs, np.float32), colors=(150, 150, 150), thickness=0.002))
+            layer.append(
+                self.server.scene.add_line_segments(
+                    "/commanded/error", points=np.asarray(segs, np.float32), colors=(150, 150, 150), thickness=0.002
+                )
+            )
 
     def _show_candidates(self, steps: list[dict], candidates: np.ndarray | None, T_wo: np.ndarray) -> None:
         """A scoring planner's candidates at its last pick so far: camera centres (world),
@@ -340,7 +445,11 @@ class Viewer:
         if ok.any():
             t = (sc[ok] - sc[ok].min()) / max(np.ptp(sc[ok]), 1e-12)
             col[ok] = np.stack([40 + 215 * t, 40 + 40 * t, 200 - 170 * t], 1)
-        layer.append(self.server.scene.add_point_cloud("/planner/candidates", points=pts.astype(np.float32), colors=col.astype(np.uint8), point_size=0.008))
+        layer.append(
+            self.server.scene.add_point_cloud(
+                "/planner/candidates", points=pts.astype(np.float32), colors=col.astype(np.uint8), point_size=0.008
+            )
+        )
 
     def _show_paths(self, steps: list[dict]) -> None:
         """Every manipulation's TCP waypoints so far as an orange polyline (world)."""
@@ -349,13 +458,29 @@ class Viewer:
             if s.get("kind") == "manipulation" and s.get("waypoints"):
                 p = np.asarray(s["waypoints"])[:, :3, 3]
                 if len(p) >= 2:
-                    layer.append(self.server.scene.add_line_segments(f"/manipulation/{j:03d}", points=np.stack([p[:-1], p[1:]], 1).astype(np.float32), colors=(255, 140, 0), thickness=0.004))
+                    layer.append(
+                        self.server.scene.add_line_segments(
+                            f"/manipulation/{j:03d}",
+                            points=np.stack([p[:-1], p[1:]], 1).astype(np.float32),
+                            colors=(255, 140, 0),
+                            thickness=0.004,
+                        )
+                    )
 
     def _pose_robot(self, joints: np.ndarray) -> None:
         poses = self.robot.poses(joints)
         if not self.robot_nodes:
             for i, ((v, f, rgb), (p, R)) in enumerate(zip(self.robot.meshes, poses)):
-                self.robot_nodes.append(self.server.scene.add_mesh_simple(f"/robot/{i:02d}", vertices=v.astype(np.float32), faces=f.astype(np.uint32), color=rgb, wxyz=_wxyz(R), position=p))
+                self.robot_nodes.append(
+                    self.server.scene.add_mesh_simple(
+                        f"/robot/{i:02d}",
+                        vertices=v.astype(np.float32),
+                        faces=f.astype(np.uint32),
+                        color=rgb,
+                        wxyz=_wxyz(R),
+                        position=p,
+                    )
+                )
         else:
             for h, (p, R) in zip(self.robot_nodes, poses):
                 h.wxyz, h.position = _wxyz(R), p
@@ -369,7 +494,11 @@ class Viewer:
 
 def serve_forever(viewer: Viewer) -> None:
     """Block until Ctrl-C, then stop the server."""
-    print(f"viewer on http://127.0.0.1:{viewer.port} (over SSH: ssh -L {viewer.port}:127.0.0.1:{viewer.port} HOST); Ctrl-C to stop", flush=True)
+    print(
+        f"viewer on http://127.0.0.1:{viewer.port} (over SSH: ssh -L {viewer.port}:127.0.0.1:{viewer.port} HOST); "
+        "Ctrl-C to stop",
+        flush=True,
+    )
     try:
         while True:
             time.sleep(1.0)

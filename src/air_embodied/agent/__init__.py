@@ -16,4 +16,13 @@ from .reasoner import REASONERS, Reasoner, RuleReasoner, Situation, make_reasone
 from .schema import Understanding
 from .voxelmap import VoxelMap
 
-__all__ = ["REASONERS", "AgentConfig", "Reasoner", "RuleReasoner", "Situation", "Understanding", "VoxelMap", "make_reasoner"]
+__all__ = [
+    "REASONERS",
+    "AgentConfig",
+    "Reasoner",
+    "RuleReasoner",
+    "Situation",
+    "Understanding",
+    "VoxelMap",
+    "make_reasoner",
+]

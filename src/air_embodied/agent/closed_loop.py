@@ -24,8 +24,8 @@ knock-over that did not topple is re-planned once (``reasoner``, rule 1).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -45,7 +45,7 @@ class ModelSurface:
     tree: cKDTree
 
     @classmethod
-    def from_views(cls, frames: list[RGBD], voxel: float = 0.002) -> "ModelSurface":
+    def from_views(cls, frames: list[RGBD], voxel: float = 0.002) -> ModelSurface:
         p, _ = observed_points(frames)
         p = voxel_downsample(p, voxel)[0]
         tree = cKDTree(p)
@@ -68,7 +68,9 @@ def align_capture(capture: RGBD, surface: ModelSurface, cfg: LoopConfig) -> tupl
         return None, 0.0, len(src)
     if len(src) > 3000:
         src = src[np.linspace(0, len(src) - 1, 3000).astype(int)]
-    T = icp_point_to_plane(src, surface.points, surface.normals, np.eye(4), cfg.icp_iters, cfg.icp_max_dist, tree=surface.tree)
+    T = icp_point_to_plane(
+        src, surface.points, surface.normals, np.eye(4), cfg.icp_iters, cfg.icp_max_dist, tree=surface.tree
+    )
     d, _ = surface.tree.query(src @ T[:3, :3].T + T[:3, 3])
     fit = float((d < cfg.inlier_m).mean())
     return (T if fit >= cfg.min_fitness else None), fit, len(src)
@@ -89,8 +91,16 @@ def offset_estimate(corrections: list[np.ndarray], cfg: LoopConfig) -> np.ndarra
     return make_pose(so3_exp(mean[3:]), mean[:3]) if clear_t or clear_r else None
 
 
-def check_view(desired: np.ndarray, commanded: np.ndarray, capture: RGBD, surface: ModelSurface, render_alpha: Callable[[np.ndarray], np.ndarray],
-               moves_done: int, cfg: LoopConfig, offset: np.ndarray | None = None) -> ViewCheck:
+def check_view(
+    desired: np.ndarray,
+    commanded: np.ndarray,
+    capture: RGBD,
+    surface: ModelSurface,
+    render_alpha: Callable[[np.ndarray], np.ndarray],
+    moves_done: int,
+    cfg: LoopConfig,
+    offset: np.ndarray | None = None,
+) -> ViewCheck:
     """Compare a capture with the desired view (module docstring). Poses [4,4] object
     frame: ``desired`` D, ``commanded`` C (the last command), ``capture.c2w`` the reported
     pose; render_alpha(c2w) -> [H,W] the model's alpha at the capture's resolution;
@@ -100,20 +110,35 @@ def check_view(desired: np.ndarray, commanded: np.ndarray, capture: RGBD, surfac
     rec = {"reported_error_m": e_t, "reported_error_deg": float(np.degrees(e_r)), "moves_done": moves_done}
     c_cap, a_cap = mask_stats(capture.mask)
     c_mod, a_mod = mask_stats(render_alpha(desired) > 0.5)
-    rec.update(mask_centroid_offset_px=float(np.linalg.norm(c_cap - c_mod)) if a_cap and a_mod else None, mask_area_ratio=a_cap / a_mod if a_mod else None)
+    rec.update(
+        mask_centroid_offset_px=float(np.linalg.norm(c_cap - c_mod)) if a_cap and a_mod else None,
+        mask_area_ratio=a_cap / a_mod if a_mod else None,
+    )
     train = None if offset is None else rep @ offset
     T, fit, n = align_capture(capture, surface, cfg)
-    rec.update(icp_fitness=fit, icp_points=n, trained_with="reported" if offset is None else "reported x estimated hand-eye offset")
+    rec.update(
+        icp_fitness=fit,
+        icp_points=n,
+        trained_with="reported" if offset is None else "reported x estimated hand-eye offset",
+    )
     if T is None:
         rec["verdict"] = "not verifiable (too little of the capture matches the model)"
         return ViewCheck(c2w_train=train, record=rec)
     A = T @ rep
     Ec = inverse(rep) @ A
     t, r = pose_error(A, desired)
-    rec.update(estimated_error_m=t, estimated_error_deg=float(np.degrees(r)), camera_correction=[*Ec[:3, 3].tolist(), *so3_log(Ec[:3, :3]).tolist()])
+    rec.update(
+        estimated_error_m=t,
+        estimated_error_deg=float(np.degrees(r)),
+        camera_correction=[*Ec[:3, 3].tolist(), *so3_log(Ec[:3, :3]).tolist()],
+    )
     if (t > cfg.tol_m or np.degrees(r) > cfg.tol_deg) and moves_done < cfg.max_moves:
         E = inverse(commanded) @ A
         rec["verdict"] = f"off by {t * 1000:.1f} mm / {np.degrees(r):.2f} deg: corrective move {moves_done + 1}"
         return ViewCheck(move=desired @ inverse(E), c2w_train=train, record=rec, aligned=A)
-    rec["verdict"] = "within tolerance" if t <= cfg.tol_m and np.degrees(r) <= cfg.tol_deg else "out of tolerance, no corrective move left"
+    rec["verdict"] = (
+        "within tolerance"
+        if t <= cfg.tol_m and np.degrees(r) <= cfg.tol_deg
+        else "out of tolerance, no corrective move left"
+    )
     return ViewCheck(c2w_train=train, record=rec, aligned=A)

@@ -29,7 +29,7 @@ from pydantic import ValidationError
 
 from .reasoner import Reasoner, RuleReasoner, Situation, prompt
 from .schema import Understanding
-from .tools import ToolRequest, Toolbox, openai_tools, tool_request_schema
+from .tools import Toolbox, ToolRequest, openai_tools, tool_request_schema
 
 
 class LLMError(RuntimeError):
@@ -136,7 +136,13 @@ class OpenAIReasoner:
         """One chat completion with retries; returns (message, seconds)."""
         import openai
 
-        kw = dict(model=self.cfg.model, messages=messages, max_tokens=self.cfg.max_tokens, temperature=self.cfg.temperature, seed=self.cfg.seed)
+        kw = dict(
+            model=self.cfg.model,
+            messages=messages,
+            max_tokens=self.cfg.max_tokens,
+            temperature=self.cfg.temperature,
+            seed=self.cfg.seed,
+        )
         if schema is not None and self.structured:
             kw["response_format"] = {"type": "json_schema", "json_schema": {"name": "answer", "schema": schema}}
         if tools:
@@ -153,35 +159,81 @@ class OpenAIReasoner:
                     self._record(event="structured_output_refused", detail=str(e)[:300])
                     continue
                 raise
-            except (openai.APITimeoutError, openai.APIConnectionError, openai.InternalServerError, openai.RateLimitError) as e:
+            except (
+                openai.APITimeoutError,
+                openai.APIConnectionError,
+                openai.InternalServerError,
+                openai.RateLimitError,
+            ) as e:
                 self._record(event="retry", attempt=attempt, error=type(e).__name__, detail=str(e)[:200])
                 if attempt == self.cfg.retries:
                     raise
                 time.sleep(self.cfg.backoff_s * 2**attempt)
 
-    def decide(self, situation: Situation, images: list[np.ndarray] | None = None, tools: Toolbox | None = None) -> Understanding:
+    def decide(
+        self, situation: Situation, images: list[np.ndarray] | None = None, tools: Toolbox | None = None
+    ) -> Understanding:
         system = prompt("system")
         if not self.structured:  # the server does not enforce the schema: show it
-            system += "\n\nAnswer schema (JSON):\n" + json.dumps(Understanding.model_json_schema(), separators=(",", ":"))
+            system += "\n\nAnswer schema (JSON):\n" + json.dumps(
+                Understanding.model_json_schema(), separators=(",", ":")
+            )
         if tools is not None:
-            system += "\n\nTo call a tool instead, answer {\"tool\": NAME, \"arguments\": {...}}. Tools: " + "; ".join(f"{t['function']['name']}: {t['function']['description']}" for t in openai_tools())
+            system += '\n\nTo call a tool instead, answer {"tool": NAME, "arguments": {...}}. Tools: ' + "; ".join(
+                f"{t['function']['name']}: {t['function']['description']}" for t in openai_tools()
+            )
         content: list | str = situation.text()
         if self.cfg.vision and images:
-            content = [{"type": "text", "text": situation.text()}] + [{"type": "image_url", "image_url": {"url": image_url(im)}} for im in images]
+            content = [{"type": "text", "text": situation.text()}] + [
+                {"type": "image_url", "image_url": {"url": image_url(im)}} for im in images
+            ]
         messages = [{"role": "system", "content": system}, {"role": "user", "content": content}]
         calls = fixes = 0
         try:
             while True:
                 tool_only = tools is not None and self.cfg.require_tool_first and calls == 0
                 allow_tool = tools is not None and calls < self.cfg.max_tool_calls
-                logged = [m if not isinstance(m["content"], list) else {**m, "content": [p if p["type"] == "text" else {"type": "image_url", "sha256": _sha(p)} for p in m["content"]]} for m in messages]
+                logged = [
+                    m
+                    if not isinstance(m["content"], list)
+                    else {
+                        **m,
+                        "content": [
+                            p if p["type"] == "text" else {"type": "image_url", "sha256": _sha(p)} for p in m["content"]
+                        ],
+                    }
+                    for m in messages
+                ]
                 msg, dt = self._request(messages, _schema(allow_tool, tool_only), allow_tool and not self.structured)
                 reply = msg.content or ""
-                native = [{"name": c.function.name, "arguments": c.function.arguments, "id": c.id} for c in (msg.tool_calls or [])]
-                self._record(event="request", messages_sha256=_sha(logged), messages=logged[-1:] if len(messages) > 2 else logged, reply=reply[:4000],
-                             reply_sha256=_sha(reply), native_tool_calls=native, seconds=dt)
+                native = [
+                    {"name": c.function.name, "arguments": c.function.arguments, "id": c.id}
+                    for c in (msg.tool_calls or [])
+                ]
+                self._record(
+                    event="request",
+                    messages_sha256=_sha(logged),
+                    messages=logged[-1:] if len(messages) > 2 else logged,
+                    reply=reply[:4000],
+                    reply_sha256=_sha(reply),
+                    native_tool_calls=native,
+                    seconds=dt,
+                )
                 if native and tools is not None and allow_tool:
-                    messages.append({"role": "assistant", "content": reply, "tool_calls": [{"id": c["id"], "type": "function", "function": {"name": c["name"], "arguments": c["arguments"]}} for c in native]})
+                    messages.append(
+                        {
+                            "role": "assistant",
+                            "content": reply,
+                            "tool_calls": [
+                                {
+                                    "id": c["id"],
+                                    "type": "function",
+                                    "function": {"name": c["name"], "arguments": c["arguments"]},
+                                }
+                                for c in native
+                            ],
+                        }
+                    )
                     for c in native:
                         calls += 1
                         res = tools.call(c["name"], c["arguments"])
@@ -195,7 +247,10 @@ class OpenAIReasoner:
                         calls += 1
                         res = tools.call(req.tool, req.arguments)
                         self._record(event="tool_call", tool=req.tool, arguments=req.arguments, result=res)
-                        messages += [{"role": "assistant", "content": reply}, {"role": "user", "content": f"Result of {req.tool}: {json.dumps(res)}"}]
+                        messages += [
+                            {"role": "assistant", "content": reply},
+                            {"role": "user", "content": f"Result of {req.tool}: {json.dumps(res)}"},
+                        ]
                         continue
                     u = Understanding.model_validate(obj)
                     self._record(event="validated", decision=u.decision)
@@ -206,7 +261,13 @@ class OpenAIReasoner:
                     self._record(event="invalid", attempt=fixes, error=err)
                     if fixes > self.cfg.max_fixes:
                         return self._fall_back(situation, f"{fixes} invalid replies, the last: {err[:200]}")
-                    messages += [{"role": "assistant", "content": reply[:2000]}, {"role": "user", "content": f"Your reply was not valid: {err}. Answer again with JSON in the schema only."}]
+                    messages += [
+                        {"role": "assistant", "content": reply[:2000]},
+                        {
+                            "role": "user",
+                            "content": f"Your reply was not valid: {err}. Answer again with JSON in the schema only.",
+                        },
+                    ]
         except LLMError:
             raise
         except Exception as e:  # the endpoint failed after its retries: decide offline, say why
@@ -231,10 +292,17 @@ class ReplayReasoner:
         path = Path(run_dir) / "agent" / "log.jsonl"
         if not path.exists():
             raise LLMError(f"--replay {run_dir}: no agent/log.jsonl there (is it an air run directory?)")
-        self.answers = {r["decision_index"]: Understanding.model_validate(r["understanding"]) for r in map(json.loads, path.read_text().splitlines()) if r.get("event") == "decision"}
+        self.answers = {
+            r["decision_index"]: Understanding.model_validate(r["understanding"])
+            for r in map(json.loads, path.read_text().splitlines())
+            if r.get("event") == "decision"
+        }
 
     def decide(self, situation: Situation, images=None, tools=None) -> Understanding:
         i = situation.decision_index
         if i not in self.answers:
-            raise LLMError(f"the replayed run has no decision {i} (it has {len(self.answers)}); this episode differs from the recorded one")
+            raise LLMError(
+                f"the replayed run has no decision {i} (it has {len(self.answers)}); this episode differs from the "
+                "recorded one"
+            )
         return self.answers[i]

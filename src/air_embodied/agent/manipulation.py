@@ -22,8 +22,8 @@ world times the joint path with a jerk-limited profile on the collision-checked 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -48,8 +48,15 @@ def _footprint_width(world: ObjectEstimate, d: np.ndarray) -> float:
     return float(abs(ax[:2, 0] @ d[:2]) * world.obb_extents[0] + abs(ax[:2, 1] @ d[:2]) * world.obb_extents[1])
 
 
-def score_candidates(world: ObjectEstimate, plan: ManipulationPlan, table_z: float, base_xy=(0.0, 0.0), tried: list[np.ndarray] = (), mu: float = FRICTION,
-                     seen: Callable[[np.ndarray], float] | None = None) -> list[ManipulationCandidate]:
+def score_candidates(
+    world: ObjectEstimate,
+    plan: ManipulationPlan,
+    table_z: float,
+    base_xy=(0.0, 0.0),
+    tried: list[np.ndarray] = (),
+    mu: float = FRICTION,
+    seen: Callable[[np.ndarray], float] | None = None,
+) -> list[ManipulationCandidate]:
     """Every candidate with its phi_a, best first (see module docstring). ``world``: the
     estimated object in the world frame (z up); seen(direction_world) -> 0..1: how much of
     the map's reachable views look from that direction."""
@@ -60,7 +67,11 @@ def score_candidates(world: ObjectEstimate, plan: ManipulationPlan, table_z: flo
     dirs = [d / np.linalg.norm(d) for d in dirs]
     to_base = np.array([*(np.asarray(base_xy, float) - c[:2]), 0.0])
     to_base /= max(np.linalg.norm(to_base), 1e-9)
-    want = None if plan.direction is None else np.array([plan.direction[0], plan.direction[1], 0.0]) / np.hypot(*plan.direction[:2])
+    want = (
+        None
+        if plan.direction is None
+        else np.array([plan.direction[0], plan.direction[1], 0.0]) / np.hypot(*plan.direction[:2])
+    )
     fracs = sorted({round(min(max(plan.contact_height + dh, 0.2), 0.95), 3) for dh in (0.0, -0.1, 0.1)})
     h = world.height
     out = []
@@ -70,13 +81,29 @@ def score_candidates(world: ObjectEstimate, plan: ManipulationPlan, table_z: flo
             margin = (mu * f * h - w / 2) / h
             if plan.kind == "knock_over" and margin <= 0:
                 continue
-            phi = margin + (0.5 * seen(-d) if seen is not None and plan.kind == "knock_over" else 0.0) + 0.2 * float(d @ to_base) + (0.5 * float(d @ want) if want is not None else 0.0) - (1.0 if any(float(d @ t) > 0.9 for t in tried) else 0.0)
-            out.append(ManipulationCandidate(d, f, phi, np.array([c[0] - d[0] * w / 2, c[1] - d[1] * w / 2, table_z + f * h])))
+            phi = (
+                margin
+                + (0.5 * seen(-d) if seen is not None and plan.kind == "knock_over" else 0.0)
+                + 0.2 * float(d @ to_base)
+                + (0.5 * float(d @ want) if want is not None else 0.0)
+                - (1.0 if any(float(d @ t) > 0.9 for t in tried) else 0.0)
+            )
+            out.append(
+                ManipulationCandidate(d, f, phi, np.array([c[0] - d[0] * w / 2, c[1] - d[1] * w / 2, table_z + f * h]))
+            )
     return sorted(out, key=lambda m: -m.phi_a)
 
 
-def synthesize_manipulation(world: ObjectEstimate, plan: ManipulationPlan, table_z: float, can_execute: Callable[[np.ndarray], bool] | None,
-                            base_xy=(0.0, 0.0), tried: list[np.ndarray] = (), max_checks: int = 12, seen: Callable[[np.ndarray], float] | None = None) -> tuple[ManipulationCandidate | None, list[ManipulationCandidate]]:
+def synthesize_manipulation(
+    world: ObjectEstimate,
+    plan: ManipulationPlan,
+    table_z: float,
+    can_execute: Callable[[np.ndarray], bool] | None,
+    base_xy=(0.0, 0.0),
+    tried: list[np.ndarray] = (),
+    max_checks: int = 12,
+    seen: Callable[[np.ndarray], float] | None = None,
+) -> tuple[ManipulationCandidate | None, list[ManipulationCandidate]]:
     """The best executable candidate (with its waypoints [M,4,4], world) or None, and all
     candidates scored."""
     cands = score_candidates(world, plan, table_z, base_xy, tried, seen=seen)
@@ -86,7 +113,9 @@ def synthesize_manipulation(world: ObjectEstimate, plan: ManipulationPlan, table
         if plan.kind == "knock_over":
             wps = knock_over_waypoints(pose, ext, m.direction, m.height_fraction)
         else:
-            wps = push_waypoints(pose, ext, m.direction, height=m.height_fraction * world.height, travel=0.06, retreat=0.1)
+            wps = push_waypoints(
+                pose, ext, m.direction, height=m.height_fraction * world.height, travel=0.06, retreat=0.1
+            )
         wps[:, 2, 3] += table_z
         if can_execute is None or can_execute(wps):
             m.waypoints = wps

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -52,8 +52,15 @@ class Region:
     contact: bool = False
 
     def summary(self) -> dict:
-        return {"name": self.name, "direction": [round(float(v), 3) for v in self.direction], "omega": round(self.omega, 4), "observable": self.observable, "n_samples": self.n_samples,
-                "seen_deg": round(self.seen_deg, 1), "contact": self.contact}
+        return {
+            "name": self.name,
+            "direction": [round(float(v), 3) for v in self.direction],
+            "omega": round(self.omega, 4),
+            "observable": self.observable,
+            "n_samples": self.n_samples,
+            "seen_deg": round(self.seen_deg, 1),
+            "contact": self.contact,
+        }
 
 
 @dataclass
@@ -79,7 +86,15 @@ class MapState:
 
     def region_along(self, name: str, direction: np.ndarray, cone_deg: float) -> Region:
         """A region for any direction (object frame) from the same samples."""
-        return _regions([name], np.asarray(direction, float)[None], self.samples - self.center, self.sample_omega, self.sample_observable, cone_deg, self.taken - self.center)[0]
+        return _regions(
+            [name],
+            np.asarray(direction, float)[None],
+            self.samples - self.center,
+            self.sample_omega,
+            self.sample_observable,
+            cone_deg,
+            self.taken - self.center,
+        )[0]
 
 
 def shell_samples(center: np.ndarray, cfg: MapConfig, start_dir: np.ndarray) -> tuple[VoxelMap, np.ndarray]:
@@ -101,8 +116,16 @@ def framing_intrinsics(distance: float, radius: float, resolution: int) -> np.nd
 
 
 def build_map(
-    g: Gaussians, center: np.ndarray, radius: float, T_world_object: np.ndarray, reachable: Callable[[np.ndarray], np.ndarray] | None,
-    table_z: float, cfg: MapConfig, min_camera_z: float = 0.05, uncertainty: bool = True, box: tuple[np.ndarray, np.ndarray] | None = None,
+    g: Gaussians,
+    center: np.ndarray,
+    radius: float,
+    T_world_object: np.ndarray,
+    reachable: Callable[[np.ndarray], np.ndarray] | None,
+    table_z: float,
+    cfg: MapConfig,
+    min_camera_z: float = 0.05,
+    uncertainty: bool = True,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
     taken: np.ndarray | None = None,
 ) -> MapState:
     """Sample Omega and observability in the shell around the object and fill the map.
@@ -126,8 +149,24 @@ def build_map(
     ucfg = UncertaintyConfig(normalise="footprint")
     res = cfg.resolution
     omega = (
-        np.array([entropy_map(g, P, framing_intrinsics(float(np.linalg.norm(p - center)), radius, res), res, res, center, radius, ucfg, box=box).omega for p, P in zip(pts, poses)])
-        if uncertainty else np.ones(len(poses))
+        np.array(
+            [
+                entropy_map(
+                    g,
+                    P,
+                    framing_intrinsics(float(np.linalg.norm(p - center)), radius, res),
+                    res,
+                    res,
+                    center,
+                    radius,
+                    ucfg,
+                    box=box,
+                ).omega
+                for p, P in zip(pts, poses)
+            ]
+        )
+        if uncertainty
+        else np.ones(len(poses))
     )
     world = np.einsum("ij,njk->nik", T_world_object, poses)
     above = world[:, 2, 3] > table_z + min_camera_z
@@ -141,12 +180,22 @@ def build_map(
     names, dirs = region_directions()
     down = -up
     taken = np.zeros((0, 3)) if taken is None else np.asarray(taken, float).reshape(-1, 3)
-    regions = _regions(names + ["contact"], np.concatenate([dirs, down[None]]), pts - center, omega, obs, cfg.cone_deg, taken - center)
+    regions = _regions(
+        names + ["contact"], np.concatenate([dirs, down[None]]), pts - center, omega, obs, cfg.cone_deg, taken - center
+    )
     regions[-1].contact = True
     return MapState(vm, np.asarray(center, float), float(radius), pts, poses, omega, obs, regions, down, taken)
 
 
-def _regions(names: list[str], dirs: np.ndarray, rel: np.ndarray, omega: np.ndarray, obs: np.ndarray, cone_deg: float, rel_taken: np.ndarray) -> list[Region]:
+def _regions(
+    names: list[str],
+    dirs: np.ndarray,
+    rel: np.ndarray,
+    omega: np.ndarray,
+    obs: np.ndarray,
+    cone_deg: float,
+    rel_taken: np.ndarray,
+) -> list[Region]:
     u = rel / np.linalg.norm(rel, axis=1, keepdims=True)
     v = rel_taken / np.maximum(np.linalg.norm(rel_taken, axis=1, keepdims=True), 1e-12)
     cos = math.cos(math.radians(cone_deg))

@@ -32,7 +32,23 @@ from .schema import Understanding
 from .tools import Toolbox
 from .viewpoints import synthesize_views
 
-_STATE = ("queue", "pending", "failed", "moved_at", "records", "exposed", "supplement_left", "last_plan", "replan_left", "tried_dirs", "seen_manips", "stopped", "no_manip", "last_outcome", "corrections")
+_STATE = (
+    "queue",
+    "pending",
+    "failed",
+    "moved_at",
+    "records",
+    "exposed",
+    "supplement_left",
+    "last_plan",
+    "replan_left",
+    "tried_dirs",
+    "seen_manips",
+    "stopped",
+    "no_manip",
+    "last_outcome",
+    "corrections",
+)
 
 
 def _view_positions(ctx: PlanContext) -> np.ndarray:
@@ -108,7 +124,14 @@ class AirPlanner(Planner):
             self.replan_left = False
         else:
             self.replan_left = not plan.get("replanned", False)
-        self._log({"event": "outcome", "n_views": len(ctx.trainer.views), "outcome": lm, "expected_tilt_deg": plan.get("expected_tilt_deg")})
+        self._log(
+            {
+                "event": "outcome",
+                "n_views": len(ctx.trainer.views),
+                "outcome": lm,
+                "expected_tilt_deg": plan.get("expected_tilt_deg"),
+            }
+        )
 
     # ------------------------------------------------------------------ decide
     def _decide(self, ctx: PlanContext) -> ManipulationAction | None:
@@ -118,26 +141,55 @@ class AirPlanner(Planner):
         mc = self.cfg.map
         # Nothing the map depends on changes until a view is taken, a manipulation is done or
         # the object estimate moves: a view the motion planner turned down reuses the map.
-        key = (len(ctx.trainer.views), ctx.manipulations_done, np.asarray(ctx.T_world_object).tobytes(), ctx.estimate.obb_pose.tobytes(), ctx.estimate.obb_extents.tobytes(), float(ctx.radius))
+        key = (
+            len(ctx.trainer.views),
+            ctx.manipulations_done,
+            np.asarray(ctx.T_world_object).tobytes(),
+            ctx.estimate.obb_pose.tobytes(),
+            ctx.estimate.obb_extents.tobytes(),
+            float(ctx.radius),
+        )
         if self._map is not None and self._map[0] == key:
             state, reused = self._map[1], True
         else:
             box = (ctx.estimate.obb_pose, ctx.estimate.obb_extents * mc.box_margin)
-            state = build_map(ctx.trainer.gaussians, ctx.center, ctx.radius, ctx.T_world_object, ctx.reachable, ctx.table_z, mc, self.cfg.views.min_camera_z,
-                              uncertainty=self.cfg.use_map, box=box, taken=_view_positions(ctx))
+            state = build_map(
+                ctx.trainer.gaussians,
+                ctx.center,
+                ctx.radius,
+                ctx.T_world_object,
+                ctx.reachable,
+                ctx.table_z,
+                mc,
+                self.cfg.views.min_camera_z,
+                uncertainty=self.cfg.use_map,
+                box=box,
+                taken=_view_positions(ctx),
+            )
             self._map, reused = (key, state), False
         t_map = time.perf_counter() - t0
-        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)  # the estimate in the world, once per decision
+        world = ctx.estimate.transformed(
+            ctx.T_world_object, support_z=ctx.table_z
+        )  # the estimate in the world, once per decision
         images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None
-        last_mask = ctx.trainer.views[-1].mask.numpy() if ctx.trainer.views and ctx.trainer.views[-1].mask is not None else None
+        last_mask = (
+            ctx.trainer.views[-1].mask.numpy() if ctx.trainer.views and ctx.trainer.views[-1].mask is not None else None
+        )
         for attempt in range(2):
             t1 = time.perf_counter()
             sit = self._situation(ctx, state, world)
             und = self.reasoner.decide(sit, images, Toolbox(state, ctx.estimate, world, last_mask))
             und = Understanding.model_validate(und.model_dump())  # whatever the backend, the schema holds
             t_reason = time.perf_counter() - t1
-            rec = {"event": "decision", "decision_index": sit.decision_index, "n_views": len(ctx.trainer.views),
-                   "reasoner": self.reasoner.name, "situation": sit.text(), "understanding": und.model_dump(), "map_reused": reused or attempt > 0}
+            rec = {
+                "event": "decision",
+                "decision_index": sit.decision_index,
+                "n_views": len(ctx.trainer.views),
+                "reasoner": self.reasoner.name,
+                "situation": sit.text(),
+                "understanding": und.model_dump(),
+                "map_reused": reused or attempt > 0,
+            }
             if getattr(self.reasoner, "transcript", None) is not None:
                 rec["llm"], self.reasoner.transcript = self.reasoner.transcript, []
             action, notes = None, []
@@ -150,16 +202,31 @@ class AirPlanner(Planner):
                     self.no_manip = True
             else:
                 self.stopped = und.reason
-            self._finish_record(rec, state, und, notes, t0 if attempt == 0 else t1, t_map if attempt == 0 else 0.0, t_reason)  # decision_s includes the map on the first
+            self._finish_record(
+                rec, state, und, notes, t0 if attempt == 0 else t1, t_map if attempt == 0 else 0.0, t_reason
+            )  # decision_s includes the map on the first
             if not (und.decision == "manipulation" and action is None):
                 break
         return action
 
-    def _finish_record(self, rec, state: MapState, und: Understanding, notes: list[str], t0: float, t_map: float, t_reason: float) -> None:
-        rec.update(notes=notes, map_s=t_map, reason_s=t_reason, decision_s=time.perf_counter() - t0, regions=[r.summary() for r in state.regions])
+    def _finish_record(
+        self, rec, state: MapState, und: Understanding, notes: list[str], t0: float, t_map: float, t_reason: float
+    ) -> None:
+        rec.update(
+            notes=notes,
+            map_s=t_map,
+            reason_s=t_reason,
+            decision_s=time.perf_counter() - t0,
+            regions=[r.summary() for r in state.regions],
+        )
         if self.run_dir is not None:
             (self.run_dir / "agent").mkdir(exist_ok=True)
-            state.map.save(self.run_dir / "agent" / f"map_{rec['decision_index']:03d}.npz", samples=state.samples, sample_omega=state.sample_omega, sample_observable=state.sample_observable)
+            state.map.save(
+                self.run_dir / "agent" / f"map_{rec['decision_index']:03d}.npz",
+                samples=state.samples,
+                sample_omega=state.sample_omega,
+                sample_observable=state.sample_observable,
+            )
         self._log(rec)
         self.note = und.line() + ("" if not notes else " [" + "; ".join(notes) + "]")
 
@@ -170,13 +237,29 @@ class AirPlanner(Planner):
         kr = kappa_r(ctx.radius, fovx, self.cfg.views.fill, self.cfg.map.r_min, self.cfg.map.r_max)
         exposed = None
         if self.exposed is not None:
-            exposed = state.region_along(self.exposed["name"], np.asarray(self.exposed["direction"]), self.cfg.map.cone_deg).summary()
+            exposed = state.region_along(
+                self.exposed["name"], np.asarray(self.exposed["direction"]), self.cfg.map.cone_deg
+            ).summary()
         regions = [r.summary() for r in state.regions] + ([exposed] if exposed else [])
         return Situation(
-            regions=regions, height=world.height, footprint=world.footprint, can_topple=ok, topple_why=why, views_taken=len(ctx.trainer.views), views_total=ctx.views_total,
-            manipulations_left=ctx.manipulations_left, manipulation_allowed=self.cfg.manipulate and not self.no_manip, reperception_views=ctx.reperception_views, kappa_r=kr,
-            kappa_m=self.cfg.views.kappa_m, n_taken=len(ctx.trainer.views), last_manipulation=self.last_outcome, replan_left=self.replan_left, exposed=exposed,
-            supplement_left=self.supplement_left, decision_index=sum(r["event"] == "decision" for r in self.records),
+            regions=regions,
+            height=world.height,
+            footprint=world.footprint,
+            can_topple=ok,
+            topple_why=why,
+            views_taken=len(ctx.trainer.views),
+            views_total=ctx.views_total,
+            manipulations_left=ctx.manipulations_left,
+            manipulation_allowed=self.cfg.manipulate and not self.no_manip,
+            reperception_views=ctx.reperception_views,
+            kappa_r=kr,
+            kappa_m=self.cfg.views.kappa_m,
+            n_taken=len(ctx.trainer.views),
+            last_manipulation=self.last_outcome,
+            replan_left=self.replan_left,
+            exposed=exposed,
+            supplement_left=self.supplement_left,
+            decision_index=sum(r["event"] == "decision" for r in self.records),
         )
 
     def _images(self, ctx: PlanContext, state: MapState) -> list[np.ndarray]:
@@ -186,7 +269,17 @@ class AirPlanner(Planner):
         out = []
         for i in np.argsort(-state.sample_omega, kind="stable")[:3]:
             with torch.no_grad():
-                out.append(ctx.trainer.render(torch.as_tensor(state.sample_poses[i]), torch.as_tensor(K, dtype=torch.float32), 64, 64, depth=False).colors[0].numpy())
+                out.append(
+                    ctx.trainer.render(
+                        torch.as_tensor(state.sample_poses[i]),
+                        torch.as_tensor(K, dtype=torch.float32),
+                        64,
+                        64,
+                        depth=False,
+                    )
+                    .colors[0]
+                    .numpy()
+                )
         return out
 
     def _taken(self, ctx: PlanContext) -> np.ndarray:
@@ -199,9 +292,21 @@ class AirPlanner(Planner):
         vc = replace(self.cfg.views, kappa_m=c.min_spacing_m)
         n = min(c.n_views, ctx.budget_left)
         targets = [(t.region, np.asarray(t.direction)) for t in und.targets]
-        since = self.failed[self.moved_at[1]:]
+        since = self.failed[self.moved_at[1] :]
         blocked = np.stack(since) if since else np.zeros((0, 3))
-        vps, notes = synthesize_views(state, targets, n, c.distance_m, self._taken(ctx), ctx.T_world_object, ctx.joint_distance, ctx.table_z, vc, (self.cfg.map.r_min, self.cfg.map.r_max), blocked)
+        vps, notes = synthesize_views(
+            state,
+            targets,
+            n,
+            c.distance_m,
+            self._taken(ctx),
+            ctx.T_world_object,
+            ctx.joint_distance,
+            ctx.table_z,
+            vc,
+            (self.cfg.map.r_min, self.cfg.map.r_max),
+            blocked,
+        )
         self.queue = [{"c2w": v.c2w, "target": v.target, "terms": v.terms} for v in vps]
         if self.exposed is not None and any(t.region == self.exposed["name"] for t in und.targets):
             self.supplement_left = max(0, self.supplement_left - len(vps))
@@ -212,14 +317,24 @@ class AirPlanner(Planner):
             if len(avail):
                 phi = state.map.read("omega", ctx.candidates[avail, :3, 3])
                 i = int(avail[int(np.argmax(phi))])
-                self.queue = [{"c2w": ctx.candidates[i], "target": "fallback", "terms": {"score": float(phi.max()), "candidate": i}}]
+                self.queue = [
+                    {
+                        "c2w": ctx.candidates[i],
+                        "target": "fallback",
+                        "terms": {"score": float(phi.max()), "candidate": i},
+                    }
+                ]
                 notes.append(f"fallback to candidate {i} (the map's highest Omega among reachable candidates)")
             else:
                 self.stopped = "no reachable viewpoint is left"
-        rec["viewpoints"] = [{"target": q["target"], "position": q["c2w"][:3, 3].tolist(), **q["terms"]} for q in self.queue]
+        rec["viewpoints"] = [
+            {"target": q["target"], "position": q["c2w"][:3, 3].tolist(), **q["terms"]} for q in self.queue
+        ]
         return notes
 
-    def _plan_manipulation(self, ctx: PlanContext, state: MapState, world, und: Understanding, rec: dict) -> tuple[ManipulationAction | None, str]:
+    def _plan_manipulation(
+        self, ctx: PlanContext, state: MapState, world, und: Understanding, rec: dict
+    ) -> tuple[ManipulationAction | None, str]:
         plan = und.manipulation
         T_ow = inverse(ctx.T_world_object)
         u = (state.samples - state.center) / np.linalg.norm(state.samples - state.center, axis=1, keepdims=True)
@@ -230,20 +345,43 @@ class AirPlanner(Planner):
 
         m, cands = synthesize_manipulation(world, plan, ctx.table_z, ctx.can_execute, tried=self.tried_dirs, seen=seen)
         if cands:
-            state.map.write("action", transform_points(T_ow, np.stack([c.contact_world for c in cands])), np.array([max(c.phi_a, 1e-3) for c in cands]))
-        rec["manipulation_candidates"] = [{"direction": c.direction.tolist(), "height_fraction": c.height_fraction, "phi_a": c.phi_a} for c in cands[:8]]
+            state.map.write(
+                "action",
+                transform_points(T_ow, np.stack([c.contact_world for c in cands])),
+                np.array([max(c.phi_a, 1e-3) for c in cands]),
+            )
+        rec["manipulation_candidates"] = [
+            {"direction": c.direction.tolist(), "height_fraction": c.height_fraction, "phi_a": c.phi_a}
+            for c in cands[:8]
+        ]
         if m is None:
             return None, f"no executable {plan.kind} among {len(cands)} scored contact points"
         self.tried_dirs.append(m.direction)
         replanned = self.last_outcome is not None and self.last_outcome.get("outcome") != "toppled" and self.replan_left
         expected = 90.0 if plan.kind == "knock_over" else 0.0
-        self.last_plan = {"kind": plan.kind, "contact_height": m.height_fraction, "direction": m.direction.tolist(), "down": state.down.tolist(), "replanned": replanned, "expected_tilt_deg": expected}
+        self.last_plan = {
+            "kind": plan.kind,
+            "contact_height": m.height_fraction,
+            "direction": m.direction.tolist(),
+            "down": state.down.tolist(),
+            "replanned": replanned,
+            "expected_tilt_deg": expected,
+        }
         self.replan_left = False
-        rec["manipulation"] = {"direction": m.direction.tolist(), "height_fraction": m.height_fraction, "phi_a": m.phi_a, "contact_world": m.contact_world.tolist()}
-        return ManipulationAction(m.waypoints, kind=plan.kind, reason=und.reason, expected_tilt_deg=expected, direction=m.direction), ""
+        rec["manipulation"] = {
+            "direction": m.direction.tolist(),
+            "height_fraction": m.height_fraction,
+            "phi_a": m.phi_a,
+            "contact_world": m.contact_world.tolist(),
+        }
+        return ManipulationAction(
+            m.waypoints, kind=plan.kind, reason=und.reason, expected_tilt_deg=expected, direction=m.direction
+        ), ""
 
     # ------------------------------------------------------------------ closed loop
-    def verify_view(self, ctx: PlanContext, action: ViewAction, capture: RGBD, commanded: np.ndarray, moves_done: int) -> ViewCheck | None:
+    def verify_view(
+        self, ctx: PlanContext, action: ViewAction, capture: RGBD, commanded: np.ndarray, moves_done: int
+    ) -> ViewCheck | None:
         if not self.cfg.closed_loop:
             return None
         n = len(ctx.trainer.views)

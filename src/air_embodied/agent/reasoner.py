@@ -73,17 +73,37 @@ class Situation:
         lm = ""
         if self.last_manipulation:
             m = self.last_manipulation
-            lm = f"Last manipulation: {m['kind']} -> {m['outcome']} (tilt {m.get('tilt_deg', 0):.0f} deg, moved {1000 * m.get('displacement_m', 0):.0f} mm); {'one re-plan left' if self.replan_left else 'no re-plan left'}.\n"
-        ex = f"Exposed by the last knock-over: region {self.exposed['name']} {self.exposed['direction']}, {self.supplement_left} supplement view(s) planned.\n" if self.exposed else ""
+            lm = (
+                f"Last manipulation: {m['kind']} -> {m['outcome']} (tilt {m.get('tilt_deg', 0):.0f} deg, moved "
+                f"{1000 * m.get('displacement_m', 0):.0f} mm); "
+                f"{'one re-plan left' if self.replan_left else 'no re-plan left'}.\n"
+            )
+        ex = (
+            f"Exposed by the last knock-over: region {self.exposed['name']} {self.exposed['direction']}, "
+            f"{self.supplement_left} supplement view(s) planned.\n"
+            if self.exposed
+            else ""
+        )
         rows = "\n".join(
-            f"  {r['name']:>8} {r['direction']}: omega {r['omega']:.3f}, nearest view {r.get('seen_deg', 180.0):.0f} deg, {'observable' if r['observable'] else 'NOT observable'}{' (contact face)' if r['contact'] else ''}"
+            f"  {r['name']:>8} {r['direction']}: omega {r['omega']:.3f}, nearest view {r.get('seen_deg', 180.0):.0f} "
+            f"deg, {'observable' if r['observable'] else 'NOT observable'}{' (contact face)' if r['contact'] else ''}"
             for r in self.regions
         )
         return prompt("situation").format(
-            height_mm=1000 * self.height, long_mm=1000 * self.footprint[0], short_mm=1000 * self.footprint[1], topple=self.topple_why, views_taken=self.views_taken,
-            views_total=self.views_total, views_left=self.views_left, manipulations_left=self.manipulations_left,
-            manipulation_allowed="" if self.manipulation_allowed else " (manipulation is disabled)", kappa_r=self.kappa_r, n_taken=self.n_taken,
-            last_manipulation=lm, exposed=ex, regions=rows,
+            height_mm=1000 * self.height,
+            long_mm=1000 * self.footprint[0],
+            short_mm=1000 * self.footprint[1],
+            topple=self.topple_why,
+            views_taken=self.views_taken,
+            views_total=self.views_total,
+            views_left=self.views_left,
+            manipulations_left=self.manipulations_left,
+            manipulation_allowed="" if self.manipulation_allowed else " (manipulation is disabled)",
+            kappa_r=self.kappa_r,
+            n_taken=self.n_taken,
+            last_manipulation=lm,
+            exposed=ex,
+            regions=rows,
         )
 
 
@@ -115,22 +135,46 @@ class RuleReasoner:
         # 1. re-plan once
         lm = s.last_manipulation
         if lm and lm["kind"] == "knock_over" and lm["outcome"] not in ("toppled",) and s.replan_left:
-            if s.manipulations_left > 0 and s.views_left > s.reperception_views and lm["outcome"] in ("slid", "not_moved", "not_executed"):
-                h = min(0.9, lm.get("contact_height", 2 / 3) + 0.15) if lm["outcome"] != "not_executed" else lm.get("contact_height", 2 / 3)
+            if (
+                s.manipulations_left > 0
+                and s.views_left > s.reperception_views
+                and lm["outcome"] in ("slid", "not_moved", "not_executed")
+            ):
+                h = (
+                    min(0.9, lm.get("contact_height", 2 / 3) + 0.15)
+                    if lm["outcome"] != "not_executed"
+                    else lm.get("contact_height", 2 / 3)
+                )
                 d = lm.get("direction") if lm["outcome"] != "not_executed" else None
                 return Understanding(
-                    targets=[self._target(contact, "contact face", "the last knock-over did not turn the object")], decision="manipulation",
-                    reason=f"re-plan once: the knock-over {lm['outcome']}; contact moved to {h:.2f} of the height" + ("" if d else ", another direction"),
+                    targets=[self._target(contact, "contact face", "the last knock-over did not turn the object")],
+                    decision="manipulation",
+                    reason=f"re-plan once: the knock-over {lm['outcome']}; contact moved to {h:.2f} of the height"
+                    + ("" if d else ", another direction"),
                     manipulation=ManipulationPlan(kind="knock_over", direction=d, contact_height=h),
                 )
             notes.append(f"the knock-over {lm['outcome']} and cannot be re-planned (no manipulation or views left)")
         # 2. supplement views of the exposed face
         if s.exposed and s.supplement_left > 0:
             r = next((x for x in s.regions if x["name"] == s.exposed["name"]), s.exposed)
-            t = Target(region=r["name"], direction=r["direction"], cause="contact face", omega=min(max(r.get("omega", 1.0), 0.0), 1.0), observable=True,
-                       evidence="the face rested on the table until the knock-over")
-            return Understanding(targets=[t], decision="views", reason="supplement views of the face the knock-over exposed",
-                                 constraints=Constraints(n_views=min(c.max_views, s.supplement_left, s.views_left), distance_m=s.kappa_r, min_spacing_m=s.kappa_m))
+            t = Target(
+                region=r["name"],
+                direction=r["direction"],
+                cause="contact face",
+                omega=min(max(r.get("omega", 1.0), 0.0), 1.0),
+                observable=True,
+                evidence="the face rested on the table until the knock-over",
+            )
+            return Understanding(
+                targets=[t],
+                decision="views",
+                reason="supplement views of the face the knock-over exposed",
+                constraints=Constraints(
+                    n_views=min(c.max_views, s.supplement_left, s.views_left),
+                    distance_m=s.kappa_r,
+                    min_spacing_m=s.kappa_m,
+                ),
+            )
         # 3. knock over to expose the contact face
         never_seen = contact.get("seen_deg", 180.0) >= c.unseen_deg
         hidden = (contact["omega"] >= c.omega_contact or never_seen) and not contact["observable"]
@@ -149,14 +193,19 @@ class RuleReasoner:
             # the views the knock-over needs remain
             if why_not is None and s.views_left <= max(needed, s.views_total // 2):
                 return Understanding(
-                    targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")], decision="manipulation",
-                    reason=f"knock over to expose the contact face (omega {contact['omega']:.2f}{', never seen' if never_seen else ''}, no reachable view)",
+                    targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
+                    decision="manipulation",
+                    reason="knock over to expose the contact face (omega "
+                    f"{contact['omega']:.2f}{', never seen' if never_seen else ''}, no reachable view)",
                     manipulation=ManipulationPlan(kind="knock_over", direction=None, contact_height=2 / 3),
                 )
             if why_not is not None:
                 notes.append(f"hidden contact face left hidden: {why_not}")
         # 4. views of the most uncertain observable regions, spread apart
-        cand = sorted((r for r in s.regions if r["observable"] and not r["contact"] and r["omega"] >= c.omega_stop), key=lambda r: -c.priority(r["omega"], r.get("seen_deg", 180.0)))
+        cand = sorted(
+            (r for r in s.regions if r["observable"] and not r["contact"] and r["omega"] >= c.omega_stop),
+            key=lambda r: -c.priority(r["omega"], r.get("seen_deg", 180.0)),
+        )
         picked: list[dict] = []
         for r in cand:
             if all(np.dot(r["direction"], p["direction"]) < np.cos(np.radians(45)) for p in picked):
@@ -166,16 +215,34 @@ class RuleReasoner:
         note = ("; " + "; ".join(notes)) if notes else ""
         if picked:
             return Understanding(
-                targets=[self._target(r, _cause(r["omega"]), f"{r['n_samples']} map samples, mean omega {r['omega']:.2f}, nearest view {r.get('seen_deg', 180.0):.0f} deg away") for r in picked],
-                decision="views", reason=f"most uncertain, least viewed reachable region{'s' if len(picked) > 1 else ''}{note}",
+                targets=[
+                    self._target(
+                        r,
+                        _cause(r["omega"]),
+                        f"{r['n_samples']} map samples, mean omega {r['omega']:.2f}, nearest view "
+                        f"{r.get('seen_deg', 180.0):.0f} deg away",
+                    )
+                    for r in picked
+                ],
+                decision="views",
+                reason=f"most uncertain, least viewed reachable region{'s' if len(picked) > 1 else ''}{note}",
                 constraints=Constraints(n_views=len(picked), distance_m=s.kappa_r, min_spacing_m=s.kappa_m),
             )
         # 5. stop
-        return Understanding(decision="stop", reason=f"every observable region is below omega {c.omega_stop}{note}", targets=[])
+        return Understanding(
+            decision="stop", reason=f"every observable region is below omega {c.omega_stop}{note}", targets=[]
+        )
 
     @staticmethod
     def _target(r: dict, cause: str, evidence: str) -> Target:
-        return Target(region=r["name"], direction=r["direction"], cause=cause, omega=min(max(r["omega"], 0.0), 1.0), observable=r["observable"], evidence=evidence)
+        return Target(
+            region=r["name"],
+            direction=r["direction"],
+            cause=cause,
+            omega=min(max(r["omega"], 0.0), 1.0),
+            observable=r["observable"],
+            evidence=evidence,
+        )
 
 
 REASONERS = ("rule", "openai", "replay")

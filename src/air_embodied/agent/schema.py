@@ -30,7 +30,9 @@ class Target(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     region: str = Field(description="name of the region (e.g. '+x-z', 'contact')", max_length=32)
-    direction: list[float] = Field(description="unit direction from the object's centre, object frame", min_length=3, max_length=3)
+    direction: list[float] = Field(
+        description="unit direction from the object's centre, object frame", min_length=3, max_length=3
+    )
     cause: Cause
     omega: float = Field(ge=0.0, le=1.0, description="the map's uncertainty there")
     observable: bool = Field(description="some reachable view sees it (else only after a manipulation)")
@@ -92,7 +94,13 @@ class Understanding(BaseModel):
 
     def line(self) -> str:
         """One line for the run log: the targets, the decision and the reason."""
-        t = ", ".join(f"{x.region} ({x.cause}, omega {x.omega:.2f}{'' if x.observable else ', unobservable'})" for x in self.targets[:4]) or "none"
+        t = (
+            ", ".join(
+                f"{x.region} ({x.cause}, omega {x.omega:.2f}{'' if x.observable else ', unobservable'})"
+                for x in self.targets[:4]
+            )
+            or "none"
+        )
         d = self.decision
         if self.decision == "views":
             d = f"{self.constraints.n_views} view(s) at {self.constraints.distance_m:.2f} m"

@@ -47,7 +47,12 @@ class ToolRequest(BaseModel):
 
 
 TOOL_ARGS: dict[str, type[BaseModel]] = {
-    "get_bbox": _NoArgs, "get_centroid": _NoArgs, "get_mask_summary": _NoArgs, "read_voxels": _Region, "read_voxel_at": _Point, "mark_voxels": _Mark,
+    "get_bbox": _NoArgs,
+    "get_centroid": _NoArgs,
+    "get_mask_summary": _NoArgs,
+    "read_voxels": _Region,
+    "read_voxel_at": _Point,
+    "mark_voxels": _Mark,
 }
 TOOL_DOCS = {
     "get_bbox": "the object's estimated boxes: axis-aligned (object frame) and oriented (world), m",
@@ -66,7 +71,14 @@ def tool_request_schema() -> dict:
     for name, model in TOOL_ARGS.items():
         args = model.model_json_schema()
         args.pop("title", None)
-        branches.append({"type": "object", "properties": {"tool": {"const": name}, "arguments": args}, "required": ["tool", "arguments"], "additionalProperties": False})
+        branches.append(
+            {
+                "type": "object",
+                "properties": {"tool": {"const": name}, "arguments": args},
+                "required": ["tool", "arguments"],
+                "additionalProperties": False,
+            }
+        )
     return {"anyOf": branches}
 
 
@@ -76,7 +88,9 @@ def openai_tools() -> list[dict]:
     for name, model in TOOL_ARGS.items():
         schema = model.model_json_schema()
         schema.pop("title", None)
-        out.append({"type": "function", "function": {"name": name, "description": TOOL_DOCS[name], "parameters": schema}})
+        out.append(
+            {"type": "function", "function": {"name": name, "description": TOOL_DOCS[name], "parameters": schema}}
+        )
     return out
 
 
@@ -109,8 +123,13 @@ class Toolbox:
 
     def _get_bbox(self, a) -> dict:
         e, w = self.estimate, self.world_estimate
-        return {"aabb_object": np.round(e.aabb, 4).tolist(), "obb_world_center": np.round(w.obb_pose[:3, 3], 4).tolist(), "obb_world_extents": np.round(w.obb_extents, 4).tolist(),
-                "height_world": round(w.height, 4), "footprint_world": [round(v, 4) for v in w.footprint]}
+        return {
+            "aabb_object": np.round(e.aabb, 4).tolist(),
+            "obb_world_center": np.round(w.obb_pose[:3, 3], 4).tolist(),
+            "obb_world_extents": np.round(w.obb_extents, 4).tolist(),
+            "height_world": round(w.height, 4),
+            "footprint_world": [round(v, 4) for v in w.footprint],
+        }
 
     def _get_centroid(self, a) -> dict:
         return {"centroid_object": np.round(self.estimate.centroid, 4).tolist()}
@@ -120,21 +139,34 @@ class Toolbox:
         if m is None or not m.any():
             return {"area_px": 0}
         v, u = np.nonzero(m)
-        return {"area_px": int(m.sum()), "centroid_px": [round(float(u.mean()), 1), round(float(v.mean()), 1)], "bbox_px": [int(u.min()), int(v.min()), int(u.max()), int(v.max())], "image_px": list(m.shape[::-1])}
+        return {
+            "area_px": int(m.sum()),
+            "centroid_px": [round(float(u.mean()), 1), round(float(v.mean()), 1)],
+            "bbox_px": [int(u.min()), int(v.min()), int(u.max()), int(v.max())],
+            "image_px": list(m.shape[::-1]),
+        }
 
     def _region(self, name: str):
         return next((r for r in self.state.regions if r.name == name), None)
 
     def _read_voxels(self, a) -> dict:
         r = self._region(a.region)
-        return r.summary() if r is not None else {"error": f"no region {a.region!r}; regions: {', '.join(x.name for x in self.state.regions)}"}
+        return (
+            r.summary()
+            if r is not None
+            else {"error": f"no region {a.region!r}; regions: {', '.join(x.name for x in self.state.regions)}"}
+        )
 
     def _read_voxel_at(self, a) -> dict:
         p = np.asarray(a.point, float)
         if not np.all(np.isfinite(p)):
             return {"error": "the point must be finite"}
         vm = self.state.map
-        return {"omega": float(vm.read("omega", p[None], default=math.nan)[0]), "observable": bool(vm.read("observable", p[None])[0] > 0.5), "inside_map": bool(vm.index(p[None])[1][0])}
+        return {
+            "omega": float(vm.read("omega", p[None], default=math.nan)[0]),
+            "observable": bool(vm.read("observable", p[None])[0] > 0.5),
+            "inside_map": bool(vm.index(p[None])[1][0]),
+        }
 
     def _mark_voxels(self, a) -> dict:
         r = self._region(a.region)

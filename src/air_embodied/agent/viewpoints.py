@@ -23,8 +23,8 @@ taken for the next).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -44,7 +44,9 @@ def w_density(d_near: np.ndarray, kappa_m: float, lam: float) -> np.ndarray:
     return np.exp(-lam * (np.minimum(np.asarray(d_near), kappa_m) - kappa_m) ** 2)
 
 
-def option_set(points: np.ndarray, center: np.ndarray, direction: np.ndarray, cone_deg: float, r_lo: float, r_hi: float) -> np.ndarray:
+def option_set(
+    points: np.ndarray, center: np.ndarray, direction: np.ndarray, cone_deg: float, r_lo: float, r_hi: float
+) -> np.ndarray:
     """Eq. 8's W_Phi as a mask [N]: within the distance band and the cone about ``direction``."""
     rel = points - center
     r = np.linalg.norm(rel, axis=1)
@@ -63,8 +65,16 @@ class Viewpoint:
 
 
 def synthesize_views(
-    state: MapState, targets: list[tuple[str, np.ndarray]], n_views: int, distance: float, taken: np.ndarray, T_world_object: np.ndarray,
-    joint_distance: Callable[[np.ndarray], np.ndarray] | None, table_z: float, cfg: ViewConfig, r_band: tuple[float, float],
+    state: MapState,
+    targets: list[tuple[str, np.ndarray]],
+    n_views: int,
+    distance: float,
+    taken: np.ndarray,
+    T_world_object: np.ndarray,
+    joint_distance: Callable[[np.ndarray], np.ndarray] | None,
+    table_z: float,
+    cfg: ViewConfig,
+    r_band: tuple[float, float],
     blocked: np.ndarray | None = None,
 ) -> tuple[list[Viewpoint], list[str]]:
     """Up to ``n_views`` viewpoints for ``targets`` [(name, unit direction)] taken in turn.
@@ -94,7 +104,11 @@ def synthesize_views(
         the voxels not asked before."""
         new = [k for k, j in enumerate(order) if int(j) not in zetas]
         if new:
-            z = joint_distance(np.einsum("ij,njk->nik", T_world_object, poses[new])) if joint_distance is not None else np.zeros(len(new))
+            z = (
+                joint_distance(np.einsum("ij,njk->nik", T_world_object, poses[new]))
+                if joint_distance is not None
+                else np.zeros(len(new))
+            )
             zetas.update((int(order[k]), float(v)) for k, v in zip(new, z))
         return np.array([zetas[int(j)] for j in order])
 
@@ -105,7 +119,11 @@ def synthesize_views(
             W_phi = option_set(centers, state.center, u, cone, *r_band) & above
             if not W_phi.any():
                 continue
-            d_near = np.linalg.norm(centers[:, None] - taken[None], axis=2).min(1) if len(taken) else np.full(len(centers), np.inf)
+            d_near = (
+                np.linalg.norm(centers[:, None] - taken[None], axis=2).min(1)
+                if len(taken)
+                else np.full(len(centers), np.inf)
+            )
             wm = w_density(d_near, cfg.kappa_m, cfg.lambda_m)
             phi = np.where(W_phi, phi_omega * wk * wm, -np.inf)
             # ties in phi (a flat map) go to the voxel closest to the direction
@@ -119,13 +137,26 @@ def synthesize_views(
                 if np.isfinite(score).any():
                     b = int(np.argmax(np.where(np.isfinite(score), score, -np.inf)))
                     j = order[b]
-                    picked = Viewpoint(poses[b], name, {"phi_omega": float(phi_omega[j]), "w_kappa": float(wk[j]), "w_varkappa": float(wm[j]), "zeta_rad": float(zeta[b]),
-                                                        "score": float(score[b]), "cone_deg": cone, "kappa_p": float(kappa_p[j])})
+                    picked = Viewpoint(
+                        poses[b],
+                        name,
+                        {
+                            "phi_omega": float(phi_omega[j]),
+                            "w_kappa": float(wk[j]),
+                            "w_varkappa": float(wm[j]),
+                            "zeta_rad": float(zeta[b]),
+                            "score": float(score[b]),
+                            "cone_deg": cone,
+                            "kappa_p": float(kappa_p[j]),
+                        },
+                    )
                     break
             if picked is not None:
                 break
         if picked is None:
-            notes.append(f"no reachable viewpoint toward {name} within {max(cfg.cone_wide_deg, default=cfg.cone_deg):.0f} deg")
+            notes.append(
+                f"no reachable viewpoint toward {name} within {max(cfg.cone_wide_deg, default=cfg.cone_deg):.0f} deg"
+            )
             continue
         out.append(picked)
         taken = np.concatenate([taken, picked.c2w[None, :3, 3]])

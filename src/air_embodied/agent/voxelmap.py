@@ -37,7 +37,7 @@ class VoxelMap:
     attrs: dict[str, np.ndarray] = field(default_factory=dict)
 
     @classmethod
-    def around(cls, center: np.ndarray, half_size: float, voxel: float) -> "VoxelMap":
+    def around(cls, center: np.ndarray, half_size: float, voxel: float) -> VoxelMap:
         """A cube of voxels of edge ``voxel`` covering ``center`` +- ``half_size``."""
         if voxel <= 0 or half_size <= 0:
             raise ValueError(f"voxel map: voxel ({voxel}) and half_size ({half_size}) must be > 0")
@@ -84,20 +84,33 @@ class VoxelMap:
         _, j = cKDTree(np.asarray(points, float)).query(self.centers())
         self.attrs[name] = np.asarray(values, np.float32)[j].reshape(self.shape)
 
-    def transformed(self, T: np.ndarray) -> "VoxelMap":
+    def transformed(self, T: np.ndarray) -> VoxelMap:
         """The same map carried by the rigid motion ``T`` [4,4] (frame -> new frame): what was
         at p is read at T p."""
-        return VoxelMap(self.origin.copy(), self.voxel, self.shape, np.asarray(T, float) @ self.T_frame_map, {k: v.copy() for k, v in self.attrs.items()})
+        return VoxelMap(
+            self.origin.copy(),
+            self.voxel,
+            self.shape,
+            np.asarray(T, float) @ self.T_frame_map,
+            {k: v.copy() for k, v in self.attrs.items()},
+        )
 
     def save(self, path: str | Path, **extra) -> None:
         """npz with origin, voxel, shape, T_frame_map, centers and every attribute (and
         ``extra`` arrays), written atomically."""
-        arrays = dict(origin=self.origin, voxel=self.voxel, shape=np.array(self.shape), T_frame_map=self.T_frame_map, centers=self.centers().astype(np.float32),
-                      **{f"attr_{k}": v for k, v in self.attrs.items()}, **extra)
+        arrays = dict(
+            origin=self.origin,
+            voxel=self.voxel,
+            shape=np.array(self.shape),
+            T_frame_map=self.T_frame_map,
+            centers=self.centers().astype(np.float32),
+            **{f"attr_{k}": v for k, v in self.attrs.items()},
+            **extra,
+        )
         atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
     @classmethod
-    def load(cls, path: str | Path) -> "VoxelMap":
+    def load(cls, path: str | Path) -> VoxelMap:
         z = np.load(path)
         attrs = {k[5:]: z[k] for k in z.files if k.startswith("attr_")}
         return cls(z["origin"], float(z["voxel"]), tuple(int(v) for v in z["shape"]), z["T_frame_map"], attrs)

@@ -23,7 +23,9 @@ class Profile:
     score_resolution: int  # image side for planner scoring renders
     tsdf_voxel: float  # m
     sh_degree: int = 1
-    fisher_samples: int = 64  # FisherRF's Hutchinson probes on CUDA (the CPU diagonal is exact): ~1% error per score, BENCHMARKS.md
+    fisher_samples: int = (
+        64  # FisherRF's Hutchinson probes on CUDA (the CPU diagonal is exact): ~1% error per score, BENCHMARKS.md
+    )
     # the render check's score a registration needs to be merged (perception.AcceptPolicy): it
     # depends on the images' size and the model's sharpness, so it is measured per profile
     # (docs/perception.md)
@@ -31,8 +33,39 @@ class Profile:
 
 
 PROFILES = {
-    "smoke": Profile("smoke", resolution=64, init_iters=150, iters_per_view=25, n_candidates=24, init_points=1500, grow_points=300, grow_dist=0.004, n_test_views=24, curve_views=6, score_resolution=32, tsdf_voxel=0.004, sh_degree=0, fisher_samples=16, registration_min_score=0.3),
-    "default": Profile("default", resolution=128, init_iters=600, iters_per_view=150, n_candidates=80, init_points=5000, grow_points=1500, grow_dist=0.003, n_test_views=120, curve_views=12, score_resolution=64, tsdf_voxel=0.002, sh_degree=1, fisher_samples=64),
+    "smoke": Profile(
+        "smoke",
+        resolution=64,
+        init_iters=150,
+        iters_per_view=25,
+        n_candidates=24,
+        init_points=1500,
+        grow_points=300,
+        grow_dist=0.004,
+        n_test_views=24,
+        curve_views=6,
+        score_resolution=32,
+        tsdf_voxel=0.004,
+        sh_degree=0,
+        fisher_samples=16,
+        registration_min_score=0.3,
+    ),
+    "default": Profile(
+        "default",
+        resolution=128,
+        init_iters=600,
+        iters_per_view=150,
+        n_candidates=80,
+        init_points=5000,
+        grow_points=1500,
+        grow_dist=0.003,
+        n_test_views=120,
+        curve_views=12,
+        score_resolution=64,
+        tsdf_voxel=0.002,
+        sh_degree=1,
+        fisher_samples=64,
+    ),
 }
 
 
@@ -66,8 +99,12 @@ class EpisodeConfig:
     fscore_tau: float = 0.005  # m
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # hidden camera calibration error (m, deg); see world/sim.py
     shading_degree: int = 0  # the model's world shading after a manipulation (splat/shading.py): 0 off, 1 or 2
-    lighting: str = "world"  # "world": the room's lights; "headlight": lights that move with the camera (a probe; world/scene.py)
-    verify_registration: bool = True  # render the model into the re-perception views to check a registration; refuse to merge an untrusted one
+    lighting: str = (
+        "world"  # "world": the room's lights; "headlight": lights that move with the camera (a probe; world/scene.py)
+    )
+    verify_registration: bool = (
+        True  # render the model into the re-perception views to check a registration; refuse to merge an untrusted one
+    )
     reasoner: str = "rule"  # the agent's reasoner: rule | openai | replay (air planners only)
     llm: dict = field(default_factory=dict)  # agent.llm.LLMConfig fields (never the API key), or {"replay": RUN_DIR}
 
@@ -89,4 +126,6 @@ class EpisodeConfig:
         if self.lighting not in ("world", "headlight"):
             raise ValueError(f"lighting must be 'world' or 'headlight', got {self.lighting!r}")
         if "api_key" in self.llm:
-            raise ValueError("EpisodeConfig.llm must not hold the API key (it would be written to config.json); set OPENAI_API_KEY")
+            raise ValueError(
+                "EpisodeConfig.llm must not hold the API key (it would be written to config.json); set OPENAI_API_KEY"
+            )

@@ -21,7 +21,9 @@ from ..eval.images import LPIPS, psnr, ssim
 from ..geometry import inverse, pose_error, random_sphere_poses
 from .config import EpisodeConfig, Profile
 
-BOTTOM_NORMAL_Z = -0.7  # a face "points downward" when its unit normal's z is below this (within ~45 deg of straight down)
+BOTTOM_NORMAL_Z = (
+    -0.7
+)  # a face "points downward" when its unit normal's z is below this (within ~45 deg of straight down)
 
 
 @dataclass
@@ -54,7 +56,9 @@ class Evaluation:
         self.under = self.test_poses[:, 2, 3] < lo[2]
         self.curve_idx = np.linspace(0, len(self.test_poses) - 1, profile.curve_views).round().astype(int)
         self.gt = world.render_object_only(self.test_poses)
-        self.background = tuple(world.cfg.background)  # of the ground-truth renders; the model is composited over it too
+        self.background = tuple(
+            world.cfg.background
+        )  # of the ground-truth renders; the model is composited over it too
         down = self.gt_mesh.face_normals[:, 2] < BOTTOM_NORMAL_Z
         self.bottom_points = self._sample_faces(np.flatnonzero(down), 20_000)
 
@@ -79,7 +83,12 @@ class Evaluation:
         T_true_wo = self.world.object_pose() @ inverse(self.T_world_object0)
         e = pose_error(desired_world, true)
         f = pose_error(T_true_wo @ trained_object, true)
-        return {"camera_error_mm": e[0] * 1000, "camera_error_deg": float(np.degrees(e[1])), "train_pose_error_mm": f[0] * 1000, "train_pose_error_deg": float(np.degrees(f[1]))}
+        return {
+            "camera_error_mm": e[0] * 1000,
+            "camera_error_deg": float(np.degrees(e[1])),
+            "train_pose_error_mm": f[0] * 1000,
+            "train_pose_error_deg": float(np.degrees(f[1])),
+        }
 
     @staticmethod
     def true_motion(result) -> dict:
@@ -102,7 +111,9 @@ class Evaluation:
         if not lp.available:
             log(f"LPIPS: n/a ({lp.reason})")
         depths = [np.where(a > 0.5, d, 0.0) for d, a in zip(r.depth, r.alpha)]
-        tsdf, w, origin = tsdf_fusion(depths, list(self.test_poses), K, self.center, self.radius * 1.2, self.p.tsdf_voxel)
+        tsdf, w, origin = tsdf_fusion(
+            depths, list(self.test_poses), K, self.center, self.radius * 1.2, self.p.tsdf_voxel
+        )
         mesh = tsdf_mesh(tsdf, w, origin, self.p.tsdf_voxel)
         rec = sample_surface(mesh, 50_000, seed=1)
         geo = point_metrics(rec, sample_surface(self.gt_mesh, 50_000, seed=2), tau=self.cfg.fscore_tau)
@@ -112,11 +123,19 @@ class Evaluation:
             comp_bottom = None if not len(self.bottom_points) else float("inf")
         below, under = self.below, self.under
         m = {
-            "psnr": float(ps.mean()), "ssim": float(ss.mean()), "lpips": float(np.mean(lpv)) if lpv else None,
-            "psnr_below": float(ps[below].mean()) if below.any() else None, "ssim_below": float(ss[below].mean()) if below.any() else None,
+            "psnr": float(ps.mean()),
+            "ssim": float(ss.mean()),
+            "lpips": float(np.mean(lpv)) if lpv else None,
+            "psnr_below": float(ps[below].mean()) if below.any() else None,
+            "ssim_below": float(ss[below].mean()) if below.any() else None,
             "n_test_below": int(below.sum()),
-            "psnr_bottom": float(ps[under].mean()) if under.any() else None, "n_test_bottom": int(under.sum()),
-            "accuracy": geo.accuracy, "completeness": geo.completeness, "chamfer": geo.chamfer, "fscore": geo.fscore, "fscore_tau": geo.tau,
+            "psnr_bottom": float(ps[under].mean()) if under.any() else None,
+            "n_test_bottom": int(under.sum()),
+            "accuracy": geo.accuracy,
+            "completeness": geo.completeness,
+            "chamfer": geo.chamfer,
+            "fscore": geo.fscore,
+            "fscore_tau": geo.tau,
             "completeness_bottom": comp_bottom,
         }
         return m, r, mesh
@@ -145,4 +164,6 @@ class Evaluation:
         idx = np.concatenate([spread(np.flatnonzero(~self.below)), spread(np.flatnonzero(self.below))])
         top = np.concatenate([renders.rgb[i] for i in idx], 1)
         bottom = np.concatenate([self.gt[i][0] for i in idx], 1)
-        Image.fromarray((np.clip(np.concatenate([top, bottom], 0), 0, 1) * 255).astype(np.uint8)).save(out / "renders.png")
+        Image.fromarray((np.clip(np.concatenate([top, bottom], 0), 0, 1) * 255).astype(np.uint8)).save(
+            out / "renders.png"
+        )

@@ -34,7 +34,10 @@ class Journal:
         files = sorted(self.folder.glob("*.pkl"))
         for i, f in enumerate(files):
             if not f.name.startswith(f"{i:05d}_"):
-                raise JournalError(f"{self.folder}: entry {i} is missing (found {f.name}); the run directory is damaged, start it in a new --out")
+                raise JournalError(
+                    f"{self.folder}: entry {i} is missing (found {f.name}); the run directory is damaged, start it in "
+                    "a new --out"
+                )
         self.entries: list[tuple[str, dict]] = [(f.stem.split("_", 1)[1], pickle.loads(f.read_bytes())) for f in files]
         self.cursor = 0
 
@@ -48,7 +51,10 @@ class Journal:
             return None
         k, payload = self.entries[self.cursor]
         if k != kind:
-            raise JournalError(f"{self.folder}: entry {self.cursor} is a {k!r}, but the run now asks for a {kind!r}; the code or config changed since the run started, start it in a new --out")
+            raise JournalError(
+                f"{self.folder}: entry {self.cursor} is a {k!r}, but the run now asks for a {kind!r}; the code or "
+                "config changed since the run started, start it in a new --out"
+            )
         self.cursor += 1
         return payload
 

@@ -40,13 +40,23 @@ from ..dataset import DatasetWriter, as_stored
 from ..eval.images import average_contribution_rate
 from ..fileio import atomic_write, write_jsonl
 from ..geometry import farthest_point_order, inverse, look_at, sphere_poses
-from ..perception import RGBD, AcceptPolicy, RegistrationResult, Verdict, check_registration, estimate_object, observed_points, register, voxel_downsample
+from ..perception import (
+    RGBD,
+    AcceptPolicy,
+    RegistrationResult,
+    Verdict,
+    check_registration,
+    estimate_object,
+    observed_points,
+    register,
+    voxel_downsample,
+)
 from ..planners import ManipulationAction, PlanContext, ViewAction, make_planner
 from ..splat.ply import save_ply
 from ..splat.trainer import Trainer, View
 from ..world import CameraConfig, SimWorld, WorldConfig
-from ..world.scene import SceneConfig
 from ..world.base import MotionCost, Observation
+from ..world.scene import SceneConfig
 from . import reperception as rp
 from .config import PROFILES, EpisodeConfig
 from .evaluation import Evaluation
@@ -57,22 +67,38 @@ SURVEY_HEIGHT = 0.45  # m: the first view looks straight down from this high abo
 BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profile's n_candidates
 
 
-OBSERVED_OUTCOME = ("kind", "at_view", "executed", "outcome", "tilt_deg", "displacement_m", "registration_fitness", "registration_refused", "refusal_reason")  # what planners may see of a manipulation
+OBSERVED_OUTCOME = (
+    "kind",
+    "at_view",
+    "executed",
+    "outcome",
+    "tilt_deg",
+    "displacement_m",
+    "registration_fitness",
+    "registration_refused",
+    "refusal_reason",
+)  # what planners may see of a manipulation
 MAX_REJECTED = 20  # picks per decision the motion planner may turn down before one is executed regardless
 MAX_CORRECTIONS = 2  # corrective moves per view, whatever a planner asks
-EXTRA_REPERCEPTION = 2  # views taken beyond the re-perception views when a registration is not trusted, before it is refused
+EXTRA_REPERCEPTION = (
+    2  # views taken beyond the re-perception views when a registration is not trusted, before it is refused
+)
 
 
 class EpisodeError(RuntimeError):
     """The episode cannot go on (the object is not found, too few reachable views)."""
 
 
-def candidate_poses(center: np.ndarray, radii, n_per_radius: int, elev_deg: tuple[float, float], seed: int) -> np.ndarray:
+def candidate_poses(
+    center: np.ndarray, radii, n_per_radius: int, elev_deg: tuple[float, float], seed: int
+) -> np.ndarray:
     """[M,4,4] look-at poses around ``center`` on an elevation band, at each radius; the
     count per radius is ``n_per_radius`` scaled from the 10-75 deg band to ``elev_deg``."""
     s = lambda a: np.sin(np.radians(a))
     n = int(round(n_per_radius * (s(elev_deg[1]) - s(elev_deg[0])) / (s(BAND_DEG[1]) - s(BAND_DEG[0]))))
-    return np.concatenate([sphere_poses(center, r, n, elev_deg[0], elev_deg[1], seed=seed + i) for i, r in enumerate(radii)])
+    return np.concatenate(
+        [sphere_poses(center, r, n, elev_deg[0], elev_deg[1], seed=seed + i) for i, r in enumerate(radii)]
+    )
 
 
 def _sees_object(obs: Observation) -> bool:
@@ -82,7 +108,15 @@ def _sees_object(obs: Observation) -> bool:
 def episode_world(cfg: EpisodeConfig) -> SimWorld:
     """The simulated world an episode of ``cfg`` runs in (reset it to the object yourself)."""
     res = PROFILES[cfg.profile].resolution
-    return SimWorld(WorldConfig(camera=CameraConfig(res, res), scene=SceneConfig(lights=cfg.lighting), pose_error=cfg.pose_error, hand_eye_error=cfg.hand_eye_error, hand_eye_seed=cfg.seed))
+    return SimWorld(
+        WorldConfig(
+            camera=CameraConfig(res, res),
+            scene=SceneConfig(lights=cfg.lighting),
+            pose_error=cfg.pose_error,
+            hand_eye_error=cfg.hand_eye_error,
+            hand_eye_seed=cfg.seed,
+        )
+    )
 
 
 class Episode:
@@ -103,11 +137,15 @@ class Episode:
         if cfg_path.exists():
             old = json.loads(cfg_path.read_text())
             new = json.loads(json.dumps(asdict(cfg)))
-            differ = {k: (old.get(k, "(not set)"), v) for k, v in new.items() if old.get(k, v) != v}  # a setting added since takes its default
+            differ = {
+                k: (old.get(k, "(not set)"), v) for k, v in new.items() if old.get(k, v) != v
+            }  # a setting added since takes its default
             differ.update({k: (v, "(unknown)") for k, v in old.items() if k not in new})
             if differ:
                 said = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in differ.items())
-                raise ValueError(f"{cfg_path}: this directory holds a different run ({said}); choose another --out or delete it")
+                raise ValueError(
+                    f"{cfg_path}: this directory holds a different run ({said}); choose another --out or delete it"
+                )
         else:
             cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
         res = self.p.resolution
@@ -116,8 +154,20 @@ class Episode:
         self.K = self.world.cfg.camera.K
         self.eval = Evaluation(self.world, cfg, self.p)  # ground truth, for evaluation only
         self.journal = Journal(self.out / "journal")
-        self.writer = DatasetWriter(self.out / "capture", self.K, res, res, meta={"object": self.world.obj.name, "planner": cfg.planner, "frame": "object (the world as the object was first seen); world poses in world_transform_matrix"})
-        (self.out / "capture" / "object.json").write_text(json.dumps(self.world.object_record(self.out / "capture"), indent=1))
+        self.writer = DatasetWriter(
+            self.out / "capture",
+            self.K,
+            res,
+            res,
+            meta={
+                "object": self.world.obj.name,
+                "planner": cfg.planner,
+                "frame": "object (the world as the object was first seen); world poses in world_transform_matrix",
+            },
+        )
+        (self.out / "capture" / "object.json").write_text(
+            json.dumps(self.world.object_record(self.out / "capture"), indent=1)
+        )
         kw = {"seed": cfg.seed, "n_samples": self.p.fisher_samples} if cfg.planner == "fisherrf" else {}
         if cfg.reasoner != "rule":
             kw["reasoner"] = agent.make_reasoner(cfg.reasoner, cfg.llm)
@@ -127,7 +177,9 @@ class Episode:
         # what the robot knows (object frame unless named otherwise)
         self.T_wo = np.eye(4)
         self.estimate = None
-        self.model = Reconstruction(self.p, cfg.seed, self.K, self.out / "checkpoints", cfg.n_initial, shading_degree=cfg.shading_degree)
+        self.model = Reconstruction(
+            self.p, cfg.seed, self.K, self.out / "checkpoints", cfg.n_initial, shading_degree=cfg.shading_degree
+        )
         self.committed = 0
         self.steps: list[dict] = []
         self.estimates: list[dict] = []
@@ -138,12 +190,18 @@ class Episode:
         self.rejected_picks = 0
         self.rejected = np.zeros(0, bool)  # per candidate, set with the candidates
         self.stop_reason: str | None = None
-        self.accept = AcceptPolicy(min_score=self.p.registration_min_score)  # when a registration is trusted (perception.render_check)
+        self.accept = AcceptPolicy(
+            min_score=self.p.registration_min_score
+        )  # when a registration is trusted (perception.render_check)
         self.t_start = time.perf_counter()
 
     # ---------------------------------------------------------------- journal
     def _snapshot(self) -> dict:
-        return {"world": self.world.get_state(), "planner": self.planner.state_dict(), "rng": self.rng.bit_generator.state}
+        return {
+            "world": self.world.get_state(),
+            "planner": self.planner.state_dict(),
+            "rng": self.rng.bit_generator.state,
+        }
 
     def _journaled(self, kind: str, fn):
         """``fn()``'s result, recorded; or, when resuming, the recorded one (states restored)."""
@@ -198,22 +256,33 @@ class Episode:
         self.steps.append(rec)
         write_jsonl(self.out / "steps.jsonl", self.steps)
 
-    def _commit(self, obs: Observation, kind: str, candidate: int | None = None, c2w_train: np.ndarray | None = None) -> View:
+    def _commit(
+        self, obs: Observation, kind: str, candidate: int | None = None, c2w_train: np.ndarray | None = None
+    ) -> View:
         """Write a capture to the dataset with its object-frame pose (unless a resumed run
         already did) and return it as a training view. ``c2w_train``: a pose the closed loop
         estimated for it (object frame), used instead of the reported one."""
         T_ow = inverse(self.T_wo)
         c2w = T_ow @ obs.c2w if c2w_train is None else np.asarray(c2w_train, np.float64)
         if self.committed >= len(self.writer):
-            extra = {"kind": kind, "joints": obs.joints.tolist(), "candidate": candidate, "T_world_object": self.T_wo.tolist()}
+            extra = {
+                "kind": kind,
+                "joints": obs.joints.tolist(),
+                "candidate": candidate,
+                "T_world_object": self.T_wo.tolist(),
+            }
             if c2w_train is not None:
                 extra["reported_transform_matrix"] = (T_ow @ obs.c2w).tolist()  # OpenCV, object frame
             self.writer.add(obs.rgb, obs.depth, obs.mask, c2w, T_ow @ obs.c2w_commanded, world_c2w=obs.c2w, extra=extra)
         self.committed += 1
         rgb, depth = as_stored(obs.rgb, obs.depth)
         return View(
-            rgb=torch.as_tensor(rgb), c2w=torch.as_tensor(c2w), K=torch.as_tensor(self.K, dtype=torch.float32), depth=torch.as_tensor(depth),
-            mask=torch.as_tensor(obs.mask), ignore=torch.as_tensor(np.asarray(obs.robot_mask, bool) & ~np.asarray(obs.mask)),
+            rgb=torch.as_tensor(rgb),
+            c2w=torch.as_tensor(c2w),
+            K=torch.as_tensor(self.K, dtype=torch.float32),
+            depth=torch.as_tensor(depth),
+            mask=torch.as_tensor(obs.mask),
+            ignore=torch.as_tensor(np.asarray(obs.robot_mask, bool) & ~np.asarray(obs.mask)),
             R_world=torch.as_tensor(self.T_wo[:3, :3]),
         )
 
@@ -234,11 +303,29 @@ class Episode:
         K = self.K * (s / self.p.resolution)
         K[2, 2] = 1.0
         return PlanContext(
-            self.candidates, self.available, self._ensure_trainer(), K, s, s, self.estimate.center, self.radius, self.cfg.views - len(self.views), self.rng, len(self.steps),
-            estimate=self.estimate, T_world_object=self.T_wo.copy(), manipulations_left=self.manip_left, views_total=self.cfg.views,
-            can_execute=self.world.tcp_reachable, table_z=self.world.table_z, manipulations_done=len(self.manipulations),
-            reachable=self.world.reachable, joint_distance=self.world.joint_distance,
-            last_manipulation={k: v for k, v in self.manipulations[-1].items() if k in OBSERVED_OUTCOME} if self.manipulations else None,
+            self.candidates,
+            self.available,
+            self._ensure_trainer(),
+            K,
+            s,
+            s,
+            self.estimate.center,
+            self.radius,
+            self.cfg.views - len(self.views),
+            self.rng,
+            len(self.steps),
+            estimate=self.estimate,
+            T_world_object=self.T_wo.copy(),
+            manipulations_left=self.manip_left,
+            views_total=self.cfg.views,
+            can_execute=self.world.tcp_reachable,
+            table_z=self.world.table_z,
+            manipulations_done=len(self.manipulations),
+            reachable=self.world.reachable,
+            joint_distance=self.world.joint_distance,
+            last_manipulation={k: v for k, v in self.manipulations[-1].items() if k in OBSERVED_OUTCOME}
+            if self.manipulations
+            else None,
             reperception_views=self.cfg.reperception_views,
         )
 
@@ -247,7 +334,15 @@ class Episode:
         return self.model.render(c2w, background=self.eval.background)
 
     def _record_estimate(self, kind: str, **extra) -> None:
-        self.estimates.append({"kind": kind, "n_views": len(self.views), "T_world_object": self.T_wo.tolist(), "object": self.estimate.summary(), **extra})
+        self.estimates.append(
+            {
+                "kind": kind,
+                "n_views": len(self.views),
+                "T_world_object": self.T_wo.tolist(),
+                "object": self.estimate.summary(),
+                **extra,
+            }
+        )
         write_jsonl(self.out / "estimates.jsonl", self.estimates)
 
     def _perceive(self, views: list[View]) -> None:
@@ -264,12 +359,17 @@ class Episode:
         prior = np.array([*cfg.workspace_xy, z0])
         survey = self._move(look_at(prior + [0.0, 0.0, SURVEY_HEIGHT], prior, up=(1.0, 0.0, 0.0)))
         if not _sees_object(survey):
-            raise EpisodeError(f"the survey view from {SURVEY_HEIGHT} m above the workspace point {cfg.workspace_xy} does not see the object ({survey.detail or 'no object pixels'}); put the object there or set workspace_xy")
+            raise EpisodeError(
+                f"the survey view from {SURVEY_HEIGHT} m above the workspace point {cfg.workspace_xy} does not see the "
+                f"object ({survey.detail or 'no object pixels'}); put the object there or set workspace_xy"
+            )
         rough = estimate_object([RGBD.of(survey)], support_z=z0)
         prov = candidate_poses(rough.center, cfg.candidate_radii, self.p.n_candidates, BAND_DEG, cfg.seed)
         prov = prov[self.world.reachable(prov)]
         # spread from the survey view; the seed turns the candidate spheres
-        order = farthest_point_order(np.concatenate([survey.c2w[None, :3, 3], prov[:, :3, 3]]), len(prov) + 1, start=0)[1:]
+        order = farthest_point_order(np.concatenate([survey.c2w[None, :3, 3], prov[:, :3, 3]]), len(prov) + 1, start=0)[
+            1:
+        ]
         obs = [survey]
         for i in order:
             if len(obs) >= cfg.n_initial:
@@ -278,19 +378,37 @@ class Episode:
             if _sees_object(o):
                 obs.append(o)
         if len(obs) < cfg.n_initial:
-            raise EpisodeError(f"only {len(obs)} of the {cfg.n_initial} initial views could be captured around the object")
+            raise EpisodeError(
+                f"only {len(obs)} of the {cfg.n_initial} initial views could be captured around the object"
+            )
         views = [self._commit(o, "initial") for o in obs]
         self._perceive(views)
-        self.candidates = candidate_poses(self.estimate.center, cfg.candidate_radii, self.p.n_candidates, cfg.candidate_elev_deg, cfg.seed)
-        atomic_write(self.out / "candidates.json", json.dumps({"frame": "object", "c2w": self.candidates.tolist()}).encode())  # for the viewer
+        self.candidates = candidate_poses(
+            self.estimate.center, cfg.candidate_radii, self.p.n_candidates, cfg.candidate_elev_deg, cfg.seed
+        )
+        atomic_write(
+            self.out / "candidates.json", json.dumps({"frame": "object", "c2w": self.candidates.tolist()}).encode()
+        )  # for the viewer
         self.used = np.zeros(len(self.candidates), bool)
         self.failed = np.zeros(len(self.candidates), bool)
         self.rejected = np.zeros(len(self.candidates), bool)  # no motion from where the arm is now
         self._refresh_reach()
         if self.available.sum() < cfg.views - cfg.n_initial:
-            raise EpisodeError(f"only {int(self.available.sum())} reachable candidate views for a budget of {cfg.views - cfg.n_initial} more")
+            raise EpisodeError(
+                f"only {int(self.available.sum())} reachable candidate views for a budget of "
+                f"{cfg.views - cfg.n_initial} more"
+            )
         self._record_estimate("initial")
-        self._integrate(views, {"kind": "initial", "initial": True, "select_s": 0.0, "cost": sum((o.cost for o in obs), MotionCost()).as_dict(), "object": self.estimate.summary()})
+        self._integrate(
+            views,
+            {
+                "kind": "initial",
+                "initial": True,
+                "select_s": 0.0,
+                "cost": sum((o.cost for o in obs), MotionCost()).as_dict(),
+                "object": self.estimate.summary(),
+            },
+        )
 
     def run(self) -> dict:
         from tqdm import tqdm
@@ -298,7 +416,13 @@ class Episode:
         cfg = self.cfg
         self.initial_views()
         self._journaled("reset", lambda: self.planner.reset(self._context()))
-        bar = tqdm(total=cfg.views, initial=len(self.views), desc=f"{cfg.planner} on {self.world.obj.name}", unit="view", disable=not self.progress)
+        bar = tqdm(
+            total=cfg.views,
+            initial=len(self.views),
+            desc=f"{cfg.planner} on {self.world.obj.name}",
+            unit="view",
+            disable=not self.progress,
+        )
         attempts = 0
         while len(self.views) < cfg.views and self.stop_reason is None:
             if attempts >= 4 * cfg.views:
@@ -316,7 +440,9 @@ class Episode:
             if res["note"]:
                 self.log(f"  {cfg.planner}: {res['note']}")
             if not res["actions"]:
-                self.stop_reason = f"the planner stopped: {res['note']}" if res["note"] else "the planner chose no action"
+                self.stop_reason = (
+                    f"the planner stopped: {res['note']}" if res["note"] else "the planner chose no action"
+                )
                 break
             a = res["actions"][0]
             n0 = len(self.views)
@@ -352,8 +478,19 @@ class Episode:
             fail, detail = self.world.plan_camera(self.T_wo @ a.c2w)
             if fail is None:
                 break
-            what = f"candidate {a.candidate}" if a.candidate is not None else "the view at [" + ", ".join(f"{x:.3f}" for x in a.c2w[:3, 3]) + "] (object frame)"
-            rejected.append({"candidate": a.candidate, "position": np.asarray(a.c2w[:3, 3]).tolist(), "failure": fail.value, "detail": detail})
+            what = (
+                f"candidate {a.candidate}"
+                if a.candidate is not None
+                else "the view at [" + ", ".join(f"{x:.3f}" for x in a.c2w[:3, 3]) + "] (object frame)"
+            )
+            rejected.append(
+                {
+                    "candidate": a.candidate,
+                    "position": np.asarray(a.c2w[:3, 3]).tolist(),
+                    "failure": fail.value,
+                    "detail": detail,
+                }
+            )
             self.log(f"  {self.cfg.planner}: {what} has no motion from here ({fail.value}: {detail}); it picks again")
             if a.candidate is None:  # a free-space view: the planner sees it was not taken
                 continue
@@ -362,13 +499,29 @@ class Episode:
                 actions = []
                 notes.append("no candidate view can be reached from where the arm is")
                 break
-        return {"actions": actions, "select_s": time.perf_counter() - t0, "note": "; ".join(dict.fromkeys(notes)), "scores": scores, "rejected": rejected}
+        return {
+            "actions": actions,
+            "select_s": time.perf_counter() - t0,
+            "note": "; ".join(dict.fromkeys(notes)),
+            "scores": scores,
+            "rejected": rejected,
+        }
 
     def _take_view(self, a: ViewAction, plan: dict) -> None:
         c2w_world = self.T_wo @ a.c2w
         obs = self._move(c2w_world)
-        rec = {"kind": "view", "candidate": a.candidate, "score": a.score, "select_s": plan["select_s"], "note": plan["note"], "requested": c2w_world.tolist(),
-               "success": obs.success, "failure": obs.failure.value if obs.failure else None, "detail": obs.detail, "cost": obs.cost.as_dict()}
+        rec = {
+            "kind": "view",
+            "candidate": a.candidate,
+            "score": a.score,
+            "select_s": plan["select_s"],
+            "note": plan["note"],
+            "requested": c2w_world.tolist(),
+            "success": obs.success,
+            "failure": obs.failure.value if obs.failure else None,
+            "detail": obs.detail,
+            "cost": obs.cost.as_dict(),
+        }
         if plan.get("rejected"):
             rec["rejected"] = plan["rejected"]  # picks the motion planner turned down first (not executed)
         if plan.get("scores") is not None:  # every candidate's score (None: not scored), for the viewer
@@ -389,7 +542,9 @@ class Episode:
         if checks:
             rec["loop"] = checks
             rec["corrective_moves"] = sum(1 for c in checks if c.get("moved"))
-        rec.update(self.eval.camera_error(c2w_world, c2w_train if c2w_train is not None else inverse(self.T_wo) @ obs.c2w))
+        rec.update(
+            self.eval.camera_error(c2w_world, c2w_train if c2w_train is not None else inverse(self.T_wo) @ obs.c2w)
+        )
         if obs.object_moved:
             self.log(f"  warning: {obs.detail}")
         self._integrate([self._commit(obs, "view", a.candidate, c2w_train)], rec)
@@ -421,7 +576,14 @@ class Episode:
     # ---------------------------------------------------------------- manipulation
     def _manipulate(self, a: ManipulationAction, plan: dict) -> None:
         cfg = self.cfg
-        rec = {"kind": "manipulation", "manipulation": a.kind, "reason": a.reason, "select_s": plan["select_s"], "at_view": len(self.views), "waypoints": np.asarray(a.waypoints).tolist()}
+        rec = {
+            "kind": "manipulation",
+            "manipulation": a.kind,
+            "reason": a.reason,
+            "select_s": plan["select_s"],
+            "at_view": len(self.views),
+            "waypoints": np.asarray(a.waypoints).tolist(),
+        }
         if plan.get("rejected"):
             rec["rejected"] = plan["rejected"]
         if self.manip_left <= 0:
@@ -431,8 +593,16 @@ class Episode:
         self.log(f"  {a.kind}: {a.reason}")
         res = self._journaled("manipulation", lambda: self.world.execute_trajectory(a.waypoints))
         self.cost = self.cost + res.cost
-        rec.update(success=res.success, failure=res.failure.value if res.failure else None, detail=res.detail, waypoints_done=res.waypoints_done,
-                   settled=res.settled, settle_s=res.settle_s, cost=res.cost.as_dict(), **self.eval.true_motion(res))
+        rec.update(
+            success=res.success,
+            failure=res.failure.value if res.failure else None,
+            detail=res.detail,
+            waypoints_done=res.waypoints_done,
+            settled=res.settled,
+            settle_s=res.settle_s,
+            cost=res.cost.as_dict(),
+            **self.eval.true_motion(res),
+        )
         summary = {"kind": a.kind, "at_view": len(self.views), "executed": res.waypoints_done > 0}
         if res.waypoints_done == 0:
             summary["outcome"] = "not_executed"
@@ -446,7 +616,11 @@ class Episode:
         found, spare = self._reperceive(a, T_prev, budget) if budget > 0 else ([], [])
         if not found:
             summary["outcome"] = "lost" if budget > 0 else "not_perceived"
-            self.stop_reason = "the object was not found after the manipulation (it fell off the table or out of reach)" if budget > 0 else "no view left to re-perceive the object"
+            self.stop_reason = (
+                "the object was not found after the manipulation (it fell off the table or out of reach)"
+                if budget > 0
+                else "no view left to re-perceive the object"
+            )
             self.manipulations.append(summary)
             self._add_step({**rec, "outcome": summary["outcome"]})
             return
@@ -462,7 +636,9 @@ class Episode:
                     found.append(o)
                     extra -= 1
             reg, verdict = self._register(a, found, again=True)
-        truth = [dict(zip(("error_mm", "error_deg"), self.eval.registration_error(inverse(f.T)))) for f in reg.alternatives]  # ground truth: logged, never used
+        truth = [
+            dict(zip(("error_mm", "error_deg"), self.eval.registration_error(inverse(f.T)))) for f in reg.alternatives
+        ]  # ground truth: logged, never used
         if verdict is not None and not verdict.accepted:
             self._refuse(a, rec, summary, reg, verdict, truth, found)
             return
@@ -472,21 +648,45 @@ class Episode:
         self._refresh_reach()
         if not self.available.any():
             label = "out_of_reach"
-        summary.update(outcome=label, tilt_deg=tilt, displacement_m=disp, registration_fitness=reg.fitness, registration_refused=False,
-                       registration_check=verdict.score if verdict else None, registration_error_mm=err_mm, registration_error_deg=err_deg,
-                       true_tilt_deg=rec["true_tilt_deg"], true_displacement_m=rec["true_displacement_m"])
+        summary.update(
+            outcome=label,
+            tilt_deg=tilt,
+            displacement_m=disp,
+            registration_fitness=reg.fitness,
+            registration_refused=False,
+            registration_check=verdict.score if verdict else None,
+            registration_error_mm=err_mm,
+            registration_error_deg=err_deg,
+            true_tilt_deg=rec["true_tilt_deg"],
+            true_displacement_m=rec["true_displacement_m"],
+        )
         self.manipulations.append(summary)
         checked = f", {verdict.reason}" if verdict else ""
-        self.log(f"  outcome: {label} (tilt {tilt:.0f} deg, moved {disp * 1000:.0f} mm); registration fitness {reg.fitness:.2f}{checked}; error {err_mm:.1f} mm / {err_deg:.2f} deg")
-        self._add_step({**rec, **{k: v for k, v in summary.items() if k != "kind"}, "registration": reg.summary(), "registration_verdict": verdict.summary() if verdict else None,
-                        "alternatives_truth": truth})
+        self.log(
+            f"  outcome: {label} (tilt {tilt:.0f} deg, moved {disp * 1000:.0f} mm); registration fitness "
+            f"{reg.fitness:.2f}{checked}; error {err_mm:.1f} mm / {err_deg:.2f} deg"
+        )
+        self._add_step(
+            {
+                **rec,
+                **{k: v for k, v in summary.items() if k != "kind"},
+                "registration": reg.summary(),
+                "registration_verdict": verdict.summary() if verdict else None,
+                "alternatives_truth": truth,
+            }
+        )
         for o in found:
-            self._integrate([self._commit(o, "reperception")], {"kind": "reperception", "select_s": 0.0, "cost": o.cost.as_dict(), "achieved": o.c2w.tolist()})
+            self._integrate(
+                [self._commit(o, "reperception")],
+                {"kind": "reperception", "select_s": 0.0, "cost": o.cost.as_dict(), "achieved": o.c2w.tolist()},
+            )
         self._perceive(self.views)
         self._record_estimate("registration", registration=reg.summary(), outcome=label)
         self._journaled("replan", lambda: self.planner.object_moved(self._context()))
 
-    def _register(self, a: ManipulationAction, found: list[Observation], again: bool = False) -> tuple[RegistrationResult, Verdict | None]:
+    def _register(
+        self, a: ManipulationAction, found: list[Observation], again: bool = False
+    ) -> tuple[RegistrationResult, Verdict | None]:
         """Register the captures ``found`` (world frame) to the model's points and, unless
         switched off, check the fits by rendering the model into them (``check_registration``)."""
         cfg = self.cfg
@@ -500,28 +700,66 @@ class Episode:
             return reg, None
         self._ensure_trainer()
         frames = [RGBD.of(o) for o in found]
-        return self._journaled(kind + "_check", lambda: check_registration(reg, frames, self.model.render, self.accept, model_points=tgt))
+        return self._journaled(
+            kind + "_check", lambda: check_registration(reg, frames, self.model.render, self.accept, model_points=tgt)
+        )
 
-    def _refuse(self, a: ManipulationAction, rec: dict, summary: dict, reg: RegistrationResult, verdict: Verdict, truth: list[dict], found: list[Observation]) -> None:
+    def _refuse(
+        self,
+        a: ManipulationAction,
+        rec: dict,
+        summary: dict,
+        reg: RegistrationResult,
+        verdict: Verdict,
+        truth: list[dict],
+        found: list[Observation],
+    ) -> None:
         """Keep the model as it was before the manipulation: the new views are not merged (a
         wrong merge would corrupt it), the object's pose is unknown, so the episode ends."""
-        summary.update(outcome="unknown", registration_refused=True, refusal_reason=verdict.reason, registration_fitness=reg.fitness, registration_check=verdict.score,
-                       registration_error_mm=truth[0]["error_mm"], registration_error_deg=truth[0]["error_deg"],
-                       true_tilt_deg=rec["true_tilt_deg"], true_displacement_m=rec["true_displacement_m"])
+        summary.update(
+            outcome="unknown",
+            registration_refused=True,
+            refusal_reason=verdict.reason,
+            registration_fitness=reg.fitness,
+            registration_check=verdict.score,
+            registration_error_mm=truth[0]["error_mm"],
+            registration_error_deg=truth[0]["error_deg"],
+            true_tilt_deg=rec["true_tilt_deg"],
+            true_displacement_m=rec["true_displacement_m"],
+        )
         self.manipulations.append(summary)
-        self.stop_reason = f"registration refused after the {a.kind} ({verdict.reason}): the model is kept as it was before it, and the {len(found)} views taken since are not merged"
-        self.log(f"  registration refused: {verdict.reason}; the model stays as it was before the {a.kind} (true error of the refused fit {truth[0]['error_mm']:.1f} mm / {truth[0]['error_deg']:.1f} deg)")
-        self._add_step({**rec, **{k: v for k, v in summary.items() if k != "kind"}, "registration": reg.summary(), "registration_verdict": verdict.summary(),
-                        "alternatives_truth": truth, "unmerged_views": len(found)})
+        self.stop_reason = (
+            f"registration refused after the {a.kind} ({verdict.reason}): the model is kept as it was "
+            f"before it, and the {len(found)} views taken since are not merged"
+        )
+        self.log(
+            f"  registration refused: {verdict.reason}; the model stays as it was before the {a.kind} (true error of "
+            f"the refused fit {truth[0]['error_mm']:.1f} mm / {truth[0]['error_deg']:.1f} deg)"
+        )
+        self._add_step(
+            {
+                **rec,
+                **{k: v for k, v in summary.items() if k != "kind"},
+                "registration": reg.summary(),
+                "registration_verdict": verdict.summary(),
+                "alternatives_truth": truth,
+                "unmerged_views": len(found),
+            }
+        )
 
     def _pose_error_summary(self) -> dict:
         """Mean true camera errors over the planner's views (ground truth, mm / deg): where
         the camera was against where it was sent, and the pose trained with against the truth."""
         v = [s for s in self.steps if s.get("kind") == "view" and "camera_error_mm" in s]
         mean = lambda k: float(np.mean([s[k] for s in v])) if v else None
-        return {k + "_mean": mean(k) for k in ("camera_error_mm", "camera_error_deg", "train_pose_error_mm", "train_pose_error_deg")}
+        return {
+            k + "_mean": mean(k)
+            for k in ("camera_error_mm", "camera_error_deg", "train_pose_error_mm", "train_pose_error_deg")
+        }
 
-    def _reperceive(self, a: ManipulationAction, T_prev: np.ndarray, budget: int) -> tuple[list[Observation], list[np.ndarray]]:
+    def _reperceive(
+        self, a: ManipulationAction, T_prev: np.ndarray, budget: int
+    ) -> tuple[list[Observation], list[np.ndarray]]:
         """Captures that see the object after a manipulation: the first search view that
         finds it, then views on a ring around where it was found (at most ``budget``), and
         the reachable poses of the ring (and of a higher one) not yet visited, world frame."""
@@ -538,7 +776,14 @@ class Episode:
             return [], []
         seen = estimate_object([RGBD.of(found[0])], support_z=self.world.table_z)
         long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
-        ring = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, towards=rp.fall_direction(a.direction, a.expected_tilt_deg)))
+        ring = np.stack(
+            rp.ring_poses(
+                seen.center,
+                self.cfg.candidate_radii[0],
+                long_deg,
+                towards=rp.fall_direction(a.direction, a.expected_tilt_deg),
+            )
+        )
         high = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, elev_deg=65.0))
         ring = np.concatenate([ring, high])
         ring = ring[self.world.reachable(ring)]
@@ -558,21 +803,32 @@ class Episode:
         curve = [s for s in self.steps if "psnr" in s]
         reg = [mv for mv in self.manipulations if "registration_error_mm" in mv]
         metrics = {
-            "object": cfg.object, "planner": cfg.planner, "seed": cfg.seed, "profile": cfg.profile, **m,
-            "acr": average_contribution_rate([s["psnr"] for s in curve]), "acr_measure": "psnr on the curve test views",
-            "n_views": len(self.views), "n_gaussians": len(trainer.gaussians), "failed_views": self.failed_views, "rejected_picks": self.rejected_picks,
+            "object": cfg.object,
+            "planner": cfg.planner,
+            "seed": cfg.seed,
+            "profile": cfg.profile,
+            **m,
+            "acr": average_contribution_rate([s["psnr"] for s in curve]),
+            "acr_measure": "psnr on the curve test views",
+            "n_views": len(self.views),
+            "n_gaussians": len(trainer.gaussians),
+            "failed_views": self.failed_views,
+            "rejected_picks": self.rejected_picks,
             "stop_reason": self.stop_reason,
             "manipulations": self.manipulations,
             "registration_error_mm": max((mv["registration_error_mm"] for mv in reg), default=None),
             "registration_error_deg": max((mv["registration_error_deg"] for mv in reg), default=None),
             "motion_cost": self.cost.as_dict(),
             "wall_s": time.perf_counter() - self.t_start,
-            "select_s_mean": float(np.mean([s["select_s"] for s in self.steps if s.get("kind") in ("view", "manipulation")] or [0.0])),
+            "select_s_mean": float(
+                np.mean([s["select_s"] for s in self.steps if s.get("kind") in ("view", "manipulation")] or [0.0])
+            ),
             "views_unspent": cfg.views - len(self.views),
             "corrective_moves": sum(s.get("corrective_moves", 0) for s in self.steps),
             **self._pose_error_summary(),
             "curve": [{"n_views": s["n_views"], "psnr": s["psnr"]} for s in curve],
-            "renders_png": "top row: the model, bottom row: ground truth; left: test views above the object's centre, right: below",
+            "renders_png": "top row: the model, bottom row: ground truth; left: test views above the object's centre, "
+            "right: below",
         }
         save_ply(trainer.gaussians, self.out / "gaussians.ply")
         if len(mesh.faces):
@@ -588,5 +844,3 @@ def run_episode(cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=
         return ep.run()
     finally:
         ep.world.close()
-
-

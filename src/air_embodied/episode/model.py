@@ -26,7 +26,9 @@ class Reconstruction:
     """views: every training view so far; trainer: the model (None before the first unit,
     or stale after replayed units until ``current`` loads the last checkpoint)."""
 
-    def __init__(self, profile: Profile, seed: int, K: np.ndarray, folder: Path, n_initial: int, shading_degree: int = 0) -> None:
+    def __init__(
+        self, profile: Profile, seed: int, K: np.ndarray, folder: Path, n_initial: int, shading_degree: int = 0
+    ) -> None:
         self.p, self.seed, self.K, self.folder, self.n_initial = profile, seed, K, Path(folder), n_initial
         self.shading_degree = shading_degree  # world shading (splat/shading.py), 0: off
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -44,7 +46,11 @@ class Reconstruction:
         pts, cols = observed_points([RGBD.of(v) for v in views])
         sel = np.random.default_rng(self.seed).permutation(len(pts))[: self.p.init_points]
         g = from_points(pts[sel], cols[sel], sh_degree=self.p.sh_degree, opacity=0.3)
-        return Trainer(g, TrainConfig(seed=self.seed, sh_degree_interval=200, shading_degree=self.shading_degree), scene_scale=radius)
+        return Trainer(
+            g,
+            TrainConfig(seed=self.seed, sh_degree_interval=200, shading_degree=self.shading_degree),
+            scene_scale=radius,
+        )
 
     def current(self, radius: float) -> Trainer:
         """The trainer as of the last unit (loaded from its checkpoint after replayed units)."""
@@ -95,13 +101,17 @@ class Reconstruction:
         self.units += 1
         self._stale = True
 
-    def render(self, c2w: np.ndarray, background: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render(
+        self, c2w: np.ndarray, background: tuple[float, float, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb [H,W,3], depth [H,W], alpha [H,W]) of the current model at the capture
         resolution; rgb over ``background`` (None: the training background)."""
         return render_model(self.trainer, c2w, self.K, self.p.resolution, background)
 
 
-def render_model(trainer: Trainer, c2w: np.ndarray, K: np.ndarray, res: int, background: tuple[float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_model(
+    trainer: Trainer, c2w: np.ndarray, K: np.ndarray, res: int, background: tuple[float, float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rgb [res,res,3], depth [res,res] m, alpha [res,res]) of ``trainer``'s model from the
     camera-to-object pose ``c2w`` [4,4] (OpenCV axes) with intrinsics ``K`` [3,3]; rgb over
     ``background`` (None: the training background)."""
@@ -109,7 +119,9 @@ def render_model(trainer: Trainer, c2w: np.ndarray, K: np.ndarray, res: int, bac
         out = trainer.render(torch.as_tensor(c2w), torch.as_tensor(K, dtype=torch.float32), res, res, depth=True)
     rgb, alpha = out.colors[0].numpy(), out.alphas[0].numpy()
     if background is not None:
-        rgb = rgb + (1.0 - alpha) * (np.asarray(background, np.float32) - np.asarray(trainer.cfg.background, np.float32))
+        rgb = rgb + (1.0 - alpha) * (
+            np.asarray(background, np.float32) - np.asarray(trainer.cfg.background, np.float32)
+        )
     return rgb, out.depths[0, ..., 0].numpy(), alpha[..., 0]
 
 

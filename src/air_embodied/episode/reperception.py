@@ -30,7 +30,9 @@ def search_poses(predicted: np.ndarray, previous: np.ndarray, workspace: np.ndar
     return out
 
 
-def ring_poses(center: np.ndarray, radius: float, long_axis_deg: float, base_xy=(0.0, 0.0), elev_deg: float = 40.0, towards=None) -> list[np.ndarray]:
+def ring_poses(
+    center: np.ndarray, radius: float, long_axis_deg: float, base_xy=(0.0, 0.0), elev_deg: float = 40.0, towards=None
+) -> list[np.ndarray]:
     """Look-at poses around ``center`` at ``elev_deg``, on the four diagonals of the
     object's footprint (long side at ``long_axis_deg``, world azimuth), so that every view
     sees a side and an end and the views together pin down the pose in all directions
@@ -45,7 +47,9 @@ def ring_poses(center: np.ndarray, radius: float, long_axis_deg: float, base_xy=
     near_robot = lambda a: abs(math.remainder(a - to_base, 2 * math.pi))
     if towards is not None and np.linalg.norm(towards[:2]) > 1e-9:
         t = math.atan2(towards[1], towards[0])
-        order = sorted(range(4), key=lambda k: (abs(math.remainder(az[k] - t, 2 * math.pi)) > math.pi / 2, near_robot(az[k])))
+        order = sorted(
+            range(4), key=lambda k: (abs(math.remainder(az[k] - t, 2 * math.pi)) > math.pi / 2, near_robot(az[k]))
+        )
     else:
         first = int(np.argmin([near_robot(a) for a in az]))
         order = [(first + k) % 4 for k in (0, 2, 1, 3)]
@@ -81,7 +85,9 @@ def outcome(T_before: np.ndarray, T_after: np.ndarray, center_obj: np.ndarray) -
     """(label, tilt deg, displacement m) of an estimated object motion. Labels: "toppled"
     (its up axis turned by more than TOPPLE_DEG), "slid", "not_moved"."""
     tilt = math.degrees(tilt_angle(T_before[:3, :3], T_after[:3, :3]))
-    disp = float(np.linalg.norm(transform_points(T_after, center_obj[None]) - transform_points(T_before, center_obj[None])))
+    disp = float(
+        np.linalg.norm(transform_points(T_after, center_obj[None]) - transform_points(T_before, center_obj[None]))
+    )
     spin = math.degrees(rotation_angle(T_before[:3, :3], T_after[:3, :3]))
     if tilt > TOPPLE_DEG:
         return "toppled", tilt, disp

@@ -26,8 +26,23 @@ from .loop import episode_world
 from .model import load_checkpoint, render_model
 
 ASRUN = "metrics_asrun.json"
-RESCORED_KEYS = ("psnr", "ssim", "lpips", "psnr_below", "ssim_below", "n_test_below", "psnr_bottom", "n_test_bottom",
-                 "accuracy", "completeness", "chamfer", "fscore", "fscore_tau", "completeness_bottom", "acr")  # and the curve
+RESCORED_KEYS = (
+    "psnr",
+    "ssim",
+    "lpips",
+    "psnr_below",
+    "ssim_below",
+    "n_test_below",
+    "psnr_bottom",
+    "n_test_bottom",
+    "accuracy",
+    "completeness",
+    "chamfer",
+    "fscore",
+    "fscore_tau",
+    "completeness_bottom",
+    "acr",
+)  # and the curve
 
 
 class RescoreError(ValueError):
@@ -64,13 +79,18 @@ def rescore(run: str | Path, log=print) -> dict:
         metrics = json.loads((run / "metrics.json").read_text())
         steps = [json.loads(line) for line in (run / "steps.jsonl").read_text().splitlines() if line.strip()]
     except (OSError, json.JSONDecodeError) as e:
-        raise RescoreError(f"{run}: not a readable finished episode ({e}); it needs config.json, metrics.json and steps.jsonl") from e
+        raise RescoreError(
+            f"{run}: not a readable finished episode ({e}); it needs config.json, metrics.json and steps.jsonl"
+        ) from e
     known = {f.name for f in fields(EpisodeConfig)}
     cfg = EpisodeConfig(**{k: v for k, v in raw.items() if k in known})  # a field a later version dropped is ignored
     curve_steps = [s for s in steps if "psnr" in s]
     ckpts = sorted((run / "checkpoints").glob("model_*.pt"))
     if len(ckpts) != len(curve_steps):
-        raise RescoreError(f"{run}: {len(ckpts)} checkpoints but {len(curve_steps)} trained steps in steps.jsonl; the run is incomplete or was changed by hand")
+        raise RescoreError(
+            f"{run}: {len(ckpts)} checkpoints but {len(curve_steps)} trained steps in steps.jsonl; the run is "
+            "incomplete or was changed by hand"
+        )
     profile = PROFILES[cfg.profile]
     world = episode_world(cfg)
     try:
@@ -88,11 +108,24 @@ def rescore(run: str | Path, log=print) -> dict:
         m, renders, _ = ev.final(renderer(trainer), K, log)
     finally:
         world.close()
-    new = {**m, "acr": average_contribution_rate(curve), "curve": [{"n_views": s["n_views"], "psnr": c} for s, c in zip(curve_steps, curve)]}
+    new = {
+        **m,
+        "acr": average_contribution_rate(curve),
+        "curve": [{"n_views": s["n_views"], "psnr": c} for s, c in zip(curve_steps, curve)],
+    }
     if not (run / ASRUN).exists():
         atomic_write(run / ASRUN, json.dumps(metrics, indent=1).encode())
     changed = {k: [metrics.get(k), new.get(k)] for k in RESCORED_KEYS if _differs(metrics.get(k), new.get(k))}
-    out = {**metrics, **new, "rescored": {"at": time.strftime("%Y-%m-%dT%H:%M:%S"), "version": __version__, "as_run": ASRUN, "changed": changed}}
+    out = {
+        **metrics,
+        **new,
+        "rescored": {
+            "at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "version": __version__,
+            "as_run": ASRUN,
+            "changed": changed,
+        },
+    }
     atomic_write(run / "metrics.json", json.dumps(out, indent=1).encode())
     ev.plots(renders, out, run)
     return out

@@ -73,7 +73,9 @@ def _fuse(origin, voxel, n, depths, w2cs, K, trunc):
     return tsdf, wsum
 
 
-def tsdf_fusion(depths, c2ws, K: np.ndarray, center: np.ndarray, half_size: float, voxel: float, trunc_vox: float = 4.0):
+def tsdf_fusion(
+    depths, c2ws, K: np.ndarray, center: np.ndarray, half_size: float, voxel: float, trunc_vox: float = 4.0
+):
     """Fuse planar-z depth maps into a TSDF on a cube around ``center`` (compiled; each
     voxel takes the depth of the pixel its centre projects into).
 
@@ -83,8 +85,16 @@ def tsdf_fusion(depths, c2ws, K: np.ndarray, center: np.ndarray, half_size: floa
     """
     n = int(np.ceil(2 * half_size / voxel))
     origin = np.asarray(center, float) - half_size
-    D = np.ascontiguousarray(np.stack([np.asarray(d, np.float32) for d in depths])) if len(depths) else np.zeros((0, 1, 1), np.float32)
-    w2c = np.ascontiguousarray(np.stack([np.linalg.inv(np.asarray(c, float)) for c in c2ws])) if len(c2ws) else np.zeros((0, 4, 4))
+    D = (
+        np.ascontiguousarray(np.stack([np.asarray(d, np.float32) for d in depths]))
+        if len(depths)
+        else np.zeros((0, 1, 1), np.float32)
+    )
+    w2c = (
+        np.ascontiguousarray(np.stack([np.linalg.inv(np.asarray(c, float)) for c in c2ws]))
+        if len(c2ws)
+        else np.zeros((0, 4, 4))
+    )
     tsdf, wsum = _fuse(origin, float(voxel), n, D, w2c, np.asarray(K, float), float(trunc_vox * voxel))
     return tsdf, wsum, origin
 

@@ -28,7 +28,10 @@ class LPIPS:
         try:
             import lpips  # noqa: F401
         except ImportError:
-            self.reason = "the lpips package is not installed (pip install lpips; it needs the VGG16 ImageNet weights in the torch hub cache)"
+            self.reason = (
+                "the lpips package is not installed (pip install lpips; it needs the VGG16 ImageNet weights "
+                "in the torch hub cache)"
+            )
             return
         import os
 

@@ -5,12 +5,52 @@ These are the agent's perception tools (paper: "bbox, centroid, 2D mask"); the e
 every planner take the object's location and size from here, never from the simulator.
 """
 
-from .object import RGBD, ObjectEstimate, estimate_from_points, estimate_object, mask_in_view, observed_points, voxel_downsample
-from .registration import Fit, ICPConfig, RegistrationResult, estimate_normals, icp_point_to_plane, register, topple_hypotheses
-from .render_check import AcceptPolicy, RenderAgreement, RenderCheckConfig, Verdict, check_registration, render_agreement
+from .object import (
+    RGBD,
+    ObjectEstimate,
+    estimate_from_points,
+    estimate_object,
+    mask_in_view,
+    observed_points,
+    voxel_downsample,
+)
+from .registration import (
+    Fit,
+    ICPConfig,
+    RegistrationResult,
+    estimate_normals,
+    icp_point_to_plane,
+    register,
+    topple_hypotheses,
+)
+from .render_check import (
+    AcceptPolicy,
+    RenderAgreement,
+    RenderCheckConfig,
+    Verdict,
+    check_registration,
+    render_agreement,
+)
 
 __all__ = [
-    "AcceptPolicy", "Fit", "RenderAgreement", "RenderCheckConfig", "Verdict", "check_registration", "render_agreement",
-    "ICPConfig", "ObjectEstimate", "RGBD", "RegistrationResult", "estimate_from_points", "estimate_normals", "estimate_object", "icp_point_to_plane",
-    "mask_in_view", "observed_points", "register", "topple_hypotheses", "voxel_downsample",
+    "AcceptPolicy",
+    "Fit",
+    "RenderAgreement",
+    "RenderCheckConfig",
+    "Verdict",
+    "check_registration",
+    "render_agreement",
+    "ICPConfig",
+    "ObjectEstimate",
+    "RGBD",
+    "RegistrationResult",
+    "estimate_from_points",
+    "estimate_normals",
+    "estimate_object",
+    "icp_point_to_plane",
+    "mask_in_view",
+    "observed_points",
+    "register",
+    "topple_hypotheses",
+    "voxel_downsample",
 ]

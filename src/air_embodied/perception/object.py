@@ -27,11 +27,17 @@ class RGBD:
     c2w: np.ndarray
 
     @classmethod
-    def of(cls, capture) -> "RGBD":
+    def of(cls, capture) -> RGBD:
         """From anything with these fields as arrays or CPU tensors (an ``Observation``,
         a trainer ``View``)."""
         a = lambda x: np.asarray(x)
-        return cls(a(capture.rgb), a(capture.depth), a(capture.mask), a(capture.K).astype(np.float64), a(capture.c2w).astype(np.float64))
+        return cls(
+            a(capture.rgb),
+            a(capture.depth),
+            a(capture.mask),
+            a(capture.K).astype(np.float64),
+            a(capture.c2w).astype(np.float64),
+        )
 
 
 def observed_points(frames: list[RGBD]) -> tuple[np.ndarray, np.ndarray]:
@@ -133,7 +139,7 @@ class ObjectEstimate:
     def bottom_center(self) -> np.ndarray:
         return np.array([*self.center[:2], self.aabb[0, 2]])
 
-    def transformed(self, T: np.ndarray, support_z: float | None = None) -> "ObjectEstimate":
+    def transformed(self, T: np.ndarray, support_z: float | None = None) -> ObjectEstimate:
         """The same observed object seen from another frame (``T`` maps this frame to it):
         the points move rigidly and the boxes are fitted again there (z up)."""
         return estimate_from_points(transform_points(T, self.points), self.colors, support_z, self.n_frames)
@@ -145,9 +151,15 @@ class ObjectEstimate:
     def summary(self) -> dict:
         """JSON-ready numbers (m) for logs and the run directory."""
         return {
-            "center": self.center.tolist(), "extent": self.extent.tolist(), "centroid": self.centroid.tolist(),
-            "height": self.height, "footprint": list(self.footprint), "obb_pose": self.obb_pose.tolist(),
-            "obb_extents": self.obb_extents.tolist(), "n_points": int(len(self.points)), "n_frames": self.n_frames,
+            "center": self.center.tolist(),
+            "extent": self.extent.tolist(),
+            "centroid": self.centroid.tolist(),
+            "height": self.height,
+            "footprint": list(self.footprint),
+            "obb_pose": self.obb_pose.tolist(),
+            "obb_extents": self.obb_extents.tolist(),
+            "n_points": int(len(self.points)),
+            "n_frames": self.n_frames,
         }
 
 
@@ -167,11 +179,15 @@ def estimate_object(frames: list[RGBD], support_z: float | None = 0.0, max_point
     """
     pts, cols = observed_points(frames)
     if len(pts) < 10:
-        raise ValueError(f"the object is visible in too few pixels ({len(pts)}) of {len(frames)} captures to estimate it")
+        raise ValueError(
+            f"the object is visible in too few pixels ({len(pts)}) of {len(frames)} captures to estimate it"
+        )
     return estimate_from_points(pts, cols, support_z, len(frames), max_points)
 
 
-def estimate_from_points(pts: np.ndarray, cols: np.ndarray, support_z: float | None = None, n_frames: int = 0, max_points: int = 60_000) -> ObjectEstimate:
+def estimate_from_points(
+    pts: np.ndarray, cols: np.ndarray, support_z: float | None = None, n_frames: int = 0, max_points: int = 60_000
+) -> ObjectEstimate:
     """``estimate_object`` on an observed point cloud [N,3] with colours [N,3]."""
     if len(pts) > max_points:  # thin evenly: voxel edge from the cloud's volume
         span = np.ptp(pts, axis=0).clip(1e-3)
@@ -184,12 +200,19 @@ def estimate_from_points(pts: np.ndarray, cols: np.ndarray, support_z: float | N
     R = np.array([[np.cos(ang), -np.sin(ang), 0.0], [np.sin(ang), np.cos(ang), 0.0], [0.0, 0.0, 1.0]])
     obb = make_pose(R, [c2[0], c2[1], (lo[2] + hi[2]) / 2])
     return ObjectEstimate(
-        points=pts, colors=cols, aabb=np.stack([lo, hi]), obb_pose=obb, obb_extents=np.array([size[0], size[1], hi[2] - lo[2]]),
-        centroid=pts.mean(0), n_frames=n_frames,
+        points=pts,
+        colors=cols,
+        aabb=np.stack([lo, hi]),
+        obb_pose=obb,
+        obb_extents=np.array([size[0], size[1], hi[2] - lo[2]]),
+        centroid=pts.mean(0),
+        n_frames=n_frames,
     )
 
 
-def mask_in_view(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int, close_px: int | None = None) -> np.ndarray:
+def mask_in_view(
+    points: np.ndarray, K: np.ndarray, c2w: np.ndarray, width: int, height: int, close_px: int | None = None
+) -> np.ndarray:
     """Silhouette [H,W] bool of a point cloud seen from ``c2w``: the pixels points project
     to, closed morphologically over the gaps between neighbouring points.
 

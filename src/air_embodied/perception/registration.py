@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -97,14 +97,19 @@ class RegistrationResult(Fit):
         d["alternatives"] = [a.summary() for a in self.alternatives]
         return d
 
-    def choose(self, i: int) -> "RegistrationResult":
+    def choose(self, i: int) -> RegistrationResult:
         """This registration with ``alternatives[i]`` as the chosen fit (the others, in
         their order, as its alternatives); the runner-up fitness is then the best other
         pose's."""
         a = self.alternatives[i]
         rest = [b for j, b in enumerate(self.alternatives) if j != i]
         others = [b.fitness for b in rest if not _same_pose(b.T, a.T)]
-        return replace(self, **{k: getattr(a, k) for k in Fit.__dataclass_fields__}, runner_up_fitness=max(others, default=0.0), alternatives=[a, *rest])
+        return replace(
+            self,
+            **{k: getattr(a, k) for k in Fit.__dataclass_fields__},
+            runner_up_fitness=max(others, default=0.0),
+            alternatives=[a, *rest],
+        )
 
 
 def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
@@ -119,7 +124,15 @@ def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = Non
     return vec[:, :, 0]
 
 
-def icp_point_to_plane(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, T0: np.ndarray, iters: int, max_dist: tuple[float, float], tree: cKDTree | None = None) -> np.ndarray:
+def icp_point_to_plane(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    tgt_normals: np.ndarray,
+    T0: np.ndarray,
+    iters: int,
+    max_dist: tuple[float, float],
+    tree: cKDTree | None = None,
+) -> np.ndarray:
     """Point-to-plane ICP (Gauss-Newton on sum ((R p + t - q) . n)^2 over correspondences
     closer than the cut-off). Returns the refined T [4,4] (source -> target)."""
     tree = tree or cKDTree(tgt)
@@ -160,7 +173,11 @@ def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 12) -> np.ndarray:
     for a in az:
         for r in range(n_roll):
             # object z axis turned to horizontal (towards azimuth a), rolled about itself
-            out.append(axis_angle((0, 0, 1), a) @ axis_angle((0, 1, 0), math.pi / 2) @ axis_angle((0, 0, 1), 2 * math.pi * r / n_roll))
+            out.append(
+                axis_angle((0, 0, 1), a)
+                @ axis_angle((0, 1, 0), math.pi / 2)
+                @ axis_angle((0, 0, 1), 2 * math.pi * r / n_roll)
+            )
     # a motion maps model (target) points to the new (source) ones: the registration
     # rotation source -> target is its inverse
     return np.stack([R.T for R in out])
@@ -184,7 +201,15 @@ def colour_match(a: np.ndarray, b: np.ndarray, cfg: ICPConfig) -> np.ndarray:
     return match | ((chroma < cfg.chroma_tol) & (np.maximum(sa / sb, sb / sa) <= cfg.shading_ratio))
 
 
-def _score(src: np.ndarray, src_col: np.ndarray, tgt_col: np.ndarray, tree: cKDTree, T: np.ndarray, inlier: float, cfg: ICPConfig) -> tuple[float, float, float, float]:
+def _score(
+    src: np.ndarray,
+    src_col: np.ndarray,
+    tgt_col: np.ndarray,
+    tree: cKDTree,
+    T: np.ndarray,
+    inlier: float,
+    cfg: ICPConfig,
+) -> tuple[float, float, float, float]:
     """(fitness, geometric fitness, rmse m, median RGB error) of the fit T."""
     p = src @ T[:3, :3].T + T[:3, 3]
     d, j = tree.query(p, distance_upper_bound=inlier)
@@ -192,7 +217,12 @@ def _score(src: np.ndarray, src_col: np.ndarray, tgt_col: np.ndarray, tree: cKDT
     if not ok.any():
         return 0.0, 0.0, float("inf"), 1.0
     a, b = src_col[ok], tgt_col[j[ok]]
-    return float(colour_match(a, b, cfg).sum() / len(src)), float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))), float(np.median(np.abs(a - b).mean(1)))
+    return (
+        float(colour_match(a, b, cfg).sum() / len(src)),
+        float(ok.mean()),
+        float(np.sqrt(np.mean(d[ok] ** 2))),
+        float(np.median(np.abs(a - b).mean(1))),
+    )
 
 
 def _scipy_icp(tgt: np.ndarray, normals: np.ndarray, tree: cKDTree) -> ICP:
@@ -218,7 +248,18 @@ ICP = Callable[[np.ndarray, np.ndarray, int, tuple[float, float]], np.ndarray]
 """An ICP engine: (source points [n,3], start T [4,4], iterations, (first, last) cut-off m) -> T."""
 
 
-def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.ndarray, hypotheses: np.ndarray | None = None, cfg: ICPConfig | None = None, seed: int = 0, expected_up: np.ndarray | None = None, prior_deg: float = 60.0, icp: Callable[..., ICP] | None = None) -> RegistrationResult:
+def register(
+    src: np.ndarray,
+    src_col: np.ndarray,
+    tgt: np.ndarray,
+    tgt_col: np.ndarray,
+    hypotheses: np.ndarray | None = None,
+    cfg: ICPConfig | None = None,
+    seed: int = 0,
+    expected_up: np.ndarray | None = None,
+    prior_deg: float = 60.0,
+    icp: Callable[..., ICP] | None = None,
+) -> RegistrationResult:
     """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
     target model points [M,3] with colours [M,3].
 
@@ -240,7 +281,9 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
     cfg = cfg or ICPConfig()
     t0 = time.perf_counter()
     if len(src) < 20 or len(tgt) < 20:
-        raise ValueError(f"registration needs at least 20 points on each side, got {len(src)} new and {len(tgt)} model points")
+        raise ValueError(
+            f"registration needs at least 20 points on each side, got {len(src)} new and {len(tgt)} model points"
+        )
     hyps = topple_hypotheses() if hypotheses is None else np.asarray(hypotheses)
     tree = cKDTree(tgt)
     normals = estimate_normals(tgt, cfg.normal_k, tree)
@@ -284,6 +327,10 @@ def register(src: np.ndarray, src_col: np.ndarray, tgt: np.ndarray, tgt_col: np.
             alternatives.append(Fit(T, f, geo, rmse, col, int(h), _plausible(T, expected_up, prior_deg)))
     a = alternatives[0]
     return RegistrationResult(
-        **{k: getattr(a, k) for k in Fit.__dataclass_fields__}, n_hypotheses=len(hyps), inlier_dist=inlier, time_s=time.perf_counter() - t0,
-        runner_up_fitness=float(alternatives[1].fitness) if len(alternatives) > 1 else 0.0, alternatives=alternatives,
+        **{k: getattr(a, k) for k in Fit.__dataclass_fields__},
+        n_hypotheses=len(hyps),
+        inlier_dist=inlier,
+        time_s=time.perf_counter() - t0,
+        runner_up_fitness=float(alternatives[1].fitness) if len(alternatives) > 1 else 0.0,
+        alternatives=alternatives,
     )

@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
-from typing import Callable
 
 import numpy as np
 from scipy.ndimage import uniform_filter
@@ -77,10 +77,14 @@ class RenderAgreement:
 
 
 def _colour_match(a: np.ndarray, b: np.ndarray, cfg: RenderCheckConfig) -> np.ndarray:
-    return colour_match(a, b, ICPConfig(colour_tol=cfg.colour_tol, chroma_tol=cfg.chroma_tol, shading_ratio=cfg.shading_ratio))
+    return colour_match(
+        a, b, ICPConfig(colour_tol=cfg.colour_tol, chroma_tol=cfg.chroma_tol, shading_ratio=cfg.shading_ratio)
+    )
 
 
-def local_ncc(a: np.ndarray, b: np.ndarray, weight: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def local_ncc(
+    a: np.ndarray, b: np.ndarray, weight: np.ndarray, window: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Weighted local statistics of two grey images a, b [H,W] over ``window``-px squares
     where ``weight`` [H,W] bool holds: (ncc [H,W], std_a [H,W], std_b [H,W]); 0 where the
     window holds fewer than a quarter of its pixels."""
@@ -97,7 +101,9 @@ def local_ncc(a: np.ndarray, b: np.ndarray, weight: np.ndarray, window: int) -> 
     return ncc, np.where(ok, np.sqrt(va), 0.0), np.where(ok, np.sqrt(vb), 0.0)
 
 
-def render_agreement(frames: list[RGBD], T: np.ndarray, render: Renderer, cfg: RenderCheckConfig | None = None) -> RenderAgreement:
+def render_agreement(
+    frames: list[RGBD], T: np.ndarray, render: Renderer, cfg: RenderCheckConfig | None = None
+) -> RenderAgreement:
     """Render the model at the pose T [4,4] (maps the frames' frame, e.g. the world, onto
     the model's frame: a camera at c2w sits at ``T @ c2w`` in the model) into every frame
     and compare with the capture over the object's pixels (``RenderAgreement``)."""
@@ -130,8 +136,12 @@ def render_agreement(frames: list[RGBD], T: np.ndarray, render: Renderer, cfg: R
     if union == 0:
         return RenderAgreement(0.0, 0.0, 0.0, 0.0, None, 0)
     return RenderAgreement(
-        score=agree / union, depth_share=depth_ok_n / union, silhouette_iou=inter / union, colour_share=colour_n / max(depth_ok_n, 1),
-        ncc=ncc_sum / ncc_n if ncc_n else None, pixels=union,
+        score=agree / union,
+        depth_share=depth_ok_n / union,
+        silhouette_iou=inter / union,
+        colour_share=colour_n / max(depth_ok_n, 1),
+        ncc=ncc_sum / ncc_n if ncc_n else None,
+        pixels=union,
     )
 
 
@@ -165,10 +175,15 @@ class Verdict:
     time_s: float = 0.0  # the check's own time (renders and refinement)
 
     def summary(self) -> dict:
-        return {**{k: v for k, v in asdict(self).items() if k != "agreements"}, "agreements": [a.summary() for a in self.agreements]}
+        return {
+            **{k: v for k, v in asdict(self).items() if k != "agreements"},
+            "agreements": [a.summary() for a in self.agreements],
+        }
 
 
-def judge(plausible: list[bool], fitness: list[float], agreements: list[RenderAgreement], policy: AcceptPolicy | None = None) -> Verdict:
+def judge(
+    plausible: list[bool], fitness: list[float], agreements: list[RenderAgreement], policy: AcceptPolicy | None = None
+) -> Verdict:
     """The verdict on a registration's alternatives (as many of each argument): the best is
     the highest ``score`` among those that agree with the motion's prior (all, if none
     does); its lead is over the best other alternative *of the same standing* (a pose the
@@ -184,9 +199,14 @@ def judge(plausible: list[bool], fitness: list[float], agreements: list[RenderAg
     if fitness[best] < policy.min_fitness:
         why.append(f"ICP fitness {fitness[best]:.2f} < {policy.min_fitness:.2f}")
     if score < policy.min_score:
-        why.append(f"the model rendered at the fit explains {score:.0%} of the object's pixels < {policy.min_score:.0%}")
+        why.append(
+            f"the model rendered at the fit explains {score:.0%} of the object's pixels < {policy.min_score:.0%}"
+        )
     if rivals and margin < policy.min_margin:
-        why.append(f"another pose explains nearly as much ({runner:.0%} against {score:.0%}; lead {margin:.2f} < {policy.min_margin:.2f})")
+        why.append(
+            f"another pose explains nearly as much ({runner:.0%} against {score:.0%}; lead {margin:.2f} < "
+            f"{policy.min_margin:.2f})"
+        )
     ok = not why
     reason = f"render check {score:.0%} (lead {margin:.2f}), fitness {fitness[best]:.2f}" if ok else "; ".join(why)
     return Verdict(ok, reason, best, score, margin, fitness[best], agreements)
@@ -219,7 +239,11 @@ def revolution_axis(points: np.ndarray, max_cv: float = 0.05, slices: int = 8) -
         a, u, v = vec[:, k], vec[:, (k + 1) % 3], vec[:, (k + 2) % 3]
         t = q @ a
         edges = np.quantile(t, np.linspace(0, 1, slices + 1))
-        fits = [_circle(np.column_stack([q[m] @ u, q[m] @ v])) for lo, hi in zip(edges[:-1], edges[1:]) if (m := (t >= lo) & (t <= hi)).sum() >= 20]
+        fits = [
+            _circle(np.column_stack([q[m] @ u, q[m] @ v]))
+            for lo, hi in zip(edges[:-1], edges[1:])
+            if (m := (t >= lo) & (t <= hi)).sum() >= 20
+        ]
         if not fits:
             continue
         cv = float(np.median([f[2] for f in fits]))
@@ -229,7 +253,16 @@ def revolution_axis(points: np.ndarray, max_cv: float = 0.05, slices: int = 8) -
     return None if best is None else (best[1], best[2])
 
 
-def refine_by_render(frames: list[RGBD], T: np.ndarray, start: RenderAgreement, render: Renderer, model_points: np.ndarray, steps_deg=(16.0, 8.0, 4.0, 2.0), min_gain: float = 0.03, cfg: RenderCheckConfig | None = None) -> tuple[np.ndarray, RenderAgreement]:
+def refine_by_render(
+    frames: list[RGBD],
+    T: np.ndarray,
+    start: RenderAgreement,
+    render: Renderer,
+    model_points: np.ndarray,
+    steps_deg=(16.0, 8.0, 4.0, 2.0),
+    min_gain: float = 0.03,
+    cfg: RenderCheckConfig | None = None,
+) -> tuple[np.ndarray, RenderAgreement]:
     """The roll that geometry leaves free, found by texture: for a model that is nearly a
     body of revolution (``revolution_axis``: a can, a bottle, a tube lying on the table),
     turn the fit T [4,4] (frames -> model) about that axis
@@ -259,7 +292,14 @@ def refine_by_render(frames: list[RGBD], T: np.ndarray, start: RenderAgreement, 
     return best, score
 
 
-def check_registration(reg: RegistrationResult, frames: list[RGBD], render: Renderer, policy: AcceptPolicy | None = None, cfg: RenderCheckConfig | None = None, model_points: np.ndarray | None = None) -> tuple[RegistrationResult, Verdict]:
+def check_registration(
+    reg: RegistrationResult,
+    frames: list[RGBD],
+    render: Renderer,
+    policy: AcceptPolicy | None = None,
+    cfg: RenderCheckConfig | None = None,
+    model_points: np.ndarray | None = None,
+) -> tuple[RegistrationResult, Verdict]:
     """Render the model at each of ``reg``'s alternatives into ``frames``, rank them, refine
     the best by rendering (``refine_by_render``, given the model's points) and decide
     whether it is trusted (``judge``). Returns the registration with the chosen fit
@@ -269,7 +309,9 @@ def check_registration(reg: RegistrationResult, frames: list[RGBD], render: Rend
     agreements = [render_agreement(frames, a.T, render, cfg) for a in alts]
     v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
     if model_points is not None and len(model_points) >= 3:
-        T, agreements[v.chosen] = refine_by_render(frames, alts[v.chosen].T, agreements[v.chosen], render, model_points, cfg=cfg)
+        T, agreements[v.chosen] = refine_by_render(
+            frames, alts[v.chosen].T, agreements[v.chosen], render, model_points, cfg=cfg
+        )
         alts[v.chosen] = replace(alts[v.chosen], T=T)
         v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
     reg = replace(reg, alternatives=alts).choose(v.chosen)

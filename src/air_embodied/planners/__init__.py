@@ -3,4 +3,13 @@
 from . import heuristic, information  # noqa: F401  (registration)
 from .base import REGISTRY, Action, ManipulationAction, PlanContext, Planner, ViewAction, ViewCheck, make_planner
 
-__all__ = ["REGISTRY", "Action", "ManipulationAction", "PlanContext", "Planner", "ViewAction", "ViewCheck", "make_planner"]
+__all__ = [
+    "REGISTRY",
+    "Action",
+    "ManipulationAction",
+    "PlanContext",
+    "Planner",
+    "ViewAction",
+    "ViewCheck",
+    "make_planner",
+]

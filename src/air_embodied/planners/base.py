@@ -10,8 +10,9 @@ current estimate of where that frame is now.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Union
+from typing import ClassVar
 
 import numpy as np
 
@@ -42,7 +43,7 @@ class ManipulationAction:
     direction: np.ndarray | None = None
 
 
-Action = Union[ViewAction, ManipulationAction]
+Action = ViewAction | ManipulationAction
 
 
 @dataclass
@@ -126,7 +127,9 @@ class Planner(ABC):
         """Called after a manipulation was executed and the object re-perceived; ``ctx``
         holds the new availability of the candidates."""
 
-    def verify_view(self, ctx: PlanContext, action: ViewAction, capture, commanded: np.ndarray, moves_done: int) -> ViewCheck | None:
+    def verify_view(
+        self, ctx: PlanContext, action: ViewAction, capture, commanded: np.ndarray, moves_done: int
+    ) -> ViewCheck | None:
         """Closed loop: check an executed view. ``capture``: the ``RGBD`` with its reported
         pose in the object frame; ``commanded`` [4,4]: the last command (object frame).
         None: no check (the baselines)."""

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -26,7 +26,9 @@ class UncertaintyPlanner(Planner):
         g = ctx.trainer.gaussians
         scores = np.full(len(ctx.candidates), -np.inf)
         for i in np.flatnonzero(ctx.available):
-            scores[i] = entropy_map(g, ctx.candidates[i], ctx.K, ctx.width, ctx.height, ctx.center, ctx.radius, self.cfg).omega
+            scores[i] = entropy_map(
+                g, ctx.candidates[i], ctx.K, ctx.width, ctx.height, ctx.center, ctx.radius, self.cfg
+            ).omega
         self.scores = scores
         return best_available(scores, ctx, k)
 
@@ -63,7 +65,16 @@ class FisherRFPlanner(Planner):
 
     name = "fisherrf"
 
-    def __init__(self, lam: float = 1e-6, relative: bool = False, params: Sequence[str] = FISHERRF_PARAMS, method: Method | None = None, n_samples: int = 64, activation: Activation = "exact", seed: int = 0) -> None:
+    def __init__(
+        self,
+        lam: float = 1e-6,
+        relative: bool = False,
+        params: Sequence[str] = FISHERRF_PARAMS,
+        method: Method | None = None,
+        n_samples: int = 64,
+        activation: Activation = "exact",
+        seed: int = 0,
+    ) -> None:
         if lam < 0:
             raise ValueError(f"fisherrf: lam must be >= 0, got {lam}")
         self.lam = lam
@@ -76,12 +87,28 @@ class FisherRFPlanner(Planner):
 
     def diagonal(self, ctx: PlanContext, c2w: np.ndarray, gen: torch.Generator) -> torch.Tensor:
         """[P] Fisher diagonal of the model seen from camera-to-world ``c2w``."""
-        H = fisher_diagonal(ctx.trainer.gaussians, np.linalg.inv(c2w), ctx.K, ctx.width, ctx.height, params=self.params, method=self.method, n_samples=self.n_samples, generator=gen, activation=self.activation)
+        H = fisher_diagonal(
+            ctx.trainer.gaussians,
+            np.linalg.inv(c2w),
+            ctx.K,
+            ctx.width,
+            ctx.height,
+            params=self.params,
+            method=self.method,
+            n_samples=self.n_samples,
+            generator=gen,
+            activation=self.activation,
+        )
         return flatten(H, self.params)
 
     def select(self, ctx: PlanContext, k: int = 1) -> list[ViewAction]:
         gen = torch.Generator().manual_seed(self.seed * 100_003 + ctx.step)
-        H_train = torch.stack([self.diagonal(ctx, v.c2w.numpy() if isinstance(v.c2w, torch.Tensor) else np.asarray(v.c2w), gen) for v in ctx.trainer.views]).sum(0)
+        H_train = torch.stack(
+            [
+                self.diagonal(ctx, v.c2w.numpy() if isinstance(v.c2w, torch.Tensor) else np.asarray(v.c2w), gen)
+                for v in ctx.trainer.views
+            ]
+        ).sum(0)
         avail = np.flatnonzero(ctx.available)
         H_cand = {int(i): self.diagonal(ctx, ctx.candidates[i], gen) for i in avail}
         out: list[ViewAction] = []

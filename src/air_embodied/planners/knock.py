@@ -26,7 +26,11 @@ def can_topple(est: ObjectEstimate, mu: float = FRICTION, height_fraction: float
     h, w = est.height, est.footprint[1]
     ok = w / 2 < mu * height_fraction * h
     rel = "<" if ok else ">="
-    return ok, f"height {h * 1000:.0f} mm, short footprint side {w * 1000:.0f} mm: w/2 {rel} mu*{height_fraction:.2f}*h (mu={mu}) -> {'can topple' if ok else 'squat: would slide, not topple'}"
+    return (
+        ok,
+        f"height {h * 1000:.0f} mm, short footprint side {w * 1000:.0f} mm: w/2 {rel} mu*{height_fraction:.2f}*h "
+        f"(mu={mu}) -> {'can topple' if ok else 'squat: would slide, not topple'}",
+    )
 
 
 def knock_over_action(ctx: PlanContext, base_xy=(0.0, 0.0)) -> tuple[ManipulationAction | None, str]:
@@ -53,8 +57,16 @@ def knock_over_action(ctx: PlanContext, base_xy=(0.0, 0.0)) -> tuple[Manipulatio
         dirs += sorted([d, -d], key=lambda v: -float(v[:2] @ to_base))
     pose = make_pose(axes, [c[0], c[1], ctx.table_z])
     for d in dirs:
-        wps = knock_over_waypoints(pose, np.array([world.obb_extents[0], world.obb_extents[1], world.height]), d, HEIGHT_FRACTION)
+        wps = knock_over_waypoints(
+            pose, np.array([world.obb_extents[0], world.obb_extents[1], world.height]), d, HEIGHT_FRACTION
+        )
         wps[:, 2, 3] += ctx.table_z
         if ctx.can_execute is None or ctx.can_execute(wps):
-            return ManipulationAction(wps, kind="knock_over", reason=f"{why}; push along ({d[0]:.2f}, {d[1]:.2f})", expected_tilt_deg=90.0, direction=d), why
+            return ManipulationAction(
+                wps,
+                kind="knock_over",
+                reason=f"{why}; push along ({d[0]:.2f}, {d[1]:.2f})",
+                expected_tilt_deg=90.0,
+                direction=d,
+            ), why
     return None, f"{why}, but no knock-over approach is reachable"

@@ -51,7 +51,13 @@ def _update(p, g, m, v, step_size, bc2_sqrt, beta1, beta2, eps):
 
 
 def _compiled(p: Tensor, *others: Tensor) -> bool:
-    return all(t.device.type == "cpu" and t.dtype == p.dtype and t.dtype in (torch.float32, torch.float64) and t.is_contiguous() for t in (p, *others))
+    return all(
+        t.device.type == "cpu"
+        and t.dtype == p.dtype
+        and t.dtype in (torch.float32, torch.float64)
+        and t.is_contiguous()
+        for t in (p, *others)
+    )
 
 
 class Adam:
@@ -86,7 +92,11 @@ class Adam:
                     continue
                 st = self.state.get(p)
                 if not st:
-                    st = self.state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p), "exp_avg_sq": torch.zeros_like(p)}
+                    st = self.state[p] = {
+                        "step": torch.tensor(0.0),
+                        "exp_avg": torch.zeros_like(p),
+                        "exp_avg_sq": torch.zeros_like(p),
+                    }
                 st["step"] += 1
                 t = float(st["step"])
                 step_size = group["lr"] / (1.0 - beta1**t)
@@ -94,7 +104,17 @@ class Adam:
                 g, m, v = p.grad, st["exp_avg"], st["exp_avg_sq"]
                 if _compiled(p, m, v):
                     flat = lambda x: x.detach().reshape(-1).numpy()
-                    _update(flat(p), flat(g.contiguous().to(p.dtype)), flat(m), flat(v), step_size, bc2_sqrt, beta1, beta2, group["eps"])
+                    _update(
+                        flat(p),
+                        flat(g.contiguous().to(p.dtype)),
+                        flat(m),
+                        flat(v),
+                        step_size,
+                        bc2_sqrt,
+                        beta1,
+                        beta2,
+                        group["eps"],
+                    )
                 else:
                     m.lerp_(g, 1.0 - beta1)
                     v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
@@ -119,15 +139,23 @@ class Adam:
         if not isinstance(saved, list) or "state" not in state:
             raise ValueError("optimizer state: expected a dict with 'state' and 'param_groups' (an Adam state_dict)")
         if len(saved) != len(self.param_groups):
-            raise ValueError(f"optimizer state: {len(saved)} parameter groups, this optimizer has {len(self.param_groups)}")
+            raise ValueError(
+                f"optimizer state: {len(saved)} parameter groups, this optimizer has {len(self.param_groups)}"
+            )
         params: dict[int, Tensor] = {}
         for group, sg in zip(self.param_groups, saved):
             name = group.get("name", "?")
             if len(sg["params"]) != len(group["params"]):
-                raise ValueError(f"optimizer state: group {name!r} has {len(sg['params'])} parameters, this optimizer {len(group['params'])}")
+                raise ValueError(
+                    f"optimizer state: group {name!r} has {len(sg['params'])} parameters, this optimizer "
+                    f"{len(group['params'])}"
+                )
             for key, plain in _UNSUPPORTED.items():
                 if sg.get(key, plain) != plain:
-                    raise ValueError(f"optimizer state: group {name!r} has {key}={sg[key]!r}; this Adam supports only {key}={plain!r}")
+                    raise ValueError(
+                        f"optimizer state: group {name!r} has {key}={sg[key]!r}; this Adam supports only "
+                        f"{key}={plain!r}"
+                    )
             params.update(zip(sg["params"], group["params"]))
         new_state: dict[Tensor, dict[str, Tensor]] = {}
         for i, st in state["state"].items():
@@ -136,9 +164,15 @@ class Adam:
             p = params[i]
             for key in ("exp_avg", "exp_avg_sq"):
                 if tuple(st[key].shape) != tuple(p.shape):
-                    raise ValueError(f"optimizer state: parameter {i}'s {key} has shape {tuple(st[key].shape)}, the parameter {tuple(p.shape)}")
-            new_state[p] = {"step": torch.as_tensor(st["step"], dtype=torch.float32).clone(),
-                            "exp_avg": st["exp_avg"].to(p).clone(), "exp_avg_sq": st["exp_avg_sq"].to(p).clone()}
+                    raise ValueError(
+                        f"optimizer state: parameter {i}'s {key} has shape {tuple(st[key].shape)}, the parameter "
+                        f"{tuple(p.shape)}"
+                    )
+            new_state[p] = {
+                "step": torch.as_tensor(st["step"], dtype=torch.float32).clone(),
+                "exp_avg": st["exp_avg"].to(p).clone(),
+                "exp_avg_sq": st["exp_avg_sq"].to(p).clone(),
+            }
         for group, sg in zip(self.param_groups, saved):
             group["lr"] = float(sg["lr"])
             group["betas"] = tuple(float(b) for b in sg.get("betas", group["betas"]))

@@ -149,7 +149,9 @@ def bin_gaussians(
     """
     boxes = np.zeros((0, 4), np.int64) if footprints is None else np.ascontiguousarray(footprints[1], dtype=np.int64)
     if footprints is not None and boxes.shape != (len(depths), 4):
-        raise ValueError(f"footprints: the boxes must be [N,4] for the N = {len(depths)} Gaussians binned, got {boxes.shape}")
+        raise ValueError(
+            f"footprints: the boxes must be [N,4] for the N = {len(depths)} Gaussians binned, got {boxes.shape}"
+        )
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     order = stable_argsort(np.ascontiguousarray(depths, dtype=np.float64))
@@ -163,4 +165,6 @@ def bin_gaussians(
         tiles_y,
         tile_size,
     )
-    return TileBins(offsets=offsets, gaussian_ids=ids, tiles_x=tiles_x, tiles_y=tiles_y, tile_size=tile_size, footprints=footprints)
+    return TileBins(
+        offsets=offsets, gaussian_ids=ids, tiles_x=tiles_x, tiles_y=tiles_y, tile_size=tile_size, footprints=footprints
+    )

@@ -30,7 +30,8 @@ log-scales and opacity logits.
 
 from __future__ import annotations
 
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -66,15 +67,36 @@ def _leaves(g: Gaussians, params: Sequence[str]) -> dict[str, Tensor]:
 def _chain_activation(H: dict[str, Tensor], leaves: dict[str, Tensor], activation: Activation) -> dict[str, Tensor]:
     """Diagonal w.r.t. activated scale / opacity -> w.r.t. the raw log-scale / logit."""
     power = 2 if activation == "exact" else 1
-    deriv = {"scales": leaves["scales"].detach(), "opacities": leaves["opacities"].detach() * (1 - leaves["opacities"].detach())}
+    deriv = {
+        "scales": leaves["scales"].detach(),
+        "opacities": leaves["opacities"].detach() * (1 - leaves["opacities"].detach()),
+    }
     return {k: h * deriv[k] ** power if k in deriv else h for k, h in H.items()}
 
 
-def _exact(leaves, params, sh_degree, vm: Tensor, K: Tensor, width: int, height: int, background: Tensor) -> dict[str, Tensor]:
+def _exact(
+    leaves, params, sh_degree, vm: Tensor, K: Tensor, width: int, height: int, background: Tensor
+) -> dict[str, Tensor]:
     colors = torch.cat([leaves["sh0"], leaves["shN"]], 1)
-    s = sanitise(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], colors, None, sh_degree, compiled=True)
+    s = sanitise(
+        leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], colors, None, sh_degree, compiled=True
+    )
     # rasterization's defaults (near 0.01 m, far 1e10, eps2d 0.3 px², 16 px tiles), RGB only
-    proj, col, _, bins = camera_inputs(s, vm, K, width, height, ci=0, near_plane=0.01, far_plane=1e10, eps2d=0.3, render_depth=False, render_normals=False, tile_size=16, compiled=True)
+    proj, col, _, bins = camera_inputs(
+        s,
+        vm,
+        K,
+        width,
+        height,
+        ci=0,
+        near_plane=0.01,
+        far_plane=1e10,
+        eps2d=0.3,
+        render_depth=False,
+        render_normals=False,
+        tile_size=16,
+        compiled=True,
+    )
     y = torch.cat([proj.means2d, proj.conics, s.opacities[:, None], col], 1)  # [N, 9]: the kernel's inputs
     inputs = [leaves[k] for k in params]
     rows: list[list[Tensor]] = []  # rows[a][i]: d y[:, a] / d param_i, per Gaussian
@@ -83,10 +105,35 @@ def _exact(leaves, params, sh_degree, vm: Tensor, K: Tensor, width: int, height:
         rows.append([torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, inputs)])
     arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (proj.means2d, proj.conics, s.opacities, col)]
     dt = arrs[3].dtype
-    _, out_a, n_used, contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, record=True, footprints=bins.footprints)
+    _, out_a, n_used, contribs = composite_forward(
+        *arrs,
+        bins.offsets,
+        bins.gaussian_ids,
+        width,
+        height,
+        bins.tiles_x,
+        bins.tile_size,
+        record=True,
+        footprints=bins.footprints,
+    )
     g_feat = np.ones((height, width, col.shape[1]), dt)
     g_alpha = np.full((height, width), -float(background.sum()), dt)  # d(sum_c I_c)/d alpha
-    M = torch.from_numpy(composite_fisher(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, out_a, n_used, g_feat, g_alpha, contribs))
+    M = torch.from_numpy(
+        composite_fisher(
+            *arrs,
+            bins.offsets,
+            bins.gaussian_ids,
+            width,
+            height,
+            bins.tiles_x,
+            bins.tile_size,
+            out_a,
+            n_used,
+            g_feat,
+            g_alpha,
+            contribs,
+        )
+    )
     n = y.shape[0]
     H = {}
     for i, k in enumerate(params):
@@ -95,15 +142,33 @@ def _exact(leaves, params, sh_degree, vm: Tensor, K: Tensor, width: int, height:
     return H
 
 
-def _hutchinson(leaves, params, sh_degree, vm, K, width, height, background, n_samples: int, generator: torch.Generator) -> dict[str, Tensor]:
+def _hutchinson(
+    leaves, params, sh_degree, vm, K, width, height, background, n_samples: int, generator: torch.Generator
+) -> dict[str, Tensor]:
     colors = torch.cat([leaves["sh0"], leaves["shN"]], 1)
-    out = rasterization(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], colors, vm[None], K[None], width, height, sh_degree=sh_degree, backgrounds=background[None], render_depth=False, render_normals=False)
+    out = rasterization(
+        leaves["means"],
+        leaves["quats"],
+        leaves["scales"],
+        leaves["opacities"],
+        colors,
+        vm[None],
+        K[None],
+        width,
+        height,
+        sh_degree=sh_degree,
+        backgrounds=background[None],
+        render_depth=False,
+        render_normals=False,
+    )
     img = out.colors  # [1,H,W,3]
     inputs = [leaves[k] for k in params]
     acc = [torch.zeros_like(x) for x in inputs]
     for s in range(n_samples):
         z = (torch.randint(0, 2, (1, height, width, 1), generator=generator) * 2 - 1).to(img.dtype).to(img.device)
-        grads = torch.autograd.grad(img, inputs, grad_outputs=z.expand_as(img), retain_graph=s < n_samples - 1, allow_unused=True)
+        grads = torch.autograd.grad(
+            img, inputs, grad_outputs=z.expand_as(img), retain_graph=s < n_samples - 1, allow_unused=True
+        )
         for a, gr in zip(acc, grads):
             if gr is not None:
                 a += gr.detach() ** 2
@@ -161,7 +226,18 @@ def fisher_diagonal(
     if method == "exact":
         H = _exact(leaves, params, g.sh_degree, vm, Kt, int(width), int(height), bg)
     else:
-        H = _hutchinson(leaves, params, g.sh_degree, vm, Kt, int(width), int(height), bg, n_samples, generator or torch.Generator().manual_seed(0))
+        H = _hutchinson(
+            leaves,
+            params,
+            g.sh_degree,
+            vm,
+            Kt,
+            int(width),
+            int(height),
+            bg,
+            n_samples,
+            generator or torch.Generator().manual_seed(0),
+        )
     return _chain_activation(H, leaves, activation)
 
 

@@ -54,13 +54,13 @@ class Gaussians:
             "colors": torch.cat([self.sh0, self.shN], dim=1),
         }
 
-    def detach(self) -> "Gaussians":
+    def detach(self) -> Gaussians:
         return Gaussians(**{k: v.detach().clone() for k, v in self.params().items()})
 
-    def to(self, device: torch.device | str) -> "Gaussians":
+    def to(self, device: torch.device | str) -> Gaussians:
         return Gaussians(**{k: v.to(device) for k, v in self.params().items()})
 
-    def transform(self, T) -> "Gaussians":
+    def transform(self, T) -> Gaussians:
         """A detached copy rigidly moved by the 4x4 transform ``T``: means, rotations and
         SH bands of every degree (see ``ops.rigid_transform``; ``Trainer.transform`` also
         carries the optimizer state)."""
@@ -76,9 +76,33 @@ def rotmat_to_quat(R: Tensor) -> Tensor:
     cands = torch.stack(
         [
             torch.stack([1 + t, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
-            torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0]], -1),
-            torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], m[:, 1, 2] + m[:, 2, 1]], -1),
-            torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
+            torch.stack(
+                [
+                    m[:, 2, 1] - m[:, 1, 2],
+                    1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+                    m[:, 0, 1] + m[:, 1, 0],
+                    m[:, 0, 2] + m[:, 2, 0],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[:, 0, 2] - m[:, 2, 0],
+                    m[:, 0, 1] + m[:, 1, 0],
+                    1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
+                    m[:, 1, 2] + m[:, 2, 1],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[:, 1, 0] - m[:, 0, 1],
+                    m[:, 0, 2] + m[:, 2, 0],
+                    m[:, 1, 2] + m[:, 2, 1],
+                    1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
+                ],
+                -1,
+            ),
         ],
         dim=1,
     )  # [N,4 candidates,4]; the one with the largest norm is numerically best
@@ -88,7 +112,14 @@ def rotmat_to_quat(R: Tensor) -> Tensor:
     return torch.where(q[:, :1] < 0, -q, q)
 
 
-def from_points(points: np.ndarray | Tensor, colors: np.ndarray | Tensor, sh_degree: int = 3, opacity: float = 0.1, scale_factor: float = 1.0, dtype=torch.float32) -> Gaussians:
+def from_points(
+    points: np.ndarray | Tensor,
+    colors: np.ndarray | Tensor,
+    sh_degree: int = 3,
+    opacity: float = 0.1,
+    scale_factor: float = 1.0,
+    dtype=torch.float32,
+) -> Gaussians:
     """Initialise isotropic Gaussians on a coloured point cloud (as 3DGS does).
 
     Args:

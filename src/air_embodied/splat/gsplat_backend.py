@@ -15,9 +15,25 @@ from .sh import eval_sh
 
 
 def rasterize_gsplat(
-    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor, viewmats: Tensor, Ks: Tensor,
-    width: int, height: int, *, near_plane: float, far_plane: float, eps2d: float, sh_degree: int | None,
-    backgrounds: Tensor | None, features: Tensor | None, render_depth: bool, render_normals: bool, tile_size: int,
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    *,
+    near_plane: float,
+    far_plane: float,
+    eps2d: float,
+    sh_degree: int | None,
+    backgrounds: Tensor | None,
+    features: Tensor | None,
+    render_depth: bool,
+    render_normals: bool,
+    tile_size: int,
 ):
     import gsplat
 
@@ -46,12 +62,34 @@ def rasterize_gsplat(
     allc = torch.cat(parts, -1)
     if N == 0:
         z = allc.new_zeros(C, height, width, allc.shape[-1] + 1)
-        rc, ra, meta = z, allc.new_zeros(C, height, width, 1), {"means2d": means.new_zeros(C, 0, 2), "radii": torch.zeros(C, 0, 2, dtype=torch.int32, device=means.device), "depths": means.new_zeros(C, 0)}
+        rc, ra, meta = (
+            z,
+            allc.new_zeros(C, height, width, 1),
+            {
+                "means2d": means.new_zeros(C, 0, 2),
+                "radii": torch.zeros(C, 0, 2, dtype=torch.int32, device=means.device),
+                "depths": means.new_zeros(C, 0),
+            },
+        )
     else:
         rc, ra, meta = gsplat.rasterization(
-            means, quats, scales, opacities, allc, viewmats, Ks, width, height,
-            near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=None, packed=False,
-            tile_size=tile_size, render_mode="RGB+ED", rasterize_mode="classic",
+            means,
+            quats,
+            scales,
+            opacities,
+            allc,
+            viewmats,
+            Ks,
+            width,
+            height,
+            near_plane=near_plane,
+            far_plane=far_plane,
+            eps2d=eps2d,
+            sh_degree=None,
+            packed=False,
+            tile_size=tile_size,
+            render_mode="RGB+ED",
+            rasterize_mode="classic",
         )
     rgb = rc[..., :D]
     if backgrounds is not None:
@@ -73,6 +111,10 @@ def rasterize_gsplat(
     if m2d.requires_grad:
         m2d.retain_grad()
     return RenderOutput(
-        colors=rgb, alphas=ra, depths=depth, normals=nrm, features=feat,
+        colors=rgb,
+        alphas=ra,
+        depths=depth,
+        normals=nrm,
+        features=feat,
         meta={"means2d": list(m2d.unbind(0)), "radii": list(radii.unbind(0)), "depths": list(meta["depths"].unbind(0))},
     )

@@ -75,7 +75,18 @@ def _exp_neg(s):
     s/16 <= 0.5). Rounded to float32 it is within 1 ulp of the correctly rounded value on
     [0, 5.6] (tested), which numpy's float32 exp is not (2 ulps); 2 ulps at s = 8."""
     t = min(np.float64(s), EXP_S_MAX) * 0.0625
-    e = 1.0 + t * (-1.0 + t * (0.5 + t * (-1.0 / 6.0 + t * (1.0 / 24.0 + t * (-1.0 / 120.0 + t * (1.0 / 720.0 + t * (-1.0 / 5040.0 + t * (1.0 / 40320.0))))))))
+    e = 1.0 + t * (
+        -1.0
+        + t
+        * (
+            0.5
+            + t
+            * (
+                -1.0 / 6.0
+                + t * (1.0 / 24.0 + t * (-1.0 / 120.0 + t * (1.0 / 720.0 + t * (-1.0 / 5040.0 + t * (1.0 / 40320.0)))))
+            )
+        )
+    )
     e = e * e
     e = e * e
     e = e * e
@@ -233,7 +244,9 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     a64 = np.float64(a)
     b64 = np.float64(b)
     det = a64 * np.float64(c) - b64 * b64
-    spans = a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)  # positive definite, as footprint_boxes decides, and a needle
+    spans = (
+        a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)
+    )  # positive definite, as footprint_boxes decides, and a needle
     m0 = m
     for j in range(j0, j1 + 1):
         dy = my - cy[j]
@@ -266,7 +279,30 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
 
 
 @numba.njit(cache=True, fastmath=True)
-def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, pos, ent_lo, ent_hi, rec_p, rec_g):
+def _forward_tile(
+    t,
+    means2d,
+    conics,
+    opacities,
+    feats,
+    offsets,
+    ids,
+    width,
+    height,
+    tiles_x,
+    tile,
+    cut,
+    box,
+    out_feat,
+    out_alpha,
+    n_used,
+    record,
+    pos,
+    ent_lo,
+    ent_hi,
+    rec_p,
+    rec_g,
+):
     """Tile t of ``composite_forward``, written into its pixels of the outputs; when
     ``record``, its contributions too, from position ``pos`` of rec_p, rec_g on
     (``Contributions``)."""
@@ -313,7 +349,27 @@ def _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, hei
         if i0 > i1 or j0 > j1:
             continue
         o = opacities[g]
-        m = _footprint_hits(means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], cut[g], i0, i1, j0, j1, cx, cy, x0, tile, live, 0, hit, sg, 0)
+        m = _footprint_hits(
+            means2d[g, 0],
+            means2d[g, 1],
+            conics[g, 0],
+            conics[g, 1],
+            conics[g, 2],
+            cut[g],
+            i0,
+            i1,
+            j0,
+            j1,
+            cx,
+            cy,
+            x0,
+            tile,
+            live,
+            0,
+            hit,
+            sg,
+            0,
+        )
         if record:
             ent_lo[start + k] = pos
         for h in range(m):
@@ -366,13 +422,60 @@ def _box_areas(offsets, ids, box, tiles_x, tile):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _forward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base, ent_lo, ent_hi, rec_p, rec_g, tiles, bin_off):
+def _forward_tiles(
+    means2d,
+    conics,
+    opacities,
+    feats,
+    offsets,
+    ids,
+    width,
+    height,
+    tiles_x,
+    tile,
+    cut,
+    box,
+    out_feat,
+    out_alpha,
+    n_used,
+    record,
+    base,
+    ent_lo,
+    ent_hi,
+    rec_p,
+    rec_g,
+    tiles,
+    bin_off,
+):
     """``_forward``'s tiles, group b (``_balanced_bins``) on a thread of its own; tile t's
     contributions from position base[t] on."""
     for b in prange(bin_off.shape[0] - 1):
         for r in range(bin_off[b], bin_off[b + 1]):
             t = tiles[r]
-            _forward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base[t], ent_lo, ent_hi, rec_p, rec_g)
+            _forward_tile(
+                t,
+                means2d,
+                conics,
+                opacities,
+                feats,
+                offsets,
+                ids,
+                width,
+                height,
+                tiles_x,
+                tile,
+                cut,
+                box,
+                out_feat,
+                out_alpha,
+                n_used,
+                record,
+                base[t],
+                ent_lo,
+                ent_hi,
+                rec_p,
+                rec_g,
+            )
 
 
 @numba.njit(cache=True)
@@ -403,7 +506,31 @@ def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, til
     rec_p = np.empty(base[n_tiles], np.uint16)
     rec_g = np.empty(base[n_tiles], dtype)
     tiles, bin_off = _balanced_bins(offsets[1:] - offsets[:-1], n_bins)
-    _forward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, cut, box, out_feat, out_alpha, n_used, record, base, ent_lo, ent_hi, rec_p, rec_g, tiles, bin_off)
+    _forward_tiles(
+        means2d,
+        conics,
+        opacities,
+        feats,
+        offsets,
+        ids,
+        width,
+        height,
+        tiles_x,
+        tile,
+        cut,
+        box,
+        out_feat,
+        out_alpha,
+        n_used,
+        record,
+        base,
+        ent_lo,
+        ent_hi,
+        rec_p,
+        rec_g,
+        tiles,
+        bin_off,
+    )
     return out_feat, out_alpha, n_used, ent_lo, ent_hi, rec_p, rec_g
 
 
@@ -423,7 +550,9 @@ class Contributions(NamedTuple):
 MAX_TILE = 256  # a contribution's pixel within its tile is a uint16
 
 
-def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=False, footprints=None):
+def composite_forward(
+    means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=False, footprints=None
+):
     """Alpha-composite features front to back.
 
     Args:
@@ -441,15 +570,35 @@ def composite_forward(means2d, conics, opacities, feats, offsets, ids, width, he
         contributor; 0 = none), and with ``record`` a ``Contributions``.
     """
     if tile > MAX_TILE:
-        raise ValueError(f"tile_size={tile}: the CPU kernels take tiles of at most {MAX_TILE} px a side; use a smaller tile_size")
+        raise ValueError(
+            f"tile_size={tile}: the CPU kernels take tiles of at most {MAX_TILE} px a side; use a smaller tile_size"
+        )
     if footprints is None:
         cut, box = footprint_boxes(means2d, conics, opacities, width, height)
     else:
         cut, box = footprints
         n = means2d.shape[0]
         if cut.shape != (n,) or box.shape != (n, 4) or box.dtype != np.int64 or cut.dtype != means2d.dtype:
-            raise ValueError(f"footprints: expected footprint_boxes' (cut [{n}] {means2d.dtype}, box [{n},4] int64) for these {n} Gaussians, got cut {cut.shape} {cut.dtype}, box {box.shape} {box.dtype}")
-    out_f, out_a, n_used, lo, hi, rp, rg = _forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, numba.get_num_threads(), record, cut, box)
+            raise ValueError(
+                f"footprints: expected footprint_boxes' (cut [{n}] {means2d.dtype}, box [{n},4] int64) for these {n} "
+                f"Gaussians, got cut {cut.shape} {cut.dtype}, box {box.shape} {box.dtype}"
+            )
+    out_f, out_a, n_used, lo, hi, rp, rg = _forward(
+        means2d,
+        conics,
+        opacities,
+        feats,
+        offsets,
+        ids,
+        width,
+        height,
+        tiles_x,
+        tile,
+        numba.get_num_threads(),
+        record,
+        cut,
+        box,
+    )
     if record:
         return out_f, out_a, n_used, Contributions(lo, hi, rp, rg)
     return out_f, out_a, n_used
@@ -513,7 +662,30 @@ def _add_outer(buf, row, v):
 
 
 @numba.njit(cache=True, fastmath=True)
-def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, ent_lo, ent_hi, rec_p, rec_g):
+def _backward_tile(
+    t,
+    means2d,
+    conics,
+    opacities,
+    feats,
+    offsets,
+    ids,
+    width,
+    height,
+    tiles_x,
+    tile,
+    out_alpha,
+    n_used,
+    g_feat,
+    g_alpha,
+    buf,
+    rows,
+    outer,
+    ent_lo,
+    ent_hi,
+    rec_p,
+    rec_g,
+):
     """Tile t of ``_backward_tiles``: its rows of buf."""
     K = feats.shape[1]
     dtype = feats.dtype
@@ -651,7 +823,30 @@ def _backward_tile(t, means2d, conics, opacities, feats, offsets, ids, width, he
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, n_bins, ent_lo, ent_hi, rec_p, rec_g):
+def _backward_tiles(
+    means2d,
+    conics,
+    opacities,
+    feats,
+    offsets,
+    ids,
+    width,
+    height,
+    tiles_x,
+    tile,
+    out_alpha,
+    n_used,
+    g_feat,
+    g_alpha,
+    buf,
+    rows,
+    outer,
+    n_bins,
+    ent_lo,
+    ent_hi,
+    rec_p,
+    rec_g,
+):
     """Walk each tile's Gaussians back to front from its pixels' last contributor; for each
     (pixel, Gaussian) pair, the gradient v = d(pixel . g)/d(mean x, mean y, conic a, b, c,
     opacity, feats) [6+K]. Row ``rows[start + k]`` of ``buf`` (``_buffer_rows``, for the
@@ -663,7 +858,30 @@ def _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, heig
     tiles, bin_off = _balanced_bins(_tile_work(n_used, offsets, tiles_x, tile), n_bins)
     for b in prange(bin_off.shape[0] - 1):
         for r in range(bin_off[b], bin_off[b + 1]):
-            _backward_tile(tiles[r], means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, ent_lo, ent_hi, rec_p, rec_g)
+            _backward_tile(
+                tiles[r],
+                means2d,
+                conics,
+                opacities,
+                feats,
+                offsets,
+                ids,
+                width,
+                height,
+                tiles_x,
+                tile,
+                out_alpha,
+                n_used,
+                g_feat,
+                g_alpha,
+                buf,
+                rows,
+                outer,
+                ent_lo,
+                ent_hi,
+                rec_p,
+                rec_g,
+            )
 
 
 @numba.njit(cache=True)
@@ -696,19 +914,75 @@ def _reduce(ids, buf, n_gauss):
     return out
 
 
-def _per_gaussian(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs, n_cols, outer):
+def _per_gaussian(
+    means2d,
+    conics,
+    opacities,
+    feats,
+    offsets,
+    ids,
+    width,
+    height,
+    tiles_x,
+    tile,
+    out_alpha,
+    n_used,
+    g_feat,
+    g_alpha,
+    contribs,
+    n_cols,
+    outer,
+):
     """``_backward_tiles``' sums ([n_cols] a row: v, or with ``outer`` the upper triangle of
     v v^T) reduced per Gaussian: [N, n_cols]. ``contribs`` None: the forward's pairs are
     recorded again first."""
     if contribs is None:
-        contribs = composite_forward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=True)[3]
+        contribs = composite_forward(
+            means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, record=True
+        )[3]
     rows, gid = _buffer_rows(ids, contribs.ent_lo, contribs.ent_hi)
     buf = np.zeros((gid.shape[0], n_cols), feats.dtype)
-    _backward_tiles(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, buf, rows, outer, numba.get_num_threads(), *contribs)
+    _backward_tiles(
+        means2d,
+        conics,
+        opacities,
+        feats,
+        offsets,
+        ids,
+        width,
+        height,
+        tiles_x,
+        tile,
+        out_alpha,
+        n_used,
+        g_feat,
+        g_alpha,
+        buf,
+        rows,
+        outer,
+        numba.get_num_threads(),
+        *contribs,
+    )
     return _reduce(gid, buf, means2d.shape[0])
 
 
-def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs=None):
+def composite_backward(
+    means2d,
+    conics,
+    opacities,
+    feats,
+    offsets,
+    ids,
+    width,
+    height,
+    tiles_x,
+    tile,
+    out_alpha,
+    n_used,
+    g_feat,
+    g_alpha,
+    contribs=None,
+):
     """Gradients of ``composite_forward`` outputs.
 
     Args: as ``composite_forward`` plus its outputs ``out_alpha, n_used`` and the incoming
@@ -718,11 +992,45 @@ def composite_backward(means2d, conics, opacities, feats, offsets, ids, width, h
     Returns:
         (g_means2d [N,2], g_conics [N,3], g_opacities [N], g_feats [N,K]).
     """
-    red = _per_gaussian(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs, 6 + feats.shape[1], False)
+    red = _per_gaussian(
+        means2d,
+        conics,
+        opacities,
+        feats,
+        offsets,
+        ids,
+        width,
+        height,
+        tiles_x,
+        tile,
+        out_alpha,
+        n_used,
+        g_feat,
+        g_alpha,
+        contribs,
+        6 + feats.shape[1],
+        False,
+    )
     return red[:, 0:2], red[:, 2:5], red[:, 5], red[:, 6:]
 
 
-def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs=None):
+def composite_fisher(
+    means2d,
+    conics,
+    opacities,
+    feats,
+    offsets,
+    ids,
+    width,
+    height,
+    tiles_x,
+    tile,
+    out_alpha,
+    n_used,
+    g_feat,
+    g_alpha,
+    contribs=None,
+):
     """Per Gaussian, the sum over pixels of the outer products of the per-pixel gradients.
 
     Where ``composite_backward`` returns sum_p v_p for each Gaussian, with v_p [6+K] the
@@ -736,7 +1044,25 @@ def composite_fisher(means2d, conics, opacities, feats, offsets, ids, width, hei
         M [N, 6+K, 6+K], symmetric, in the dtype of ``feats``.
     """
     D = 6 + feats.shape[1]
-    upper = _per_gaussian(means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile, out_alpha, n_used, g_feat, g_alpha, contribs, D * (D + 1) // 2, True)
+    upper = _per_gaussian(
+        means2d,
+        conics,
+        opacities,
+        feats,
+        offsets,
+        ids,
+        width,
+        height,
+        tiles_x,
+        tile,
+        out_alpha,
+        n_used,
+        g_feat,
+        g_alpha,
+        contribs,
+        D * (D + 1) // 2,
+        True,
+    )
     iu, ju = np.triu_indices(D)
     M = np.zeros((means2d.shape[0], D, D), feats.dtype)
     M[:, iu, ju] = upper

@@ -52,7 +52,9 @@ def view_l1_value_grad(img, alpha, depth, rgb, mask, ref_depth, ignore, backgrou
     if use_depth:
         for i in range(H):
             for j in range(W):
-                n_valid += (ref_depth[i, j] > 0.0) and (not has_mask or mask[i, j]) and (not has_ignore or not ignore[i, j])
+                n_valid += (
+                    (ref_depth[i, j] > 0.0) and (not has_mask or mask[i, j]) and (not has_ignore or not ignore[i, j])
+                )
     use_depth = use_depth and n_valid > 0
     k_rgb = w_rgb / (3.0 * H * W)
     k_mask = w_mask / (H * W)

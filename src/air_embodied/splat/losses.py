@@ -152,12 +152,23 @@ class _ViewL1Compiled(torch.autograd.Function):
         rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth = consts
         dt = img.detach().numpy().dtype
 
-        def arr(t, absent_dtype):  # a missing [H,W] input is a [0,0] array; strided ones as they are (the render's channels: no copies)
+        def arr(
+            t, absent_dtype
+        ):  # a missing [H,W] input is a [0,0] array; strided ones as they are (the render's channels: no copies)
             return np.zeros((0, 0), absent_dtype) if t is None else t.detach().numpy()
 
         value, gi, ga, gd, target = view_l1_value_grad(
-            arr(img, dt), arr(alpha, dt), arr(depth, dt), arr(rgb, dt), arr(mask, bool), arr(ref_depth, dt), arr(ignore, bool),
-            np.asarray(background.detach().numpy(), np.float64), float(w_rgb), float(w_mask), float(w_depth),
+            arr(img, dt),
+            arr(alpha, dt),
+            arr(depth, dt),
+            arr(rgb, dt),
+            arr(mask, bool),
+            arr(ref_depth, dt),
+            arr(ignore, bool),
+            np.asarray(background.detach().numpy(), np.float64),
+            float(w_rgb),
+            float(w_mask),
+            float(w_depth),
         )
         ctx.grads = (torch.from_numpy(gi), torch.from_numpy(ga), torch.from_numpy(gd) if gd.size else None)
         target = torch.from_numpy(target)
@@ -170,7 +181,19 @@ class _ViewL1Compiled(torch.autograd.Function):
         return grad * gi, grad * ga, (grad * gd if gd is not None and ctx.needs_input_grad[2] else None), None
 
 
-def view_l1(img: Tensor, alpha: Tensor, depth: Tensor | None, rgb: Tensor, mask: Tensor | None, ref_depth: Tensor | None, ignore: Tensor | None, background: Tensor, w_rgb: float, w_mask: float, w_depth: float) -> tuple[Tensor, Tensor]:
+def view_l1(
+    img: Tensor,
+    alpha: Tensor,
+    depth: Tensor | None,
+    rgb: Tensor,
+    mask: Tensor | None,
+    ref_depth: Tensor | None,
+    ignore: Tensor | None,
+    background: Tensor,
+    w_rgb: float,
+    w_mask: float,
+    w_depth: float,
+) -> tuple[Tensor, Tensor]:
     """A view's L1 terms: w_rgb mean |img - target| + w_mask mean |alpha - mask| +
     w_depth mean over valid pixels |depth - ref_depth|.
 
@@ -188,7 +211,9 @@ def view_l1(img: Tensor, alpha: Tensor, depth: Tensor | None, rgb: Tensor, mask:
     if depth is None:
         w_depth = 0.0
     if img.device.type == "cpu":
-        return _ViewL1Compiled.apply(img, alpha, depth, (rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth))
+        return _ViewL1Compiled.apply(
+            img, alpha, depth, (rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth)
+        )
     return _view_l1_torch(img, alpha, depth, rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth)
 
 
@@ -204,7 +229,11 @@ def depth_to_normals(depth: Tensor, K: Tensor) -> Tensor:
     (zero on the 1-pixel border).
     """
     H, W = depth.shape
-    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype, device=depth.device) + 0.5, torch.arange(W, dtype=depth.dtype, device=depth.device) + 0.5, indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=depth.dtype, device=depth.device) + 0.5,
+        torch.arange(W, dtype=depth.dtype, device=depth.device) + 0.5,
+        indexing="ij",
+    )
     x = (u - K[0, 2]) / K[0, 0] * depth
     y = (v - K[1, 2]) / K[1, 1] * depth
     P = torch.stack([x, y, depth], -1)

@@ -79,7 +79,9 @@ def rigid_transform(g: Gaussians, T) -> Gaussians:
     return Gaussians(**out)
 
 
-def transform_moments(name: str, T, sh_degree: int, first: Tensor, second: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+def transform_moments(
+    name: str, T, sh_degree: int, first: Tensor, second: Tensor | None = None
+) -> tuple[Tensor, Tensor | None]:
     """Adam's (first, second) moments of parameter ``name`` after the model moved by ``T``."""
     maps = _maps(np.asarray(T, dtype=np.float64), sh_degree)
     if name not in maps:

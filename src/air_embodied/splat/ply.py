@@ -36,7 +36,9 @@ def save_ply(g: Gaussians, path: str | Path) -> Path:
     arr = np.empty(n, dtype=[(name, "f4") for name, _ in cols])
     for name, v in cols:
         arr[name] = v
-    return atomic_write(path, PlyData([PlyElement.describe(arr, "vertex")]).write)  # a crash never leaves a half-written model
+    return atomic_write(
+        path, PlyData([PlyElement.describe(arr, "vertex")]).write
+    )  # a crash never leaves a half-written model
 
 
 def load_ply(path: str | Path, dtype=torch.float32) -> Gaussians:
@@ -49,7 +51,22 @@ def load_ply(path: str | Path, dtype=torch.float32) -> Gaussians:
     except Exception as e:  # plyfile raises several types for corrupt files
         raise ValueError(f"{path}: not a readable PLY file ({e})") from e
     names = v.data.dtype.names
-    need = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    need = [
+        "x",
+        "y",
+        "z",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     missing = [k for k in need if k not in names]
     if missing:
         raise ValueError(f"{path}: not a 3DGS PLY, missing vertex properties {missing}")
@@ -58,7 +75,9 @@ def load_ply(path: str | Path, dtype=torch.float32) -> Gaussians:
         raise ValueError(f"{path}: {len(rest)} f_rest properties do not match any SH degree (expected 0, 9, 24 or 45)")
     n = len(v.data)
     col = lambda k: np.asarray(v[k], dtype=np.float32)
-    stack = lambda ks: torch.tensor(np.stack([col(k) for k in ks], -1), dtype=dtype) if ks else torch.zeros(n, 0, dtype=dtype)
+    stack = lambda ks: (
+        torch.tensor(np.stack([col(k) for k in ks], -1), dtype=dtype) if ks else torch.zeros(n, 0, dtype=dtype)
+    )
     shN = stack(rest).reshape(n, 3, -1).transpose(1, 2).contiguous()
     return Gaussians(
         means=stack(["x", "y", "z"]),

@@ -25,9 +25,15 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     ).reshape(*q.shape[:-1], 3, 3)
@@ -132,7 +138,14 @@ def project(
         ry = torch.ceil(3.33 * torch.sqrt(c.clamp_min(0)))
         mx, my = means2d[:, 0], means2d[:, 1]
         on_screen = (mx + rx > 0) & (mx - rx < width) & (my + ry > 0) & (my - ry < height)
-        keep = ok & on_screen & torch.isfinite(rx) & torch.isfinite(ry) & torch.isfinite(means2d).all(-1) & torch.isfinite(conics).all(-1)
+        keep = (
+            ok
+            & on_screen
+            & torch.isfinite(rx)
+            & torch.isfinite(ry)
+            & torch.isfinite(means2d).all(-1)
+            & torch.isfinite(conics).all(-1)
+        )
         radii = torch.where(keep[:, None], torch.stack([rx, ry], -1), torch.zeros_like(means2d)).to(torch.int32)
 
     n_cam = flat_normals(rotmats, scales, R, p)

@@ -38,7 +38,12 @@ def _frustum_limits(fx, fy, cx, cy, width, height):
     (3DGS / gsplat): +x, -x, +y, -y."""
     tan_x = 0.5 * width / fx
     tan_y = 0.5 * height / fy
-    return (width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x, (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y
+    return (
+        (width - cx) / fx + 0.3 * tan_x,
+        cx / fx + 0.3 * tan_x,
+        (height - cy) / fy + 0.3 * tan_y,
+        cy / fy + 0.3 * tan_y,
+    )
 
 
 @numba.njit(cache=True, inline="always")
@@ -62,15 +67,27 @@ def _jacobian(x, y, zs, fx, fy, lim_xp, lim_xn, lim_yp, lim_yn):
     ry = y * inv_z
     tx = zs * _clamp(rx, -lim_xn, lim_xp)
     ty = zs * _clamp(ry, -lim_yn, lim_yp)
-    return inv_z, tx, ty, fx * inv_z, fx * tx * inv_z * inv_z, fy * inv_z, fy * ty * inv_z * inv_z, rx < -lim_xn or rx > lim_xp, ry < -lim_yn or ry > lim_yp
+    return (
+        inv_z,
+        tx,
+        ty,
+        fx * inv_z,
+        fx * tx * inv_z * inv_z,
+        fy * inv_z,
+        fy * ty * inv_z * inv_z,
+        rx < -lim_xn or rx > lim_xp,
+        ry < -lim_yn or ry > lim_yp,
+    )
 
 
 @numba.njit(cache=True, inline="always")
 def _rot_column(R, rotmats, i, k):
     """Column k of R rot_i (Gaussian i's axis k in the camera frame)."""
-    return (R[0, 0] * rotmats[i, 0, k] + R[0, 1] * rotmats[i, 1, k] + R[0, 2] * rotmats[i, 2, k],
-            R[1, 0] * rotmats[i, 0, k] + R[1, 1] * rotmats[i, 1, k] + R[1, 2] * rotmats[i, 2, k],
-            R[2, 0] * rotmats[i, 0, k] + R[2, 1] * rotmats[i, 1, k] + R[2, 2] * rotmats[i, 2, k])
+    return (
+        R[0, 0] * rotmats[i, 0, k] + R[0, 1] * rotmats[i, 1, k] + R[0, 2] * rotmats[i, 2, k],
+        R[1, 0] * rotmats[i, 0, k] + R[1, 1] * rotmats[i, 1, k] + R[1, 2] * rotmats[i, 2, k],
+        R[2, 0] * rotmats[i, 0, k] + R[2, 1] * rotmats[i, 1, k] + R[2, 2] * rotmats[i, 2, k],
+    )
 
 
 @numba.njit(cache=True, inline="always")
@@ -135,7 +152,15 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
         rx = np.ceil(3.33 * np.sqrt(max(a, 0.0)))
         ry = np.ceil(3.33 * np.sqrt(max(c, 0.0)))
         on_screen = u + rx > 0 and u - rx < width and v + ry > 0 and v - ry < height
-        fin = np.isfinite(rx) and np.isfinite(ry) and np.isfinite(u) and np.isfinite(v) and np.isfinite(conics[i, 0]) and np.isfinite(conics[i, 1]) and np.isfinite(conics[i, 2])
+        fin = (
+            np.isfinite(rx)
+            and np.isfinite(ry)
+            and np.isfinite(u)
+            and np.isfinite(v)
+            and np.isfinite(conics[i, 0])
+            and np.isfinite(conics[i, 1])
+            and np.isfinite(conics[i, 2])
+        )
         if ok and on_screen and fin:
             radii[i, 0] = np.int32(rx)
             radii[i, 1] = np.int32(ry)
@@ -146,7 +171,27 @@ def project_forward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width,
 
 
 @numba.njit(parallel=True, cache=True)
-def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width, height, near, far, eps2d, g_means2d, g_conics, g_depths, g_normals):
+def project_backward(
+    means,
+    rotmats,
+    scales,
+    finite,
+    R,
+    t,
+    fx,
+    fy,
+    cx,
+    cy,
+    width,
+    height,
+    near,
+    far,
+    eps2d,
+    g_means2d,
+    g_conics,
+    g_depths,
+    g_normals,
+):
     """Gradients of the means [N,3], rotmats [N,3,3] and scales [N,3] from those of
     means2d [N,2], conics [N,3], depths [N] and normals [N,3] (the normals' axis and
     sign are choices, without a gradient, as in the torch version)."""
@@ -209,11 +254,18 @@ def project_backward(means, rotmats, scales, finite, R, t, fx, fy, cx, cy, width
         # normal = sign R rot_i[:, k*]: d rot_i[j, k*] += sign sum_r R[r, j] g_normal[r]
         ks, sign, _, _, _ = _normal(R, rotmats, scales, i, x, y, z)
         for j in range(3):
-            g_rot[i, j, ks] += sign * (R[0, j] * g_normals[i, 0] + R[1, j] * g_normals[i, 1] + R[2, j] * g_normals[i, 2])
+            g_rot[i, j, ks] += sign * (
+                R[0, j] * g_normals[i, 0] + R[1, j] * g_normals[i, 1] + R[2, j] * g_normals[i, 2]
+            )
         # the Jacobian's entries to the clamped point and depth
         g_tx = g_b0 * fx * inv_z * inv_z
         g_ty = g_b1 * fy * inv_z * inv_z
-        g_zs = -g_a0 * fx * inv_z * inv_z - 2.0 * g_b0 * fx * tx * inv_z * inv_z * inv_z - g_a1 * fy * inv_z * inv_z - 2.0 * g_b1 * fy * ty * inv_z * inv_z * inv_z
+        g_zs = (
+            -g_a0 * fx * inv_z * inv_z
+            - 2.0 * g_b0 * fx * tx * inv_z * inv_z * inv_z
+            - g_a1 * fy * inv_z * inv_z
+            - 2.0 * g_b1 * fy * ty * inv_z * inv_z * inv_z
+        )
         gx = 0.0
         gy = 0.0
         if cl_x:  # t_x = z_s * limit
@@ -239,17 +291,36 @@ class ProjectFn(torch.autograd.Function):
     """Autograd wrapper of the compiled projection (one camera, CPU tensors)."""
 
     @staticmethod
-    def forward(ctx, means, rotmats, scales, finite, viewmat, K, width: int, height: int, near: float, far: float, eps2d: float):
+    def forward(
+        ctx, means, rotmats, scales, finite, viewmat, K, width: int, height: int, near: float, far: float, eps2d: float
+    ):
         arrs = [np.ascontiguousarray(x.detach().numpy()) for x in (means, rotmats, scales)]
         fin = np.ascontiguousarray(finite.numpy())
         R = np.ascontiguousarray(viewmat[:3, :3].detach().numpy().astype(arrs[0].dtype))
         t = np.ascontiguousarray(viewmat[:3, 3].detach().numpy().astype(arrs[0].dtype))
         Kn = K.detach().double().numpy()
-        cam = (float(Kn[0, 0]), float(Kn[1, 1]), float(Kn[0, 2]), float(Kn[1, 2]), float(width), float(height), float(near), float(far), float(eps2d))
+        cam = (
+            float(Kn[0, 0]),
+            float(Kn[1, 1]),
+            float(Kn[0, 2]),
+            float(Kn[1, 2]),
+            float(width),
+            float(height),
+            float(near),
+            float(far),
+            float(eps2d),
+        )
         with serial_below(arrs[0].shape[0], MIN_PARALLEL_GAUSSIANS):
             m2d, con, dep, radii, pts, nrm = project_forward(*arrs, fin, R, t, *cam)
         ctx.saved = (arrs, fin, R, t, cam)
-        out = (torch.from_numpy(m2d), torch.from_numpy(con), torch.from_numpy(dep), torch.from_numpy(radii), torch.from_numpy(pts), torch.from_numpy(nrm))
+        out = (
+            torch.from_numpy(m2d),
+            torch.from_numpy(con),
+            torch.from_numpy(dep),
+            torch.from_numpy(radii),
+            torch.from_numpy(pts),
+            torch.from_numpy(nrm),
+        )
         ctx.mark_non_differentiable(out[3], out[4])
         return out
 
@@ -258,16 +329,45 @@ class ProjectFn(torch.autograd.Function):
         arrs, fin, R, t, cam = ctx.saved
         dt = arrs[0].dtype
         N = arrs[0].shape[0]
-        g = [np.zeros(s, dt) if x is None else np.ascontiguousarray(x.numpy(), dtype=dt) for x, s in ((g_m2d, (N, 2)), (g_con, (N, 3)), (g_dep, (N,)), (g_nrm, (N, 3)))]
+        g = [
+            np.zeros(s, dt) if x is None else np.ascontiguousarray(x.numpy(), dtype=dt)
+            for x, s in ((g_m2d, (N, 2)), (g_con, (N, 3)), (g_dep, (N,)), (g_nrm, (N, 3)))
+        ]
         with serial_below(N, MIN_PARALLEL_GAUSSIANS):
             gm, gr, gs = project_backward(*arrs, fin, R, t, *cam, *g)
-        return torch.from_numpy(gm), torch.from_numpy(gr), torch.from_numpy(gs), None, None, None, None, None, None, None, None
+        return (
+            torch.from_numpy(gm),
+            torch.from_numpy(gr),
+            torch.from_numpy(gs),
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+        )
 
 
-def project_compiled(means: Tensor, rotmats: Tensor, scales: Tensor, finite: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int, near_plane: float, far_plane: float, eps2d: float) -> Projected:
+def project_compiled(
+    means: Tensor,
+    rotmats: Tensor,
+    scales: Tensor,
+    finite: Tensor,
+    viewmat: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    near_plane: float,
+    far_plane: float,
+    eps2d: float,
+) -> Projected:
     """``projection.project`` through the compiled kernels (same arguments and result);
     the camera (viewmat, K) gets no gradient."""
-    m2d, conics, depths, radii, pts, normals = ProjectFn.apply(means, rotmats, scales, finite, viewmat, K, width, height, near_plane, far_plane, eps2d)
+    m2d, conics, depths, radii, pts, normals = ProjectFn.apply(
+        means, rotmats, scales, finite, viewmat, K, width, height, near_plane, far_plane, eps2d
+    )
     return Projected(means2d=m2d, conics=conics, depths=depths, radii=radii, normals=normals, points_cam=pts)
 
 
@@ -299,9 +399,36 @@ def _rotmats_backward(q, g):
         w, x, y, z = q[i, 0] / nrm, q[i, 1] / nrm, q[i, 2] / nrm, q[i, 3] / nrm
         G = g[i]
         gw = 2 * (-z * G[0, 1] + y * G[0, 2] + z * G[1, 0] - x * G[1, 2] - y * G[2, 0] + x * G[2, 1])
-        gx = 2 * (y * G[0, 1] + z * G[0, 2] + y * G[1, 0] - 2 * x * G[1, 1] - w * G[1, 2] + z * G[2, 0] + w * G[2, 1] - 2 * x * G[2, 2])
-        gy = 2 * (-2 * y * G[0, 0] + x * G[0, 1] + w * G[0, 2] + x * G[1, 0] + z * G[1, 2] - w * G[2, 0] + z * G[2, 1] - 2 * y * G[2, 2])
-        gz = 2 * (-2 * z * G[0, 0] - w * G[0, 1] + x * G[0, 2] + w * G[1, 0] - 2 * z * G[1, 1] + y * G[1, 2] + x * G[2, 0] + y * G[2, 1])
+        gx = 2 * (
+            y * G[0, 1]
+            + z * G[0, 2]
+            + y * G[1, 0]
+            - 2 * x * G[1, 1]
+            - w * G[1, 2]
+            + z * G[2, 0]
+            + w * G[2, 1]
+            - 2 * x * G[2, 2]
+        )
+        gy = 2 * (
+            -2 * y * G[0, 0]
+            + x * G[0, 1]
+            + w * G[0, 2]
+            + x * G[1, 0]
+            + z * G[1, 2]
+            - w * G[2, 0]
+            + z * G[2, 1]
+            - 2 * y * G[2, 2]
+        )
+        gz = 2 * (
+            -2 * z * G[0, 0]
+            - w * G[0, 1]
+            + x * G[0, 2]
+            + w * G[1, 0]
+            - 2 * z * G[1, 1]
+            + y * G[1, 2]
+            + x * G[2, 0]
+            + y * G[2, 1]
+        )
         if raw > 1e-12:
             d = w * gw + x * gx + y * gy + z * gz
             gw, gx, gy, gz = gw - w * d, gx - x * d, gy - y * d, gz - z * d

@@ -75,7 +75,10 @@ def _resolve_backend(backend: Backend, device: torch.device) -> str:
             "install with `pip install air-embodied[cuda]`, or use backend='cpu'"
         )
     if backend in ("cpu", "torch") and device.type != "cpu":
-        raise ValueError(f"backend {backend!r} runs on CPU tensors; got tensors on {device}. Move them with .cpu() or use backend='gsplat'")
+        raise ValueError(
+            f"backend {backend!r} runs on CPU tensors; got tensors on {device}. Move them with .cpu() or use "
+            "backend='gsplat'"
+        )
     return backend
 
 
@@ -85,10 +88,31 @@ class _Composite(torch.autograd.Function):
     (``kernel.finish``), and alpha [H,W]."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, feats, bins: TileBins, width: int, height: int, background: np.ndarray, depth_channel: int):
+    def forward(
+        ctx,
+        means2d,
+        conics,
+        opacities,
+        feats,
+        bins: TileBins,
+        width: int,
+        height: int,
+        background: np.ndarray,
+        depth_channel: int,
+    ):
         arrs = [np.ascontiguousarray(t.detach().numpy()) for t in (means2d, conics, opacities, feats)]
         record = any(ctx.needs_input_grad[:4])  # the backward takes the composited pairs from the forward
-        out_f, out_a, n_used, *contribs = composite_forward(*arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, record=record, footprints=bins.footprints)
+        out_f, out_a, n_used, *contribs = composite_forward(
+            *arrs,
+            bins.offsets,
+            bins.gaussian_ids,
+            width,
+            height,
+            bins.tiles_x,
+            bins.tile_size,
+            record=record,
+            footprints=bins.footprints,
+        )
         background = background.astype(out_f.dtype)
         finish(out_f, out_a, background, depth_channel)
         ctx.arrs = arrs
@@ -96,7 +120,11 @@ class _Composite(torch.autograd.Function):
         ctx.size = (width, height)
         ctx.out = (out_a, n_used, contribs[0] if record else None)
         # a copy: the outputs are views of out_f that a caller may change in place
-        ctx.finish = (out_f[:, :, depth_channel].copy() if depth_channel >= 0 else np.zeros((0, 0), out_f.dtype), background, depth_channel)
+        ctx.finish = (
+            out_f[:, :, depth_channel].copy() if depth_channel >= 0 else np.zeros((0, 0), out_f.dtype),
+            background,
+            depth_channel,
+        )
         return torch.from_numpy(out_f), torch.from_numpy(out_a)
 
     @staticmethod
@@ -105,11 +133,38 @@ class _Composite(torch.autograd.Function):
         width, height = ctx.size
         out_a, n_used, contribs = ctx.out
         dt = ctx.arrs[3].dtype
-        gf = np.ascontiguousarray(g_feat.numpy(), dtype=dt) if g_feat is not None else np.zeros(out_a.shape + (ctx.arrs[3].shape[1],), dt)
+        gf = (
+            np.ascontiguousarray(g_feat.numpy(), dtype=dt)
+            if g_feat is not None
+            else np.zeros(out_a.shape + (ctx.arrs[3].shape[1],), dt)
+        )
         ga = np.ascontiguousarray(g_alpha.numpy(), dtype=dt) if g_alpha is not None else np.zeros(out_a.shape, dt)
         gf, ga = finish_backward(out_a, gf, ga, *ctx.finish)
-        gm, gc, go, gff = composite_backward(*ctx.arrs, bins.offsets, bins.gaussian_ids, width, height, bins.tiles_x, bins.tile_size, out_a, n_used, gf, ga, contribs)
-        return torch.from_numpy(gm), torch.from_numpy(gc), torch.from_numpy(go), torch.from_numpy(gff), None, None, None, None, None
+        gm, gc, go, gff = composite_backward(
+            *ctx.arrs,
+            bins.offsets,
+            bins.gaussian_ids,
+            width,
+            height,
+            bins.tiles_x,
+            bins.tile_size,
+            out_a,
+            n_used,
+            gf,
+            ga,
+            contribs,
+        )
+        return (
+            torch.from_numpy(gm),
+            torch.from_numpy(gc),
+            torch.from_numpy(go),
+            torch.from_numpy(gff),
+            None,
+            None,
+            None,
+            None,
+            None,
+        )
 
 
 def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, features):
@@ -128,11 +183,18 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, 
         raise ValueError(f"image size must be positive, got width={width} height={height}")
     if sh_degree is None:
         if not (colors.ndim in (2, 3) and colors.shape[-2] == N and (colors.ndim == 2 or colors.shape[0] == C)):
-            raise ValueError(f"colors must be [N,D] or [C,N,D] (N={N}, C={C}) when sh_degree is None, got {tuple(colors.shape)}")
+            raise ValueError(
+                f"colors must be [N,D] or [C,N,D] (N={N}, C={C}) when sh_degree is None, got {tuple(colors.shape)}"
+            )
     else:
         if colors.ndim != 3 or colors.shape[0] != N or colors.shape[1] < num_sh_bases(sh_degree):
-            raise ValueError(f"SH colors must be [N,K,D] with K >= {num_sh_bases(sh_degree)} for sh_degree={sh_degree}, got {tuple(colors.shape)}")
-    if features is not None and not (features.ndim in (2, 3) and features.shape[-2] == N and (features.ndim == 2 or features.shape[0] == C)):
+            raise ValueError(
+                f"SH colors must be [N,K,D] with K >= {num_sh_bases(sh_degree)} for sh_degree={sh_degree}, got "
+                f"{tuple(colors.shape)}"
+            )
+    if features is not None and not (
+        features.ndim in (2, 3) and features.shape[-2] == N and (features.ndim == 2 or features.shape[0] == C)
+    ):
         raise ValueError(f"features must be [N,F] or [C,N,F], got {tuple(features.shape)}")
 
 
@@ -163,7 +225,8 @@ def _finite_gaussians(means, quats, scales, opacities, colors, features, sh_degr
 
 @dataclass
 class Sanitised:
-    """(Package-internal; ``fisher.py`` shares it.) Inputs of ``rasterization`` with non-finite Gaussians replaced by harmless ones
+    """(Package-internal; ``fisher.py`` shares it.) Inputs of ``rasterization`` with non-finite
+    Gaussians replaced by harmless ones
     that ``finite`` = False then culls (the tensors are the inputs themselves when all
     are finite, so the autograd graph has no sanitising ops)."""
 
@@ -195,14 +258,30 @@ def sanitise(means, quats, scales, opacities, colors, features, sh_degree, compi
     return Sanitised(means_s, rotmats, scales_s, opac_s, colors, features, sh_degree, finite, all_finite)
 
 
-def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled):
+def camera_inputs(
+    s: Sanitised,
+    viewmat,
+    K,
+    width,
+    height,
+    ci,
+    near_plane,
+    far_plane,
+    eps2d,
+    render_depth,
+    render_normals,
+    tile_size,
+    compiled,
+):
     """Everything the compositing kernel needs for camera ``ci``: the projection, the
     colours [N,D], the blended channels [N,D(+1)(+3)(+F)] and the tile bins, cut to the
     Gaussians' footprint boxes (``kernel.footprint_boxes``, of the very arrays
     ``_Composite`` hands the kernel, which reuses them)."""
     fin3 = s.finite[:, None]
     project_fn = project_compiled if compiled else project
-    proj: Projected = project_fn(s.means, s.rotmats, s.scales, s.finite, viewmat, K, width, height, near_plane, far_plane, eps2d)
+    proj: Projected = project_fn(
+        s.means, s.rotmats, s.scales, s.finite, viewmat, K, width, height, near_plane, far_plane, eps2d
+    )
     if s.sh_degree is None:
         col = s.colors if s.colors.ndim == 2 else s.colors[ci]
     else:
@@ -221,8 +300,18 @@ def camera_inputs(s: Sanitised, viewmat, K, width, height, ci, near_plane, far_p
         parts.append(f if s.all_finite else torch.where(fin3, f, torch.zeros_like(f)))
     feats = torch.cat(parts, dim=-1)
     with torch.no_grad():
-        fp = footprint_boxes(*(np.ascontiguousarray(t.detach().numpy()) for t in (proj.means2d, proj.conics, s.opacities)), width, height)
-        bins = bin_gaussians(proj.means2d.detach().cpu().double().numpy(), proj.depths.detach().cpu().double().numpy(), proj.radii.cpu().numpy(), width, height, tile_size, fp)
+        fp = footprint_boxes(
+            *(np.ascontiguousarray(t.detach().numpy()) for t in (proj.means2d, proj.conics, s.opacities)), width, height
+        )
+        bins = bin_gaussians(
+            proj.means2d.detach().cpu().double().numpy(),
+            proj.depths.detach().cpu().double().numpy(),
+            proj.radii.cpu().numpy(),
+            width,
+            height,
+            tile_size,
+            fp,
+        )
     return proj, col, feats, bins
 
 
@@ -280,10 +369,24 @@ def rasterization(
         from .gsplat_backend import rasterize_gsplat
 
         return rasterize_gsplat(
-            means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-            near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, sh_degree=sh_degree,
-            backgrounds=backgrounds, features=features, render_depth=render_depth,
-            render_normals=render_normals, tile_size=tile_size,
+            means,
+            quats,
+            scales,
+            opacities,
+            colors,
+            viewmats,
+            Ks,
+            width,
+            height,
+            near_plane=near_plane,
+            far_plane=far_plane,
+            eps2d=eps2d,
+            sh_degree=sh_degree,
+            backgrounds=backgrounds,
+            features=features,
+            render_depth=render_depth,
+            render_normals=render_normals,
+            tile_size=tile_size,
         )
 
     scene = sanitise(means, quats, scales, opacities, colors, features, sh_degree, compiled=impl == "cpu")
@@ -293,16 +396,34 @@ def rasterization(
     # the compiled projection gives the camera no gradient: camera-pose optimisation goes through autograd
     compiled = impl == "cpu" and not (viewmats.requires_grad and torch.is_grad_enabled())
     for ci in range(C):
-        proj, col, feats, bins = camera_inputs(scene, viewmats[ci], Ks[ci], width, height, ci, near_plane, far_plane, eps2d, render_depth, render_normals, tile_size, compiled)
+        proj, col, feats, bins = camera_inputs(
+            scene,
+            viewmats[ci],
+            Ks[ci],
+            width,
+            height,
+            ci,
+            near_plane,
+            far_plane,
+            eps2d,
+            render_depth,
+            render_normals,
+            tile_size,
+            compiled,
+        )
         if means.requires_grad and torch.is_grad_enabled():
             proj.means2d.retain_grad()
         D = col.shape[-1]
         # on CPU the kernel also lays the colours over the background and normalises the
         # depth (``kernel.finish``): a few dozen torch ops fewer per render and backward
-        bg_fused = impl == "cpu" and backgrounds is not None and not (backgrounds.requires_grad and torch.is_grad_enabled())
+        bg_fused = (
+            impl == "cpu" and backgrounds is not None and not (backgrounds.requires_grad and torch.is_grad_enabled())
+        )
         if impl == "cpu":
             bg = backgrounds[ci].detach().numpy() if bg_fused else np.zeros(0)
-            out_f, out_a = _Composite.apply(proj.means2d, proj.conics, scene.opacities, feats, bins, width, height, bg, D if render_depth else -1)
+            out_f, out_a = _Composite.apply(
+                proj.means2d, proj.conics, scene.opacities, feats, bins, width, height, bg, D if render_depth else -1
+            )
         else:
             out_f, out_a = composite_reference(proj.means2d, proj.conics, scene.opacities, feats, bins, width, height)
         alpha = out_a[..., None]
@@ -314,7 +435,11 @@ def rasterization(
         j = D
         if render_depth:
             acc = out_f[..., j : j + 1]
-            outs_d.append(acc if impl == "cpu" else torch.where(alpha > DEPTH_ALPHA_MIN, acc / alpha.clamp_min(DEPTH_ALPHA_MIN), torch.zeros_like(acc)))
+            outs_d.append(
+                acc
+                if impl == "cpu"
+                else torch.where(alpha > DEPTH_ALPHA_MIN, acc / alpha.clamp_min(DEPTH_ALPHA_MIN), torch.zeros_like(acc))
+            )
             j += 1
         if render_normals:
             outs_n.append(out_f[..., j : j + 3])

@@ -14,7 +14,9 @@ from .binning import TileBins
 from .kernel import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 
-def composite_reference(means2d: Tensor, conics: Tensor, opacities: Tensor, feats: Tensor, bins: TileBins, width: int, height: int) -> tuple[Tensor, Tensor]:
+def composite_reference(
+    means2d: Tensor, conics: Tensor, opacities: Tensor, feats: Tensor, bins: TileBins, width: int, height: int
+) -> tuple[Tensor, Tensor]:
     """Returns (out_feat [H,W,K], out_alpha [H,W]) like ``kernel.composite_forward``."""
     K = feats.shape[1]
     ts = bins.tile_size

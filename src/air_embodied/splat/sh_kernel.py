@@ -171,5 +171,8 @@ def eval_sh(degree: int, coeffs: Tensor, dirs: Tensor) -> Tensor:
     value."""
     nb = num_sh_bases(degree)
     if coeffs.ndim != 3 or coeffs.shape[1] < nb or dirs.shape != (coeffs.shape[0], 3):
-        raise ValueError(f"SH degree {degree}: coeffs must be [N,K>={nb},D] and dirs [N,3], got {tuple(coeffs.shape)} and {tuple(dirs.shape)}")
+        raise ValueError(
+            f"SH degree {degree}: coeffs must be [N,K>={nb},D] and dirs [N,3], got {tuple(coeffs.shape)} and "
+            f"{tuple(dirs.shape)}"
+        )
     return _SH.apply(nb, coeffs, dirs)

@@ -37,7 +37,7 @@ def _blur(src, g):
         acc = np.empty(W, src.dtype)
         tmp = np.empty((H, W), src.dtype)
         for i in range(H):
-            pad[r:r + W] = src[m, i]
+            pad[r : r + W] = src[m, i]
             acc[:] = 0.0
             for t in range(k):
                 gt = g[t]

@@ -48,7 +48,9 @@ class View:
         if self.rgb.ndim != 3 or self.rgb.shape[2] != 3:
             raise ValueError(f"View.rgb must be [H,W,3], got {tuple(self.rgb.shape)}")
         if tuple(self.c2w.shape) != (4, 4) or tuple(self.K.shape) != (3, 3):
-            raise ValueError(f"View.c2w must be [4,4] and K [3,3], got {tuple(self.c2w.shape)} and {tuple(self.K.shape)}")
+            raise ValueError(
+                f"View.c2w must be [4,4] and K [3,3], got {tuple(self.c2w.shape)} and {tuple(self.K.shape)}"
+            )
         for name in ("depth", "mask", "ignore"):
             t = getattr(self, name)
             if t is not None and tuple(t.shape) != (H, W):
@@ -111,7 +113,9 @@ class StepStats:
 class Trainer:
     """Optimises a ``Gaussians`` model on a growing list of ``View``s."""
 
-    def __init__(self, gaussians: Gaussians, config: TrainConfig | None = None, scene_scale: float | None = None) -> None:
+    def __init__(
+        self, gaussians: Gaussians, config: TrainConfig | None = None, scene_scale: float | None = None
+    ) -> None:
         self.cfg = config or TrainConfig()
         self.views: list[View] = []
         self.step = 0
@@ -142,7 +146,11 @@ class Trainer:
         lrs = self._lrs()
         self.opt = Adam([{"params": [getattr(self.g, k)], "lr": lrs[k], "name": k} for k in PARAM_NAMES], eps=1e-15)
         # the lights are no Gaussian parameter: their own optimizer, untouched by density control
-        self.light_opt = Adam([{"params": [self.light], "lr": self.cfg.lr_shading, "name": "light"}], eps=1e-15) if len(self.light) else None
+        self.light_opt = (
+            Adam([{"params": [self.light], "lr": self.cfg.lr_shading, "name": "light"}], eps=1e-15)
+            if len(self.light)
+            else None
+        )
 
     def _reset_stats(self) -> None:
         n = len(self.g)
@@ -161,9 +169,23 @@ class Trainer:
     def _means_lr(self) -> float:
         c = self.cfg
         t = min(self.step / max(c.lr_decay_steps, 1), 1.0)
-        return math.exp((1 - t) * math.log(c.lr_means * self.scene_scale) + t * math.log(c.lr_means_final * self.scene_scale))
+        return math.exp(
+            (1 - t) * math.log(c.lr_means * self.scene_scale) + t * math.log(c.lr_means_final * self.scene_scale)
+        )
 
-    def render(self, c2w: Tensor, K: Tensor, width: int, height: int, *, depth: bool = True, normals: bool = False, features: Tensor | None = None, sh_degree: int | None = None, R_world: Tensor | None = None):
+    def render(
+        self,
+        c2w: Tensor,
+        K: Tensor,
+        width: int,
+        height: int,
+        *,
+        depth: bool = True,
+        normals: bool = False,
+        features: Tensor | None = None,
+        sh_degree: int | None = None,
+        R_world: Tensor | None = None,
+    ):
         """Render the current model from one camera (returns ``RenderOutput``); c2w [4,4]
         is a rigid camera-to-world pose (OpenCV), as ``View`` checks. ``R_world`` [3,3]:
         the object's rotation for world shading (``View.R_world``; None: the first pose)."""
@@ -178,8 +200,21 @@ class Trainer:
         deg = self.active_sh_degree if sh_degree is None else sh_degree
         bg = torch.tensor(self.cfg.background, dtype=dt)[None]
         return rasterization(
-            a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], viewmat, K.to(dt)[None], width, height,
-            sh_degree=deg, backgrounds=bg, render_depth=depth, render_normals=normals, features=features, backend=self.cfg.backend,
+            a["means"],
+            a["quats"],
+            a["scales"],
+            a["opacities"],
+            a["colors"],
+            viewmat,
+            K.to(dt)[None],
+            width,
+            height,
+            sh_degree=deg,
+            backgrounds=bg,
+            render_depth=depth,
+            render_normals=normals,
+            features=features,
+            backend=self.cfg.backend,
         )
 
     @property
@@ -210,15 +245,26 @@ class Trainer:
             alpha = out.alphas[0, ..., 0]
             bg = torch.tensor(c.background, dtype=img.dtype)
             loss, target = view_l1(
-                img, alpha, out.depths[0, ..., 0] if use_depth else None, v.rgb, v.mask, v.depth if use_depth else None, v.ignore, bg,
-                1 - c.lambda_dssim, c.mask_weight, c.depth_weight / self.scene_scale,
+                img,
+                alpha,
+                out.depths[0, ..., 0] if use_depth else None,
+                v.rgb,
+                v.mask,
+                v.depth if use_depth else None,
+                v.ignore,
+                bg,
+                1 - c.lambda_dssim,
+                c.mask_weight,
+                c.depth_weight / self.scene_scale,
             )
             if c.lambda_dssim > 0:
                 loss = loss + c.lambda_dssim * (1 - ssim(img, target))
             if c.flatten_weight > 0:
                 loss = loss + c.flatten_weight * flatten_loss(torch.exp(self.g.scales)) / self.scene_scale
             if use_normals:
-                loss = loss + c.normal_weight * depth_normal_loss(out.depths[0, ..., 0], out.normals[0], v.K.to(img.dtype), alpha.detach())
+                loss = loss + c.normal_weight * depth_normal_loss(
+                    out.depths[0, ..., 0], out.normals[0], v.K.to(img.dtype), alpha.detach()
+                )
             self.opt.zero_grad(set_to_none=True)
             if self.light_opt is not None:
                 self.light_opt.zero_grad(set_to_none=True)
@@ -310,7 +356,16 @@ class Trainer:
         if int(keep.sum()) + len(new["means"]) == 0:  # never prune to nothing
             keep = ~split
         self._rebuild(keep, new)
-        rec = {"step": self.step, "n_before": n, "above_threshold": above, "room": room, "cloned": int(clone.sum()), "split": int(split.sum()), "pruned": int((prune & ~split).sum()), "n": len(self.g)}
+        rec = {
+            "step": self.step,
+            "n_before": n,
+            "above_threshold": above,
+            "room": room,
+            "cloned": int(clone.sum()),
+            "split": int(split.sum()),
+            "pruned": int((prune & ~split).sum()),
+            "n": len(self.g),
+        }
         self.density_log.append(rec)
         return rec
 

@@ -15,6 +15,17 @@ from .objects import PROCEDURAL_OBJECTS, ObjectError, TexturedMesh, get_object, 
 from .sim import SimWorld, WorldConfig
 
 __all__ = [
-    "CameraConfig", "Failure", "ManipulationResult", "Observation", "ObjectError", "PROCEDURAL_OBJECTS",
-    "SimWorld", "TexturedMesh", "World", "WorldConfig", "get_object", "load_mesh", "look_at",
+    "CameraConfig",
+    "Failure",
+    "ManipulationResult",
+    "Observation",
+    "ObjectError",
+    "PROCEDURAL_OBJECTS",
+    "SimWorld",
+    "TexturedMesh",
+    "World",
+    "WorldConfig",
+    "get_object",
+    "load_mesh",
+    "look_at",
 ]

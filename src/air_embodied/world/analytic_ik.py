@@ -103,10 +103,21 @@ class URChain:
             if np.linalg.norm(v) < 0.5:
                 v = _cross(z6_site, np.array([0.0, 1.0, 0.0]))
             here = URChain(
-                c1=anchors[0], a1=a1, h0=h, d4=float(h @ (anchors[5] - anchors[0])), d5=float((anchors[5] - anchors[4]) @ axes[4]),
-                p_site=R.T @ (anchors[5] - t), z6_site=z6_site, v_site=v / np.linalg.norm(v),
+                c1=anchors[0],
+                a1=a1,
+                h0=h,
+                d4=float(h @ (anchors[5] - anchors[0])),
+                d5=float((anchors[5] - anchors[4]) @ axes[4]),
+                p_site=R.T @ (anchors[5] - t),
+                z6_site=z6_site,
+                v_site=v / np.linalg.norm(v),
             )
-            if chain is not None and not (abs(here.d4 - chain.d4) < _TOL and abs(here.d5 - chain.d5) < _TOL and np.abs(here.p_site - chain.p_site).max() < _TOL and np.abs(here.z6_site - chain.z6_site).max() < _TOL):
+            if chain is not None and not (
+                abs(here.d4 - chain.d4) < _TOL
+                and abs(here.d5 - chain.d5) < _TOL
+                and np.abs(here.p_site - chain.p_site).max() < _TOL
+                and np.abs(here.z6_site - chain.z6_site).max() < _TOL
+            ):
                 return None
             chain = chain or here
         return chain
@@ -137,7 +148,9 @@ def _wrap(x: float) -> float:
     return math.remainder(x, 2 * math.pi)
 
 
-def solve(ik, chain: URChain, T_des: np.ndarray, tol_pos: float, tol_rot: float) -> tuple[list[np.ndarray], list[tuple[int, int, int]], bool]:
+def solve(
+    ik, chain: URChain, T_des: np.ndarray, tol_pos: float, tol_rot: float
+) -> tuple[list[np.ndarray], list[tuple[int, int, int]], bool]:
     """Every configuration [6] (angles in (-pi, pi]) that puts the site at ``T_des`` [4,4]
     (world) to within ``tol_pos`` m and ``tol_rot`` rad, at most eight; joint ranges are the
     caller's (``in_range``). Returns (configurations, their branches, complete): a branch

@@ -33,7 +33,7 @@ class MotionCost:
     tool_m: float = 0.0
     time_s: float = 0.0
 
-    def __add__(self, other: "MotionCost") -> "MotionCost":
+    def __add__(self, other: MotionCost) -> MotionCost:
         return MotionCost(self.joint_rad + other.joint_rad, self.tool_m + other.tool_m, self.time_s + other.time_s)
 
     def as_dict(self) -> dict:
@@ -74,7 +74,9 @@ class Observation:
 
         if self.c2w is None:
             return float("nan"), float("nan")
-        return float(np.linalg.norm(self.c2w[:3, 3] - self.c2w_commanded[:3, 3])), rotation_angle(self.c2w[:3, :3], self.c2w_commanded[:3, :3])
+        return float(np.linalg.norm(self.c2w[:3, 3] - self.c2w_commanded[:3, 3])), rotation_angle(
+            self.c2w[:3, :3], self.c2w_commanded[:3, :3]
+        )
 
 
 @dataclass

@@ -37,5 +37,3 @@ class CameraConfig:
         """3x3 intrinsics; fx = fy = (H/2)/tan(fovy/2), principal point at the image centre."""
         f = 0.5 * self.height / math.tan(math.radians(self.fovy_deg) / 2)
         return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
-
-

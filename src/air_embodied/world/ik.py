@@ -48,7 +48,9 @@ class SiteIK:
         model: compiled model. site: site name. joints: names of the joints to solve for.
     """
 
-    def __init__(self, model: mujoco.MjModel, site: str, joints: tuple[str, ...], config: IKConfig | None = None) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, site: str, joints: tuple[str, ...], config: IKConfig | None = None
+    ) -> None:
         self.m = model
         self.d = mujoco.MjData(model)
         self.site = model.site(site).id
@@ -115,13 +117,31 @@ class SiteIK:
             q = np.clip(q + dq, self.lo, self.hi)
         return q, ep, er
 
-    def solve(self, T_des: np.ndarray, q_current: np.ndarray, base_qpos: np.ndarray, rng: np.random.Generator, extra_seeds: list[np.ndarray] | None = None, restarts: int | None = None) -> tuple[np.ndarray | None, float, float]:
+    def solve(
+        self,
+        T_des: np.ndarray,
+        q_current: np.ndarray,
+        base_qpos: np.ndarray,
+        rng: np.random.Generator,
+        extra_seeds: list[np.ndarray] | None = None,
+        restarts: int | None = None,
+    ) -> tuple[np.ndarray | None, float, float]:
         """Solve for q reaching T_des; among converged solutions the one closest to
         ``q_current``. Returns (q or None, best position error m, best rotation error rad)."""
         sols, ep, er = self.solve_all(T_des, q_current, base_qpos, rng, extra_seeds, restarts)
         return (sols[0] if sols else None), ep, er
 
-    def solve_all(self, T_des: np.ndarray, q_current: np.ndarray, base_qpos: np.ndarray, rng: np.random.Generator, extra_seeds: list[np.ndarray] | None = None, restarts: int | None = None, seed_current: bool = True, branches_of: list[np.ndarray] | None = None) -> tuple[list[np.ndarray], float, float]:
+    def solve_all(
+        self,
+        T_des: np.ndarray,
+        q_current: np.ndarray,
+        base_qpos: np.ndarray,
+        rng: np.random.Generator,
+        extra_seeds: list[np.ndarray] | None = None,
+        restarts: int | None = None,
+        seed_current: bool = True,
+        branches_of: list[np.ndarray] | None = None,
+    ) -> tuple[list[np.ndarray], float, float]:
         """Every distinct converged solution (closest to ``q_current`` first: L1 distance,
         solutions within 1e-3 rad of each other counted once), and the best errors.
 
@@ -173,7 +193,11 @@ class SiteIK:
         if key not in self._branches:
             T = self.fk(q, base_qpos)
             found, branches, _ = analytic_ik.solve(self, self.chain, T, self.cfg.tol_pos, self.cfg.tol_rot)
-            match = [b for f, b in zip(found, branches) if float(np.abs(np.remainder(f - q + np.pi, 2 * np.pi) - np.pi).max()) < 1e-6]
+            match = [
+                b
+                for f, b in zip(found, branches)
+                if float(np.abs(np.remainder(f - q + np.pi, 2 * np.pi) - np.pi).max()) < 1e-6
+            ]
             if len(self._branches) > 256:
                 self._branches.clear()
             self._branches[key] = match[0] if len(match) == 1 else None

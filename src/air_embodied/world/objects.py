@@ -70,7 +70,9 @@ def _smooth_noise(h: int, w: int, rng: np.random.Generator, octaves: int = 5) ->
     return out
 
 
-def procedural_texture(seed: int, size: int = 512, bottom_tile: int | None = 5, tiles: tuple[int, int] = (3, 2)) -> np.ndarray:
+def procedural_texture(
+    seed: int, size: int = 512, bottom_tile: int | None = 5, tiles: tuple[int, int] = (3, 2)
+) -> np.ndarray:
     """A texture atlas of ``tiles`` (cols, rows) distinct non-repeating patterns.
 
     Each tile gets smooth colour noise, random discs and a fine grid; ``bottom_tile``
@@ -99,7 +101,9 @@ def procedural_texture(seed: int, size: int = 512, bottom_tile: int | None = 5, 
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-def atlas_uv(vertices: np.ndarray, faces: np.ndarray, tiles: tuple[int, int] = (3, 2)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def atlas_uv(
+    vertices: np.ndarray, faces: np.ndarray, tiles: tuple[int, int] = (3, 2)
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Box-project each face into one of six atlas tiles by its dominant normal direction.
 
     Returns new (vertices, faces, uv) with vertices duplicated per face so seams are exact.
@@ -128,7 +132,9 @@ def atlas_uv(vertices: np.ndarray, faces: np.ndarray, tiles: tuple[int, int] = (
     return V, np.arange(len(V)).reshape(-1, 3), np.stack([uu, vv], 1)
 
 
-def plain_texture(colours, seed: int, size: int = 512, tiles: tuple[int, int] = (3, 2), noise: float = 0.03) -> np.ndarray:
+def plain_texture(
+    colours, seed: int, size: int = 512, tiles: tuple[int, int] = (3, 2), noise: float = 0.03
+) -> np.ndarray:
     """An atlas (``atlas_uv``'s tile order: +x, -x, +y, -y, +z, -z) of flat colours, one
     per tile (RGB in [0,1]), with a faint smooth noise of amplitude ``noise``: the
     low-texture surfaces that registration by appearance finds hard. Returns
@@ -139,7 +145,9 @@ def plain_texture(colours, seed: int, size: int = 512, tiles: tuple[int, int] = 
     img = np.zeros((size, size, 3))
     for t, c in enumerate(colours):
         r, k = divmod(t, cols)
-        img[r * th : (r + 1) * th, k * tw : (k + 1) * tw] = np.asarray(c, float) + noise * (_smooth_noise(th, tw, rng, octaves=2) - 0.5)
+        img[r * th : (r + 1) * th, k * tw : (k + 1) * tw] = np.asarray(c, float) + noise * (
+            _smooth_noise(th, tw, rng, octaves=2) - 0.5
+        )
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
@@ -157,7 +165,9 @@ def _cup(radius: float, height: float, wall: float, sections: int = 48):
     import trimesh
 
     # closed profile (r, z) revolved about z: outer wall, rim, inner wall, inner floor
-    prof = np.array([[0.0, 0.0], [radius, 0.0], [radius, height], [radius - wall, height], [radius - wall, wall], [0.0, wall]])
+    prof = np.array(
+        [[0.0, 0.0], [radius, 0.0], [radius, height], [radius - wall, height], [radius - wall, wall], [0.0, wall]]
+    )
     return trimesh.creation.revolve(prof, sections=sections)
 
 
@@ -166,7 +176,10 @@ def procedural_object(name: str) -> TexturedMesh:
     import trimesh
 
     if name not in PROCEDURAL_OBJECTS:
-        raise ObjectError(f"unknown object {name!r}; built-in objects: {', '.join(sorted(PROCEDURAL_OBJECTS))}, or give a path to a mesh file or folder")
+        raise ObjectError(
+            f"unknown object {name!r}; built-in objects: {', '.join(sorted(PROCEDURAL_OBJECTS))}, or give a path to a "
+            "mesh file or folder"
+        )
     kind, args, seed, mass = PROCEDURAL_OBJECTS[name]
     if kind == "box":
         mesh = trimesh.creation.box(extents=args)
@@ -199,7 +212,12 @@ PROCEDURAL_OBJECTS: dict[str, tuple[str, tuple, int, float]] = {
     "ball": ("ellipsoid", (0.04, 0.035, 0.03), 4, 0.10),
     "cup": ("cup", (0.04, 0.09, 0.006), 5, 0.12),  # concave
     "bar": ("capsule", (0.02, 0.12), 6, 0.08),  # long, lying down
-    "flat_bottle": ("cylinder", (0.035, 0.16, 0.45), 7, 0.15),  # flattened: front and back look alike in shape, not in texture
+    "flat_bottle": (
+        "cylinder",
+        (0.035, 0.16, 0.45),
+        7,
+        0.15,
+    ),  # flattened: front and back look alike in shape, not in texture
     "two_tone_box": ("box", (0.05, 0.035, 0.16), 8, 0.15),  # front and back differ only in colour (PLAIN_TEXTURES)
     "thin_tube": ("cylinder", (0.012, 0.16), 9, 0.05),  # rolls after it falls
     "plain_can": ("cylinder", (0.03, 0.13), 10, 0.18),  # one flat colour all over (PLAIN_TEXTURES)
@@ -214,7 +232,15 @@ PLAIN_TEXTURES: dict[str, tuple[tuple[float, float, float], ...]] = {
 
 
 # ---------------------------------------------------------------------------------- loading
-_LAYOUTS = ("Scan/Scan.obj", "meshes/model.obj", "google_16k/textured.obj", "textured.obj", "model.obj", "scene.gltf", "model.glb")
+_LAYOUTS = (
+    "Scan/Scan.obj",
+    "meshes/model.obj",
+    "google_16k/textured.obj",
+    "textured.obj",
+    "model.obj",
+    "scene.gltf",
+    "model.glb",
+)
 
 
 def resolve_mesh_path(path: str | Path) -> Path:
@@ -229,7 +255,9 @@ def resolve_mesh_path(path: str | Path) -> Path:
         found = sorted(list(p.glob("*.obj")) + list(p.glob("*.glb")) + list(p.glob("*.gltf")))
         if len(found) == 1:
             return found[0]
-        raise ObjectError(f"{p}: no mesh found; expected one of {', '.join(_LAYOUTS)} or a single .obj/.glb/.gltf file in the folder")
+        raise ObjectError(
+            f"{p}: no mesh found; expected one of {', '.join(_LAYOUTS)} or a single .obj/.glb/.gltf file in the folder"
+        )
     raise ObjectError(f"{p}: no such file or folder")
 
 
@@ -255,7 +283,10 @@ def load_mesh(path: str | Path, scale: float = 1.0, mass: float = 0.15, max_face
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise ObjectError(f"{f}: the file holds no triangles")
     if len(loaded.faces) > max_faces:
-        raise ObjectError(f"{f}: {len(loaded.faces)} faces is more than {max_faces}; decimate it first (e.g. Blender's Decimate modifier)")
+        raise ObjectError(
+            f"{f}: {len(loaded.faces)} faces is more than {max_faces}; decimate it first (e.g. Blender's Decimate "
+            "modifier)"
+        )
     v = np.asarray(loaded.vertices, dtype=np.float64) * scale
     if not np.isfinite(v).all():
         raise ObjectError(f"{f}: vertex coordinates contain NaN or inf")
@@ -268,17 +299,36 @@ def load_mesh(path: str | Path, scale: float = 1.0, mass: float = 0.15, max_face
     if uv is None or len(uv) != len(v):
         raise ObjectError(f"{f}: the mesh has no texture coordinates (UVs); a textured mesh is needed")
     if image is None:
-        raise ObjectError(f"{f}: no texture image found (check the .mtl file's map_Kd line and that the image file exists next to it)")
+        raise ObjectError(
+            f"{f}: no texture image found (check the .mtl file's map_Kd line and that the image file exists next to it)"
+        )
     tex = np.asarray(image.convert("RGB"), dtype=np.uint8)
     ext = v.max(0) - v.min(0)
     size = float(np.linalg.norm(ext))
     if not 0.01 <= size <= 1.5:
-        raise ObjectError(f"{f}: bounding-box diagonal is {size:.4g} m after scale {scale}; objects must be 1 cm to 1.5 m (is the file in millimetres? try scale=0.001)")
+        raise ObjectError(
+            f"{f}: bounding-box diagonal is {size:.4g} m after scale {scale}; objects must be 1 cm to 1.5 m (is the "
+            "file in millimetres? try scale=0.001)"
+        )
     lo, hi = v.min(0), v.max(0)
     shift = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
     v = v - shift
-    uvs = np.asarray(uv, dtype=np.float64) % 1.0 if (np.asarray(uv) > 1).any() or (np.asarray(uv) < 0).any() else np.asarray(uv, dtype=np.float64)
-    return TexturedMesh(name=f.parent.name if f.stem in ("textured", "model", "Scan") else f.stem, vertices=v, faces=np.asarray(loaded.faces, dtype=np.int64), uv=uvs, texture=tex, mass=mass, source=str(f.resolve()), scale=scale, meta={"offset": (-shift).tolist()})
+    uvs = (
+        np.asarray(uv, dtype=np.float64) % 1.0
+        if (np.asarray(uv) > 1).any() or (np.asarray(uv) < 0).any()
+        else np.asarray(uv, dtype=np.float64)
+    )
+    return TexturedMesh(
+        name=f.parent.name if f.stem in ("textured", "model", "Scan") else f.stem,
+        vertices=v,
+        faces=np.asarray(loaded.faces, dtype=np.int64),
+        uv=uvs,
+        texture=tex,
+        mass=mass,
+        source=str(f.resolve()),
+        scale=scale,
+        meta={"offset": (-shift).tolist()},
+    )
 
 
 def get_object(name_or_path: str, scale: float = 1.0) -> TexturedMesh:
@@ -287,7 +337,10 @@ def get_object(name_or_path: str, scale: float = 1.0) -> TexturedMesh:
         return procedural_object(name_or_path)
     p = Path(name_or_path).expanduser()
     if not p.exists():
-        raise ObjectError(f"{name_or_path!r} is neither a built-in object ({', '.join(sorted(PROCEDURAL_OBJECTS))}) nor an existing path")
+        raise ObjectError(
+            f"{name_or_path!r} is neither a built-in object ({', '.join(sorted(PROCEDURAL_OBJECTS))}) nor an existing "
+            "path"
+        )
     return load_mesh(p, scale=scale)
 
 

@@ -53,9 +53,13 @@ def _menagerie_spec(name: str, entry: str) -> mujoco.MjSpec:
     except Exception as e:
         root = os.environ.get("MENAGERIE_ROOT")
         hint = (
-            f"MENAGERIE_ROOT={root!r} does not hold {name}/" if root else "without internet, set MENAGERIE_ROOT to a local copy of mujoco_menagerie"
+            f"MENAGERIE_ROOT={root!r} does not hold {name}/"
+            if root
+            else "without internet, set MENAGERIE_ROOT to a local copy of mujoco_menagerie"
         )
-        raise MenagerieError(f"cannot load the {name} model from mujoco-menagerie ({type(e).__name__}: {e}); {hint}") from e
+        raise MenagerieError(
+            f"cannot load the {name} model from mujoco-menagerie ({type(e).__name__}: {e}); {hint}"
+        ) from e
 
 
 def _texture_bytes(img: np.ndarray) -> tuple[bytes, int, int]:
@@ -70,7 +74,15 @@ def _texture_bytes(img: np.ndarray) -> tuple[bytes, int, int]:
     return img.tobytes(), img.shape[1], img.shape[0]
 
 
-def add_object(spec: mujoco.MjSpec, obj: TexturedMesh, *, name: str = "object", free: bool = True, mocap: bool = False, friction: float = 0.8) -> mujoco.MjsBody:
+def add_object(
+    spec: mujoco.MjSpec,
+    obj: TexturedMesh,
+    *,
+    name: str = "object",
+    free: bool = True,
+    mocap: bool = False,
+    friction: float = 0.8,
+) -> mujoco.MjsBody:
     """Add ``obj`` as a body with one textured mesh geom (its convex hull collides)."""
     data, w, h = _texture_bytes(obj.texture)
     tex = spec.add_texture(name=f"{name}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, width=w, height=h, nchannel=3)
@@ -88,9 +100,15 @@ def add_object(spec: mujoco.MjSpec, obj: TexturedMesh, *, name: str = "object", 
     if free and not mocap:
         body.add_freejoint(name=f"{name}_joint")
     body.add_geom(
-        name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{name}_mesh", material=f"{name}_mat",
-        mass=obj.mass, friction=[friction, 0.005, 0.0001], condim=4,
-        contype=1 if not mocap else 0, conaffinity=1 if not mocap else 0,
+        name=f"{name}_geom",
+        type=mujoco.mjtGeom.mjGEOM_MESH,
+        meshname=f"{name}_mesh",
+        material=f"{name}_mat",
+        mass=obj.mass,
+        friction=[friction, 0.005, 0.0001],
+        condim=4,
+        contype=1 if not mocap else 0,
+        conaffinity=1 if not mocap else 0,
     )
     return body
 
@@ -115,8 +133,22 @@ def _add_lights(spec: mujoco.MjSpec, lights: str = "world") -> None:
     if lights == "headlight":
         return
     directional = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
-    spec.worldbody.add_light(name="key", pos=[0.8, -0.6, 1.5], dir=[-0.4, 0.3, -1], type=directional, diffuse=[0.5, 0.5, 0.5], castshadow=False)
-    spec.worldbody.add_light(name="fill", pos=[-0.2, 0.8, 1.2], dir=[0.3, -0.5, -1], type=directional, diffuse=[0.25, 0.25, 0.25], castshadow=False)
+    spec.worldbody.add_light(
+        name="key",
+        pos=[0.8, -0.6, 1.5],
+        dir=[-0.4, 0.3, -1],
+        type=directional,
+        diffuse=[0.5, 0.5, 0.5],
+        castshadow=False,
+    )
+    spec.worldbody.add_light(
+        name="fill",
+        pos=[-0.2, 0.8, 1.2],
+        dir=[0.3, -0.5, -1],
+        type=directional,
+        diffuse=[0.25, 0.25, 0.25],
+        castshadow=False,
+    )
 
 
 def add_free_camera(spec: mujoco.MjSpec, cam: CameraConfig, name: str = "free_cam") -> None:
@@ -156,7 +188,13 @@ def build_scene(obj: TexturedMesh, cam: CameraConfig, cfg: SceneConfig) -> mujoc
     # table: top at z = 0, robot base at the origin near one edge
     tx, ty = cfg.table_size
     table = spec.worldbody.add_body(name="table", pos=[tx / 2 - 0.15, 0, -0.025])
-    table.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[tx / 2, ty / 2, 0.025], rgba=[0.55, 0.45, 0.35, 1], friction=[cfg.friction, 0.005, 0.0001])
+    table.add_geom(
+        name="table_top",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[tx / 2, ty / 2, 0.025],
+        rgba=[0.55, 0.45, 0.35, 1],
+        friction=[cfg.friction, 0.005, 0.0001],
+    )
     _add_lights(spec, cfg.lights)
     add_object(spec, obj, friction=cfg.friction)
     add_free_camera(spec, cam)
@@ -181,4 +219,3 @@ def compile_spec(spec: mujoco.MjSpec) -> mujoco.MjModel:
         return spec.compile()
     except ValueError as e:
         raise RuntimeError(f"MuJoCo could not compile the scene: {e}") from e
-

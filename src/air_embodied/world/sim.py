@@ -99,10 +99,9 @@ def _renderer(m: mujoco.MjModel, cam: CameraConfig) -> mujoco.Renderer:
 
         raise RuntimeError(
             f"offscreen rendering is unavailable with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({e}). "
-            "On Debian/Ubuntu install libegl1 libegl-mesa0 libgl1-mesa-dri (EGL), or libosmesa6 and set MUJOCO_GL=osmesa"
+            "On Debian/Ubuntu install libegl1 libegl-mesa0 libgl1-mesa-dri (EGL), or libosmesa6 and set "
+            "MUJOCO_GL=osmesa"
         ) from e
-
-
 
 
 def _request_rng(*arrays: np.ndarray) -> np.random.Generator:
@@ -157,7 +156,9 @@ class SimWorld:
         self.gripper_bodies = {b for b in self.robot_bodies if m.body(b).name.startswith(GRIPPER_PREFIX)}
         self.table_body = m.body("table").id
         self._robot_geom = np.array([m.geom_bodyid[gi] in self.robot_bodies for gi in range(m.ngeom)], bool)
-        self._robot_colliders = [gi for gi in range(m.ngeom) if self._robot_geom[gi] and (m.geom_contype[gi] or m.geom_conaffinity[gi])]
+        self._robot_colliders = [
+            gi for gi in range(m.ngeom) if self._robot_geom[gi] and (m.geom_contype[gi] or m.geom_conaffinity[gi])
+        ]
         self._fromto = np.zeros(6)
         self.d.qpos[self.arm_q] = HOME_Q
         self.d.ctrl[self.arm_act] = HOME_Q
@@ -309,7 +310,16 @@ class SimWorld:
                 return hit
         return None
 
-    def _solutions(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None, seed_current: bool = True, nearest: bool = False) -> tuple[list[np.ndarray], Failure | None, str]:
+    def _solutions(
+        self,
+        T_site: np.ndarray,
+        q_from: np.ndarray,
+        restarts: int | None = None,
+        ignore_object: bool = False,
+        rng: np.random.Generator | None = None,
+        seed_current: bool = True,
+        nearest: bool = False,
+    ) -> tuple[list[np.ndarray], Failure | None, str]:
         """Collision-free IK solutions for a flange pose (closest to ``q_from`` first), or
         why there are none. The restarts are seeded by the pose (``rng`` overrides): a
         query with fewer restarts and without the descent from the current joints
@@ -320,14 +330,27 @@ class SimWorld:
         the candidates nearest first and stopping at the first free one."""
         shoulder = self.d.xpos[self.m.body("shoulder_link").id]
         if np.linalg.norm(T_site[:3, 3] - shoulder) > REACH:
-            return [], Failure.UNREACHABLE, f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)"
+            return (
+                [],
+                Failure.UNREACHABLE,
+                f"{np.linalg.norm(T_site[:3, 3] - shoulder):.3f} m from the shoulder (reach {REACH} m)",
+            )
         if rng is None:
             rng = _request_rng(T_site)
         # a planning query (not from the current joints) keeps to the branches of the arm's
         # joints and of home, as descents from those starts do: a configuration on another
         # branch is often free while every path to it, through the table, is not
         branches_of = None if seed_current else [q_from, HOME_Q]
-        sols, ep, er = self.ik.solve_all(T_site, q_from, self.d.qpos, rng, extra_seeds=[HOME_Q], restarts=restarts, seed_current=seed_current, branches_of=branches_of)
+        sols, ep, er = self.ik.solve_all(
+            T_site,
+            q_from,
+            self.d.qpos,
+            rng,
+            extra_seeds=[HOME_Q],
+            restarts=restarts,
+            seed_current=seed_current,
+            branches_of=branches_of,
+        )
         if not sols:
             return [], Failure.IK_FAILED, f"no IK solution (best error {ep * 1000:.2f} mm, {np.degrees(er):.2f} deg)"
         if nearest:
@@ -344,7 +367,14 @@ class SimWorld:
             return [], Failure.COLLISION, f"target configuration collides: {hit}"
         return free, None, ""
 
-    def _solve(self, T_site: np.ndarray, q_from: np.ndarray, restarts: int | None = None, ignore_object: bool = False, rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, Failure | None, str]:
+    def _solve(
+        self,
+        T_site: np.ndarray,
+        q_from: np.ndarray,
+        restarts: int | None = None,
+        ignore_object: bool = False,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray | None, Failure | None, str]:
         sols, fail, detail = self._solutions(T_site, q_from, restarts, ignore_object, rng)
         return (sols[0] if sols else None), fail, detail
 
@@ -372,7 +402,9 @@ class SimWorld:
         return out
 
     # ------------------------------------------------------------------ motion
-    def _drive(self, q_target: np.ndarray, grip: float | None = None, profile: str = "linear", settle: bool = True) -> MotionCost:
+    def _drive(
+        self, q_target: np.ndarray, grip: float | None = None, profile: str = "linear", settle: bool = True
+    ) -> MotionCost:
         """Servo the arm along a straight joint-space line to q_target with the given
         time profile (``trajectory``), then settle for ``settle_time`` if ``settle``."""
         q0 = self.d.ctrl[self.arm_act].copy()
@@ -574,7 +606,9 @@ class SimWorld:
         settled, settle_s = self._settle()
         cost = cost + MotionCost(time_s=settle_s)
         self._via = None  # the detour above the object follows the object
-        return ManipulationResult(fail is None, before, self._object_pose(), fail, detail, len(qs) - detour, settled, settle_s, cost)
+        return ManipulationResult(
+            fail is None, before, self._object_pose(), fail, detail, len(qs) - detour, settled, settle_s, cost
+        )
 
     def _settle(self) -> tuple[bool, float]:
         """Step until the object is slower than the thresholds for ``settle_hold`` s."""
@@ -605,7 +639,9 @@ class SimWorld:
 
     def set_state(self, state: dict) -> None:
         self._require()
-        mujoco.mj_setState(self.m, self.d, np.asarray(state["mj_state"], dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_setState(
+            self.m, self.d, np.asarray(state["mj_state"], dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION
+        )
         mujoco.mj_forward(self.m, self.d)
         self._via = None if state.get("via") is None else [np.array(q) for q in state["via"]]
 
@@ -645,8 +681,15 @@ class SimWorld:
         robot_mask = (geom_ids >= 0) & self._robot_geom[np.clip(geom_ids, 0, None)]
         c2w = self.camera_pose()
         return Observation(
-            success=True, c2w_commanded=c2w if commanded is None else commanded, c2w=c2w, K=self.cfg.camera.K,
-            rgb=rgb, depth=depth, mask=mask, joints=self.joints(), robot_mask=robot_mask,
+            success=True,
+            c2w_commanded=c2w if commanded is None else commanded,
+            c2w=c2w,
+            K=self.cfg.camera.K,
+            rgb=rgb,
+            depth=depth,
+            mask=mask,
+            joints=self.joints(),
+            robot_mask=robot_mask,
             timings={"render_s": time.perf_counter() - t0},
         )
 
@@ -688,8 +731,13 @@ class SimWorld:
             mesh_path = Path(obj.source)
             note = "object frame = file vertices x scale + offset (bottom centre of the bounding box at the origin)"
         return {
-            "name": obj.name, "mesh_path": str(mesh_path), "scale": obj.scale,
-            "offset": obj.meta.get("offset", [0.0, 0.0, 0.0]), "pose": self._object_pose().tolist(), "units": "m", "note": note,
+            "name": obj.name,
+            "mesh_path": str(mesh_path),
+            "scale": obj.scale,
+            "offset": obj.meta.get("offset", [0.0, 0.0, 0.0]),
+            "pose": self._object_pose().tolist(),
+            "units": "m",
+            "note": note,
         }
 
     def render_object_only(self, poses: np.ndarray, background: tuple[float, float, float] | None = None):
@@ -700,7 +748,15 @@ class SimWorld:
             m = compile_spec(build_object_scene(self.obj, self.cfg.camera, self.cfg.scene.lights))
             d = mujoco.MjData(m)
             r = _renderer(m, self.cfg.camera)
-            self._obj_scene = (m, d, r, m.body_mocapid[m.body("object").id], m.body_mocapid[m.body("free_cam_body").id], m.camera("free_cam").id, m.geom("object_geom").id)
+            self._obj_scene = (
+                m,
+                d,
+                r,
+                m.body_mocapid[m.body("object").id],
+                m.body_mocapid[m.body("free_cam_body").id],
+                m.camera("free_cam").id,
+                m.geom("object_geom").id,
+            )
         m, d, r, obj_mocap, cam_mocap, cam, geom = self._obj_scene
         bg = np.asarray(background if background is not None else self.cfg.background, dtype=np.float32)
         T = self._object_pose()

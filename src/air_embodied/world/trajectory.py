@@ -55,12 +55,18 @@ def smooth_profile(q0: np.ndarray, q1: np.ndarray, limits: JointLimits, dt: floa
     inp = InputParameter(dof)
     inp.current_position, inp.target_position = q0.tolist(), q1.tolist()
     inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0] * dof
-    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [limits.velocity] * dof, [limits.acceleration] * dof, [limits.jerk] * dof
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = (
+        [limits.velocity] * dof,
+        [limits.acceleration] * dof,
+        [limits.jerk] * dof,
+    )
     inp.synchronization = Synchronization.Phase
     traj = Trajectory(dof)
     result = Ruckig(dof).calculate(inp, traj)
     if result not in (Result.Working, Result.Finished):
-        raise RuntimeError(f"ruckig could not time the segment ({result}) from {q0.round(3).tolist()} to {q1.round(3).tolist()}")
+        raise RuntimeError(
+            f"ruckig could not time the segment ({result}) from {q0.round(3).tolist()} to {q1.round(3).tolist()}"
+        )
     n = max(1, int(np.ceil(traj.duration / dt)))
     out = np.array([traj.at_time(min(k * dt, traj.duration))[0] for k in range(1, n + 1)])
     out[-1] = q1

@@ -15,7 +15,10 @@ def spread_views(world, n: int, radii=(0.3, 0.4), seed: int = 0) -> np.ndarray:
     ok = world.reachable(cands)
     cands = cands[ok]
     if len(cands) < n:
-        raise RuntimeError(f"only {len(cands)} reachable viewpoints around the object, {n} requested; move the object closer to the robot or ask for fewer views")
+        raise RuntimeError(
+            f"only {len(cands)} reachable viewpoints around the object, {n} requested; move the object closer to the "
+            "robot or ask for fewer views"
+        )
     idx = farthest_point_order(cands[:, :3, 3], n)
     sel = cands[idx]
     az = np.arctan2(sel[:, 1, 3] - c[1], sel[:, 0, 3] - c[0])

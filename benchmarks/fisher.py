@@ -49,12 +49,12 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
 def _probe_planner(probes: list[int], records: list[dict]):
     import torch
 
-    from air_embodied.planners.base import register
+    from air_embodied.episode.planners import register_planner
     from air_embodied.planners.information import FisherRFPlanner, expected_information_gain
     from air_embodied.splat.fisher import fisher_diagonal
     from air_embodied.splat.gaussians import PARAM_NAMES
 
-    @register
+    @register_planner
     class FisherProbe(FisherRFPlanner):
         name = "fisherrf-probe"
 

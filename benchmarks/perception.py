@@ -29,9 +29,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
-    from air_embodied.cli import _setup_env
+    from air_embodied.environment import setup_env
 
-    _setup_env()
+    setup_env()
     import torch
 
     torch.set_num_threads(1)

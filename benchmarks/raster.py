@@ -13,7 +13,6 @@ interleaved in the same run, and prints the ratio.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
@@ -250,9 +249,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{c['torch_projection_ms']:.1f} ms: {c['torch_projection_ms'] / c['compiled_ms']:.2f}x",
                 flush=True,
             )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(records, f, indent=2)
+    from air_embodied.timing import write_json
+
+    write_json(args.json, records)
     return 0
 
 

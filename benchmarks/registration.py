@@ -35,12 +35,12 @@ import numpy as np
 
 
 def _cases(objects, seeds, profile):
-    import air_embodied.episode.loop as loop
+    import air_embodied.episode.manipulation as chain
     from air_embodied.episode import Episode, EpisodeConfig
     from air_embodied.geometry import inverse
 
     cases = []
-    orig = loop.register
+    orig = chain.register
     for obj in objects:
         for seed in seeds:
             kept = {}
@@ -49,7 +49,7 @@ def _cases(objects, seeds, profile):
                 kept["args"], kept["kwargs"] = a, k
                 return orig(*a, **k)
 
-            loop.register = capture
+            chain.register = capture
             with tempfile.TemporaryDirectory() as d:
                 ep = Episode(
                     EpisodeConfig(object=obj, planner="uniform-knock", views=10, profile=profile, seed=seed),
@@ -60,7 +60,7 @@ def _cases(objects, seeds, profile):
                 try:
                     ep.run()
                 finally:
-                    loop.register = orig
+                    chain.register = orig
                 if "args" in kept:
                     T_true = ep.world.object_pose() @ inverse(ep.eval.T_world_object0)
                     cases.append(
@@ -136,9 +136,9 @@ def main(argv=None) -> int:
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
     import torch
 
-    from air_embodied.cli import _setup_env
+    from air_embodied.environment import setup_env
 
-    _setup_env()
+    setup_env()
     torch.set_num_threads(2)
     from air_embodied.geometry import inverse, pose_error
     from air_embodied.perception import register, topple_hypotheses

@@ -32,20 +32,20 @@ class _Done(Exception):
 
 
 def _rows(objects, planners, seeds, profile, views, full):
-    import air_embodied.episode.loop as loop
+    import air_embodied.episode.manipulation as chain
     from air_embodied.episode import Episode, EpisodeConfig, EpisodeError
     from air_embodied.geometry import inverse
     from air_embodied.perception import AcceptPolicy
 
     rows = []
     seen = {}
-    real_check = loop.check_registration
+    real_check = chain.check_registration
 
     def check(reg, *a, **k):  # keep ICP's own pick (before the render check reorders and refines)
         seen["icp"] = reg.alternatives[0].T
         return real_check(reg, *a, **k)
 
-    loop.check_registration = check
+    chain.check_registration = check
     for obj in objects:
         for planner in planners:
             for seed in seeds:
@@ -107,7 +107,7 @@ def _rows(objects, planners, seeds, profile, views, full):
                     file=sys.stderr,
                     flush=True,
                 )
-    loop.check_registration = real_check
+    chain.check_registration = real_check
     return rows
 
 
@@ -211,9 +211,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if any(s < 0 for s in args.seeds):
         ap.error("--seeds must be >= 0")
-    from air_embodied.cli import _setup_env
+    from air_embodied.environment import setup_env
 
-    _setup_env()
+    setup_env()
     from air_embodied.perception import AcceptPolicy
     from air_embodied.world import ObjectError, get_object
 
@@ -230,9 +230,9 @@ def main(argv=None) -> int:
 
     policy = AcceptPolicy(min_score=PROFILES[args.profile].registration_min_score)
     summary = report(rows, policy)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary, "policy": policy.__dict__, "args": vars(args)}, f, indent=1)
+    from air_embodied.timing import write_json
+
+    write_json(args.json, {"rows": rows, "summary": summary, "policy": policy.__dict__, "args": vars(args)})
     return 0
 
 

@@ -17,7 +17,6 @@ against the first variant, paired differences of the final PSNR with a 95% t int
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -137,14 +136,14 @@ def main(argv=None) -> int:
             ap.error(f"--variants: {v!r} is not LIGHTING:SHADING with LIGHTING world|headlight and SHADING 0|1|2")
     if any(s < 0 for s in args.seeds):
         ap.error("--seeds must be >= 0")
-    from air_embodied.cli import _setup_env
+    from air_embodied.environment import setup_env
 
-    _setup_env()
+    setup_env()
     rows = run(args.objects, args.seeds, args.profile, args.views, args.variants, args.planner)
     summary = report(rows, args.variants)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary, "args": vars(args)}, f, indent=1)
+    from air_embodied.timing import write_json
+
+    write_json(args.json, {"rows": rows, "summary": summary, "args": vars(args)})
     return 0
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import math
 import os
 import sys
@@ -75,9 +74,9 @@ def main(argv=None) -> int:
         if args.projection == "both":
             print("  with the torch projection:", end=" ")
             recs.append(dict(_with_torch_projection(run)(args, n), projection="torch"))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(recs if len(recs) > 1 else recs[0], f, indent=2)
+    from air_embodied.timing import write_json
+
+    write_json(args.json, recs if len(recs) > 1 else recs[0])
     return 0
 
 

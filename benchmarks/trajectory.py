@@ -29,8 +29,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
+from air_embodied.primitives import knock_over_waypoints, push_waypoints
 from air_embodied.world import CameraConfig, SimWorld, WorldConfig
-from air_embodied.world.manipulation import knock_over_waypoints, push_waypoints
 from air_embodied.world.sim import tcp_position
 
 

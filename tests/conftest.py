@@ -16,9 +16,9 @@ if (
 ):  # a fresh checkout: the kernels compiled side by side, as a first run does, not one by one in the first tests
     precompile.precompile(2)
 
-from air_embodied.cli import _setup_env  # noqa: E402
+from air_embodied.environment import setup_env  # noqa: E402
 
-_setup_env()  # MUJOCO_GL and, next to a checkout, MENAGERIE_ROOT=../shared/menagerie
+setup_env()  # MUJOCO_GL and, next to a checkout, MENAGERIE_ROOT=../shared/menagerie
 
 
 import socket  # noqa: E402

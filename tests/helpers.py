@@ -9,9 +9,10 @@ from pathlib import Path
 import torch
 
 
-def benchmark_script(name: str):
-    """The module ``benchmarks/<name>.py``, loaded from its file (the scripts are not a package)."""
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py")
+def benchmark_script(name: str, folder: str = "benchmarks"):
+    """The module ``<folder>/<name>.py`` of the checkout (``benchmarks`` or ``tools/perf``),
+    loaded from its file (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / folder / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod

@@ -152,9 +152,10 @@ def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
 
 def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
     from air_embodied.episode.loop import MAX_REJECTED
-    from air_embodied.planners.base import REGISTRY, Planner, ViewAction, register
+    from air_embodied.episode.planners import register_planner, unregister_planner
+    from air_embodied.planners.base import Decision, Planner, ViewAction
 
-    @register
+    @register_planner
     class _Unreachable(Planner):
         name = "_test_unreachable"
 
@@ -162,7 +163,7 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
             eye = np.array([2.0, 0.0, 0.5])  # 2 m away: beyond the arm's reach
             from air_embodied.geometry import look_at
 
-            return [ViewAction(look_at(eye, ctx.center), None)]
+            return Decision([ViewAction(look_at(eye, ctx.center), None)])
 
     try:
         lines = []
@@ -173,7 +174,7 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
             log=lines.append,
         )
     finally:
-        REGISTRY.pop("_test_unreachable")
+        unregister_planner("_test_unreachable")
     assert m["n_views"] == 4  # the initial views only: no failed view was counted
     assert m["failed_views"] == 4 * 6 and "picks without filling the budget" in m["stop_reason"]
     assert m["rejected_picks"] == 4 * 6 * MAX_REJECTED  # the motion planner said no first, each time

@@ -149,14 +149,14 @@ def resume_ref(tmp_path_factory):
 @pytest.mark.parametrize("kill_in", ["manipulation", "after_manipulation", "reperception_window", "after_registration"])
 def test_killed_around_a_manipulation_resumes_bit_identically(tmp_path, monkeypatch, resume_ref, kill_in):
     from air_embodied.dataset import DatasetWriter
-    from air_embodied.episode.loop import Episode
+    from air_embodied.episode.manipulation import ManipulationChain
 
     d, ref = resume_ref
     assert ref["manipulations"] and ref["manipulations"][0]["outcome"] == "toppled"
     if kill_in == "manipulation":  # the object is falling, nothing of it recorded yet
         restore = _kill_once(monkeypatch, SimWorld, "_settle", lambda self: True)
     elif kill_in == "after_manipulation":
-        restore = _kill_once(monkeypatch, Episode, "_reperceive", lambda self, *a: True)
+        restore = _kill_once(monkeypatch, ManipulationChain, "reperceive", lambda self, *a: True)
     elif kill_in == "reperception_window":  # a re-perception view journaled, not yet in the dataset
         restore = _kill_once(monkeypatch, DatasetWriter, "add", lambda self, *a, **k: len(self) == 6)
     else:

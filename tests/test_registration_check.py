@@ -147,9 +147,9 @@ def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_befor
     """The failure seen on a held-out tube (130 mm / 39 deg at fitness 0.09): forced here by
     an ICP that returns such a fit. The check refuses it, no view after the knock-over is
     merged, and the final model is the checkpoint from before the knock-over."""
-    import air_embodied.episode.loop as loop
+    import air_embodied.episode.manipulation as chain
 
-    real = loop.register
+    real = chain.register
 
     def bad(src, src_col, tgt, tgt_col, **kw):
         reg = real(src, src_col, tgt, tgt_col, **kw)
@@ -157,7 +157,7 @@ def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_befor
         alt = type(reg.alternatives[0])(off, 0.09, 0.2, 0.004, 0.2, 0, True)
         return type(reg)(**{**reg.__dict__, "T": off, "fitness": 0.09, "alternatives": [alt]})
 
-    monkeypatch.setattr(loop, "register", bad)
+    monkeypatch.setattr(chain, "register", bad)
     lines = []
     cfg = EpisodeConfig(object="tall_box", planner="uniform-knock", views=12, profile="smoke", seed=0)
     ep = Episode(cfg, tmp_path, progress=False, log=lines.append)
@@ -181,44 +181,3 @@ def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_befor
     assert "reperception" not in [s["kind"] for s in steps]
     # the planner sees the refusal as an observation
     assert ep._context().last_manipulation["registration_refused"] is True
-
-
-def test_the_benchmark_counts_silent_failures_and_refusals_from_recorded_rows(capsys):
-    from helpers import benchmark_script
-
-    bench = benchmark_script("registration_check")
-    fit = lambda err, score, fitness=0.9, plausible=True: {
-        "fitness": fitness,
-        "plausible": plausible,
-        "error_mm": err,
-        "error_deg": err,
-        "score": score,
-        "depth_share": score,
-        "silhouette_iou": score,
-        "colour_share": 1.0,
-        "ncc": None,
-        "pixels": 100,
-    }
-    row = lambda seed, fits: {
-        "object": "o",
-        "planner": "p",
-        "seed": seed,
-        "manipulation": 1,
-        "fits": fits,
-        "icp_error_mm": 0.0,
-        "icp_error_deg": 0.0,
-    }
-    rows = [
-        row(0, [fit(0.1, 0.8), fit(90.0, 0.2)]),  # right and trusted
-        row(1, [fit(10.0, 0.7), fit(0.1, 0.3)]),  # wrong and trusted: a silent failure
-        row(2, [fit(0.1, 0.6), fit(45.0, 0.58)]),  # a near-tie: refused
-        row(3, [fit(0.1, 0.8, fitness=0.1)]),  # ICP fitness too low: refused
-    ]
-    s = bench.report(rows, AcceptPolicy(min_score=0.5, min_margin=0.1, min_fitness=0.3))
-    assert (
-        s["registrations"] == 4
-        and s["accepted_outside"] == 1
-        and s["refused"] == 0.5
-        and s["within_5mm_3deg_accepted"] == 0.25
-    )
-    assert "1 accepted outside" in capsys.readouterr().out

@@ -12,7 +12,7 @@ from helpers import intrinsics, look_at, random_gaussians, render_views, sphere_
 from air_embodied.geometry import axis_angle, make_pose
 from air_embodied.splat import rasterization
 from air_embodied.splat.gaussians import Gaussians
-from air_embodied.splat.ops import sh_rotation, transform_moments
+from air_embodied.splat.ops import rigid_transform, sh_rotation, transform_moments
 from air_embodied.splat.sh import eval_sh, num_sh_bases
 from air_embodied.splat.trainer import TrainConfig, Trainer
 
@@ -55,7 +55,7 @@ def _render(g: Gaussians, c2w: torch.Tensor, degree: int, W: int = 48):
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
 def test_moved_model_from_moved_camera_renders_the_same(degree):
     g = _model(degree)
-    moved = g.transform(T_MOVE)
+    moved = rigid_transform(g, T_MOVE)
     T = torch.as_tensor(T_MOVE)
     for eye in [(0.35, 0.1, 0.2), (-0.2, 0.3, -0.25)]:
         c2w = look_at(eye)
@@ -83,7 +83,7 @@ def test_sh_rotation_matches_rotated_directions_and_is_orthogonal():
 def test_gradients_move_as_the_moments_do():
     """The map applied to Adam's first moments is the one gradients really undergo."""
     g = _model(2, n=60)
-    moved = g.transform(T_MOVE)
+    moved = rigid_transform(g, T_MOVE)
     T = torch.as_tensor(T_MOVE)
     c2w = look_at((0.3, 0.15, 0.2))
     target = torch.rand(48, 48, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from air_embodied.planners import PlanContext, make_planner
+from air_embodied.episode.planners import make_planner
+from air_embodied.planners import PlanContext
 from air_embodied.splat.gaussians import Gaussians
 from air_embodied.splat.trainer import Trainer, View
 from air_embodied.uncertainty import UncertaintyConfig, entropy_map
@@ -94,7 +95,7 @@ def test_planners_prefer_the_unseen_side_over_a_near_duplicate(planner):
     unseen = look_at([-0.4, 0.02, 0.0], [0, 0, 0])
     p = make_planner(planner)
     ctx = _context(tr, [near_duplicate, unseen])
-    choice = p.select(ctx, k=1)[0]
+    choice = p.select(ctx, k=1).actions[0]
     assert choice.candidate == 1, choice
 
 
@@ -110,7 +111,7 @@ def test_greedy_fisherrf_batch_does_not_repeat_a_view():
         look_at([-0.4, 0.01, 0.0], [0, 0, 0]),
         look_at([0.0, 0.4, 0.0], [0, 0, 0]),
     ]
-    picks = make_planner("fisherrf").select(_context(tr, cands), k=2)
+    picks = make_planner("fisherrf").select(_context(tr, cands), k=2).actions
     assert len({a.candidate for a in picks}) == 2
     # greedy: once one of the two near-identical unseen views is taken, its twin is worth
     # less than the distinct side view
@@ -138,11 +139,11 @@ def test_random_and_uniform_respect_availability():
     for name in ("random", "uniform"):
         p = make_planner(name)
         p.reset(ctx)
-        picks = p.select(ctx, k=3)
+        picks = p.select(ctx, k=3).actions
         assert all(ctx.available[a.candidate] for a in picks) and len({a.candidate for a in picks}) == 3
     u = make_planner("uniform")
     u.reset(ctx)
-    first = u.select(ctx, k=1)[0].candidate
+    first = u.select(ctx, k=1).actions[0].candidate
     assert first == 4  # opposite the initial view at azimuth 0
 
 

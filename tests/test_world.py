@@ -9,9 +9,9 @@ import mujoco
 import numpy as np
 import pytest
 
+from air_embodied.primitives import knock_over_waypoints, push_waypoints
 from air_embodied.world import CameraConfig, Failure, ObjectError, SimWorld, WorldConfig, get_object, load_mesh, look_at
 from air_embodied.world.camera import backproject
-from air_embodied.world.manipulation import knock_over_waypoints, push_waypoints
 from air_embodied.world.objects import PROCEDURAL_OBJECTS, procedural_object, save_obj
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "objects"

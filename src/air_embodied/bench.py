@@ -20,53 +20,42 @@ from pathlib import Path
 
 import numpy as np
 
+
+@dataclass(frozen=True)
+class Metric:
+    """A column of the results table: key in an episode's metrics, header, the factor
+    from the stored unit to the shown one (1000: m -> mm) and the decimals shown."""
+
+    key: str
+    header: str
+    scale: float = 1.0
+    digits: int = 2
+
+
 METRICS = (
-    "psnr",
-    "ssim",
-    "lpips",
-    "psnr_below",
-    "psnr_bottom",
-    "accuracy",
-    "completeness",
-    "chamfer",
-    "fscore",
-    "completeness_bottom",
-    "registration_error_mm",
-    "acr",
-    "motion_time_s",
-    "failed_views",
-    "rejected_picks",
-    "n_views",
-    "wall_s",
-    "select_s_mean",
-    "corrective_moves",
-    "camera_error_mm_mean",
-    "train_pose_error_mm_mean",
+    Metric("psnr", "PSNR↑"),
+    Metric("ssim", "SSIM↑", digits=3),
+    Metric("lpips", "LPIPS↓", digits=3),
+    Metric("psnr_below", "PSNR below↑"),
+    Metric("psnr_bottom", "PSNR bottom↑"),
+    Metric("accuracy", "Acc↓ (mm)", 1000.0),
+    Metric("completeness", "Comp↓ (mm)", 1000.0),
+    Metric("chamfer", "Chamfer↓ (mm)", 1000.0),
+    Metric("fscore", "F-score↑", digits=3),
+    Metric("completeness_bottom", "Comp bottom↓ (mm)", 1000.0),
+    Metric("registration_error_mm", "reg. err (mm)"),
+    Metric("acr", "ACR↑ (%)"),
+    Metric("motion_time_s", "motion (s)"),
+    Metric("failed_views", "failed views"),
+    Metric("rejected_picks", "turned-down picks"),
+    Metric("n_views", "views"),
+    Metric("wall_s", "wall (s)"),
+    Metric("select_s_mean", "decision (s/step)"),
+    Metric("corrective_moves", "corrective moves"),
+    Metric("camera_error_mm_mean", "camera err (mm)"),
+    Metric("train_pose_error_mm_mean", "trained-pose err (mm)"),
 )
-HEADERS = (
-    "PSNR↑",
-    "SSIM↑",
-    "LPIPS↓",
-    "PSNR below↑",
-    "PSNR bottom↑",
-    "Acc↓ (mm)",
-    "Comp↓ (mm)",
-    "Chamfer↓ (mm)",
-    "F-score↑",
-    "Comp bottom↓ (mm)",
-    "reg. err (mm)",
-    "ACR↑ (%)",
-    "motion (s)",
-    "failed views",
-    "turned-down picks",
-    "views",
-    "wall (s)",
-    "decision (s/step)",
-    "corrective moves",
-    "camera err (mm)",
-    "trained-pose err (mm)",
-)
-MM = ("accuracy", "completeness", "chamfer", "completeness_bottom")
+METRIC = {m.key: m for m in METRICS}
 
 
 @dataclass
@@ -185,12 +174,12 @@ def _one(job: EpisodeJob) -> dict:
     return run_episode(cfg, job.out, progress=False)
 
 
-def _fmt(vals: list, key: str) -> str:
+def _fmt(vals: list, metric: Metric) -> str:
     v = [x for x in vals if x is not None]
     if not v:
         return "n/a"
-    scale, nd = (1000.0, 2) if key in MM else (1.0, 3 if key in ("ssim", "lpips", "fscore") else 2)
-    m, s = float(np.mean(v)) * scale, float(np.std(v)) * scale
+    nd = metric.digits
+    m, s = float(np.mean(v)) * metric.scale, float(np.std(v)) * metric.scale
     return f"{m:.{nd}f} ± {s:.{nd}f}" if len(v) > 1 else f"{m:.{nd}f}"
 
 
@@ -213,15 +202,15 @@ def summarise(results: list[dict], out: Path, execution: dict | None = None) -> 
             rs = [r for r in results if r["planner"] == pl and (obj == "all" or r["object"] == obj)]
             if rs:
                 rows.append((obj, pl, rs))
-    head = "| object | planner | " + " | ".join(HEADERS) + " |"
-    lines = [head, "|" + "---|" * (2 + len(HEADERS))]
+    head = "| object | planner | " + " | ".join(m.header for m in METRICS) + " |"
+    lines = [head, "|" + "---|" * (2 + len(METRICS))]
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["object", "planner", "n"] + [f"{k}_mean" for k in METRICS] + [f"{k}_std" for k in METRICS])
+        w.writerow(["object", "planner", "n"] + [f"{m.key}_mean" for m in METRICS] + [f"{m.key}_std" for m in METRICS])
         for obj, pl, rs in rows:
-            cells = [_fmt([r.get(k) for r in rs], k) for k in METRICS]
+            cells = [_fmt([r.get(m.key) for r in rs], m) for m in METRICS]
             lines.append(f"| {obj} | {pl} | " + " | ".join(cells) + " |")
-            vals = [[r[k] for r in rs if r.get(k) is not None] for k in METRICS]
+            vals = [[r[m.key] for r in rs if r.get(m.key) is not None] for m in METRICS]
             w.writerow(
                 [obj, pl, len(rs)]
                 + [float(np.mean(v)) if v else "" for v in vals]
@@ -289,7 +278,7 @@ def paired_table(results: list[dict], baseline: str = "uniform") -> str:
         f"Paired differences from `{baseline}` (same object and seed): mean [bootstrap 95% interval], * = the interval "
         "excludes 0; distances in mm.",
         "",
-        "| planner | pairs | " + " | ".join(f"Δ {HEADERS[METRICS.index(k)]}" for k in PAIRED) + " |",
+        "| planner | pairs | " + " | ".join(f"Δ {METRIC[k].header}" for k in PAIRED) + " |",
         "|" + "---|" * (2 + len(PAIRED)),
     ]
     for pl in planners:
@@ -300,8 +289,7 @@ def paired_table(results: list[dict], baseline: str = "uniform") -> str:
                 cells.append("n/a")
                 continue
             m, lo, hi, n = r
-            sc = 1000.0 if k in MM else 1.0
-            nd = 3 if k == "fscore" else 2
+            sc, nd = METRIC[k].scale, METRIC[k].digits
             if n < 2:  # one pair has no spread to resample: no interval, no verdict
                 cells.append(f"{m * sc:+.{nd}f} [n/a]")
                 continue

@@ -9,19 +9,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-
-def _setup_env() -> None:
-    # Offscreen rendering on CPU unless the user chose a backend; a checkout next to the
-    # shared models works offline.
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    # before torch is imported (OpenMP reads it once): idle OpenMP threads sleep instead of
-    # spinning, so that a process competing for a core does not stall them (docs/sweeps.md)
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    if "MENAGERIE_ROOT" not in os.environ:
-        for cand in (Path.cwd() / "../shared/menagerie", Path(__file__).resolve().parents[3] / "shared" / "menagerie"):
-            if (cand / "universal_robots_ur5e").is_dir():
-                os.environ["MENAGERIE_ROOT"] = str(cand.resolve())
-                break
+from .environment import setup_env
 
 
 def cmd_capture(args: argparse.Namespace) -> int:
@@ -111,18 +99,18 @@ def cmd_compile(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .episode import EpisodeConfig, run_episode
+    from .episode import EpisodeConfig, planner_class, run_episode
 
     _set_threads()
     _compile_first()
-
-    from .agent.planner import AGENT_PLANNERS
 
     if args.api_key:
         os.environ["OPENAI_API_KEY"] = (
             args.api_key
         )  # the client reads it there; it is never written to the run directory
-    if (args.reasoner != "rule" or args.model or args.base_url or args.vision) and args.planner not in AGENT_PLANNERS:
+    if (args.reasoner != "rule" or args.model or args.base_url or args.vision) and not planner_class(
+        args.planner
+    ).takes_reasoner:
         raise ValueError(
             f"--reasoner, --model, --base-url and --vision configure the agent; planner {args.planner!r} does not use "
             "a reasoner (use --planner air)"
@@ -412,7 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _setup_env()
+    setup_env()
     args = build_parser().parse_args(argv)
     from .dataset import DatasetError
     from .episode import EpisodeError, JournalError
@@ -426,10 +414,10 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --views must be at least 1", file=sys.stderr)
         return 2
     if getattr(args, "planner", None) is not None:
-        from .planners import REGISTRY
+        from .episode.planners import PLANNERS
 
-        if args.planner not in REGISTRY:
-            print(f"error: unknown planner {args.planner!r}; available: {', '.join(sorted(REGISTRY))}", file=sys.stderr)
+        if args.planner not in PLANNERS:
+            print(f"error: unknown planner {args.planner!r}; available: {', '.join(PLANNERS)}", file=sys.stderr)
             return 2
     try:
         return int(args.func(args) or 0)

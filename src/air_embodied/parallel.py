@@ -85,7 +85,7 @@ def thread_env(n: int) -> dict[str, str]:
     """Environment for a child process that runs with ``n`` threads, set before its
     imports: OpenMP's team size (torch, and numba's omp layer) and a passive OpenMP wait
     policy. Spinning OpenMP threads collapse when another process takes a core
-    (benchmarks/threads.py: 2 threads beside a busy process ran 2.4x slower than 1 thread,
+    (tools/perf/threads.py: 2 threads beside a busy process ran 2.4x slower than 1 thread,
     passive waiting removed the cliff)."""
     return {"OMP_NUM_THREADS": str(n), "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
 

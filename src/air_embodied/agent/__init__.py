@@ -4,15 +4,17 @@
 - ``mapping``: Omega sampled around the object into the map, summarised by direction;
 - ``schema``: the reasoner's answer L_H, validated;
 - ``reasoner``: the reasoner protocol, the situation it is told, the ``rule`` backend;
+- ``llm``: the OpenAI-compatible backend and the replay of a recorded run; ``tools``: what
+  a model may ask for; ``backends``: the reasoners by name;
 - ``viewpoints``: free-space viewpoint synthesis (eqs. 8-11 and eq. 1's path cost);
 - ``manipulation``: contact-point scoring (phi_a) and the executable push;
 - ``closed_loop``: checks of executed views against the model, corrective moves;
-- ``planner``: the planners ``air``, ``air-no-manip`` and ``air-no-loop``.
+- ``planner``: the planners ``air``, ``air-no-manip``, ``air-no-loop`` and ``llm-only``.
 """
 
-from . import planner  # noqa: F401  (registers the planners)
+from .backends import REASONERS, make_reasoner
 from .config import AgentConfig
-from .reasoner import REASONERS, Reasoner, RuleReasoner, Situation, make_reasoner
+from .reasoner import Reasoner, RuleReasoner, Situation
 from .schema import Understanding
 from .voxelmap import VoxelMap
 

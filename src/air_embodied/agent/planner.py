@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,13 +22,14 @@ import torch
 from ..fileio import write_jsonl
 from ..geometry import inverse, transform_points
 from ..perception import RGBD
-from ..planners.base import ManipulationAction, PlanContext, Planner, ViewAction, ViewCheck, register
+from ..planners.base import Decision, ManipulationAction, PlanContext, Planner, PlannerSetup, ViewAction, ViewCheck
 from ..planners.knock import can_topple
+from .backends import make_reasoner
 from .closed_loop import ModelSurface, check_view, offset_estimate
 from .config import AgentConfig, kappa_r
 from .manipulation import synthesize_manipulation
 from .mapping import MapState, build_map
-from .reasoner import Reasoner, Situation, make_reasoner
+from .reasoner import Reasoner, Situation
 from .schema import Understanding
 from .tools import Toolbox
 from .viewpoints import synthesize_views
@@ -57,15 +59,20 @@ def _view_positions(ctx: PlanContext) -> np.ndarray:
     return np.stack(pos) if pos else np.zeros((0, 3))
 
 
-@register
 class AirPlanner(Planner):
     """The AIR agent (module docstring; docs/agent.md)."""
 
     name = "air"
     variant: dict = {}
 
-    def __init__(self, config: AgentConfig | None = None, reasoner: Reasoner | None = None) -> None:
+    takes_reasoner = True
+
+    def __init__(
+        self, config: AgentConfig | None = None, reasoner: Reasoner | None = None, run_dir: Path | None = None
+    ) -> None:
+        """``run_dir``: where the agent keeps its log and maps (``agent/`` in it; None: nowhere)."""
         self.cfg = replace(config or AgentConfig(), **self.variant)
+        self.run_dir = Path(run_dir) if run_dir is not None else None
         self.reasoner = reasoner or make_reasoner(self.cfg.reasoner, rules=self.cfg.rules)
         self.queue: list[dict] = []  # planned views: c2w (object frame), target, terms
         self.pending = None  # (position, views then, manipulations then) of the last view handed out
@@ -87,8 +94,13 @@ class AirPlanner(Planner):
         self._surface: tuple[int, ModelSurface] | None = None
         self._map: tuple[tuple, MapState] | None = None  # (what it was built from, the map) of the last decision
 
+    @classmethod
+    def from_setup(cls, setup: PlannerSetup) -> AirPlanner:
+        reasoner = make_reasoner(setup.reasoner, setup.llm) if setup.reasoner != "rule" else None
+        return cls(reasoner=reasoner, run_dir=setup.run_dir)
+
     # ------------------------------------------------------------------ select
-    def select(self, ctx: PlanContext, k: int = 1) -> list:
+    def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         n = len(ctx.trainer.views)
         here = (n, ctx.manipulations_done)
         if tuple(self.moved_at[0]) != here:
@@ -99,16 +111,17 @@ class AirPlanner(Planner):
         if ctx.manipulations_done > self.seen_manips:
             self._manipulated(ctx)
         if self.stopped:
-            return []
+            return Decision()
+        note = ""
         if not self.queue:
-            act = self._decide(ctx)
+            act, note = self._decide(ctx)
             if act is not None:
-                return [act]
+                return Decision([act], note)
         if not self.queue:
-            return []
+            return Decision(note=note)
         v = self.queue.pop(0)
         self.pending = (v["c2w"][:3, 3].copy(), n, ctx.manipulations_done)
-        return [ViewAction(v["c2w"], None, v["terms"]["score"])]
+        return Decision([ViewAction(v["c2w"], None, v["terms"]["score"])], note)
 
     def _manipulated(self, ctx: PlanContext) -> None:
         """Take in the outcome of the manipulation the episode executed (closed loop)."""
@@ -134,9 +147,10 @@ class AirPlanner(Planner):
         )
 
     # ------------------------------------------------------------------ decide
-    def _decide(self, ctx: PlanContext) -> ManipulationAction | None:
+    def _decide(self, ctx: PlanContext) -> tuple[ManipulationAction | None, str]:
         """Map once, then reason and synthesise; a manipulation that cannot be executed is
-        ruled out and the reasoner asked once more, on the same map."""
+        ruled out and the reasoner asked once more, on the same map. The manipulation (None:
+        views were queued, or the agent stops) and the decision's line for the run log."""
         t0 = time.perf_counter()
         mc = self.cfg.map
         # Nothing the map depends on changes until a view is taken, a manipulation is done or
@@ -202,16 +216,17 @@ class AirPlanner(Planner):
                     self.no_manip = True
             else:
                 self.stopped = und.reason
-            self._finish_record(
+            note = self._finish_record(
                 rec, state, und, notes, t0 if attempt == 0 else t1, t_map if attempt == 0 else 0.0, t_reason
             )  # decision_s includes the map on the first
             if not (und.decision == "manipulation" and action is None):
                 break
-        return action
+        return action, note
 
     def _finish_record(
         self, rec, state: MapState, und: Understanding, notes: list[str], t0: float, t_map: float, t_reason: float
-    ) -> None:
+    ) -> str:
+        """Complete and keep the decision's record; its line for the run log."""
         rec.update(
             notes=notes,
             map_s=t_map,
@@ -228,7 +243,7 @@ class AirPlanner(Planner):
                 sample_observable=state.sample_observable,
             )
         self._log(rec)
-        self.note = und.line() + ("" if not notes else " [" + "; ".join(notes) + "]")
+        return und.line() + ("" if not notes else " [" + "; ".join(notes) + "]")
 
     def _situation(self, ctx: PlanContext, state: MapState, world) -> Situation:
         """What the reasoner is told; ``world``: the object estimate in the world frame."""
@@ -419,7 +434,6 @@ class AirPlanner(Planner):
         self._map = None
 
 
-@register
 class AirNoManipPlanner(AirPlanner):
     """The agent without manipulation."""
 
@@ -427,7 +441,6 @@ class AirNoManipPlanner(AirPlanner):
     variant = {"manipulate": False}
 
 
-@register
 class LLMOnlyPlanner(AirPlanner):
     """The paper's "GPT-4o only" control: the reasoner chooses from the object's box and
     images (with ``--vision``) without the uncertainty map (every region reads Omega = 1),
@@ -438,12 +451,8 @@ class LLMOnlyPlanner(AirPlanner):
     variant = {"use_map": False, "manipulate": False}
 
 
-@register
 class AirNoLoopPlanner(AirPlanner):
     """The agent without closed-loop correction (views are trained with the reported pose)."""
 
     name = "air-no-loop"
     variant = {"closed_loop": False}
-
-
-AGENT_PLANNERS = ("air", "air-no-manip", "air-no-loop", "llm-only")  # the planners that take a reasoner

@@ -243,23 +243,3 @@ class RuleReasoner:
             observable=r["observable"],
             evidence=evidence,
         )
-
-
-REASONERS = ("rule", "openai", "replay")
-
-
-def make_reasoner(name: str, options: dict | None = None, rules: RuleConfig | None = None) -> Reasoner:
-    """A reasoner by name: ``rule``; ``openai`` with ``options`` the ``llm.LLMConfig``
-    fields; ``replay`` with ``options["replay"]`` a run directory."""
-    options = dict(options or {})
-    if name == "rule":
-        return RuleReasoner(rules or RuleConfig())
-    if name == "openai":
-        from .llm import LLMConfig, OpenAIReasoner
-
-        return OpenAIReasoner(LLMConfig(**options), fallback=RuleReasoner(rules or RuleConfig()))
-    if name == "replay":
-        from .llm import ReplayReasoner
-
-        return ReplayReasoner(options.get("replay", ""))
-    raise ValueError(f"unknown reasoner {name!r}; available: {', '.join(REASONERS)}")

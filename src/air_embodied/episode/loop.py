@@ -35,36 +35,27 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .. import agent  # noqa: F401  (registers the agent's planners)
 from ..dataset import DatasetWriter, as_stored
 from ..eval.images import average_contribution_rate
 from ..fileio import atomic_write, write_jsonl
-from ..geometry import farthest_point_order, inverse, look_at, sphere_poses
-from ..perception import (
-    RGBD,
-    AcceptPolicy,
-    RegistrationResult,
-    Verdict,
-    check_registration,
-    estimate_object,
-    observed_points,
-    register,
-    voxel_downsample,
-)
-from ..planners import ManipulationAction, PlanContext, ViewAction, make_planner
+from ..geometry import farthest_point_order, inverse, look_at
+from ..perception import RGBD, AcceptPolicy, RegistrationResult, Verdict, estimate_object
+from ..planners import ManipulationAction, PlanContext, PlannerSetup, ViewAction
 from ..splat.ply import save_ply
 from ..splat.trainer import Trainer, View
 from ..world import CameraConfig, SimWorld, WorldConfig
 from ..world.base import MotionCost, Observation
 from ..world.scene import SceneConfig
 from . import reperception as rp
+from .candidates import BAND_DEG, CandidateSet, candidate_poses
 from .config import PROFILES, EpisodeConfig
 from .evaluation import Evaluation
 from .journal import Journal
+from .manipulation import EXTRA_VIEWS, ManipulationChain, sees_object
 from .model import Reconstruction
+from .planners import make_planner, planner_class
 
 SURVEY_HEIGHT = 0.45  # m: the first view looks straight down from this high above the workspace point
-BAND_DEG = (10.0, 75.0)  # the viewing band of the initial views and of a profile's n_candidates
 
 
 OBSERVED_OUTCOME = (
@@ -80,29 +71,10 @@ OBSERVED_OUTCOME = (
 )  # what planners may see of a manipulation
 MAX_REJECTED = 20  # picks per decision the motion planner may turn down before one is executed regardless
 MAX_CORRECTIONS = 2  # corrective moves per view, whatever a planner asks
-EXTRA_REPERCEPTION = (
-    2  # views taken beyond the re-perception views when a registration is not trusted, before it is refused
-)
 
 
 class EpisodeError(RuntimeError):
     """The episode cannot go on (the object is not found, too few reachable views)."""
-
-
-def candidate_poses(
-    center: np.ndarray, radii, n_per_radius: int, elev_deg: tuple[float, float], seed: int
-) -> np.ndarray:
-    """[M,4,4] look-at poses around ``center`` on an elevation band, at each radius; the
-    count per radius is ``n_per_radius`` scaled from the 10-75 deg band to ``elev_deg``."""
-    s = lambda a: np.sin(np.radians(a))
-    n = int(round(n_per_radius * (s(elev_deg[1]) - s(elev_deg[0])) / (s(BAND_DEG[1]) - s(BAND_DEG[0]))))
-    return np.concatenate(
-        [sphere_poses(center, r, n, elev_deg[0], elev_deg[1], seed=seed + i) for i, r in enumerate(radii)]
-    )
-
-
-def _sees_object(obs: Observation) -> bool:
-    return obs.success and int((obs.mask & (obs.depth > 0)).sum()) >= rp.MIN_OBJECT_PIXELS
 
 
 def episode_world(cfg: EpisodeConfig) -> SimWorld:
@@ -168,11 +140,12 @@ class Episode:
         (self.out / "capture" / "object.json").write_text(
             json.dumps(self.world.object_record(self.out / "capture"), indent=1)
         )
-        kw = {"seed": cfg.seed, "n_samples": self.p.fisher_samples} if cfg.planner == "fisherrf" else {}
-        if cfg.reasoner != "rule":
-            kw["reasoner"] = agent.make_reasoner(cfg.reasoner, cfg.llm)
-        self.planner = make_planner(cfg.planner, **kw)
-        self.planner.run_dir = self.out
+        if cfg.reasoner != "rule" and not planner_class(cfg.planner).takes_reasoner:
+            raise ValueError(f"EpisodeConfig.reasoner={cfg.reasoner!r}: planner {cfg.planner!r} has no reasoner")
+        setup = PlannerSetup(
+            seed=cfg.seed, fisher_samples=self.p.fisher_samples, reasoner=cfg.reasoner, llm=cfg.llm, run_dir=self.out
+        )
+        self.planner = make_planner(cfg.planner, setup)
         self.rng = np.random.default_rng(cfg.seed)
         # what the robot knows (object frame unless named otherwise)
         self.T_wo = np.eye(4)
@@ -188,11 +161,19 @@ class Episode:
         self.cost = MotionCost()
         self.failed_views = 0
         self.rejected_picks = 0
-        self.rejected = np.zeros(0, bool)  # per candidate, set with the candidates
+        self.cands: CandidateSet | None = None  # set with the initial views
         self.stop_reason: str | None = None
-        self.accept = AcceptPolicy(
-            min_score=self.p.registration_min_score
-        )  # when a registration is trusted (perception.render_check)
+        self.chain = ManipulationChain(
+            move=self._move,
+            journaled=self._journaled,
+            reachable=self.world.reachable,
+            radius=cfg.candidate_radii[0],
+            workspace_xy=cfg.workspace_xy,
+            table_z=self.world.table_z,
+            seed=cfg.seed,
+            # when a registration is trusted (perception.render_check)
+            accept=AcceptPolicy(min_score=self.p.registration_min_score) if cfg.verify_registration else None,
+        )
         self.t_start = time.perf_counter()
 
     # ---------------------------------------------------------------- journal
@@ -221,8 +202,8 @@ class Episode:
     def _move(self, c2w_world: np.ndarray) -> Observation:
         obs = self._journaled("capture", lambda: self.world.move_camera(c2w_world))
         self.cost = self.cost + obs.cost
-        if obs.success:
-            self.rejected[:] = False  # the arm has moved: what was out of reach may not be now
+        if obs.success and self.cands is not None:
+            self.cands.arm_moved()
         return obs
 
     # ---------------------------------------------------------------- model
@@ -286,34 +267,22 @@ class Episode:
             R_world=torch.as_tensor(self.T_wo[:3, :3]),
         )
 
-    # ---------------------------------------------------------------- candidates
-    def _refresh_reach(self) -> None:
-        """Which unused candidates are reachable now (the object may have moved)."""
-        world_poses = np.einsum("ij,njk->nik", self.T_wo, self.candidates)
-        self.reach = np.zeros(len(self.candidates), bool)
-        todo = ~self.used
-        self.reach[todo] = self.world.reachable(world_poses[todo])
-
-    @property
-    def available(self) -> np.ndarray:
-        return self.reach & ~self.used & ~self.failed & ~self.rejected
-
     def _context(self) -> PlanContext:
         s = self.p.score_resolution
         K = self.K * (s / self.p.resolution)
         K[2, 2] = 1.0
         return PlanContext(
-            self.candidates,
-            self.available,
-            self._ensure_trainer(),
-            K,
-            s,
-            s,
-            self.estimate.center,
-            self.radius,
-            self.cfg.views - len(self.views),
-            self.rng,
-            len(self.steps),
+            candidates=self.cands.poses,
+            available=self.cands.available,
+            trainer=self._ensure_trainer(),
+            K=K,
+            width=s,
+            height=s,
+            center=self.estimate.center,
+            radius=self.radius,
+            budget_left=self.cfg.views - len(self.views),
+            rng=self.rng,
+            step=len(self.steps),
             estimate=self.estimate,
             T_world_object=self.T_wo.copy(),
             manipulations_left=self.manip_left,
@@ -358,7 +327,7 @@ class Episode:
         z0 = self.world.table_z
         prior = np.array([*cfg.workspace_xy, z0])
         survey = self._move(look_at(prior + [0.0, 0.0, SURVEY_HEIGHT], prior, up=(1.0, 0.0, 0.0)))
-        if not _sees_object(survey):
+        if not sees_object(survey):
             raise EpisodeError(
                 f"the survey view from {SURVEY_HEIGHT} m above the workspace point {cfg.workspace_xy} does not see the "
                 f"object ({survey.detail or 'no object pixels'}); put the object there or set workspace_xy"
@@ -375,7 +344,7 @@ class Episode:
             if len(obs) >= cfg.n_initial:
                 break
             o = self._move(prov[i - 1])
-            if _sees_object(o):
+            if sees_object(o):
                 obs.append(o)
         if len(obs) < cfg.n_initial:
             raise EpisodeError(
@@ -383,19 +352,16 @@ class Episode:
             )
         views = [self._commit(o, "initial") for o in obs]
         self._perceive(views)
-        self.candidates = candidate_poses(
+        poses = candidate_poses(
             self.estimate.center, cfg.candidate_radii, self.p.n_candidates, cfg.candidate_elev_deg, cfg.seed
         )
-        atomic_write(
-            self.out / "candidates.json", json.dumps({"frame": "object", "c2w": self.candidates.tolist()}).encode()
-        )  # for the viewer
-        self.used = np.zeros(len(self.candidates), bool)
-        self.failed = np.zeros(len(self.candidates), bool)
-        self.rejected = np.zeros(len(self.candidates), bool)  # no motion from where the arm is now
-        self._refresh_reach()
-        if self.available.sum() < cfg.views - cfg.n_initial:
+        # for the viewer
+        atomic_write(self.out / "candidates.json", json.dumps({"frame": "object", "c2w": poses.tolist()}).encode())
+        self.cands = CandidateSet.of(poses)
+        self.cands.refresh_reach(self.T_wo, self.world.reachable)
+        if self.cands.available.sum() < cfg.views - cfg.n_initial:
             raise EpisodeError(
-                f"only {int(self.available.sum())} reachable candidate views for a budget of "
+                f"only {int(self.cands.available.sum())} reachable candidate views for a budget of "
                 f"{cfg.views - cfg.n_initial} more"
             )
         self._record_estimate("initial")
@@ -428,14 +394,14 @@ class Episode:
             if attempts >= 4 * cfg.views:
                 self.stop_reason = f"{attempts} planner picks without filling the budget"
                 break
-            if not self.available.any():
+            if not self.cands.available.any():
                 self.stop_reason = "no reachable candidate view is left"
                 break
             attempts += 1
             res = self._journaled("plan", self._select)
             for r in res.get("rejected", []):  # also when the plan was replayed from the journal
                 if r["candidate"] is not None:  # (a free-space view is no candidate to set aside)
-                    self.rejected[r["candidate"]] = True
+                    self.cands.rejected[r["candidate"]] = True
             self.rejected_picks += len(res.get("rejected", []))
             if res["note"]:
                 self.log(f"  {cfg.planner}: {res['note']}")
@@ -467,11 +433,10 @@ class Episode:
         rejected: list[dict] = []
         notes: list[str] = []
         while True:
-            actions = self.planner.select(self._context(), k=1)
-            if self.planner.note:  # every pick's note counts, a turned-down pick's too
-                notes.append(self.planner.note)
-            self.planner.note = ""
-            scores, self.planner.scores = self.planner.scores, None
+            d = self.planner.select(self._context(), k=1)
+            actions, scores = d.actions, d.scores
+            if d.note:  # every pick's note counts, a turned-down pick's too
+                notes.append(d.note)
             a = actions[0] if actions else None
             if not isinstance(a, ViewAction) or len(rejected) >= MAX_REJECTED:
                 break
@@ -494,8 +459,8 @@ class Episode:
             self.log(f"  {self.cfg.planner}: {what} has no motion from here ({fail.value}: {detail}); it picks again")
             if a.candidate is None:  # a free-space view: the planner sees it was not taken
                 continue
-            self.rejected[a.candidate] = True
-            if not self.available.any():
+            self.cands.rejected[a.candidate] = True
+            if not self.cands.available.any():
                 actions = []
                 notes.append("no candidate view can be reached from where the arm is")
                 break
@@ -528,13 +493,13 @@ class Episode:
             rec["candidate_scores"] = [float(x) if np.isfinite(x) else None for x in plan["scores"]]
         if not obs.success:
             if a.candidate is not None:
-                self.failed[a.candidate] = True
+                self.cands.failed[a.candidate] = True
             self.failed_views += 1
             self.log(f"  view failed ({rec['failure']}: {rec['detail']}); the planner picks again")
             self._add_step(rec)
             return
         if a.candidate is not None:
-            self.used[a.candidate] = True
+            self.cands.used[a.candidate] = True
         obs, c2w_train, checks = self._closed_loop(a, obs)
         rec["achieved"] = obs.c2w.tolist()
         rec["pose_error_m"], rec["pose_error_rad"] = obs.pose_error
@@ -613,7 +578,9 @@ class Episode:
         # re-perceive: find the object, view it, register the views to the model
         T_prev = self.T_wo
         budget = min(cfg.reperception_views, cfg.views - len(self.views))
-        found, spare = self._reperceive(a, T_prev, budget) if budget > 0 else ([], [])
+        before = self.estimate.transformed(T_prev, support_z=self.world.table_z)
+        seen = self.chain.reperceive(a, before, budget) if budget > 0 else None
+        found = seen.found if seen else []
         if not found:
             summary["outcome"] = "lost" if budget > 0 else "not_perceived"
             self.stop_reason = (
@@ -624,18 +591,14 @@ class Episode:
             self.manipulations.append(summary)
             self._add_step({**rec, "outcome": summary["outcome"]})
             return
-        reg, verdict = self._register(a, found)
-        extra = min(EXTRA_REPERCEPTION, cfg.views - len(self.views) - len(found), len(spare))
+        if self.chain.accept is not None:
+            self._ensure_trainer()  # the check renders the model as it is now
+        reg, verdict = self.chain.register(a, found, self.views, self.model.render)
+        extra = min(EXTRA_VIEWS, cfg.views - len(self.views) - len(found), len(seen.spare))
         if verdict is not None and not verdict.accepted and extra > 0:
             self.log(f"  registration not trusted ({verdict.reason}); {extra} more view(s) of the object")
-            for pose in spare:
-                if extra <= 0:
-                    break
-                o = self._move(pose)
-                if _sees_object(o):
-                    found.append(o)
-                    extra -= 1
-            reg, verdict = self._register(a, found, again=True)
+            self.chain.more_views(seen, extra)
+            reg, verdict = self.chain.register(a, found, self.views, self.model.render, again=True)
         truth = [
             dict(zip(("error_mm", "error_deg"), self.eval.registration_error(inverse(f.T)))) for f in reg.alternatives
         ]  # ground truth: logged, never used
@@ -645,8 +608,8 @@ class Episode:
         self.T_wo = inverse(reg.T)
         label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
         err_mm, err_deg = truth[0]["error_mm"], truth[0]["error_deg"]  # of the chosen fit
-        self._refresh_reach()
-        if not self.available.any():
+        self.cands.refresh_reach(self.T_wo, self.world.reachable)
+        if not self.cands.available.any():
             label = "out_of_reach"
         summary.update(
             outcome=label,
@@ -683,26 +646,6 @@ class Episode:
         self._perceive(self.views)
         self._record_estimate("registration", registration=reg.summary(), outcome=label)
         self._journaled("replan", lambda: self.planner.object_moved(self._context()))
-
-    def _register(
-        self, a: ManipulationAction, found: list[Observation], again: bool = False
-    ) -> tuple[RegistrationResult, Verdict | None]:
-        """Register the captures ``found`` (world frame) to the model's points and, unless
-        switched off, check the fits by rendering the model into them (``check_registration``)."""
-        cfg = self.cfg
-        src, src_col = observed_points([RGBD.of(o) for o in found])
-        tgt, tgt_col = observed_points([RGBD.of(v) for v in self.views])
-        tgt, tgt_col = voxel_downsample(tgt, 0.002, tgt_col)
-        up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
-        kind = "registration_again" if again else "registration"
-        reg = self._journaled(kind, lambda: register(src, src_col, tgt, tgt_col, seed=cfg.seed, expected_up=up))
-        if not cfg.verify_registration:
-            return reg, None
-        self._ensure_trainer()
-        frames = [RGBD.of(o) for o in found]
-        return self._journaled(
-            kind + "_check", lambda: check_registration(reg, frames, self.model.render, self.accept, model_points=tgt)
-        )
 
     def _refuse(
         self,
@@ -756,44 +699,6 @@ class Episode:
             k + "_mean": mean(k)
             for k in ("camera_error_mm", "camera_error_deg", "train_pose_error_mm", "train_pose_error_deg")
         }
-
-    def _reperceive(
-        self, a: ManipulationAction, T_prev: np.ndarray, budget: int
-    ) -> tuple[list[Observation], list[np.ndarray]]:
-        """Captures that see the object after a manipulation: the first search view that
-        finds it, then views on a ring around where it was found (at most ``budget``), and
-        the reachable poses of the ring (and of a higher one) not yet visited, world frame."""
-        est_w = self.estimate.transformed(T_prev, support_z=self.world.table_z)
-        ws = np.array([*self.cfg.workspace_xy, self.world.table_z])
-        pred = rp.predicted_center(est_w.center, est_w.height, a.direction)
-        found: list[Observation] = []
-        for pose in rp.search_poses(pred, est_w.center, ws):  # the caller leaves budget >= 1
-            o = self._move(pose)
-            if _sees_object(o):
-                found.append(o)
-                break
-        if not found:
-            return [], []
-        seen = estimate_object([RGBD.of(found[0])], support_z=self.world.table_z)
-        long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
-        ring = np.stack(
-            rp.ring_poses(
-                seen.center,
-                self.cfg.candidate_radii[0],
-                long_deg,
-                towards=rp.fall_direction(a.direction, a.expected_tilt_deg),
-            )
-        )
-        high = np.stack(rp.ring_poses(seen.center, self.cfg.candidate_radii[0], long_deg, elev_deg=65.0))
-        ring = np.concatenate([ring, high])
-        ring = ring[self.world.reachable(ring)]
-        for k, pose in enumerate(ring):
-            if len(found) >= budget:
-                return found, list(ring[k:])
-            o = self._move(pose)
-            if _sees_object(o):
-                found.append(o)
-        return found, []
 
     # ---------------------------------------------------------------- evaluation
     def finish(self) -> dict:

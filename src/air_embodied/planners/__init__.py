@@ -1,15 +1,25 @@
-"""Next-best-view planners behind one interface, registered by name."""
+"""Next-best-view planners behind one interface (``base``): the baselines Random and
+Uniform (``heuristic``), Uncertainty and FisherRF (``information``), and the scripted
+knock-over (``knock``). The planners an episode runs by name: ``episode.planners``."""
 
-from . import heuristic, information  # noqa: F401  (registration)
-from .base import REGISTRY, Action, ManipulationAction, PlanContext, Planner, ViewAction, ViewCheck, make_planner
+from .base import (
+    Action,
+    Decision,
+    ManipulationAction,
+    PlanContext,
+    Planner,
+    PlannerSetup,
+    ViewAction,
+    ViewCheck,
+)
 
 __all__ = [
-    "REGISTRY",
     "Action",
+    "Decision",
     "ManipulationAction",
     "PlanContext",
     "Planner",
+    "PlannerSetup",
     "ViewAction",
     "ViewCheck",
-    "make_planner",
 ]

@@ -12,7 +12,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar
+from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -46,7 +47,7 @@ class ManipulationAction:
 Action = ViewAction | ManipulationAction
 
 
-@dataclass
+@dataclass(kw_only=True)
 class PlanContext:
     """What a planner may look at.
 
@@ -103,24 +104,50 @@ class ViewCheck:
     aligned: np.ndarray | None = None
 
 
-class Planner(ABC):
-    """``note``: a line the planner leaves for the run log after a call (why it did or did
-    not do something); the episode records and clears it. ``scores``: [M] the score of
-    every candidate at the last ``select`` (-inf: not scored), for the log and the viewer;
-    the episode records and clears it; None for planners that do not score candidates.
-    ``run_dir``: the episode's directory, set by the episode, for planners that keep their
-    own files (or None)."""
+@dataclass
+class Decision:
+    """What a planner chose at one ``select``. actions: at most k, in order (empty: the
+    planner stops); note: a line for the run log (why it did or did not do something), or
+    ""; scores: [M] every candidate's score at this pick (-inf: not scored), for the log
+    and the viewer, or None for planners that do not score candidates."""
 
-    name: ClassVar[str] = ""
+    actions: list[Action] = field(default_factory=list)
     note: str = ""
     scores: np.ndarray | None = None
-    run_dir = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerSetup:
+    """What an episode tells a planner when it makes one (``Planner.from_setup``): the
+    episode's seed; fisher_samples: the profile's Hutchinson probes (FisherRF on CUDA);
+    reasoner: the agent's backend ("rule" or "openai") and llm its settings
+    (``agent.llm.LLMConfig`` fields, or {"replay": RUN_DIR}); run_dir: the episode's
+    directory, for planners that keep their own files (None: keep none)."""
+
+    seed: int = 0
+    fisher_samples: int = 64
+    reasoner: str = "rule"
+    llm: dict[str, Any] = field(default_factory=dict)
+    run_dir: Path | None = None
+
+
+class Planner(ABC):
+    """A next-best-view planner. ``name``: what ``--planner`` calls it;
+    ``takes_reasoner``: whether it has a reasoner (``--reasoner`` applies to it)."""
+
+    name: ClassVar[str] = ""
+    takes_reasoner: ClassVar[bool] = False
+
+    @classmethod
+    def from_setup(cls, setup: PlannerSetup) -> Planner:
+        """The planner an episode runs (default: the class's own defaults)."""
+        return cls()
 
     def reset(self, ctx: PlanContext) -> None:
         """Called once, after the initial views, before the first ``select``."""
 
     @abstractmethod
-    def select(self, ctx: PlanContext, k: int = 1) -> list[Action]:
+    def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         """Choose up to ``k`` actions."""
 
     def object_moved(self, ctx: PlanContext) -> None:
@@ -140,20 +167,6 @@ class Planner(ABC):
 
     def load_state_dict(self, state: dict) -> None:
         pass
-
-
-REGISTRY: dict[str, type[Planner]] = {}
-
-
-def register(cls: type[Planner]) -> type[Planner]:
-    REGISTRY[cls.name] = cls
-    return cls
-
-
-def make_planner(name: str, **kwargs) -> Planner:
-    if name not in REGISTRY:
-        raise ValueError(f"unknown planner {name!r}; available: {', '.join(sorted(REGISTRY))}")
-    return REGISTRY[name](**kwargs)
 
 
 def best_available(scores: np.ndarray, ctx: PlanContext, k: int) -> list[ViewAction]:

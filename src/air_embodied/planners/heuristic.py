@@ -4,19 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import PlanContext, Planner, ViewAction, register
+from .base import Decision, PlanContext, Planner, ViewAction
+from .knock import knock_over_action
 
 
-@register
 class RandomPlanner(Planner):
     """Uniformly random among the reachable, unused candidates."""
 
     name = "random"
 
-    def select(self, ctx: PlanContext, k: int = 1) -> list[ViewAction]:
+    def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         idx = np.flatnonzero(ctx.available)
         pick = ctx.rng.choice(idx, size=min(k, len(idx)), replace=False)
-        return [ViewAction(ctx.candidates[i], int(i)) for i in pick]
+        return Decision([ViewAction(ctx.candidates[i], int(i)) for i in pick])
 
 
 def spread_plan(taken: np.ndarray, candidates: np.ndarray, available: np.ndarray, n: int) -> list[int]:
@@ -39,7 +39,6 @@ def _taken_positions(ctx: PlanContext) -> np.ndarray:
     return np.stack([np.asarray(v.c2w)[:3, 3] for v in ctx.trainer.views])
 
 
-@register
 class UniformPlanner(Planner):
     """A fixed trajectory of the budget's size, spread evenly over the candidates
     (farthest-point order from the views already taken), independent of the model. After
@@ -57,7 +56,7 @@ class UniformPlanner(Planner):
     def object_moved(self, ctx: PlanContext) -> None:
         self.reset(ctx)
 
-    def select(self, ctx: PlanContext, k: int = 1) -> list[ViewAction]:
+    def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         out = []
         for _ in range(k):
             nxt = next((i for i in self.plan if ctx.available[i] and i not in [a.candidate for a in out]), None)
@@ -67,7 +66,7 @@ class UniformPlanner(Planner):
                     break
                 nxt = rest[0]
             out.append(ViewAction(ctx.candidates[nxt], nxt))
-        return out
+        return Decision(out)
 
     def state_dict(self) -> dict:
         return {"plan": list(self.plan)}
@@ -76,7 +75,6 @@ class UniformPlanner(Planner):
         self.plan = list(state.get("plan", []))
 
 
-@register
 class UniformKnockPlanner(UniformPlanner):
     """Uniform views; once half the view budget is spent, one scripted knock-over if the
     perceived geometry says the object can topple (``planners.knock``), then Uniform's
@@ -89,16 +87,13 @@ class UniformKnockPlanner(UniformPlanner):
         super().__init__()
         self.decided = False
 
-    def select(self, ctx: PlanContext, k: int = 1) -> list:
-        from .knock import knock_over_action
-
+    def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         if not self.decided and ctx.manipulations_left > 0 and ctx.views_total - ctx.budget_left >= ctx.views_total / 2:
             self.decided = True
             action, why = knock_over_action(ctx)
             if action is not None:
-                self.note = f"knock over: {action.reason}"
-                return [action]
-            self.note = f"no knock-over: {why}"
+                return Decision([action], note=f"knock over: {action.reason}")
+            return Decision(super().select(ctx, k).actions, note=f"no knock-over: {why}")
         return super().select(ctx, k)
 
     def state_dict(self) -> dict:

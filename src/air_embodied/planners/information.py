@@ -10,10 +10,9 @@ import torch
 
 from ..splat.fisher import FISHERRF_PARAMS, Activation, Method, fisher_diagonal, flatten
 from ..uncertainty import UncertaintyConfig, entropy_map
-from .base import PlanContext, Planner, ViewAction, best_available, register
+from .base import Decision, PlanContext, Planner, PlannerSetup, ViewAction, best_available
 
 
-@register
 class UncertaintyPlanner(Planner):
     """The candidate with the highest Omega (share of uncertain pixels)."""
 
@@ -22,18 +21,16 @@ class UncertaintyPlanner(Planner):
     def __init__(self, config: UncertaintyConfig | None = None) -> None:
         self.cfg = config or UncertaintyConfig()
 
-    def select(self, ctx: PlanContext, k: int = 1) -> list[ViewAction]:
+    def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         g = ctx.trainer.gaussians
         scores = np.full(len(ctx.candidates), -np.inf)
         for i in np.flatnonzero(ctx.available):
             scores[i] = entropy_map(
                 g, ctx.candidates[i], ctx.K, ctx.width, ctx.height, ctx.center, ctx.radius, self.cfg
             ).omega
-        self.scores = scores
-        return best_available(scores, ctx, k)
+        return Decision(best_available(scores, ctx, k), scores=scores)
 
 
-@register
 class UncertaintyFootprintPlanner(UncertaintyPlanner):
     """``uncertainty`` with Omega over the object's projected pixels rather than all
     pixels (the paper's M), so that a close view does not win by filling the image."""
@@ -51,7 +48,6 @@ def expected_information_gain(H_train: torch.Tensor, H_cands: list[torch.Tensor]
     return np.array([float((h * inv).sum()) for h in H_cands])
 
 
-@register
 class FisherRFPlanner(Planner):
     """FisherRF's acquisition: the candidate maximising sum(H_cand / (H_train + lambda)),
     H the diagonal Fisher information of a rendered view (``splat.fisher``); greedy for
@@ -101,7 +97,11 @@ class FisherRFPlanner(Planner):
         )
         return flatten(H, self.params)
 
-    def select(self, ctx: PlanContext, k: int = 1) -> list[ViewAction]:
+    @classmethod
+    def from_setup(cls, setup: PlannerSetup) -> FisherRFPlanner:
+        return cls(seed=setup.seed, n_samples=setup.fisher_samples)
+
+    def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         gen = torch.Generator().manual_seed(self.seed * 100_003 + ctx.step)
         H_train = torch.stack(
             [
@@ -112,14 +112,15 @@ class FisherRFPlanner(Planner):
         avail = np.flatnonzero(ctx.available)
         H_cand = {int(i): self.diagonal(ctx, ctx.candidates[i], gen) for i in avail}
         out: list[ViewAction] = []
+        first = None
         for _ in range(min(k, len(avail))):
             lam = self.lam * float(H_train.mean()) if self.relative else self.lam
             left = [i for i in H_cand if all(a.candidate != i for a in out)]
             scores = np.full(len(ctx.candidates), -np.inf)
             scores[left] = expected_information_gain(H_train, [H_cand[i] for i in left], lam)
             if not out:
-                self.scores = scores
+                first = scores
             i = int(np.argmax(scores))
             out.append(ViewAction(ctx.candidates[i], i, float(scores[i])))
             H_train = H_train + H_cand[i]
-        return out
+        return Decision(out, scores=first)

@@ -29,7 +29,7 @@ _UNSUPPORTED = {"weight_decay": 0.0, "amsgrad": False, "maximize": False}
 
 
 # error_model="numpy": no zero-division check on the update's division, which had kept
-# the loop from vectorising (the same bits, 7.4x faster at 45k floats: benchmarks/adam.py)
+# the loop from vectorising (the same bits, 7.4x faster at 45k floats: tools/perf/adam.py)
 @numba.njit(cache=True, error_model="numpy")
 def _update(p, g, m, v, step_size, bc2_sqrt, beta1, beta2, eps):
     """In place, one Adam step of the flat arrays p, m, v [n] with gradient g [n] (one

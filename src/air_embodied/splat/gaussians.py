@@ -60,14 +60,6 @@ class Gaussians:
     def to(self, device: torch.device | str) -> Gaussians:
         return Gaussians(**{k: v.to(device) for k, v in self.params().items()})
 
-    def transform(self, T) -> Gaussians:
-        """A detached copy rigidly moved by the 4x4 transform ``T``: means, rotations and
-        SH bands of every degree (see ``ops.rigid_transform``; ``Trainer.transform`` also
-        carries the optimizer state)."""
-        from .ops import rigid_transform  # local: ops imports this module
-
-        return rigid_transform(self, T)
-
 
 def rotmat_to_quat(R: Tensor) -> Tensor:
     """[N,3,3] rotation matrices -> [N,4] unit quaternions (w,x,y,z), w >= 0."""

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from .projection import flat_normals, quat_to_rotmat
 from .sh import eval_sh
+from .types import RenderOutput
 
 
 def rasterize_gsplat(
@@ -36,8 +37,6 @@ def rasterize_gsplat(
     tile_size: int,
 ):
     import gsplat
-
-    from .rasterize import RenderOutput
 
     C = viewmats.shape[0]
     N = means.shape[0]

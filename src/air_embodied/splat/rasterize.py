@@ -17,7 +17,7 @@ the flattened Gaussians and any extra per-Gaussian feature channels.
 from __future__ import annotations
 
 import importlib.util
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from .binning import TileBins, bin_gaussians
+from .gsplat_backend import rasterize_gsplat
 from .kernel import DEPTH_ALPHA_MIN, composite_backward, composite_forward, finish, finish_backward, footprint_boxes
 from .projection import Projected, camera_centre, project, quat_to_rotmat
 from .projection_kernel import project_compiled
@@ -32,31 +33,9 @@ from .projection_kernel import quat_to_rotmat as quat_to_rotmat_compiled
 from .reference import composite_reference
 from .sh import eval_sh, num_sh_bases
 from .sh_kernel import eval_sh as eval_sh_compiled
+from .types import RenderOutput
 
 Backend = Literal["auto", "cpu", "torch", "gsplat"]
-
-
-@dataclass
-class RenderOutput:
-    """Everything one rasterization pass produces for C cameras.
-
-    colors: [C,H,W,D] blended colours composited over ``backgrounds`` (if given).
-    alphas: [C,H,W,1] accumulated opacity, 1 - final transmittance.
-    depths: [C,H,W,1] expected camera-frame z in metres (sum w_i z_i / alpha); 0 where
-        alpha < 1e-6 (no hit). None unless requested.
-    normals: [C,H,W,3] alpha-weighted sum of camera-frame (OpenCV) Gaussian normals, not
-        renormalised. None unless requested.
-    features: [C,H,W,F] alpha-weighted sum of the extra feature channels, or None.
-    meta: per camera lists: ``means2d`` [N,2] pixel-space means (retain_grad'ed when they
-        require grad, for densification), ``radii`` [N,2] int, ``depths`` [N] camera z.
-    """
-
-    colors: Tensor
-    alphas: Tensor
-    depths: Tensor | None = None
-    normals: Tensor | None = None
-    features: Tensor | None = None
-    meta: dict = field(default_factory=dict)
 
 
 def gsplat_available() -> bool:
@@ -366,8 +345,6 @@ def rasterization(
     width, height = int(width), int(height)
     impl = _resolve_backend(backend, means.device)
     if impl == "gsplat":
-        from .gsplat_backend import rasterize_gsplat
-
         return rasterize_gsplat(
             means,
             quats,

@@ -1,6 +1,6 @@
 """The compositing kernels against a C++ port of the same walk, one thread, side by side.
 
-    python benchmarks/native.py [--scene raster|sphere] [--rounds 10] [--cxx g++]
+    python tools/perf/native.py [--scene raster|sphere] [--rounds 10] [--cxx g++]
 
 The kernels stay in numba while they are within 1.3x of C++, because numba needs no
 compiler at install (docs/splat.md). This measures it:
@@ -187,9 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     lib = build(args.cxx)
     sys.path.insert(0, HERE)
     import numba
-    from kernels import _blocks, capture
+    from kernels import capture
 
     from air_embodied.splat import kernel
+    from air_embodied.timing import median_times
 
     f, b, _ = capture(args.scene)
     if f[9] != 16 or f[3].dtype != np.float32 or f[3].shape[1] > 24:
@@ -223,8 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if args.rounds == 0:
         return 0
-    fwd = _blocks({"numba": nb_fwd, "C++": c_fwd}, args.rounds, 9)
-    bwd = _blocks({"numba": nb_bwd, "C++": c_bwd}, args.rounds, 9)
+    fwd = median_times({"numba": nb_fwd, "C++": c_fwd}, args.rounds, 9)
+    bwd = median_times({"numba": nb_bwd, "C++": c_bwd}, args.rounds, 9)
     for name, m in (("forward", fwd), ("backward", bwd)):
         print(
             f"{args.scene}, one thread: {name} numba {1e3 * m['numba']:.2f} ms, C++ {1e3 * m['C++']:.2f} ms, numba / "
@@ -239,5 +240,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    sys.path.insert(0, os.path.join(HERE, "..", "..", "src"))
     sys.exit(main())

@@ -1,7 +1,7 @@
 """Episodes per hour of ``air-embodied bench`` with K = 1 and K = 2 local workers, on a quiet
 machine and beside one busy process (a pure-Python loop on one core).
 
-    python benchmarks/workers.py [--profiles smoke default] [--loads quiet busy] \
+    python tools/perf/workers.py [--profiles smoke default] [--loads quiet busy] \
         [--episodes 4] [--rounds 1] [--json FILE]
 
 Each measurement is a fresh bench of ``uniform`` on ``tall_box`` over seeds 0..episodes-1
@@ -119,5 +119,5 @@ def summary(recs: list[dict]) -> str:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "src"))
     sys.exit(main())

@@ -1,6 +1,6 @@
 """What a fresh process pays before it trains: imports, the first iteration, peak memory.
 
-    python benchmarks/startup.py [--runs 3] [--against OTHER/src]
+    python tools/perf/startup.py [--runs 3] [--against OTHER/src]
 
 Each run is a new interpreter that imports the trainer, builds a small scene (300
 Gaussians on a sphere, 4 views at 32^2; ``tests/helpers``), then constructs a
@@ -46,7 +46,7 @@ def one(src: str | None) -> dict:
         env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     t0 = time.perf_counter()
     out = subprocess.run(
-        [sys.executable, "-c", CHILD.format(tests=os.path.join(HERE, "..", "tests"))],
+        [sys.executable, "-c", CHILD.format(tests=os.path.join(HERE, "..", "..", "tests"))],
         env=env,
         capture_output=True,
         text=True,
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.against and not os.path.isfile(os.path.join(args.against, "air_embodied", "splat", "trainer.py")):
         ap.error(f"--against: no air_embodied/splat/trainer.py under {args.against}")
-    this = os.path.join(HERE, "..", "src")
+    this = os.path.join(HERE, "..", "..", "src")
     trees = {"other": args.against, "this": this} if args.against else {"this": this}
     for src in trees.values():  # numba's cache for both trees
         one(src)

@@ -1,11 +1,11 @@
-"""benchmarks/workers.py's summary of rounds (the benches themselves are the CLI's, tested
+"""tools/perf/workers.py's summary of rounds (the benches themselves are the CLI's, tested
 elsewhere): medians over the rounds both K ran, their ratio, each round's ratio."""
 
 from helpers import benchmark_script
 
 
 def _workers():
-    return benchmark_script("workers")
+    return benchmark_script("workers", "tools/perf")
 
 
 def _rec(profile, busy, r, k, s):

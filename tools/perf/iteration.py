@@ -1,6 +1,6 @@
 """What a training iteration costs outside the compositing kernels, one piece at a time.
 
-    python benchmarks/iteration.py [--gaussians 5000] [--size 128] [--rounds 8] [--variants NAME ...] [--json FILE]
+    python tools/perf/iteration.py [--gaussians 5000] [--size 128] [--rounds 8] [--variants NAME ...] [--json FILE]
 
 The episode's setting: a model of a few thousand Gaussians (SH degree 1) at 128^2 with
 every default loss term (masks and depth from the renders). Synthetic: Gaussians on a
@@ -22,12 +22,10 @@ import contextlib
 import copy
 import dataclasses
 import importlib.util
-import json
 import math
 import os
 import statistics
 import sys
-import time
 
 import torch
 
@@ -142,21 +140,25 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     variants = ("defaults", *args.variants)
     here = os.path.dirname(os.path.abspath(__file__))
-    sys.path[:0] = [os.path.join(here, "..", "tests"), here]
+    sys.path[:0] = [os.path.join(here, "..", "..", "tests"), here]
     if importlib.util.find_spec("air_embodied") is None:  # a checkout without an install
-        sys.path.insert(0, os.path.join(here, "..", "src"))
+        sys.path.insert(0, os.path.join(here, "..", "..", "src"))
     from air_embodied import parallel
+    from air_embodied.timing import interleaved, write_json
 
     eff = parallel.set_threads(2)
     tr = sphere_trainer(args.gaussians, args.size)
     tr.train(args.block)  # compilation, and the SH degree up to 1
-    times: dict[str, list[float]] = {v: [] for v in variants}
-    for _ in range(args.rounds):
-        for name in variants:
+
+    def block(name):
+        def run():
             with _variant(name, tr):
-                t0 = time.perf_counter()
                 tr.train(args.block)
-                times[name].append((time.perf_counter() - t0) / args.block * 1e3)
+
+        return run
+
+    blocks = interleaved({name: block(name) for name in variants}, args.rounds, warmup=0)
+    times = {k: [t / args.block * 1e3 for t in v] for k, v in blocks.items()}  # ms per iteration
     base = statistics.median(times["defaults"])
     rec = {
         "size": args.size,
@@ -174,9 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         m = statistics.median(times[name])
         rec["ms_per_iteration"][name] = m
         print(f"  {name:30s} {m:6.2f} ms/iteration  ({m / base:.2f}x the defaults)", flush=True)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rec, f, indent=1)
+    write_json(args.json, rec)
     return 0
 
 

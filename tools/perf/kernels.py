@@ -1,7 +1,7 @@
 """The compositing kernels of this tree against another tree's, side by side in one process.
 
     git archive <commit> src | tar -x -C /tmp/before
-    python benchmarks/kernels.py --against /tmp/before/src [--scene raster|sphere] [--threads 1 2] [--rounds 6]
+    python tools/perf/kernels.py --against /tmp/before/src [--scene raster|sphere] [--threads 1 2] [--rounds 6]
 
 Captures the inputs the CPU backend hands to ``composite_forward`` and
 ``composite_backward`` for one scene: ``raster`` (default), the rasterizer benchmark's
@@ -24,14 +24,14 @@ import importlib
 import inspect
 import os
 import shutil
-import statistics
 import sys
 import tempfile
-import time
 
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.join(HERE, "..", "..")
+BENCHMARKS = os.path.join(ROOT, "benchmarks")  # raster.py
 
 
 def _load_copy(path: str, name: str):
@@ -45,22 +45,9 @@ def _load_copy(path: str, name: str):
     return importlib.import_module(name)
 
 
-def _blocks(fns: dict, rounds: int, per_block: int) -> dict:
-    """Median seconds of each callable, timed in alternating blocks."""
-    times = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, fn in fns.items():
-            fn()
-            for _ in range(per_block):
-                t0 = time.perf_counter()
-                fn()
-                times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
-
-
 def _sphere_step():
     """One training iteration on iteration.py's sphere (an episode's sizes), as a callable."""
-    sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
     from iteration import sphere_trainer
 
     tr = sphere_trainer()
@@ -73,7 +60,7 @@ def capture(scene: str, cut: bool = True):
     ``composite_forward`` and ``composite_backward`` in one step of ``scene`` (``raster`` or
     ``sphere``, as the module docstring says), and the step as a callable. ``cut`` False:
     the lists binned by the radii alone (no footprint boxes), as before 2026-12-20."""
-    sys.path.insert(0, HERE)
+    sys.path[:0] = [HERE, BENCHMARKS]
     import raster
 
     from air_embodied.splat import rasterize as R
@@ -132,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from air_embodied.splat import kernel as mine
     from air_embodied.splat import rasterize as R
+    from air_embodied.timing import median_times
 
     theirs = _load_copy(other, "kernel_other")
     fwd0, bwd0 = R.composite_forward, R.composite_backward
@@ -164,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     for nt in args.threads:
         parallel.set_threads(nt)  # numba nt, torch 1 (as training runs)
         # the forwards as training calls them: recording their pairs where they do
-        k = _blocks(
+        k = median_times(
             {
                 "fwd this": lambda: fwd_m(*f, record=True),
                 "fwd other": lambda: fwd_t(*f, record=True),
@@ -174,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             args.rounds,
             9,
         )
-        p = _blocks({"this": pipeline(mine), "other": pipeline(theirs)}, args.rounds, 8)
+        p = median_times({"this": pipeline(mine), "other": pipeline(theirs)}, args.rounds, 8)
         print(
             f"{nt} thread(s): kernels fwd {1e3 * k['fwd other']:.1f} -> {1e3 * k['fwd this']:.1f} ms "
             f"({k['fwd other'] / k['fwd this']:.2f}x), "
@@ -182,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{whole} {1e3 * p['other']:.1f} -> {1e3 * p['this']:.1f} ms ({p['other'] / p['this']:.2f}x)",
             flush=True,
         )
-        own = _blocks(
+        own = median_times(
             {
                 "this": lambda: (fwd_m(*f, record=True), bwd_m(*b)),
                 "other": lambda: (fwd_t(*f_radii, record=True), bwd_t(*b_radii)),
@@ -200,5 +188,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    sys.path.insert(0, os.path.join(ROOT, "src"))
     sys.exit(main())

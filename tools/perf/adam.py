@@ -1,6 +1,6 @@
 """The compiled Adam update with numba's two error models, side by side in one process.
 
-    python benchmarks/adam.py [--n 45000] [--rounds 3]
+    python tools/perf/adam.py [--n 45000] [--rounds 3]
 
 ``splat/adam.py`` compiles its update with ``error_model="numpy"``; numba's default
 (``"python"``) checks every division for a zero divisor to raise ZeroDivisionError, and
@@ -16,7 +16,6 @@ import argparse
 import os
 import statistics
 import sys
-import time
 
 import numba
 import numpy as np
@@ -47,16 +46,16 @@ def main(argv: list[str] | None = None) -> int:
         f(*a, 1e-3, 0.5, 0.9, 0.999, 1e-15)
         results[name] = a
     same = all(np.array_equal(x, y) for x, y in zip(*results.values()))
-    times: dict[str, list[float]] = {k: [] for k in variants}
-    for _ in range(args.rounds):
-        for name, f in variants.items():
-            a = inputs()
-            t = []
-            for _ in range(200):
-                t0 = time.perf_counter()
-                f(*a, 1e-3, 0.5, 0.9, 0.999, 1e-15)
-                t.append(time.perf_counter() - t0)
-            times[name].append(statistics.median(t) * 1e6)
+    from air_embodied.timing import interleaved
+
+    state = {name: inputs() for name in variants}
+    calls = {name: (lambda f=f, a=state[name]: f(*a, 1e-3, 0.5, 0.9, 0.999, 1e-15)) for name, f in variants.items()}
+    per_call = interleaved(calls, args.rounds, per_round=200, warmup=0)
+    # one median per round, in microseconds
+    times = {
+        k: [statistics.median(v[r * 200 : (r + 1) * 200]) * 1e6 for r in range(args.rounds)]
+        for k, v in per_call.items()
+    }
     print(f"Adam update of {args.n} float32 parameters; same bits: {same}")
     for name, f in variants.items():
         asm = next(iter(f.inspect_asm().values()))
@@ -70,5 +69,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "src"))
     sys.exit(main())

@@ -1,4 +1,4 @@
-"""benchmarks/trees.py: two source trees' episodes side by side (the orchestration and the
+"""tools/perf/trees.py: two source trees' episodes side by side (the orchestration and the
 report; the episodes themselves are the CLI's, tested elsewhere)."""
 
 import json
@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from helpers import benchmark_script
 
-SRC = Path(__file__).parents[1] / "src"
+SRC = Path(__file__).parents[2] / "src"
 
 
 def _trees():
-    return benchmark_script("trees")
+    return benchmark_script("trees", "tools/perf")
 
 
 def _row(obj, seed, tree, s, psnr, chamfer, f):

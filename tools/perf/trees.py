@@ -1,7 +1,7 @@
 """Episodes of two source trees side by side: wall time and paired quality, one run.
 
     git archive <commit> src | tar -x -C /tmp/before
-    python benchmarks/trees.py --before /tmp/before/src [--after src] [--objects tall_box] [--seeds 0 1 2]
+    python tools/perf/trees.py --before /tmp/before/src [--after src] [--objects tall_box] [--seeds 0 1 2]
         [--planner uniform] [--views 20] [--profile default] [--out runs/trees]
 
 For every (object, seed) pair both trees run the same `air-embodied run` episode, each in
@@ -30,7 +30,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "src"))
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT / "src"))
 
 from air_embodied.bench import bootstrap_interval  # noqa: E402
 
@@ -142,9 +143,7 @@ def report(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", required=True, help="the earlier tree's src folder")
-    ap.add_argument(
-        "--after", default=str(HERE.parent / "src"), help="the later tree's src folder (default: this checkout's)"
-    )
+    ap.add_argument("--after", default=str(ROOT / "src"), help="the later tree's src folder (default: this checkout's)")
     ap.add_argument("--objects", nargs="+", default=["tall_box"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--planner", default="uniform")

@@ -2,10 +2,10 @@
 23 channels) for each numba threading layer, thread count and OpenMP waiting setting, on a
 quiet machine and beside one busy process.
 
-    python benchmarks/threads.py [--runs 15] [--layers omp workqueue] [--json FILE]
-    python benchmarks/threads.py --chunks [--size 128 --gaussians 20000]
-    python benchmarks/threads.py --halves [--rounds 8]
-    python benchmarks/threads.py --per-gaussian [N ...]
+    python tools/perf/threads.py [--runs 15] [--layers omp workqueue] [--json FILE]
+    python tools/perf/threads.py --chunks [--size 128 --gaussians 20000]
+    python tools/perf/threads.py --halves [--rounds 8]
+    python tools/perf/threads.py --per-gaussian [N ...]
 
 Waiting settings: OpenMP's default (threads spin a while before sleeping),
 ``OMP_WAIT_POLICY=PASSIVE`` (they sleep at once), ``GOMP_SPINCOUNT=N`` (spin N times),
@@ -30,14 +30,15 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.join(HERE, "..", "..")
+BENCHMARKS = os.path.join(ROOT, "benchmarks")  # raster.py
 CHILD = (
-    "import sys; sys.path.insert(0, %r); import raster, torch, numba;"
+    "import sys; sys.path[:0] = %r; import raster, torch, numba;"
     "torch.set_num_threads(%d); numba.set_num_threads(%d);"
     "fn = raster._fwd_bwd('cpu', 128, 128, 20000, 'cpu'); t = raster._time(fn, %d);"
     "print(numba.threading_layer(), t)"
@@ -60,7 +61,7 @@ def measure(layer: str, threads: int, wait: str, busy: bool, runs: int) -> tuple
     load = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
     try:
         out = subprocess.run(
-            [sys.executable, "-c", CHILD % (HERE, threads, threads, runs)],
+            [sys.executable, "-c", CHILD % ([BENCHMARKS, os.path.join(ROOT, "src")], threads, threads, runs)],
             env=env,
             capture_output=True,
             text=True,
@@ -112,11 +113,12 @@ def halves(rounds: int) -> list[dict]:
     import numba
     import numpy as np
 
-    sys.path[:0] = [os.path.join(HERE, "..", "tests"), HERE]
-    from kernels import _blocks, capture
+    sys.path[:0] = [os.path.join(ROOT, "tests"), HERE, BENCHMARKS]
+    from kernels import capture
 
     from air_embodied import parallel
     from air_embodied.splat import kernel
+    from air_embodied.timing import median_times
 
     @numba.njit
     def group(tiles, means2d, conics, opacities, feats, offsets, ids, width, height, tiles_x, tile):
@@ -160,7 +162,7 @@ def halves(rounds: int) -> list[dict]:
     recs = []
     for r in range(rounds):
         parallel.set_threads(1)
-        t = _blocks(
+        t = median_times(
             {
                 "a": lambda: group(parts[0], *f),
                 "b": lambda: group(parts[1], *f),
@@ -171,7 +173,7 @@ def halves(rounds: int) -> list[dict]:
         )
         alone, one = [1e3 * t["a"], 1e3 * t["b"]], 1e3 * t["one"]
         parallel.set_threads(2)
-        two = 1e3 * _blocks({"two": lambda: kernel.composite_forward(*f)}, 1, 7)["two"]
+        two = 1e3 * median_times({"two": lambda: kernel.composite_forward(*f)}, 1, 7)["two"]
         recs.append({"group_alone_ms": alone, "one_thread_ms": one, "two_threads_ms": two})
         print(
             f"round {r}: groups alone {alone[0]:.2f} / {alone[1]:.2f} ms; kernel on 1 thread {one:.2f} ms, on 2 "
@@ -310,16 +312,16 @@ def main(argv: list[str] | None = None) -> int:
     elif args.halves:
         recs = halves(args.rounds)
     elif args.chunks:
-        sys.path.insert(0, HERE)
+        sys.path[:0] = [HERE, BENCHMARKS]
         recs = chunks(args.size, args.gaussians)
     else:
         recs = table(args.layers, args.waits, args.runs)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(recs, f, indent=1)
+    from air_embodied.timing import write_json
+
+    write_json(args.json, recs)
     return 0
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    sys.path.insert(0, os.path.join(ROOT, "src"))
     sys.exit(main())

@@ -3,7 +3,7 @@ ours as torch ops (separable blur of the stacked moments, analytic gradient, the
 tensors take) and the textbook form (five 11x11 grouped convolutions, autograd), on
 random images; value and gradient agreement and medians.
 
-    python benchmarks/ssim.py [--sizes 128 256] [--threads 2]
+    python tools/perf/ssim.py [--sizes 128 256] [--threads 2]
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ import importlib.util
 import os
 import statistics
 import sys
-import time
 
 import torch
 import torch.nn.functional as F
@@ -43,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
 
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
     from air_embodied.splat.losses import _SSIM, _gauss_1d, ssim
+    from air_embodied.timing import interleaved
 
     def torch_ops(img, ref):
         return _SSIM.apply(
@@ -55,13 +55,9 @@ def main(argv: list[str] | None = None) -> int:
         b = torch.rand(size, size, 3, generator=g)
         ga = torch.autograd.grad(textbook(a, b), a)[0]
         gb = torch.autograd.grad(ssim(a, b), a)[0]
-        res: dict = {"textbook": [], "torch ops": [], "ours": []}
-        for _ in range(6):
-            for name, fn in (("textbook", textbook), ("torch ops", torch_ops), ("ours", ssim)):
-                t0 = time.perf_counter()
-                for _ in range(10):
-                    fn(a, b).backward()
-                res[name].append((time.perf_counter() - t0) / 10 * 1e3)
+        ten = lambda fn: lambda: [fn(a, b).backward() for _ in range(10)]
+        calls = {"textbook": ten(textbook), "torch ops": ten(torch_ops), "ours": ten(ssim)}
+        res = {k: [t / 10 * 1e3 for t in v] for k, v in interleaved(calls, 6, warmup=0).items()}  # ms per call
         t, o, tops = (
             statistics.median(res["textbook"]),
             statistics.median(res["ours"]),
@@ -79,5 +75,5 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     if importlib.util.find_spec("air_embodied") is None:
-        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "src"))
     sys.exit(main())

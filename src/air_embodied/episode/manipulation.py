@@ -1,0 +1,129 @@
+"""What an episode does between a planner's manipulation and the model's update:
+execute -> re-perceive -> register (and check) -> more views and again if untrusted.
+
+The chain acts only through what it is given: the world (execution, reachability), a
+journaled camera move and a journal for its results, so that a resumed episode replays
+it exactly. It decides nothing about the model: the episode merges the captures or, when
+the registration is refused, keeps the model as it was (``Episode._manipulate``).
+Everything is in the world frame unless named otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..perception import (
+    RGBD,
+    AcceptPolicy,
+    ObjectEstimate,
+    RegistrationResult,
+    Verdict,
+    check_registration,
+    estimate_object,
+    observed_points,
+    register,
+    voxel_downsample,
+)
+from ..planners import ManipulationAction
+from ..splat.trainer import View
+from ..world.base import Observation
+from . import reperception as rp
+
+EXTRA_VIEWS = 2  # views taken beyond the re-perception views when a registration is not trusted, before it is refused
+REGISTRATION_VOXEL = 0.002  # m: the model's points are thinned to this before registration
+
+
+def sees_object(obs: Observation) -> bool:
+    """Whether a capture succeeded and shows enough of the object to use."""
+    return obs.success and int((obs.mask & (obs.depth > 0)).sum()) >= rp.MIN_OBJECT_PIXELS
+
+
+@dataclass
+class Reperception:
+    """found: captures that see the object after the manipulation (the first search view
+    that found it, then views on a ring around it); spare: [4,4] reachable ring poses not
+    visited yet (world), for more views when the registration is not trusted."""
+
+    found: list[Observation] = field(default_factory=list)
+    spare: list[np.ndarray] = field(default_factory=list)
+
+
+@dataclass
+class ManipulationChain:
+    """move(c2w_world) -> Observation: a journaled camera move; journaled(kind, fn): ``fn()``'s
+    result, recorded (or replayed); reachable(poses [N,4,4]) -> [N] bool: the robot's IK;
+    radius: the ring's camera distance (m); workspace_xy, table_z: where objects stand (m)."""
+
+    move: Callable[[np.ndarray], Observation]
+    journaled: Callable[[str, Callable[[], Any]], Any]
+    reachable: Callable[[np.ndarray], np.ndarray]
+    radius: float
+    workspace_xy: tuple[float, float]
+    table_z: float
+    seed: int
+    accept: AcceptPolicy | None  # None: registrations are not checked against the model
+
+    def reperceive(self, a: ManipulationAction, before: ObjectEstimate, budget: int) -> Reperception:
+        """Find the object after ``a`` and view it (at most ``budget`` captures, >= 1);
+        ``before``: the object estimate in the world before the manipulation."""
+        ws = np.array([*self.workspace_xy, self.table_z])
+        pred = rp.predicted_center(before.center, before.height, a.direction)
+        found: list[Observation] = []
+        for pose in rp.search_poses(pred, before.center, ws):
+            o = self.move(pose)
+            if sees_object(o):
+                found.append(o)
+                break
+        if not found:
+            return Reperception()
+        seen = estimate_object([RGBD.of(found[0])], support_z=self.table_z)
+        long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
+        towards = rp.fall_direction(a.direction, a.expected_tilt_deg)
+        ring = np.stack(rp.ring_poses(seen.center, self.radius, long_deg, towards=towards))
+        high = np.stack(rp.ring_poses(seen.center, self.radius, long_deg, elev_deg=65.0))
+        ring = np.concatenate([ring, high])
+        ring = ring[self.reachable(ring)]
+        for k, pose in enumerate(ring):
+            if len(found) >= budget:
+                return Reperception(found, list(ring[k:]))
+            o = self.move(pose)
+            if sees_object(o):
+                found.append(o)
+        return Reperception(found, [])
+
+    def more_views(self, r: Reperception, n: int) -> None:
+        """Up to ``n`` more captures of the object from ``r``'s spare poses, appended to
+        ``r.found`` (the poses tried leave ``r.spare``)."""
+        while n > 0 and r.spare:
+            o = self.move(r.spare.pop(0))
+            if sees_object(o):
+                r.found.append(o)
+                n -= 1
+
+    def register(
+        self,
+        a: ManipulationAction,
+        found: list[Observation],
+        views: list[View],
+        render: Callable | None,
+        again: bool = False,
+    ) -> tuple[RegistrationResult, Verdict | None]:
+        """Register the captures ``found`` to the model's points (from its ``views``, object
+        frame) and, when ``accept`` is set, check the fits by rendering the model into them
+        with ``render`` (``perception.check_registration``; None verdict: not checked)."""
+        src, src_col = observed_points([RGBD.of(o) for o in found])
+        tgt, tgt_col = observed_points([RGBD.of(v) for v in views])
+        tgt, tgt_col = voxel_downsample(tgt, REGISTRATION_VOXEL, tgt_col)
+        up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
+        kind = "registration_again" if again else "registration"
+        reg = self.journaled(kind, lambda: register(src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up))
+        if self.accept is None:
+            return reg, None
+        frames = [RGBD.of(o) for o in found]
+        return self.journaled(
+            kind + "_check", lambda: check_registration(reg, frames, render, self.accept, model_points=tgt)
+        )

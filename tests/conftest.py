@@ -9,13 +9,6 @@ from air_embodied.parallel import set_threads  # noqa: E402
 
 set_threads(2)  # numba's kernels on both cores, torch's ops on one (as the command line runs)
 
-from air_embodied import precompile  # noqa: E402
-
-if (
-    precompile.cache_is_cold()
-):  # a fresh checkout: the kernels compiled side by side, as a first run does, not one by one in the first tests
-    precompile.precompile(2)
-
 from air_embodied.environment import setup_env  # noqa: E402
 
 setup_env()  # MUJOCO_GL and, next to a checkout, MENAGERIE_ROOT=../shared/menagerie
@@ -29,6 +22,17 @@ import urllib.request  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """The CPU kernels, compiled once per session before the first test (in parallel
+    processes on a fresh checkout, as a first run does, not one by one inside the first
+    tests); a warm cache is only checked."""
+    from air_embodied import precompile
+
+    if precompile.cache_is_cold():
+        precompile.precompile(2)
 
 
 def _serve(args: list[str], what: str):

@@ -44,6 +44,7 @@ def _steps(opt, params, steps: int, seed: int, skip=()):
         opt.step()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", ["compiled", "torch ops"])
 @pytest.mark.parametrize("eps", [1e-15, 1e-8])
 def test_adam_follows_torch_optim_adam(path, eps, monkeypatch):
@@ -132,6 +133,7 @@ def test_adam_rejects_a_state_it_cannot_continue():
         A.Adam([{"params": p[:1]}])
 
 
+@pytest.mark.slow
 def test_training_never_imports_torch_dynamo():
     # why the trainer has its own Adam: torch.optim's first call imports torch._dynamo
     code = (

@@ -167,9 +167,8 @@ def test_a_flat_map_sends_views_to_the_regions_farthest_from_the_views_taken():
 
 def test_low_uncertainty_everywhere_stops_early_and_early_knock_waits():
     est = _estimate("tall_box")
-    low = _situation(
-        est, {}, observable=lambda d: True, seen={"contact": 20.0}
-    )  # the bottom was seen (after a knock-over)
+    # the bottom was seen (after a knock-over)
+    low = _situation(est, {}, observable=lambda d: True, seen={"contact": 20.0})
     for r in low.regions:
         r["omega"] = 0.01
     u = RuleReasoner().decide(low)
@@ -267,6 +266,7 @@ def _object_views(w, n=6):
     return c, out
 
 
+@pytest.mark.slow
 def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
     from air_embodied.splat.gaussians import from_points
 
@@ -397,6 +397,7 @@ def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
     assert not none and "no reachable viewpoint" in notes[0]
 
 
+@pytest.mark.slow
 def test_the_closed_loop_cuts_a_2cm_3deg_camera_error_within_two_moves(world):
     from air_embodied.world import SimWorld, WorldConfig
 
@@ -436,9 +437,8 @@ def test_a_persistent_hand_eye_offset_is_estimated_and_noise_is_not():
 
     rng = np.random.default_rng(3)
     cfg = LoopConfig()
-    noise = lambda n: np.concatenate(
-        [rng.normal(0, 0.001, (n, 3)), rng.normal(0, np.radians(0.2), (n, 3))], 1
-    )  # ICP noise per view
+    # ICP noise per view
+    noise = lambda n: np.concatenate([rng.normal(0, 0.001, (n, 3)), rng.normal(0, np.radians(0.2), (n, 3))], 1)
     assert offset_estimate(list(noise(12)), cfg) is None  # no offset: the reported poses are kept
     true = np.array([0.004, -0.003, 0.001, *(np.radians(1.0) * np.array([0.6, 0.8, 0.0]))])
     assert offset_estimate(list(true + noise(2)), cfg) is None  # too few views to tell
@@ -467,6 +467,7 @@ def test_the_hand_eye_error_is_hidden_from_the_robot(world):
 
 
 # ------------------------------------------------------------------ episodes
+@pytest.mark.slow
 def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     from air_embodied.episode import EpisodeConfig, run_episode
 
@@ -492,6 +493,7 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert any("exposed" in r["understanding"]["reason"] for r in decisions)
 
 
+@pytest.mark.slow
 def test_a_killed_air_run_resumes_without_asking_the_reasoner_again(tmp_path, monkeypatch):
     from test_episode import _kill_once, _Killed, assert_same_run, count_calls
 

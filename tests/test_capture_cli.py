@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import trimesh
 
 from air_embodied.cli import main
@@ -12,6 +13,7 @@ from air_embodied.dataset import load_frames
 from air_embodied.world.camera import backproject
 
 
+@pytest.mark.slow
 def test_capture_writes_a_dataset_whose_depth_lies_on_the_mesh(tmp_path, capsys):
     out = tmp_path / "cap"
     rc = main(
@@ -80,9 +82,8 @@ def test_capture_writes_a_dataset_whose_depth_lies_on_the_mesh(tmp_path, capsys)
     data2 = json.loads((out / "transforms.json").read_text())
     assert len(data2["frames"]) == 7 and data2["frames"][:4] == data["frames"]
     assert len(PlyData.read(str(out / "points3D.ply"))["vertex"].data) == 7 * 500
-    assert (
-        main(["capture", "--object", "can", "--views", "2", "--resolution", "64", "--out", str(out)]) == 2
-    )  # another size is refused
+    # another size is refused
+    assert main(["capture", "--object", "can", "--views", "2", "--resolution", "64", "--out", str(out)]) == 2
     assert "cannot append 64x64" in capsys.readouterr().err
 
 

@@ -38,6 +38,7 @@ KEYS = (
 QUIET = dict(progress=False, log=lambda *a: None)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("planner", ["random", "uniform", "uncertainty", "fisherrf"])
 def test_smoke_episode_beats_the_initial_views(tmp_path, planner):
     m = run_episode(
@@ -72,6 +73,7 @@ def test_smoke_episode_beats_the_initial_views(tmp_path, planner):
     assert m["motion_cost"]["joint_rad"] > 0 and m["motion_cost"]["tool_m"] > 0 and m["motion_cost"]["time_s"] > 0
 
 
+@pytest.mark.slow
 def test_initial_views_chamfer_is_worse_than_a_full_episode(tmp_path):
     """The episode's geometry figure is sensitive to the added views (not just the start)."""
     short = run_episode(
@@ -114,6 +116,7 @@ def count_calls(monkeypatch, owner, name: str) -> dict:
     return calls
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kill_in", ["train", "window", "initial"])
 def test_killed_run_resumes_to_the_same_final_state(tmp_path, monkeypatch, kill_in):
     from air_embodied.dataset import DatasetWriter
@@ -144,12 +147,14 @@ def test_killed_run_resumes_to_the_same_final_state(tmp_path, monkeypatch, kill_
     assert_same_run(ref, again, tmp_path / "ref", tmp_path / "run")
 
 
+@pytest.mark.slow
 def test_a_different_run_in_the_same_directory_is_refused(tmp_path):
     run_episode(EpisodeConfig(object="tall_box", planner="uniform", views=5, profile="smoke"), tmp_path, **QUIET)
     with pytest.raises(ValueError, match="different run"):
         Episode(EpisodeConfig(object="tall_box", planner="random", views=5, profile="smoke"), tmp_path, progress=False)
 
 
+@pytest.mark.slow
 def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
     from air_embodied.episode.loop import MAX_REJECTED
     from air_embodied.episode.planners import register_planner, unregister_planner
@@ -184,6 +189,7 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
     assert any("stopped with 4 of 6 views" in line for line in lines)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("planner", ["uniform", "air"])  # candidate views; the agent's free-space views
 def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner):
     """A pick with no motion from where the arm is (the motion planner's answer) is not
@@ -227,9 +233,8 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner)
     rejected = [r for s in steps for r in s.get("rejected", [])]
     assert m["rejected_picks"] == len(rejected) and all(r["failure"] == "collision" for r in rejected)
     assert sum(r["detail"].endswith("(test)") for r in rejected) == 3
-    assert all(
-        (r["candidate"] is None) == (planner == "air") for r in rejected
-    )  # the agent's views are free-space ones
+    # the agent's views are free-space ones
+    assert all((r["candidate"] is None) == (planner == "air") for r in rejected)
     if planner == "air":  # a turned-down view changes nothing the map is built from: it is not built again
         decisions = [json.loads(line) for line in (tmp_path / "agent" / "log.jsonl").read_text().splitlines()]
         built = [d["n_views"] for d in decisions if d["event"] == "decision" and not d["map_reused"]]

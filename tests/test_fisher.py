@@ -72,6 +72,7 @@ def view():
     return np.linalg.inv(look_at([0.05, -0.12, 0.2], [0.0, 0.0, 0.0]))
 
 
+@pytest.mark.slow
 def test_exact_diagonal_equals_brute_force_jtj(view):
     g = _scene()
     ref = _brute_force(g, view, activated=False)
@@ -81,6 +82,7 @@ def test_exact_diagonal_equals_brute_force_jtj(view):
         torch.testing.assert_close(got[k], ref[k], rtol=1e-10, atol=1e-12 * float(ref[k].abs().max()), msg=k)
 
 
+@pytest.mark.slow
 def test_fisherrf_activation_multiplies_the_activated_square_once(view):
     g = _scene(seed=1)
     act = _brute_force(g, view, activated=True)
@@ -93,6 +95,7 @@ def test_fisherrf_activation_multiplies_the_activated_square_once(view):
     torch.testing.assert_close(got["opacities"], act["opacities"] * o * (1 - o), rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_hutchinson_estimates_the_same_diagonal(view):
     g = _scene(seed=2)
     exact = fisher_diagonal(g, view, K, W, H, params=("means", "sh0"), background=BG, method="exact")

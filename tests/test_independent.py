@@ -135,6 +135,7 @@ def _ssim_twin(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean(out))
 
 
+@pytest.mark.slow
 def test_ssim_known_values():
     g = torch.Generator().manual_seed(0)
     x = torch.rand(40, 32, 3, generator=g, dtype=torch.float64)
@@ -153,6 +154,7 @@ def test_ssim_known_values():
     assert float(ssim(x, 1 - x)) < 0  # anti-correlated structure
 
 
+@pytest.mark.slow
 def test_ssim_gradient_against_finite_differences_of_the_scipy_twin():
     """The analytic SSIM gradient (to the rendered image) against central differences of
     the independent scipy implementation, and against autograd (the path a reference that

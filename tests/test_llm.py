@@ -49,6 +49,7 @@ def _toolbox():
     return Toolbox(st, est, est, None)
 
 
+@pytest.mark.slow
 @pytest.mark.llm
 def test_a_real_reply_is_validated_or_falls_back_with_a_reason(llm_server):
     r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server, max_tokens=300))
@@ -62,6 +63,7 @@ def test_a_real_reply_is_validated_or_falls_back_with_a_reason(llm_server):
     assert all("api_key" not in json.dumps(e) for e in r.transcript)
 
 
+@pytest.mark.slow
 @pytest.mark.llm
 def test_a_tool_call_round_trip(llm_server):
     r = OpenAIReasoner(
@@ -92,6 +94,7 @@ def test_parse_json_takes_fenced_or_bare_objects_only():
             parse_json(bad)
 
 
+@pytest.mark.slow
 @pytest.mark.llm
 def test_an_air_episode_on_the_server_completes_and_replays_bit_for_bit(llm_server, tmp_path):
     from test_episode import assert_same_run
@@ -114,6 +117,7 @@ def test_an_air_episode_on_the_server_completes_and_replays_bit_for_bit(llm_serv
     assert_same_run(m, again, tmp_path / "llm", tmp_path / "replay")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0])
 def test_fuzzed_replies_never_crash_execute_or_move_out_of_bounds(seed):
     pytest.importorskip("openai", reason="pip install -e '.[llm]'")
@@ -140,6 +144,7 @@ def _png_url(seed: int) -> str:
     return image_url(np.random.default_rng(seed).random((48, 48, 3)).astype(np.float32))
 
 
+@pytest.mark.slow
 @pytest.mark.llm
 def test_an_image_reaches_the_vision_model(vlm_server):
     """The tiny random-weight VLM (tests/data/tiny_vlm) takes our data-URL images: the
@@ -174,14 +179,10 @@ def test_the_reasoner_sends_images_and_validates_the_reply(vlm_server):
     first = r.transcript[0]
     assert first["event"] == "request"
     parts = first["messages"][-1]["content"]
-    assert [p["type"] for p in parts] == ["text", "image_url", "image_url"] and all(
-        "sha256" in p for p in parts[1:]
-    )  # logged by hash, not by pixels
-    assert not any(
-        e["event"] == "fallback" and "endpoint failed" in e["reason"] for e in r.transcript
-    )  # the server took the images
+    # logged by hash, not by pixels
+    assert [p["type"] for p in parts] == ["text", "image_url", "image_url"] and all("sha256" in p for p in parts[1:])
+    # the server took the images
+    assert not any(e["event"] == "fallback" and "endpoint failed" in e["reason"] for e in r.transcript)
     assert r.transcript[-1]["event"] in ("validated", "fallback")
-    if (
-        r.transcript[-1]["event"] == "fallback"
-    ):  # noise from random weights: refused with the validation error as the reason
+    if r.transcript[-1]["event"] == "fallback":  # noise from random weights: refused with the validation error
         assert "invalid replies" in r.transcript[-1]["reason"]

@@ -25,6 +25,7 @@ def knock_runs(tmp_path_factory):
     return d, with_knock, without
 
 
+@pytest.mark.slow
 def test_knock_over_topples_registers_and_reveals_the_bottom(knock_runs):
     d, m, base = knock_runs
     assert m["n_views"] == 16 and m["stop_reason"] is None
@@ -47,14 +48,14 @@ def test_knock_over_topples_registers_and_reveals_the_bottom(knock_runs):
     assert len(manip) == 1 and manip[0]["cost"]["tool_m"] > 0.1 and manip[0]["settled"]
     assert [s["kind"] for s in steps].count("reperception") == KNOCK.reperception_views
     assert manip[0]["cost"]["time_s"] > 1.0 and manip[0]["settle_s"] > 0  # the push and the settling take robot time
-    assert (
-        abs(sum(s["cost"]["time_s"] for s in steps if "cost" in s) - m["motion_cost"]["time_s"]) < 1e-6
-    )  # every motion counted
+    # every motion counted
+    assert abs(sum(s["cost"]["time_s"] for s in steps if "cost" in s) - m["motion_cost"]["time_s"]) < 1e-6
     est = [json.loads(line) for line in (d / "knock/estimates.jsonl").read_text().splitlines()]
     assert [e["kind"] for e in est] == ["initial", "registration"]
     assert not np.allclose(est[1]["T_world_object"], np.eye(4), atol=0.01)
 
 
+@pytest.mark.slow
 def test_a_finished_episode_rescored_with_the_same_evaluation_gives_its_metrics(knock_runs, tmp_path, capsys):
     import shutil
 
@@ -93,6 +94,7 @@ def test_a_finished_episode_rescored_with_the_same_evaluation_gives_its_metrics(
     assert "not a directory" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_frames_after_the_knock_are_stored_in_the_object_frame(knock_runs):
     """Depth of every frame, back-projected with the pose in transforms.json, lands on the
     ground-truth mesh at the object's *initial* pose; the world pose beside it on the mesh
@@ -123,6 +125,7 @@ def test_frames_after_the_knock_are_stored_in_the_object_frame(knock_runs):
     assert not np.allclose(world, after[0].c2w, atol=0.01)  # the object moved: the frames differ
 
 
+@pytest.mark.slow
 def test_squat_object_is_not_knocked_over_and_the_log_says_why(tmp_path):
     lines = []
     m = run_episode(
@@ -146,6 +149,7 @@ def resume_ref(tmp_path_factory):
     return d, run_episode(RESUME, d / "ref", **QUIET)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kill_in", ["manipulation", "after_manipulation", "reperception_window", "after_registration"])
 def test_killed_around_a_manipulation_resumes_bit_identically(tmp_path, monkeypatch, resume_ref, kill_in):
     from air_embodied.dataset import DatasetWriter
@@ -196,6 +200,7 @@ class _LyingWorld(SimWorld):
         return m
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("planner", ["uniform-knock", "uncertainty"])
 def test_planners_and_episode_never_read_ground_truth(tmp_path, monkeypatch, planner):
     from air_embodied.episode.loop import Episode

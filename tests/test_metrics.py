@@ -103,6 +103,5 @@ def test_tsdf_fusion_matches_a_voxel_by_voxel_definition():
 def test_acr_on_a_synthetic_curve():
     assert average_contribution_rate([20.0, 22.0, 22.0, 23.1]) == pytest.approx((10.0 + 0.0 + 5.0) / 3)
     assert average_contribution_rate([20.0]) == 0.0
-    assert math.isnan(
-        average_contribution_rate([20.0, float("inf"), 22.0])
-    )  # not a finite-looking number from a broken curve
+    # not a finite-looking number from a broken curve
+    assert math.isnan(average_contribution_rate([20.0, float("inf"), 22.0]))

@@ -18,6 +18,7 @@ from air_embodied.perception.registration import colour_match
 REAL = Path(__file__).resolve().parents[2] / "shared" / "objects" / "glue_2"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obj", ["tall_box", "glue_2"])
 def test_estimate_after_the_initial_views_is_within_5mm(tmp_path, obj):
     if obj == "glue_2":
@@ -62,6 +63,7 @@ def _box_cloud(n=4000, seed=0, size=(0.05, 0.04, 0.16)):
     return p, col, face
 
 
+@pytest.mark.slow
 def test_registration_recovers_a_topple_from_partial_views():
     p, col, face = _box_cloud()
     model = face != 5  # the model never saw the bottom (-z)
@@ -91,6 +93,7 @@ def test_the_hypotheses_start_every_lying_roll_within_15_degrees():
         assert min(angle(R, motion.T) for R in H) <= 15.0 + 1e-6  # registration rotations are the motions' inverses
 
 
+@pytest.mark.slow
 def test_colour_tells_apart_poses_that_geometry_cannot():
     """A box turned by a half turn about its axis fits the model equally well either way;
     only the face colours say which it is."""
@@ -106,6 +109,7 @@ def test_colour_tells_apart_poses_that_geometry_cannot():
     assert r2.runner_up_fitness > r2.fitness - 0.03
 
 
+@pytest.mark.slow
 def test_a_half_turn_under_world_fixed_light_is_told_apart_by_chromaticity():
     """A real case (the smoke episode's knock-over of ``tall_box``, seed 4): lights are
     fixed in the world, so the faces that turned are shaded anew, and on RGB alone the
@@ -177,6 +181,7 @@ def test_reperception_ring_views_lie_on_the_footprint_diagonals():
     assert towards[0][0, 3] < c[0]  # and the robot's side first among them
 
 
+@pytest.mark.slow
 def test_the_push_direction_settles_a_half_turn_that_nothing_else_can():
     """An untextured box knocked over along +x: lying with its top at +x or at -x fits the
     new views equally; the robot knows it pushed along +x, so the top must be there."""

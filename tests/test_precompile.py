@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from air_embodied import precompile
 from air_embodied.precompile import Part, split
 
@@ -66,6 +68,7 @@ print(json.dumps({"compiled_before": sum(bool(v) for v in before.values()), "new
 """
 
 
+@pytest.mark.slow
 def test_episodes_after_precompile_compile_no_kernel_of_their_own(tmp_path):
     """Every kernel signature that training, evaluation, the Fisher planner and a
     manipulation episode use is one that precompile's parts compiled: after the parts, in

@@ -389,9 +389,8 @@ def test_the_kernel_s_exp_is_within_an_ulp_of_the_correctly_rounded_float32():
     assert ulps.max() <= 1 and (ulps == 0).mean() > 0.99
     assert (np.diff(got) <= 0).all()  # monotone, as exp is
     far = many(np.array([EXP_S_MAX, 50.0, 1e30], np.float32))  # beyond its range: exp(-EXP_S_MAX), never growing
-    assert far[0] == far[1] == far[2] and abs(far[0] - math.exp(-EXP_S_MAX)) <= 4 * np.spacing(
-        far[0]
-    )  # 2 ulps at s = 8
+    # 2 ulps at s = 8
+    assert far[0] == far[1] == far[2] and abs(far[0] - math.exp(-EXP_S_MAX)) <= 4 * np.spacing(far[0])
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
@@ -535,6 +534,7 @@ def test_small_work_runs_on_the_calling_thread_with_the_same_result():
     assert np.array_equal(parallel, serial)
 
 
+@pytest.mark.slow
 def test_parallel_kernels_run_no_parallel_regions_but_their_prange_loops():
     """numba turns each np.zeros and array expression inside a ``parallel=True`` function
     into a parallel region of its own, and with passive OpenMP waiting every region wakes
@@ -591,9 +591,8 @@ def test_parallel_kernels_run_no_parallel_regions_but_their_prange_loops():
             fresh = numba.njit(**opts)(disp.py_func)
             fresh.compile(disp.signatures[0])
             diag = fresh.overloads[disp.signatures[0]].metadata["parfor_diagnostics"]
-            top = sum(
-                isinstance(st, Parfor) for blk in diag.func_ir.blocks.values() for st in blk.body
-            )  # nested ones run serially
+            # nested ones run serially
+            top = sum(isinstance(st, Parfor) for blk in diag.func_ir.blocks.values() for st in blk.body)
             checked[f"{mod.__name__}.{name}"] = (top, inspect.getsource(disp.py_func).count("prange("))
     assert {
         "air_embodied.splat.kernel._forward_tiles",
@@ -679,9 +678,8 @@ def test_bins_cut_to_the_footprint_boxes_drop_only_entries_no_pixel_of_their_til
     con = np.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], -1).astype(np.float32)
     op = rng.uniform(0.005, 0.95, n).astype(np.float32)
     op[:5] = 0.0
-    radii = (
-        np.ceil(3.33 * np.sqrt(np.linalg.eigvalsh(cov)[:, 1]))[:, None].repeat(2, 1).astype(np.int64)
-    )  # 3.33 sigma, as the projection's
+    # 3.33 sigma, as the projection's
+    radii = np.ceil(3.33 * np.sqrt(np.linalg.eigvalsh(cov)[:, 1]))[:, None].repeat(2, 1).astype(np.int64)
     feats = rng.random((n, k), dtype=np.float32)
     depth = rng.uniform(1, 2, n)
     loose = bin_gaussians(m2d.astype(np.float64), depth, radii, w, h)
@@ -753,6 +751,7 @@ print(sum(_backward_tiles.stats.cache_misses.values()))
 """
 
 
+@pytest.mark.slow
 def test_a_fresh_process_loads_the_backward_kernel_from_numba_s_cache():
     """The backward kernel compiles once per machine, not once per process: it used to take
     the gradient sink as a function argument, which numba keys by the function's address,

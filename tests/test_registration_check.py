@@ -51,6 +51,7 @@ def two_tone(tmp_path_factory):
     ep.world.close()
 
 
+@pytest.mark.slow
 def test_the_render_check_ranks_a_half_turned_two_tone_box_below_the_right_pose(two_tone):
     ep, frames = two_tone
     right = render_agreement(frames, np.eye(4), ep.model.render)
@@ -60,9 +61,8 @@ def test_the_render_check_ranks_a_half_turned_two_tone_box_below_the_right_pose(
     # ... but red lands on blue: the colour does not
     assert right.colour_share > turned.colour_share + 0.2, (right, turned)
     assert right.score > turned.score + 0.15, (right, turned)
-    far = render_agreement(
-        frames, make_pose(np.eye(3), [0.05, 0.0, 0.0]), ep.model.render
-    )  # 5 cm off: the silhouettes part
+    # 5 cm off: the silhouettes part
+    far = render_agreement(frames, make_pose(np.eye(3), [0.05, 0.0, 0.0]), ep.model.render)
     assert far.silhouette_iou < 0.6 * right.silhouette_iou and far.score < 0.5 * right.score, (right, far)
 
 
@@ -143,6 +143,7 @@ def test_the_hard_objects_look_alike_in_shape_and_differ_in_appearance():
     assert plain.texture[:256, :170].reshape(-1, 3).std(0).max() < 0.03 * 255  # one tile of the atlas: a flat colour
 
 
+@pytest.mark.slow
 def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_before(tmp_path, monkeypatch):
     """The failure seen on a held-out tube (130 mm / 39 deg at fitness 0.09): forced here by
     an ICP that returns such a fit. The check refuses it, no view after the knock-over is

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 from helpers import intrinsics, look_at
 
@@ -65,6 +66,7 @@ def _sphere(n=600, r=0.05, seed=0):
     return r * z, quats, scales, albedo
 
 
+@pytest.mark.slow
 def test_a_lambertian_sphere_seen_in_two_poses_is_rendered_better_in_the_first_with_shading():
     """Ground truth: albedo x (0.55 + 0.45 max(0, n_w . l)) with a fixed world light l;
     half the training views with the object as first seen, half after a quarter turn

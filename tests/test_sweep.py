@@ -42,6 +42,7 @@ def _fails_on_one(arg: int) -> int:
     return arg * 10
 
 
+@pytest.mark.slow
 def test_local_workers_share_the_cores_and_a_failure_stops_nothing(tmp_path):
     import numba
     import torch
@@ -51,20 +52,19 @@ def test_local_workers_share_the_cores_and_a_failure_stops_nothing(tmp_path):
     before = numba.get_num_threads(), torch.get_num_threads()
     seen = [p for _, ok, p in run_local(_threads_seen, [str(tmp_path)] * 4, workers=2) if ok]
     lanes = {int(p) for p in os.listdir(tmp_path)}
-    assert (
-        len(seen) == 4 and {s["pid"] for s in seen} == lanes and len(lanes) == 2 and os.getpid() in lanes
-    )  # this process and one spawned worker
+    # this process and one spawned worker
+    assert len(seen) == 4 and {s["pid"] for s in seen} == lanes and len(lanes) == 2 and os.getpid() in lanes
     assert all(s["numba"] == 1 and s["torch"] == 1 for s in seen), seen  # 2 cores / 2 workers
-    assert all(s["omp_wait"] == "PASSIVE" for s in seen if s["pid"] != os.getpid()), (
-        seen
-    )  # set before the worker imported torch
+    # set before the worker imported torch
+    assert all(s["omp_wait"] == "PASSIVE" for s in seen if s["pid"] != os.getpid()), seen
     assert (numba.get_num_threads(), torch.get_num_threads()) == before  # the bench's own threads, as they were
     one = tmp_path / "one"
     one.mkdir()
     (one / "peer").touch()  # one process: nothing to wait for
+    # torch: parallel.TORCH_THREADS
     assert {(s["numba"], s["torch"]) for _, _, s in run_local(_threads_seen, [str(one)], workers=1, threads=2)} == {
         (2, 1)
-    }  # torch: parallel.TORCH_THREADS
+    }
     got = {i: (ok, p) for i, ok, p in run_local(_fails_on_one, [0, 1, 2], workers=2, threads=1)}
     assert got[0] == (True, 0) and got[2] == (True, 20)
     assert got[1][0] is False and "job one is broken" in got[1][1]
@@ -74,6 +74,7 @@ def test_local_workers_share_the_cores_and_a_failure_stops_nothing(tmp_path):
     assert first[1] and (numba.get_num_threads(), torch.get_num_threads()) == before
 
 
+@pytest.mark.slow
 def test_bench_reports_failed_episodes_and_keeps_the_rest(tmp_path):
     from air_embodied.bench import BenchConfig, BenchError, run_bench
 
@@ -131,6 +132,7 @@ def ray_head(tmp_path_factory):
         subprocess.run([exe, "stop", "--force"], env=env, capture_output=True, timeout=120)
 
 
+@pytest.mark.slow
 @pytest.mark.ray
 def test_ray_sweep_survives_a_killed_worker_and_matches_a_local_run(tmp_path, ray_head):
     address, env = ray_head
@@ -218,6 +220,7 @@ def test_ray_without_a_cluster_is_a_clear_error(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_local_workers_end_when_the_bench_process_is_killed(tmp_path):
     """`kill PID` of a bench reaches only its main process: its spawned workers notice and
     end instead of running on (they had gone on writing episodes nobody would gather)."""

@@ -26,6 +26,7 @@ def scene():
     return gt, train, test
 
 
+@pytest.mark.slow
 def test_fit_from_perturbed_init_reaches_30db_on_held_out_views(scene):
     gt, train, test = scene
     tr = Trainer(perturbed(gt), TrainConfig(seed=0))
@@ -71,6 +72,7 @@ def test_gradient_statistics_are_gathered_only_while_density_control_can_use_the
     assert (on.grad_count - count).max() == 2  # steps 5 and 6 gathered, 7 and 8 did not
 
 
+@pytest.mark.slow
 def test_views_can_be_added_to_a_trained_model(scene):
     gt, train, test = scene
     tr = Trainer(perturbed(gt), TrainConfig(seed=1))
@@ -133,6 +135,7 @@ def test_ssim_and_psnr_hand_values():
     assert psnr(z, z + 0.1) == pytest.approx(20.0, abs=1e-4)  # mse 0.01 -> 20 dB
 
 
+@pytest.mark.slow
 def test_view_l1_hand_values_and_the_compiled_form_against_torch_ops():
     """The trainer's L1 terms: a 1x2 view by hand, then the compiled form (CPU tensors)
     against the torch-op form (the CUDA path) with and without mask, depth and ignored
@@ -247,9 +250,8 @@ def test_camera_centre_against_the_general_inverse():
     c2w[:, :3, :3] = R
     c2w[:, :3, 3] = torch.randn(5, 3, generator=g, dtype=torch.float64)
     viewmats = torch.linalg.inv(c2w)
-    assert torch.allclose(
-        camera_centre(viewmats), c2w[:, :3, 3], atol=1e-12
-    )  # a viewmat's centre is its c2w's translation
+    # a viewmat's centre is its c2w's translation
+    assert torch.allclose(camera_centre(viewmats), c2w[:, :3, 3], atol=1e-12)
     assert torch.allclose(camera_centre(viewmats[0]), c2w[0, :3, 3], atol=1e-12)  # unbatched
     viewmats.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda v: camera_centre(v).square().sum(), (viewmats,))

@@ -35,6 +35,7 @@ def _shot(page, path) -> np.ndarray:
     return np.asarray(Image.open(path).convert("RGB")).astype(float)
 
 
+@pytest.mark.slow
 def test_the_viewer_draws_the_episode_in_a_real_browser(run_dir, tmp_path):
     pytest.importorskip("viser", reason="the viewer is an extra: pip install -e '.[viewer]'")
     sync = pytest.importorskip(

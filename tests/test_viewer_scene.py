@@ -32,6 +32,7 @@ def _steps(run) -> list[dict]:
     return [json.loads(x) for x in (run / "steps.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_candidates_are_coloured_by_the_planners_scores(runs):
     from air_embodied.viewer import Viewer
 
@@ -58,6 +59,7 @@ def test_candidates_are_coloured_by_the_planners_scores(runs):
         v.close()
 
 
+@pytest.mark.slow
 def test_failed_attempts_and_the_manipulation_path_follow_the_slider(runs, tmp_path):
     from air_embodied.viewer import Viewer
 

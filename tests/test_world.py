@@ -69,6 +69,7 @@ def _views(w, n=3):
         pytest.param("real", marks=pytest.mark.skipif(not REAL.exists(), reason="shared real objects not present")),
     ],
 )
+@pytest.mark.slow
 def test_backprojected_depth_lies_on_the_mesh(obj):
     w = SimWorld(WorldConfig(camera=CameraConfig(256, 256), pose_error="exact"))
     w.reset(str(REAL) if obj == "real" else obj)
@@ -166,6 +167,7 @@ def test_reachability_query_agrees_with_motion(world):
     assert ok[:3].all() and not ok[3]
 
 
+@pytest.mark.slow
 def test_tall_object_topples_when_knocked():
     w = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))
     w.reset("tall_box")
@@ -187,6 +189,7 @@ def test_squat_object_slides_when_pushed_and_rests_otherwise():
     assert res.displacement > 0.02 and res.tilt_deg < 20, (res.displacement, res.tilt_deg)
 
 
+@pytest.mark.slow
 def test_simulation_is_deterministic():
     outs = []
     for _ in range(2):
@@ -199,6 +202,7 @@ def test_simulation_is_deterministic():
         assert np.array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_procedural_objects_have_distinct_bottoms_and_a_cup():
     from air_embodied.world.objects import PLAIN_TEXTURES
 
@@ -295,6 +299,7 @@ def test_reachability_uses_a_subset_of_the_configurations_motion_tries(world):
         assert len(again) == len(few) and all(np.array_equal(a, b) for a, b in zip(again, few))  # repeatable
 
 
+@pytest.mark.slow
 def test_reachable_candidates_execute(world):
     """Of candidate views the query accepts, nearly all execute from wherever the arm is."""
     from air_embodied.geometry import sphere_poses
@@ -325,6 +330,7 @@ def test_an_unreachable_trajectory_fails_cleanly_and_moves_nothing(world):
     assert not r2.success and 0 < r2.waypoints_done < len(wps) and r2.failure is not None
 
 
+@pytest.mark.slow
 def test_plan_camera_answers_what_move_camera_does(world):
     """The motion planner's query moves nothing and says what execution then does, from
     more than one arm configuration."""
@@ -358,6 +364,7 @@ def test_plan_camera_answers_what_move_camera_does(world):
     assert starts == 2 and any(outcomes) and not all(outcomes)
 
 
+@pytest.mark.slow
 def test_an_object_displaced_during_a_motion_is_reported():
     """``object_moved`` is the object's true displacement over the motion (here it is set
     sliding as the arm starts, and topples); an undisturbed motion reports 0."""
@@ -435,14 +442,14 @@ def test_an_arm_resting_on_the_table_can_still_leave(world):
         world.set_state(state)
 
 
+@pytest.mark.slow
 def test_an_arm_inside_the_object_clearance_can_leave_without_coming_closer():
     """An arm at rest within the object's clearance (measured and held alike: the object
     settled toward it): a path away is found, and no point on it comes closer to the object
     than the start, less the 1 mm allowed for the discretisation. Before, every path
     started inside the clearance, so every one "collided" and the arm was stuck."""
-    world = SimWorld(
-        WorldConfig(camera=CameraConfig(64, 64))
-    )  # its own: the search starts from where one view puts the arm
+    # its own: the search starts from where one view puts the arm
+    world = SimWorld(WorldConfig(camera=CameraConfig(64, 64)))
     world.reset("tall_box")
     try:
         c, poses = _views(world, 2)

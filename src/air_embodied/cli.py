@@ -105,9 +105,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     _compile_first()
 
     if args.api_key:
-        os.environ["OPENAI_API_KEY"] = (
-            args.api_key
-        )  # the client reads it there; it is never written to the run directory
+        # the client reads it there; it is never written to the run directory
+        os.environ["OPENAI_API_KEY"] = args.api_key
     if (args.reasoner != "rule" or args.model or args.base_url or args.vision) and not planner_class(
         args.planner
     ).takes_reasoner:

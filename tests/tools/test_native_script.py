@@ -18,6 +18,7 @@ ROOT = Path(__file__).parents[2]
 @pytest.mark.skipif(
     shutil.which(CXX) is None, reason=f"tools/perf/native.py needs a C++ compiler ({CXX} is not on PATH)"
 )
+@pytest.mark.slow
 def test_the_cpp_port_gives_the_numba_kernels_outputs():
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
     done = subprocess.run(

@@ -22,6 +22,7 @@ def _row(obj, seed, tree, s, psnr, chamfer, f):
 
 def test_report_medians_ratio_and_paired_differences():
     t = _trees()
+    # no "after": not a pair, left out
     rows = [
         _row("box", 0, "before", 100.0, 20.0, 0.0020, 0.90),
         _row("box", 0, "after", 40.0, 20.5, 0.0021, 0.91),
@@ -30,7 +31,7 @@ def test_report_medians_ratio_and_paired_differences():
         _row("box", 2, "before", 90.0, 22.0, 0.0025, 0.85),
         _row("box", 2, "after", 45.0, 22.1, 0.0025, 0.85),
         _row("box", 3, "before", 999.0, 0.0, 0.0, 0.0),
-    ]  # no "after": not a pair, left out
+    ]
     text = t.report(rows)
     # medians 100 and 45 s (means 106.7 and 48.3): 2.22x
     assert "median wall time over 3 pair(s): 100.0 -> 45.0 s (2.22x)" in text

@@ -13,6 +13,7 @@ def _rec(profile, busy, r, k, s):
 
 
 def test_summary_medians_ratio_and_rounds():
+    # a round cut off before K = 2 ran: left out
     recs = [
         _rec("smoke", True, 0, 1, 30.0),
         _rec("smoke", True, 0, 2, 20.0),
@@ -23,7 +24,7 @@ def test_summary_medians_ratio_and_rounds():
         _rec("smoke", False, 0, 1, 12.0),
         _rec("smoke", False, 0, 2, 8.0),
         _rec("smoke", True, 3, 1, 99.0),
-    ]  # a round cut off before K = 2 ran: left out
+    ]
     lines = _workers().summary(recs).splitlines()
     assert len(lines) == 3
     busy = lines[1].split()

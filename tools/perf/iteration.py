@@ -77,9 +77,8 @@ def _variant(name: str, trainer):
     elif name == "gradient statistics gathered":  # as before they were skipped with density control off
         cfg = trainer.cfg
         undo.append(lambda: setattr(trainer, "cfg", cfg))
-        trainer.cfg = dataclasses.replace(
-            cfg, densify_every=10**9, opacity_reset_every=0
-        )  # on, but no round within the run
+        # on, but no round within the run
+        trainer.cfg = dataclasses.replace(cfg, densify_every=10**9, opacity_reset_every=0)
     elif name == "torch on two threads":
         n = torch.get_num_threads()
         undo.append(lambda: torch.set_num_threads(n))

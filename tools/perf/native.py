@@ -204,9 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     nb_bwd = lambda: kernel.composite_backward(*b)  # noqa: E731
     c_fwd, c_bwd = native_forward(lib, f), native_backward(lib, b)
     mine, theirs = nb_fwd(), c_fwd()
-    used = np.concatenate(
-        [np.arange(lo, hi) for lo, hi in zip(mine[3], mine[4]) if hi > lo]
-    )  # the records' filled positions
+    # the records' filled positions
+    used = np.concatenate([np.arange(lo, hi) for lo, hi in zip(mine[3], mine[4]) if hi > lo])
     same = all(np.array_equal(x, y) for x, y in zip(mine[:5], theirs[:5])) and all(
         np.array_equal(x[used], y[used]) for x, y in zip(mine[5:], theirs[5:])
     )

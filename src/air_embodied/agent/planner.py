@@ -182,9 +182,8 @@ class AirPlanner(Planner):
             )
             self._map, reused = (key, state), False
         t_map = time.perf_counter() - t0
-        world = ctx.estimate.transformed(
-            ctx.T_world_object, support_z=ctx.table_z
-        )  # the estimate in the world, once per decision
+        # the estimate in the world, once per decision
+        world = ctx.estimate.transformed(ctx.T_world_object, support_z=ctx.table_z)
         images = self._images(ctx, state) if getattr(self.reasoner, "wants_images", False) else None
         last_mask = (
             ctx.trainer.views[-1].mask.numpy() if ctx.trainer.views and ctx.trainer.views[-1].mask is not None else None
@@ -216,9 +215,10 @@ class AirPlanner(Planner):
                     self.no_manip = True
             else:
                 self.stopped = und.reason
+            # decision_s includes the map on the first
             note = self._finish_record(
                 rec, state, und, notes, t0 if attempt == 0 else t1, t_map if attempt == 0 else 0.0, t_reason
-            )  # decision_s includes the map on the first
+            )
             if not (und.decision == "manipulation" and action is None):
                 break
         return action, note

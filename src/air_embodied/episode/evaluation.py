@@ -21,9 +21,8 @@ from ..eval.images import LPIPS, psnr, ssim
 from ..geometry import inverse, pose_error, random_sphere_poses
 from .config import EpisodeConfig, Profile
 
-BOTTOM_NORMAL_Z = (
-    -0.7
-)  # a face "points downward" when its unit normal's z is below this (within ~45 deg of straight down)
+# a face "points downward" when its unit normal's z is below this (within ~45 deg of straight down)
+BOTTOM_NORMAL_Z = -0.7
 
 
 @dataclass
@@ -56,9 +55,8 @@ class Evaluation:
         self.under = self.test_poses[:, 2, 3] < lo[2]
         self.curve_idx = np.linspace(0, len(self.test_poses) - 1, profile.curve_views).round().astype(int)
         self.gt = world.render_object_only(self.test_poses)
-        self.background = tuple(
-            world.cfg.background
-        )  # of the ground-truth renders; the model is composited over it too
+        # of the ground-truth renders; the model is composited over it too
+        self.background = tuple(world.cfg.background)
         down = self.gt_mesh.face_normals[:, 2] < BOTTOM_NORMAL_Z
         self.bottom_points = self._sample_faces(np.flatnonzero(down), 20_000)
 

@@ -58,6 +58,7 @@ from .planners import make_planner, planner_class
 SURVEY_HEIGHT = 0.45  # m: the first view looks straight down from this high above the workspace point
 
 
+# what planners may see of a manipulation
 OBSERVED_OUTCOME = (
     "kind",
     "at_view",
@@ -68,7 +69,7 @@ OBSERVED_OUTCOME = (
     "registration_fitness",
     "registration_refused",
     "refusal_reason",
-)  # what planners may see of a manipulation
+)
 MAX_REJECTED = 20  # picks per decision the motion planner may turn down before one is executed regardless
 MAX_CORRECTIONS = 2  # corrective moves per view, whatever a planner asks
 
@@ -109,9 +110,8 @@ class Episode:
         if cfg_path.exists():
             old = json.loads(cfg_path.read_text())
             new = json.loads(json.dumps(asdict(cfg)))
-            differ = {
-                k: (old.get(k, "(not set)"), v) for k, v in new.items() if old.get(k, v) != v
-            }  # a setting added since takes its default
+            # a setting added since takes its default
+            differ = {k: (old.get(k, "(not set)"), v) for k, v in new.items() if old.get(k, v) != v}
             differ.update({k: (v, "(unknown)") for k, v in old.items() if k not in new})
             if differ:
                 said = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in differ.items())
@@ -599,9 +599,10 @@ class Episode:
             self.log(f"  registration not trusted ({verdict.reason}); {extra} more view(s) of the object")
             self.chain.more_views(seen, extra)
             reg, verdict = self.chain.register(a, found, self.views, self.model.render, again=True)
+        # ground truth: logged, never used
         truth = [
             dict(zip(("error_mm", "error_deg"), self.eval.registration_error(inverse(f.T)))) for f in reg.alternatives
-        ]  # ground truth: logged, never used
+        ]
         if verdict is not None and not verdict.accepted:
             self._refuse(a, rec, summary, reg, verdict, truth, found)
             return

@@ -26,6 +26,7 @@ from .loop import episode_world
 from .model import load_checkpoint, render_model
 
 ASRUN = "metrics_asrun.json"
+# and the curve
 RESCORED_KEYS = (
     "psnr",
     "ssim",
@@ -42,7 +43,7 @@ RESCORED_KEYS = (
     "fscore_tau",
     "completeness_bottom",
     "acr",
-)  # and the curve
+)
 
 
 class RescoreError(ValueError):

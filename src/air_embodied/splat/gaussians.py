@@ -65,6 +65,7 @@ def rotmat_to_quat(R: Tensor) -> Tensor:
     """[N,3,3] rotation matrices -> [N,4] unit quaternions (w,x,y,z), w >= 0."""
     m = R
     t = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    # [N,4 candidates,4]; the one with the largest norm is numerically best
     cands = torch.stack(
         [
             torch.stack([1 + t, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
@@ -97,7 +98,7 @@ def rotmat_to_quat(R: Tensor) -> Tensor:
             ),
         ],
         dim=1,
-    )  # [N,4 candidates,4]; the one with the largest norm is numerically best
+    )
     best = cands.norm(dim=-1).argmax(dim=1)
     q = cands[torch.arange(R.shape[0]), best]
     q = q / q.norm(dim=-1, keepdim=True)

@@ -244,9 +244,8 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     a64 = np.float64(a)
     b64 = np.float64(b)
     det = a64 * np.float64(c) - b64 * b64
-    spans = (
-        a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)
-    )  # positive definite, as footprint_boxes decides, and a needle
+    # positive definite, as footprint_boxes decides, and a needle
+    spans = a64 > 0.0 and det > 0.0 and b64 * b64 > 0.5 * a64 * np.float64(c)
     m0 = m
     for j in range(j0, j1 + 1):
         dy = my - cy[j]

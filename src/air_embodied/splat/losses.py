@@ -152,9 +152,8 @@ class _ViewL1Compiled(torch.autograd.Function):
         rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth = consts
         dt = img.detach().numpy().dtype
 
-        def arr(
-            t, absent_dtype
-        ):  # a missing [H,W] input is a [0,0] array; strided ones as they are (the render's channels: no copies)
+        # a missing [H,W] input is a [0,0] array; strided ones as they are (the render's channels: no copies)
+        def arr(t, absent_dtype):
             return np.zeros((0, 0), absent_dtype) if t is None else t.detach().numpy()
 
         value, gi, ga, gd, target = view_l1_value_grad(

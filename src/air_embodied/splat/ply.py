@@ -36,9 +36,8 @@ def save_ply(g: Gaussians, path: str | Path) -> Path:
     arr = np.empty(n, dtype=[(name, "f4") for name, _ in cols])
     for name, v in cols:
         arr[name] = v
-    return atomic_write(
-        path, PlyData([PlyElement.describe(arr, "vertex")]).write
-    )  # a crash never leaves a half-written model
+    # a crash never leaves a half-written model
+    return atomic_write(path, PlyData([PlyElement.describe(arr, "vertex")]).write)
 
 
 def load_ply(path: str | Path, dtype=torch.float32) -> Gaussians:

@@ -45,3 +45,38 @@ def test_a_first_run_compiles_the_kernels_first_and_says_so(tmp_path, monkeypatc
     out = capsys.readouterr().out
     assert calls == [min(parallel.cores(), len(precompile.PARTS))]
     assert "compiling the CPU kernels" in out and str(tmp_path) in out and "compiled in 12 s" in out
+
+
+def test_bad_arguments_leave_nothing_in_out_and_name_what_is_wrong(tmp_path, capsys):
+    """A bad --object, --reasoner openai without --model, or a negative seed is refused
+    before anything is written: the corrected command then runs in the same --out."""
+    from air_embodied import cli
+
+    out = tmp_path / "run"
+    cases = [
+        (["run", "--object", "no_such_object", "--out", str(out), "--quiet"], "no_such_object"),
+        (["run", "--reasoner", "openai", "--out", str(out), "--quiet"], "--reasoner openai needs --model"),
+        (["run", "--seed", "-1", "--out", str(out), "--quiet"], "--seed must be >= 0"),
+        (["run", "--planner", "no_such_planner", "--out", str(out)], "unknown planner 'no_such_planner'"),
+        (["bench", "--seeds", "-1", "--out", str(out)], "--seeds must be >= 0"),
+        (["bench", "--seeds", "0", "0", "--out", str(out)], "lists a seed twice"),
+    ]
+    for argv, said in cases:
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert said in err and "Traceback" not in err, (argv, err)
+        assert not out.exists(), argv
+
+
+def test_run_and_bench_help_show_every_option_with_a_line_and_its_default():
+    from air_embodied import cli
+
+    p = cli.build_parser()
+    subs = p._subparsers._group_actions[0].choices
+    for name in ("run", "bench", "capture"):
+        for a in subs[name]._actions:
+            if a.dest == "help":
+                continue
+            assert a.help, f"{name} {a.option_strings}: no help line"
+        text = subs[name].format_help()
+        assert "(default: " in text

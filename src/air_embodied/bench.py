@@ -72,6 +72,18 @@ class BenchConfig:
     ray: str = ""  # a Ray cluster's address (or "auto"): every episode a task there instead of local processes
     cpus_per_episode: int = 1  # a Ray task's CPUs, and its threads
 
+    def __post_init__(self) -> None:
+        bad = [s for s in self.seeds if s < 0]
+        if bad:
+            raise ValueError(f"--seeds must be >= 0 (they seed numpy's generators), got {bad}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"--seeds lists a seed twice: {self.seeds}")
+        if self.workers < 1 or self.threads < 0 or self.cpus_per_episode < 1:
+            raise ValueError(
+                f"--workers and --cpus-per-episode must be >= 1 and --threads >= 0, got {self.workers}, "
+                f"{self.cpus_per_episode}, {self.threads}"
+            )
+
 
 class BenchError(RuntimeError):
     """Some episodes of a bench failed; the others' results were written."""

@@ -101,9 +101,6 @@ def cmd_compile(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from .episode import EpisodeConfig, planner_class, run_episode
 
-    _set_threads()
-    _compile_first()
-
     if args.api_key:
         # the client reads it there; it is never written to the run directory
         os.environ["OPENAI_API_KEY"] = args.api_key
@@ -114,6 +111,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"--reasoner, --model, --base-url and --vision configure the agent; planner {args.planner!r} does not use "
             "a reasoner (use --planner air)"
         )
+    if args.reasoner == "openai" and not args.model and not args.replay:
+        raise ValueError("--reasoner openai needs --model: the name of the model the endpoint serves")
     if args.replay:
         src = Path(args.replay) / "config.json"
         if not src.exists():
@@ -138,6 +137,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             shading_degree=args.shading,
             lighting=args.lighting,
         )
+    _set_threads()
+    _compile_first()
     viewer = None
     if args.viewer:
         from .viewer import Viewer
@@ -262,21 +263,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser(
-        "capture", help="capture N reachable RGB-D views around an object into a nerfstudio-style dataset"
+        "capture",
+        help="capture N reachable RGB-D views around an object into a nerfstudio-style dataset",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     c.add_argument(
         "--object",
         default="tall_box",
         help="built-in object name (see `air-embodied objects`) or path to a textured mesh / dataset folder",
     )
-    c.add_argument("--views", type=int, default=12)
+    c.add_argument("--views", type=int, default=12, help="views to capture, spread around the object")
     c.add_argument("--resolution", type=int, default=256, help="image side in pixels (64-640)")
     c.add_argument("--out", required=True, help="output directory (an existing capture is continued)")
-    c.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument(
+        "--pose-error",
+        choices=["realistic", "exact"],
+        default="realistic",
+        help="the arm's achieved camera pose: servo sag as a real arm's (realistic) or exactly the commanded one",
+    )
+    c.add_argument("--seed", type=int, default=0, help="the object's placement and the views' spread")
     c.set_defaults(func=cmd_capture)
     r = sub.add_parser(
-        "run", help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation"
+        "run",
+        help="one active-reconstruction episode: initial views, planner-chosen views, training, evaluation",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     r.add_argument(
         "--object", default="tall_box", help="built-in object name or path to a textured mesh / dataset folder"
@@ -284,17 +294,27 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--planner",
         default="air",
-        help="air | air-no-manip | air-no-loop | llm-only | random | uniform | uniform-knock | uncertainty | "
-        "uncertainty-footprint | fisherrf (default air: the agent)",
+        help="air (the agent) | air-no-manip | air-no-loop | llm-only | random | uniform | uniform-knock | "
+        "uncertainty | uncertainty-footprint | fisherrf (docs/episode.md)",
     )
     r.add_argument(
         "--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views"
     )
     r.add_argument("--manipulations", type=int, default=2, help="manipulation budget (separate from the views)")
     r.add_argument("--out", default="runs/demo", help="run directory (an interrupted run here is resumed)")
-    r.add_argument("--profile", choices=["smoke", "default"], default="smoke")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--pose-error", choices=["realistic", "exact"], default="realistic")
+    r.add_argument(
+        "--profile",
+        choices=["smoke", "default"],
+        default="smoke",
+        help="image size and training effort: smoke (fast, 64 px) or default (the benchmarks', 128 px)",
+    )
+    r.add_argument("--seed", type=int, default=0, help="the object's placement, the candidates and every random choice")
+    r.add_argument(
+        "--pose-error",
+        choices=["realistic", "exact"],
+        default="realistic",
+        help="the arm's achieved camera pose: servo sag as a real arm's (realistic) or exactly the commanded one",
+    )
     r.add_argument(
         "--calibration-error",
         action="store_true",
@@ -306,21 +326,21 @@ def build_parser() -> argparse.ArgumentParser:
         choices=[0, 1, 2],
         default=0,
         help="the model's world shading, so that colours stay right after the object turns under the room's lights: 0 "
-        "off, 1 or 2 the degree of the lighting model (docs/splat.md; default 0)",
+        "off, 1 or 2 the degree of the lighting model (docs/splat.md)",
     )
     r.add_argument(
         "--lighting",
         choices=["world", "headlight"],
         default="world",
-        help="the world's lights: the room's (default) or only a light on the camera (a probe, docs/world.md)",
+        help="the world's lights: the room's, or only a light on the camera (a probe, docs/world.md)",
     )
     r.add_argument(
         "--reasoner",
         choices=["rule", "openai"],
         default="rule",
-        help="the agent's reasoner: rule (offline) or an OpenAI-compatible endpoint",
+        help="the agent's reasoner: rule (offline) or an OpenAI-compatible endpoint (needs --model)",
     )
-    r.add_argument("--model", default="", help="model name on the endpoint (--reasoner openai)")
+    r.add_argument("--model", default="", help="model name on the endpoint (required with --reasoner openai)")
     r.add_argument("--base-url", default="", help="endpoint, e.g. http://127.0.0.1:8080/v1 (default: OPENAI_BASE_URL)")
     r.add_argument(
         "--api-key", default="", help="API key (default: OPENAI_API_KEY; never written to the run directory)"
@@ -336,15 +356,31 @@ def build_parser() -> argparse.ArgumentParser:
         "--viewer", action="store_true", help="watch the episode live in the browser (pip install -e '.[viewer]')"
     )
     r.add_argument("--port", type=int, default=8080, help="the viewer's port")
-    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--quiet", action="store_true", help="no progress bar (the decisions and the summary are printed)")
     r.set_defaults(func=cmd_run)
-    b = sub.add_parser("bench", help="episodes over objects x planners x seeds; a results table and curves")
-    b.add_argument("--objects", nargs="+", default=["tall_box", "cup"])
-    b.add_argument("--planners", nargs="+", default=["random", "uniform", "uncertainty", "fisherrf"])
-    b.add_argument("--seeds", nargs="+", type=int, default=[0])
-    b.add_argument("--views", type=int, default=20)
-    b.add_argument("--manipulations", type=int, default=2)
-    b.add_argument("--profile", choices=["smoke", "default"], default="default")
+    b = sub.add_parser(
+        "bench",
+        help="episodes over objects x planners x seeds; a results table and curves",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    b.add_argument(
+        "--objects", nargs="+", default=["tall_box", "cup"], help="built-in object names or paths to meshes / datasets"
+    )
+    b.add_argument(
+        "--planners",
+        nargs="+",
+        default=["random", "uniform", "uncertainty", "fisherrf"],
+        help="planner names (as run --planner)",
+    )
+    b.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds >= 0; every planner runs every seed")
+    b.add_argument("--views", type=int, default=20, help="each episode's view budget (as run --views)")
+    b.add_argument("--manipulations", type=int, default=2, help="each episode's manipulation budget")
+    b.add_argument(
+        "--profile",
+        choices=["smoke", "default"],
+        default="default",
+        help="as run --profile (the benchmarks use default)",
+    )
     b.add_argument(
         "--workers",
         type=int,
@@ -370,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike",
     )
-    b.add_argument("--out", required=True)
+    b.add_argument("--out", required=True, help="the bench's directory (an interrupted bench here is resumed)")
     b.set_defaults(func=cmd_bench)
     v = sub.add_parser("view", help="replay a finished or running episode in the browser (viser)")
     v.add_argument("run_dir", help="the --out of `air-embodied run`")

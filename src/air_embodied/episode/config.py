@@ -115,6 +115,8 @@ class EpisodeConfig:
             raise ValueError(f"--views must exceed the {self.n_initial} initial views, got {self.views}")
         if self.manipulations < 0:
             raise ValueError(f"--manipulations must be >= 0, got {self.manipulations}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0 (it seeds numpy's generators), got {self.seed}")
         if self.reperception_views < 1:
             raise ValueError(f"reperception_views must be >= 1, got {self.reperception_views}")
         self.workspace_xy = tuple(float(v) for v in self.workspace_xy)

@@ -105,7 +105,8 @@ class Episode:
         self.out = Path(out)
         self.progress = progress
         self.log = log
-        self.out.mkdir(parents=True, exist_ok=True)
+        # everything is checked before anything is written to ``out``: a bad object, planner or
+        # reasoner setting leaves no directory behind to block the corrected command
         cfg_path = self.out / "config.json"
         if cfg_path.exists():
             old = json.loads(cfg_path.read_text())
@@ -118,13 +119,20 @@ class Episode:
                 raise ValueError(
                     f"{cfg_path}: this directory holds a different run ({said}); choose another --out or delete it"
                 )
-        else:
-            cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
+        if cfg.reasoner != "rule" and not planner_class(cfg.planner).takes_reasoner:
+            raise ValueError(f"EpisodeConfig.reasoner={cfg.reasoner!r}: planner {cfg.planner!r} has no reasoner")
         res = self.p.resolution
         self.world = world or episode_world(cfg)
         self.world.reset(cfg.object, seed=cfg.seed)
         self.K = self.world.cfg.camera.K
         self.eval = Evaluation(self.world, cfg, self.p)  # ground truth, for evaluation only
+        setup = PlannerSetup(
+            seed=cfg.seed, fisher_samples=self.p.fisher_samples, reasoner=cfg.reasoner, llm=cfg.llm, run_dir=self.out
+        )
+        self.planner = make_planner(cfg.planner, setup)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if not cfg_path.exists():
+            cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
         self.journal = Journal(self.out / "journal")
         self.writer = DatasetWriter(
             self.out / "capture",
@@ -140,12 +148,6 @@ class Episode:
         (self.out / "capture" / "object.json").write_text(
             json.dumps(self.world.object_record(self.out / "capture"), indent=1)
         )
-        if cfg.reasoner != "rule" and not planner_class(cfg.planner).takes_reasoner:
-            raise ValueError(f"EpisodeConfig.reasoner={cfg.reasoner!r}: planner {cfg.planner!r} has no reasoner")
-        setup = PlannerSetup(
-            seed=cfg.seed, fisher_samples=self.p.fisher_samples, reasoner=cfg.reasoner, llm=cfg.llm, run_dir=self.out
-        )
-        self.planner = make_planner(cfg.planner, setup)
         self.rng = np.random.default_rng(cfg.seed)
         # what the robot knows (object frame unless named otherwise)
         self.T_wo = np.eye(4)

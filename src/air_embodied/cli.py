@@ -257,6 +257,24 @@ def cmd_objects(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pose_error_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--pose-error",
+        choices=["realistic", "exact"],
+        default="realistic",
+        help="the arm's achieved camera pose: servo sag as a real arm's (realistic) or exactly the commanded one",
+    )
+
+
+def _profile_arg(p: argparse.ArgumentParser, default: str) -> None:
+    p.add_argument(
+        "--profile",
+        choices=["smoke", "default"],
+        default=default,
+        help="image size and training effort: smoke (fast, 64 px) or default (the benchmarks', 128 px)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="air-embodied", description="Active 3D Gaussian Splatting reconstruction with a simulated UR5e."
@@ -275,12 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--views", type=int, default=12, help="views to capture, spread around the object")
     c.add_argument("--resolution", type=int, default=256, help="image side in pixels (64-640)")
     c.add_argument("--out", required=True, help="output directory (an existing capture is continued)")
-    c.add_argument(
-        "--pose-error",
-        choices=["realistic", "exact"],
-        default="realistic",
-        help="the arm's achieved camera pose: servo sag as a real arm's (realistic) or exactly the commanded one",
-    )
+    _pose_error_arg(c)
     c.add_argument("--seed", type=int, default=0, help="the object's placement and the views' spread")
     c.set_defaults(func=cmd_capture)
     r = sub.add_parser(
@@ -302,19 +315,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--manipulations", type=int, default=2, help="manipulation budget (separate from the views)")
     r.add_argument("--out", default="runs/demo", help="run directory (an interrupted run here is resumed)")
-    r.add_argument(
-        "--profile",
-        choices=["smoke", "default"],
-        default="smoke",
-        help="image size and training effort: smoke (fast, 64 px) or default (the benchmarks', 128 px)",
-    )
+    _profile_arg(r, "smoke")
     r.add_argument("--seed", type=int, default=0, help="the object's placement, the candidates and every random choice")
-    r.add_argument(
-        "--pose-error",
-        choices=["realistic", "exact"],
-        default="realistic",
-        help="the arm's achieved camera pose: servo sag as a real arm's (realistic) or exactly the commanded one",
-    )
+    _pose_error_arg(r)
     r.add_argument(
         "--calibration-error",
         action="store_true",
@@ -375,12 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds >= 0; every planner runs every seed")
     b.add_argument("--views", type=int, default=20, help="each episode's view budget (as run --views)")
     b.add_argument("--manipulations", type=int, default=2, help="each episode's manipulation budget")
-    b.add_argument(
-        "--profile",
-        choices=["smoke", "default"],
-        default="default",
-        help="as run --profile (the benchmarks use default)",
-    )
+    _profile_arg(b, "default")
     b.add_argument(
         "--workers",
         type=int,

@@ -17,6 +17,7 @@ policy be tried without running again (``--rows FILE``).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -50,47 +51,48 @@ def _rows(objects, planners, seeds, profile, views, full):
         for planner in planners:
             for seed in seeds:
 
-                class Recording(Episode):
-                    def _register(self, a, found, again=False):
-                        reg, verdict = super()._register(a, found, again)
-                        self.n_registered = getattr(self, "n_registered", 0) + (not again)
-                        truth = [self.eval.registration_error(inverse(f.T)) for f in reg.alternatives]
-                        icp = self.eval.registration_error(inverse(seen["icp"]))
-                        rows.append(
-                            {
-                                "object": os.path.basename(str(obj).rstrip("/")),
-                                "planner": planner,
-                                "seed": seed,
-                                "again": again,
-                                "kind": a.kind,
-                                "manipulation": self.n_registered,
-                                "fits": [
-                                    {
-                                        "fitness": f.fitness,
-                                        "plausible": f.plausible,
-                                        "error_mm": t[0],
-                                        "error_deg": t[1],
-                                        **g.summary(),
-                                    }
-                                    for f, t, g in zip(reg.alternatives, truth, verdict.agreements)
-                                ],
-                                "icp_error_mm": icp[0],
-                                "icp_error_deg": icp[1],
-                                "verdict": {k: v for k, v in verdict.summary().items() if k != "agreements"},
-                            }
-                        )
-                        if not full:
-                            raise _Done
-                        return reg, verdict
+                def recording(ep, register, a, found, views, render, again=False):
+                    reg, verdict = register(a, found, views, render, again)
+                    ep.n_registered = getattr(ep, "n_registered", 0) + (not again)
+                    truth = [ep.eval.registration_error(inverse(f.T)) for f in reg.alternatives]
+                    icp = ep.eval.registration_error(inverse(seen["icp"]))
+                    rows.append(
+                        {
+                            "object": os.path.basename(str(obj).rstrip("/")),
+                            "planner": planner,
+                            "seed": seed,
+                            "again": again,
+                            "kind": a.kind,
+                            "manipulation": ep.n_registered,
+                            "fits": [
+                                {
+                                    "fitness": f.fitness,
+                                    "plausible": f.plausible,
+                                    "error_mm": t[0],
+                                    "error_deg": t[1],
+                                    **g.summary(),
+                                }
+                                for f, t, g in zip(reg.alternatives, truth, verdict.agreements)
+                            ],
+                            "icp_error_mm": icp[0],
+                            "icp_error_deg": icp[1],
+                            "verdict": {k: v for k, v in verdict.summary().items() if k != "agreements"},
+                        }
+                    )
+                    if not full:
+                        raise _Done
+                    return reg, verdict
 
                 with tempfile.TemporaryDirectory() as d:
-                    ep = Recording(
+                    ep = Episode(
                         EpisodeConfig(object=obj, planner=planner, views=views, profile=profile, seed=seed),
                         d,
                         progress=False,
                         log=lambda *a: None,
                     )
-                    ep.accept = AcceptPolicy(min_score=0.0, min_margin=-1.0, min_fitness=0.0)
+                    # record every fit, trust none: the verdicts are computed again from the rows
+                    ep.chain.accept = AcceptPolicy(min_score=0.0, min_margin=-1.0, min_fitness=0.0)
+                    ep.chain.register = functools.partial(recording, ep, ep.chain.register)
                     try:
                         ep.run()
                     except _Done:

@@ -50,12 +50,10 @@ def main(argv: list[str] | None = None) -> int:
 
     state = {name: inputs() for name in variants}
     calls = {name: (lambda f=f, a=state[name]: f(*a, 1e-3, 0.5, 0.9, 0.999, 1e-15)) for name, f in variants.items()}
-    per_call = interleaved(calls, args.rounds, per_round=200, warmup=0)
-    # one median per round, in microseconds
-    times = {
-        k: [statistics.median(v[r * 200 : (r + 1) * 200]) * 1e6 for r in range(args.rounds)]
-        for k, v in per_call.items()
-    }
+    times: dict[str, list[float]] = {k: [] for k in variants}  # one median per round, in microseconds
+    for _ in range(args.rounds):
+        for k, v in interleaved(calls, 1, per_round=200, warmup=0).items():
+            times[k].append(statistics.median(v) * 1e6)
     print(f"Adam update of {args.n} float32 parameters; same bits: {same}")
     for name, f in variants.items():
         asm = next(iter(f.inspect_asm().values()))

@@ -115,7 +115,8 @@ class ManipulationChain:
         """Register the captures ``found`` to the model's points (from its ``views``, object
         frame) and, when ``accept`` is set, check the fits by rendering the model into them
         with ``render`` (``perception.check_registration``; None verdict: not checked)."""
-        src, src_col = observed_points([RGBD.of(o) for o in found])
+        frames = [RGBD.of(o) for o in found]
+        src, src_col = observed_points(frames)
         tgt, tgt_col = observed_points([RGBD.of(v) for v in views])
         tgt, tgt_col = voxel_downsample(tgt, REGISTRATION_VOXEL, tgt_col)
         up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
@@ -123,7 +124,6 @@ class ManipulationChain:
         reg = self.journaled(kind, lambda: register(src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up))
         if self.accept is None:
             return reg, None
-        frames = [RGBD.of(o) for o in found]
         return self.journaled(
             kind + "_check", lambda: check_registration(reg, frames, render, self.accept, model_points=tgt)
         )

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +69,8 @@ OBSERVED_OUTCOME = (
     "registration_fitness",
     "registration_refused",
     "refusal_reason",
+    "grip",
+    "turn_deg",
 )
 MAX_REJECTED = 20  # picks per decision the motion planner may turn down before one is executed regardless
 MAX_CORRECTIONS = 2  # corrective moves per view, whatever a planner asks
@@ -290,6 +292,7 @@ class Episode:
             manipulations_left=self.manip_left,
             views_total=self.cfg.views,
             can_execute=self.world.tcp_reachable,
+            can_grasp=lambda w: self.world.tcp_reachable(w, gripper_closed=False),
             table_z=self.world.table_z,
             manipulations_done=len(self.manipulations),
             reachable=self.world.reachable,
@@ -558,7 +561,12 @@ class Episode:
             return
         self.manip_left -= 1
         self.log(f"  {a.kind}: {a.reason}")
-        res = self._journaled("manipulation", lambda: self.world.execute_trajectory(a.waypoints))
+        grasping = a.kind == "reorient"
+        if grasping:
+            rec.update(phases=list(a.phases), turn_deg=a.turn_deg, grasp=a.grasp)
+            res = self._journaled("manipulation", lambda: self.world.execute_reorientation(a.waypoints, a.phases))
+        else:
+            res = self._journaled("manipulation", lambda: self.world.execute_trajectory(a.waypoints))
         self.cost = self.cost + res.cost
         rec.update(
             success=res.success,
@@ -570,13 +578,25 @@ class Episode:
             cost=res.cost.as_dict(),
             **self.eval.true_motion(res),
         )
-        summary = {"kind": a.kind, "at_view": len(self.views), "executed": res.waypoints_done > 0}
+        summary = {
+            "kind": a.kind,
+            "at_view": len(self.views),
+            "executed": res.waypoints_done > 0,
+            "cost": res.cost.as_dict(),
+        }
+        if grasping:
+            summary.update(turn_deg=a.turn_deg, grip=res.grip or None)
+            rec.update(grip=res.grip, events=res.events, true_max_penetration_m=res.max_penetration_m)
         if res.waypoints_done == 0:
-            summary["outcome"] = "not_executed"
+            summary["outcome"] = rp.not_executed(a.kind, res.failure)
             self.manipulations.append(summary)
-            self._add_step({**rec, "outcome": "not_executed"})
+            self._add_step({**rec, "outcome": summary["outcome"]})
             self.log(f"  {a.kind} not executed: {res.detail}")
             return
+        planned = a
+        if grasping and res.grip != "held":  # the object is not where the plan put it: look for it without a prior
+            self.log(f"  {a.kind}: {res.detail}")
+            a = replace(a, expected_up=None, expected_center=None)
         # re-perceive: find the object, view it, register the views to the model
         T_prev = self.T_wo
         budget = min(cfg.reperception_views, cfg.views - len(self.views))
@@ -609,7 +629,12 @@ class Episode:
             self._refuse(a, rec, summary, reg, verdict, truth, found)
             return
         self.T_wo = inverse(reg.T)
-        label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
+        if grasping:
+            label, tilt, disp = rp.reorientation_outcome(
+                res.grip, T_prev, self.T_wo, rp.expected_up(planned), self.estimate.center
+            )
+        else:
+            label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
         err_mm, err_deg = truth[0]["error_mm"], truth[0]["error_deg"]  # of the chosen fit
         self.cands.refresh_reach(self.T_wo, self.world.reachable)
         if not self.cands.available.any():

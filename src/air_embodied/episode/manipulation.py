@@ -71,7 +71,10 @@ class ManipulationChain:
         """Find the object after ``a`` and view it (at most ``budget`` captures, >= 1);
         ``before``: the object estimate in the world before the manipulation."""
         ws = np.array([*self.workspace_xy, self.table_z])
-        pred = rp.predicted_center(before.center, before.height, a.direction)
+        if a.expected_center is not None:
+            pred = np.asarray(a.expected_center, dtype=np.float64)
+        else:
+            pred = rp.predicted_center(before.center, before.height, a.direction)
         found: list[Observation] = []
         for pose in rp.search_poses(pred, before.center, ws):
             o = self.move(pose)
@@ -82,7 +85,7 @@ class ManipulationChain:
             return Reperception()
         seen = estimate_object([RGBD.of(found[0])], support_z=self.table_z)
         long_deg = float(np.degrees(np.arctan2(seen.obb_pose[1, 0], seen.obb_pose[0, 0])))
-        towards = rp.fall_direction(a.direction, a.expected_tilt_deg)
+        towards = rp.expected_up(a)  # the model knows the old top: view it first (its horizontal part)
         ring = np.stack(rp.ring_poses(seen.center, self.radius, long_deg, towards=towards))
         high = np.stack(rp.ring_poses(seen.center, self.radius, long_deg, elev_deg=65.0))
         ring = np.concatenate([ring, high])
@@ -119,7 +122,7 @@ class ManipulationChain:
         src, src_col = observed_points(frames)
         tgt, tgt_col = observed_points([RGBD.of(v) for v in views])
         tgt, tgt_col = voxel_downsample(tgt, REGISTRATION_VOXEL, tgt_col)
-        up = rp.fall_direction(a.direction, a.expected_tilt_deg)  # after a topple the up axis points along the push
+        up = rp.expected_up(a)  # e.g. after a topple the up axis points along the push
         kind = "registration_again" if again else "registration"
         reg = self.journaled(kind, lambda: register(src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up))
         if self.accept is None:

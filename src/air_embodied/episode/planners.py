@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from ..agent.planner import AirNoLoopPlanner, AirNoManipPlanner, AirPlanner, LLMOnlyPlanner
 from ..planners.base import Planner, PlannerSetup
-from ..planners.heuristic import RandomPlanner, UniformKnockPlanner, UniformPlanner
+from ..planners.heuristic import RandomPlanner, UniformKnockPlanner, UniformPlanner, UniformReorientPlanner
 from ..planners.information import FisherRFPlanner, UncertaintyFootprintPlanner, UncertaintyPlanner
 
 PLANNERS: dict[str, type[Planner]] = {
@@ -30,6 +30,7 @@ PLANNERS: dict[str, type[Planner]] = {
         RandomPlanner,
         UniformPlanner,
         UniformKnockPlanner,
+        UniformReorientPlanner,
         UncertaintyPlanner,
         UncertaintyFootprintPlanner,
         FisherRFPlanner,

@@ -72,6 +72,48 @@ def fall_direction(direction, expected_tilt_deg: float) -> np.ndarray | None:
     return d / n if n > 1e-9 else None
 
 
+def expected_up(action) -> np.ndarray | None:
+    """Where the model's up axis should point after a manipulation (world, unit), if the
+    action says: a reorientation plans it, a knock-over falls along the push (its
+    ``fall_direction``); None when no one knows."""
+    if action.expected_up is not None:
+        u = np.asarray(action.expected_up, dtype=np.float64)
+        return u / np.linalg.norm(u)
+    return fall_direction(action.direction, action.expected_tilt_deg)
+
+
+def not_executed(kind: str, failure) -> str:
+    """The outcome of a manipulation the robot's planner refused before anything moved
+    (``world.base.Failure``): a grasp "collided" or was "not_reachable"; any other kind
+    "not_executed"."""
+    if kind != "reorient":
+        return "not_executed"
+    return "collided" if failure is not None and failure.value == "collision" else "not_reachable"
+
+
+REORIENTED_DEG = 30.0  # the up axis within this of the planned one: the turn went as planned
+TURNED_DEG = 20.0  # a tilt above this that is not the planned one: turned partly
+
+
+def reorientation_outcome(
+    grip: str, T_before: np.ndarray, T_after: np.ndarray, planned_up: np.ndarray, center_obj: np.ndarray
+) -> tuple[str, float, float]:
+    """(label, tilt deg, displacement m) of a pick-turn-place from the gripper's report
+    (``grip``) and the estimated motion. Labels: "grasp_failed" and "dropped" (as the
+    gripper reported), "reoriented" (the model's up axis within REORIENTED_DEG of
+    ``planned_up``, world), "turned_partly" (tilted by more than TURNED_DEG, otherwise),
+    "slid", "not_moved"."""
+    label, tilt, disp = outcome(T_before, T_after, center_obj)
+    if grip in ("grasp_failed", "dropped"):
+        return grip, tilt, disp
+    up = T_after[:3, 2] / np.linalg.norm(T_after[:3, 2])
+    if math.degrees(math.acos(float(np.clip(up @ planned_up, -1.0, 1.0)))) <= REORIENTED_DEG:
+        return "reoriented", tilt, disp
+    if tilt > TURNED_DEG:
+        return "turned_partly", tilt, disp
+    return ("slid" if label == "slid" else "not_moved"), tilt, disp
+
+
 def predicted_center(center_world: np.ndarray, height: float, direction: np.ndarray | None) -> np.ndarray:
     """Where a knocked-over object's centre should land: about half its height further
     along the push (it turns about its far bottom edge)."""

@@ -34,14 +34,24 @@ class ViewAction:
 @dataclass
 class ManipulationAction:
     """Execute tool-centre-point ``waypoints`` [M,4,4] in the **world** frame (e.g. knock
-    the object over). kind: "knock_over" | "push"; expected_tilt_deg: the tilt the
-    planner expects (> 45: a topple); direction: horizontal push direction (world)."""
+    the object over). kind: "knock_over" | "push" | "reorient"; expected_tilt_deg: the
+    tilt the planner expects (> 45: a topple); direction: horizontal push direction
+    (world). A reorientation (``grasps.Reorientation``) also has: phases, one name per
+    waypoint (the gripper's actions between them); expected_up [3], where the object's up
+    axis should point after it, and expected_center [3], where it should be (world);
+    turn_deg, the planned turn about the grasp axis; grasp: its width, quality and pose
+    (for the log)."""
 
     waypoints: np.ndarray
     kind: str = "knock_over"
     reason: str = ""
     expected_tilt_deg: float = 90.0
     direction: np.ndarray | None = None
+    phases: tuple[str, ...] | None = None
+    expected_up: np.ndarray | None = None
+    expected_center: np.ndarray | None = None
+    turn_deg: float | None = None
+    grasp: dict | None = None
 
 
 Action = ViewAction | ManipulationAction
@@ -58,7 +68,8 @@ class PlanContext:
     planner's random generator; step: index of the pick. estimate: the perceived object
     (object frame); T_world_object [4,4]: the estimated object-to-world transform;
     manipulations_left: manipulation budget; views_total: the whole view budget;
-    can_execute(waypoints_world) -> bool: the robot's own kinematic check of a TCP path;
+    can_execute(waypoints_world) -> bool: the robot's own kinematic check of a TCP path
+    (fingers closed, for a push); can_grasp(waypoints_world): the same with the fingers open;
     table_z: the support height in the world; manipulations_done: how many were executed.
     reachable(world_poses [N,4,4]) -> [N] bool and joint_distance(world_poses) -> [N] rad
     (inf: unreachable): the robot's own IK from its current joints. last_manipulation: the
@@ -83,6 +94,7 @@ class PlanContext:
     manipulations_left: int = 0
     views_total: int = 0
     can_execute: Callable[[np.ndarray], bool] | None = None
+    can_grasp: Callable[[np.ndarray], bool] | None = None
     table_z: float = 0.0
     manipulations_done: int = 0
     reachable: Callable[[np.ndarray], np.ndarray] | None = None

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Decision, PlanContext, Planner, ViewAction
+from .base import Decision, ManipulationAction, PlanContext, Planner, ViewAction
 from .knock import knock_over_action
+from .reorient import reorient_action
 
 
 class RandomPlanner(Planner):
@@ -75,25 +76,27 @@ class UniformPlanner(Planner):
         self.plan = list(state.get("plan", []))
 
 
-class UniformKnockPlanner(UniformPlanner):
-    """Uniform views; once half the view budget is spent, one scripted knock-over if the
-    perceived geometry says the object can topple (``planners.knock``), then Uniform's
-    spread again in the object frame, which now reaches the newly exposed face. A
-    mechanical control: manipulation without any reasoning."""
+class _UniformOnceManipulating(UniformPlanner):
+    """Uniform views; once half the view budget is spent, one scripted manipulation
+    (``_manipulation``), then Uniform's spread again in the object frame, which now reaches
+    the newly exposed face. A mechanical control: manipulation without any reasoning."""
 
-    name = "uniform-knock"
+    verb = ""
 
     def __init__(self) -> None:
         super().__init__()
         self.decided = False
 
+    def _manipulation(self, ctx: PlanContext) -> tuple[ManipulationAction | None, str]:
+        raise NotImplementedError
+
     def select(self, ctx: PlanContext, k: int = 1) -> Decision:
         if not self.decided and ctx.manipulations_left > 0 and ctx.views_total - ctx.budget_left >= ctx.views_total / 2:
             self.decided = True
-            action, why = knock_over_action(ctx)
+            action, why = self._manipulation(ctx)
             if action is not None:
-                return Decision([action], note=f"knock over: {action.reason}")
-            return Decision(super().select(ctx, k).actions, note=f"no knock-over: {why}")
+                return Decision([action], note=f"{self.verb}: {action.reason}")
+            return Decision(super().select(ctx, k).actions, note=f"no {self.verb}: {why}")
         return super().select(ctx, k)
 
     def state_dict(self) -> dict:
@@ -102,3 +105,49 @@ class UniformKnockPlanner(UniformPlanner):
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self.decided = bool(state.get("decided", False))
+
+
+class UniformKnockPlanner(_UniformOnceManipulating):
+    """Uniform views and one scripted knock-over half-way, if the perceived geometry says
+    the object can topple (``planners.knock``)."""
+
+    name = "uniform-knock"
+    verb = "knock over"
+
+    def _manipulation(self, ctx: PlanContext) -> tuple[ManipulationAction | None, str]:
+        return knock_over_action(ctx)
+
+
+class UniformReorientPlanner(_UniformOnceManipulating):
+    """Uniform views and one scripted reorientation half-way (``planners.reorient``: pick
+    the object up, turn it onto a side, put it down), whatever its shape; a grasp that
+    failed is tried once more with the next candidate. The counterpart of
+    ``uniform-knock`` for objects that do not topple."""
+
+    name = "uniform-reorient"
+    verb = "reorient"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tried: list[dict] = []
+        self.retried = False
+
+    def _manipulation(self, ctx: PlanContext) -> tuple[ManipulationAction | None, str]:
+        action, why = reorient_action(ctx, self.tried)
+        if action is not None:
+            self.tried.append(action.grasp)
+        return action, why
+
+    def object_moved(self, ctx: PlanContext) -> None:
+        super().object_moved(ctx)
+        last = ctx.last_manipulation or {}
+        if last.get("outcome") == "grasp_failed" and not self.retried:
+            self.retried, self.decided = True, False
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "tried": list(self.tried), "retried": self.retried}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.tried = list(state.get("tried", []))
+        self.retried = bool(state.get("retried", False))

@@ -87,7 +87,10 @@ class ManipulationResult:
     to rest within the timeout, after settle_s s; cost: what the motion cost.
     object_before / object_after: the object's true 4x4 world pose, known only in
     simulation: for evaluation and tests, never for planners (the robot learns the
-    outcome by re-perceiving the object).
+    outcome by re-perceiving the object). For a grasp (``execute_reorientation``): grip,
+    what the gripper reported ("held", "grasp_failed", "dropped"); events, what happened
+    phase by phase (the robot's own readings); max_penetration_m: how deep the gripper
+    ever went into the object (ground truth, for tests).
     """
 
     success: bool
@@ -99,6 +102,9 @@ class ManipulationResult:
     settled: bool = True
     settle_s: float = 0.0
     cost: MotionCost = field(default_factory=MotionCost)
+    grip: str = ""
+    events: list[str] = field(default_factory=list)
+    max_penetration_m: float = 0.0
 
     @property
     def tilt_deg(self) -> float:
@@ -131,9 +137,11 @@ class World(Protocol):
 
     def joint_distance(self, poses: np.ndarray) -> np.ndarray: ...
 
-    def tcp_reachable(self, waypoints: np.ndarray) -> bool: ...
+    def tcp_reachable(self, waypoints: np.ndarray, gripper_closed: bool = True) -> bool: ...
 
     def execute_trajectory(self, waypoints: np.ndarray, gripper_closed: bool = True) -> ManipulationResult: ...
+
+    def execute_reorientation(self, waypoints: np.ndarray, phases: tuple[str, ...]) -> ManipulationResult: ...
 
     def joints(self) -> np.ndarray: ...
 

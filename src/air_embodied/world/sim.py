@@ -13,6 +13,7 @@ belief and reports poses by it; the images come from where the camera truly is.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -28,6 +29,10 @@ from .scene import ARM_JOINTS, GRIPPER_PREFIX, HOME_Q, SceneConfig, build_object
 from .trajectory import JointLimits, linear_profile, smooth_profile
 
 TCP_OFFSET = 0.16  # m from the flange to between the closed fingertips, along tool z
+GRIP_OPEN, GRIP_CLOSED = 0.0, 255.0  # the 2F-85 actuator's command range
+GRIP_EMPTY = 0.75  # rad: a driver angle beyond this means the fingers closed on nothing
+GRASP_TIMEOUT = 1.5  # s the fingers may take to close on the object
+DESCENT_SPEED = 0.1  # rad/s (fastest joint) of the slow descent that puts an object down
 REACH = 0.95  # m from the shoulder: beyond it no pose is reachable
 
 
@@ -155,6 +160,17 @@ class SimWorld:
         self.robot_bodies = {b for b in range(m.nbody) if m.body_rootid[b] == root}
         self.gripper_bodies = {b for b in self.robot_bodies if m.body(b).name.startswith(GRIPPER_PREFIX)}
         self.table_body = m.body("table").id
+        self.table_geom = m.geom("table_top").id
+        self.grip_q = m.joint(GRIPPER_PREFIX + "right_driver_joint").qposadr[0]
+        self.grip_dof = m.joint(GRIPPER_PREFIX + "right_driver_joint").dofadr[0]
+        pads = lambda side: {
+            gi
+            for gi in range(m.ngeom)
+            if m.body(m.geom_bodyid[gi]).name.startswith(f"{GRIPPER_PREFIX}{side}_")
+            and "pad" in m.body(m.geom_bodyid[gi]).name
+        }
+        self.left_pads, self.right_pads = pads("left"), pads("right")
+        self.gripper_geoms = {gi for gi in range(m.ngeom) if m.geom_bodyid[gi] in self.gripper_bodies}
         self._robot_geom = np.array([m.geom_bodyid[gi] in self.robot_bodies for gi in range(m.ngeom)], bool)
         self._robot_colliders = [
             gi for gi in range(m.ngeom) if self._robot_geom[gi] and (m.geom_contype[gi] or m.geom_conaffinity[gi])
@@ -403,35 +419,49 @@ class SimWorld:
 
     # ------------------------------------------------------------------ motion
     def _drive(
-        self, q_target: np.ndarray, grip: float | None = None, profile: str = "linear", settle: bool = True
+        self,
+        q_target: np.ndarray,
+        grip: float | None = None,
+        profile: str = "linear",
+        settle: bool = True,
+        speed: float | None = None,
+        until: Callable[[], bool] | None = None,
     ) -> MotionCost:
         """Servo the arm along a straight joint-space line to q_target with the given
-        time profile (``trajectory``), then settle for ``settle_time`` if ``settle``."""
+        time profile (``trajectory``; ``speed`` rad/s overrides ``joint_speed`` for the
+        linear one), then settle for ``settle_time`` if ``settle``. ``until``: checked
+        every 10 ms; when it holds, the arm stops where it is commanded then (a guarded
+        move: only for slow motions, the stop is not jerk-limited)."""
         q0 = self.d.ctrl[self.arm_act].copy()
         dt = self.m.opt.timestep
         if profile == "smooth":
             targets = smooth_profile(q0, q_target, self.cfg.joint_limits, dt)
         else:
-            targets = linear_profile(q0, q_target, self.cfg.joint_speed, dt)
+            targets = linear_profile(q0, q_target, speed or self.cfg.joint_speed, dt)
+        every = max(1, int(round(0.01 / dt)))
         if grip is not None:
             self.d.ctrl[self.grip_act] = grip
         mujoco.mj_forward(self.m, self.d)  # positions of this state, also right after set_state
         q_prev, p_prev = self.joints(), self._tcp_position()
         joint, tool = 0.0, 0.0
+        n = 0
         for target in targets:
             self.d.ctrl[self.arm_act] = target
             mujoco.mj_step(self.m, self.d)
+            n += 1
             q, p = self.d.qpos[self.arm_q], self._tcp_position()
             joint += float(np.linalg.norm(q - q_prev))
             tool += float(np.linalg.norm(p - p_prev))
             q_prev, p_prev = q.copy(), p
+            if until is not None and n % every == 0 and until():
+                break
         wait = self.cfg.settle_time if settle else dt  # _step runs at least one step
         self._step(wait)
-        if self.cfg.pose_error == "exact":
+        if self.cfg.pose_error == "exact" and n == len(targets):
             self.d.qpos[self.arm_q] = q_target
             self.d.qvel[:] = 0
             mujoco.mj_forward(self.m, self.d)
-        return MotionCost(joint, tool, len(targets) * dt + wait)
+        return MotionCost(joint, tool, n * dt + wait)
 
     def _tcp_position(self) -> np.ndarray:
         return tcp_position(self.d, self.ik.site)
@@ -572,13 +602,14 @@ class SimWorld:
             q_prev = q
         return qs, detour, None, ""
 
-    def tcp_reachable(self, waypoints: np.ndarray) -> bool:
+    def tcp_reachable(self, waypoints: np.ndarray, gripper_closed: bool = True) -> bool:
         """Whether every TCP waypoint [M,4,4] has an IK solution joined to the previous one
         (the first to the arm's configuration now) by a path free of the table and of the
-        robot itself. Nothing moves; the object is assumed not in the way."""
+        robot itself, with the fingers closed (a push) or open (a grasp). Nothing moves;
+        the object is assumed not in the way."""
         self._require()
         saved = self.get_state()
-        self._close_gripper(255.0)  # as execute_trajectory does before it plans
+        self._close_gripper(GRIP_CLOSED if gripper_closed else GRIP_OPEN)  # as execution does before it plans
         _, _, fail, _ = self._tcp_configs(waypoints)
         self.set_state(saved)
         return fail is None
@@ -588,6 +619,136 @@ class SimWorld:
         self._step(0.3)
         return MotionCost(time_s=0.3)
 
+    def gripper_opening(self) -> float:
+        """The fingers' driver angle as the gripper reports it, rad (0 open, about 0.8 closed
+        on nothing): the robot's own reading of whether something is between the fingers."""
+        self._require()
+        return float(self.d.qpos[self.grip_q])
+
+    def _touching(self, geoms: set[int], other: int | set[int]) -> bool:
+        """Whether any geom in ``geoms`` is in contact with ``other`` (a geom or a set of them) now."""
+        others = other if isinstance(other, set) else {other}
+        for i in range(self.d.ncon):
+            c = self.d.contact[i]
+            if (c.geom1 in geoms and c.geom2 in others) or (c.geom2 in geoms and c.geom1 in others):
+                return True
+        return False
+
+    def _fingers_hold(self) -> bool:
+        """Both fingers' pads touch the object and the fingers have stopped closing (the
+        gripper's object detection: contact and force)."""
+        return (
+            self._touching(self.left_pads, self.obj_geom)
+            and self._touching(self.right_pads, self.obj_geom)
+            and abs(float(self.d.qvel[self.grip_dof])) < 0.05
+        )
+
+    def _grasp(self) -> tuple[bool, MotionCost]:
+        """Close the fingers with the actuator until they hold the object (at most
+        ``GRASP_TIMEOUT`` s), then let the force build for a moment. (held, cost)."""
+        self.d.ctrl[self.grip_act] = GRIP_CLOSED
+        dt = self.m.opt.timestep
+        chunk = max(1, int(round(0.02 / dt)))
+        t = 0.0
+        while t < GRASP_TIMEOUT:
+            mujoco.mj_step(self.m, self.d, nstep=chunk)
+            t += chunk * dt
+            if t > 0.1 and self._fingers_hold():
+                self._step(0.15)
+                return True, MotionCost(time_s=t + 0.15)
+        return False, MotionCost(time_s=t)
+
+    def _holding(self) -> bool:
+        """What the gripper reports: the fingers stopped short of closing on nothing."""
+        return self.gripper_opening() < GRIP_EMPTY
+
+    def _penetration(self) -> float:
+        """Deepest interpenetration (m, >= 0) of the gripper into the object now (ground truth, for tests)."""
+        deepest = 0.0
+        for i in range(self.d.ncon):
+            c = self.d.contact[i]
+            if self.obj_geom in (c.geom1, c.geom2) and ({c.geom1, c.geom2} & self.gripper_geoms):
+                deepest = max(deepest, -float(c.dist))
+        return deepest
+
+    def execute_reorientation(self, waypoints: np.ndarray, phases: tuple[str, ...]) -> ManipulationResult:
+        """Pick the object up, turn it and put it down: TCP ``waypoints`` [M,4,4] (world)
+        with one phase name each (``grasps.Reorientation``). The object moves only through
+        contact with the fingers and the table.
+
+        Open the fingers; reach the stand-off keeping clear of the object; come down to
+        the grasp; close until the fingers hold (``_grasp``); lift, and if the gripper then
+        closes on nothing the grasp failed (open, back up to the stand-off); turn, and if
+        it lets go on the way the object was dropped (open where it is); come down to
+        ``place``, then slowly towards ``descend`` until the object touches the table (a
+        wrist force sensor's event); open; retreat; close the fingers again for the views.
+        Every segment jerk-limited like a knock-over's. ``grip`` in the result: "held",
+        "grasp_failed" or "dropped"."""
+        self._require()
+        if len(phases) != len(waypoints):
+            raise ValueError(f"execute_reorientation: {len(waypoints)} waypoints but {len(phases)} phases")
+        before = self._object_pose()
+        saved = self.get_state()
+        cost = self._close_gripper(GRIP_OPEN)
+        qs, detour, fail, detail = self._tcp_configs(waypoints)
+        if fail is not None:  # planned before anything moves: nothing is executed
+            self.set_state(saved)
+            return ManipulationResult(False, before, self._object_pose(), fail, detail, 0, cost=MotionCost())
+        profile = self.cfg.manipulation_profile
+        events: list[str] = []
+        grip, deepest, done = "held", 0.0, 0
+        for i, q in enumerate(qs):
+            phase = phases[max(0, i - detour)]
+            if phase == "descend":
+                cost = cost + self._drive(q, profile="linear", speed=DESCENT_SPEED, until=self._object_on_table)
+                events.append("touched the table" if self._object_on_table() else "released above the table")
+            else:
+                cost = cost + self._drive(q, profile=profile, settle=profile != "smooth")
+            deepest = max(deepest, self._penetration())
+            done = max(done, i - detour + 1)
+            if phase == "grasp":
+                held, c = self._grasp()
+                cost = cost + c
+                deepest = max(deepest, self._penetration())
+                events.append("fingers hold" if held else "fingers closed without a hold")
+            elif phase == "lift" and not self._holding():
+                grip = "grasp_failed"
+                events.append("nothing in the fingers after the lift")
+                cost = cost + self._close_gripper(GRIP_OPEN) + self._drive(qs[detour], profile=profile)
+                break
+            elif phase == "turn" and not self._holding():
+                grip = "dropped"
+                events.append("the object left the fingers during the turn")
+                cost = cost + self._close_gripper(GRIP_OPEN)
+                break
+            elif phase == "descend":
+                cost = cost + self._close_gripper(GRIP_OPEN)
+        cost = cost + self._close_gripper(GRIP_CLOSED)
+        settled, settle_s = self._settle()
+        cost = cost + MotionCost(time_s=settle_s)
+        self._via = None
+        # back home: a turn can leave the arm on a branch from which views find its own wrist in the way
+        home, _ = self._free_path(self.joints(), [HOME_Q])
+        for q in home or []:
+            cost = cost + self._drive(q, profile=profile)
+        return ManipulationResult(
+            True,
+            before,
+            self._object_pose(),
+            None,
+            "; ".join(events),
+            done,
+            settled,
+            settle_s,
+            cost,
+            grip,
+            events,
+            deepest,
+        )
+
+    def _object_on_table(self) -> bool:
+        return self._touching({self.obj_geom}, self.table_geom)
+
     def execute_trajectory(self, waypoints: np.ndarray, gripper_closed: bool = True) -> ManipulationResult:
         """Move the tool centre point (between the fingertips; tool z = approach axis)
         through ``waypoints`` [M,4,4] world poses, contact with the object allowed, then
@@ -595,7 +756,7 @@ class SimWorld:
         self._require()
         before = self._object_pose()
         saved = self.get_state()
-        cost = self._close_gripper(255.0 if gripper_closed else 0.0)
+        cost = self._close_gripper(GRIP_CLOSED if gripper_closed else GRIP_OPEN)
         qs, detour, fail, detail = self._tcp_configs(waypoints)
         if fail is not None and len(qs) - detour < 2:  # reaching the stand-off alone touches nothing: do not move
             self.set_state(saved)

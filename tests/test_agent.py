@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ from air_embodied.agent.schema import Understanding
 from air_embodied.agent.viewpoints import option_set, synthesize_views, w_density, w_kappa
 from air_embodied.agent.voxelmap import VoxelMap
 from air_embodied.geometry import axis_angle, look_at, make_pose, pose_error
+from air_embodied.grasps import top_grasps
 from air_embodied.perception import RGBD, estimate_from_points
 from air_embodied.planners.knock import can_topple
 
@@ -113,7 +115,10 @@ def _situation(
         }
     )
     ok, why = can_topple(est)
+    grasps_, no_grasp = top_grasps(est.points, 0.0)
     base = dict(
+        can_reorient=bool(grasps_),
+        reorient_why=no_grasp,
         regions=regions,
         height=est.height,
         footprint=est.footprint,
@@ -137,10 +142,28 @@ def test_a_hidden_bottom_on_tall_box_is_knocked_over():
     assert u.targets[0].cause == "contact face" and not u.targets[0].observable
 
 
-def test_a_hidden_bottom_on_block_is_not_manipulated_and_says_why():
-    u = RuleReasoner().decide(_situation(_estimate("block"), {"contact": 0.8, "+x": 0.2}))
+def test_a_hidden_bottom_on_block_is_reoriented_and_says_why():
+    s = _situation(_estimate("block"), {"contact": 0.8, "+x": 0.2})
+    assert s.can_reorient and "a grasp from above fits it" in s.text()
+    u = RuleReasoner().decide(s)
+    assert u.decision == "manipulation" and u.manipulation.kind == "reorient"
+    assert "squat" in u.reason and u.targets[0].cause == "contact face"
+
+
+def test_a_squat_object_no_grasp_fits_is_not_manipulated_and_says_why():
+    s = _situation(_estimate("block"), {"contact": 0.8, "+x": 0.2}, can_reorient=False, reorient_why="too wide")
+    u = RuleReasoner().decide(s)
     assert u.decision == "views" and u.manipulation is None
-    assert "squat" in u.reason
+    assert "squat" in u.reason and "too wide" in u.reason
+
+
+def test_a_failed_grasp_is_tried_once_more():
+    failed = {"kind": "reorient", "outcome": "grasp_failed", "tilt_deg": 0.0, "displacement_m": 0.004}
+    s = _situation(_estimate("block"), {"contact": 0.8}, last_manipulation=failed, replan_left=True, views_taken=12)
+    u = RuleReasoner().decide(s)
+    assert u.decision == "manipulation" and u.manipulation.kind == "reorient" and "grasp failed" in u.reason
+    again = RuleReasoner().decide(replace(s, replan_left=False))
+    assert not again.reason.startswith("re-plan")
 
 
 def test_an_unseen_side_gets_views_toward_it():

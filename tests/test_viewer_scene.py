@@ -99,3 +99,33 @@ def test_failed_attempts_and_the_manipulation_path_follow_the_slider(runs, tmp_p
         assert scene.get_handle_by_name("/mesh") is None and scene.get_handle_by_name("/model").visible
     finally:
         v.close()
+
+
+@pytest.mark.slow
+def test_a_reorientation_shows_its_grasp_and_turn(runs, tmp_path):
+    """A manipulation record with a grasp and phases (as ``reorient`` writes them) gets the
+    bar between the pads and one tool frame per turn step."""
+    from air_embodied.viewer import Viewer
+
+    run = tmp_path / "reorient"
+    shutil.copytree(runs / "uniform-knock", run)
+    steps = _steps(run)
+    k = next(j for j, s in enumerate(steps) if s.get("kind") == "manipulation")
+    n = len(steps[k]["waypoints"])
+    steps[k].update(
+        manipulation="reorient",
+        phases=["standoff", "grasp"] + ["turn"] * (n - 2),
+        grasp={"center": [0.45, 0.0, 0.03], "axis": [0.0, 1.0, 0.0], "width_m": 0.06},
+    )
+    (run / "steps.jsonl").write_text("".join(json.dumps(s) + "\n" for s in steps))
+    v = Viewer(run, port=0, robot=False)
+    try:
+        v.show(len(v.state.checkpoints) - 1, force=True)
+        bar = v.server.scene.get_handle_by_name(f"/manipulation/{k:03d}_grasp")
+        assert bar is not None
+        np.testing.assert_allclose(bar.points[0], [[0.45, -0.03, 0.03], [0.45, 0.03, 0.03]], atol=1e-6)
+        frames = [v.server.scene.get_handle_by_name(f"/manipulation/{k:03d}_turn/{i:02d}") for i in range(n)]
+        assert sum(f is not None for f in frames) == n - 2
+        np.testing.assert_allclose(frames[2].position, np.asarray(steps[k]["waypoints"])[2, :3, 3], atol=1e-6)
+    finally:
+        v.close()

@@ -15,7 +15,8 @@ watcher thread polls the files once a second. The scene is in the world frame:
 - the robot (UR5e and gripper, the menagerie model) at the joints of the step's view;
 - the planner: a scoring baseline's candidates (points at the candidate camera centres,
   coloured by score, dark blue → red; grey: not scored) at the step's last pick; every
-  manipulation's TCP path (orange); for the agent: the voxel map of the last decision as
+  manipulation's TCP path (orange), and for a reorientation the grasp (green, between
+  the pads) and the tool's frame along the turn; for the agent: the voxel map of the last decision as
   points coloured by φ_Ω, its target regions as labelled magenta rays from the object's
   centre, and the decision's line;
 - the final TSDF mesh in place of the splats (a toggle, once the run has finished);
@@ -452,18 +453,45 @@ class Viewer:
         )
 
     def _show_paths(self, steps: list[dict]) -> None:
-        """Every manipulation's TCP waypoints so far as an orange polyline (world)."""
+        """Every manipulation's TCP waypoints so far as an orange polyline (world); for a
+        reorientation also the grasp (a green bar between the pads, across the object)
+        and the tool's frame at each step of the turn."""
         layer = self._layer("paths")
+        scene = self.server.scene
         for j, s in enumerate(steps):
-            if s.get("kind") == "manipulation" and s.get("waypoints"):
-                p = np.asarray(s["waypoints"])[:, :3, 3]
-                if len(p) >= 2:
+            if s.get("kind") != "manipulation" or not s.get("waypoints"):
+                continue
+            wps = np.asarray(s["waypoints"])
+            p = wps[:, :3, 3]
+            if len(p) >= 2:
+                layer.append(
+                    scene.add_line_segments(
+                        f"/manipulation/{j:03d}",
+                        points=np.stack([p[:-1], p[1:]], 1).astype(np.float32),
+                        colors=(255, 140, 0),
+                        thickness=0.004,
+                    )
+                )
+            g = s.get("grasp")
+            if g:
+                c, ax, half = np.asarray(g["center"]), np.asarray(g["axis"]), g["width_m"] / 2
+                layer.append(
+                    scene.add_line_segments(
+                        f"/manipulation/{j:03d}_grasp",
+                        points=np.array([[c - ax * half, c + ax * half]], dtype=np.float32),
+                        colors=(40, 200, 60),
+                        thickness=0.008,
+                    )
+                )
+            for k, phase in enumerate(s.get("phases") or []):
+                if phase == "turn" and k < len(wps):
                     layer.append(
-                        self.server.scene.add_line_segments(
-                            f"/manipulation/{j:03d}",
-                            points=np.stack([p[:-1], p[1:]], 1).astype(np.float32),
-                            colors=(255, 140, 0),
-                            thickness=0.004,
+                        scene.add_frame(
+                            f"/manipulation/{j:03d}_turn/{k:02d}",
+                            wxyz=_wxyz(wps[k, :3, :3]),
+                            position=wps[k, :3, 3],
+                            axes_length=0.03,
+                            axes_radius=0.0015,
                         )
                     )
 

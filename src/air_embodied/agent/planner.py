@@ -21,9 +21,11 @@ import torch
 
 from ..fileio import write_jsonl
 from ..geometry import inverse, transform_points
+from ..grasps import top_grasps
 from ..perception import RGBD
 from ..planners.base import Decision, ManipulationAction, PlanContext, Planner, PlannerSetup, ViewAction, ViewCheck
 from ..planners.knock import can_topple
+from ..planners.reorient import reorient_action
 from .backends import make_reasoner
 from .closed_loop import ModelSurface, check_view, offset_estimate
 from .config import AgentConfig, kappa_r
@@ -45,6 +47,7 @@ _STATE = (
     "last_plan",
     "replan_left",
     "tried_dirs",
+    "tried_grasps",
     "seen_manips",
     "stopped",
     "no_manip",
@@ -86,6 +89,7 @@ class AirPlanner(Planner):
         self.last_plan: dict | None = None
         self.replan_left = False
         self.tried_dirs: list[np.ndarray] = []
+        self.tried_grasps: list[dict] = []
         self.seen_manips = 0
         self.stopped: str | None = None
         self.no_manip = False
@@ -131,7 +135,7 @@ class AirPlanner(Planner):
         lm.update(contact_height=plan.get("contact_height", 2 / 3), direction=plan.get("direction"))
         self.last_outcome = lm
         self.queue.clear()
-        if lm["outcome"] == "toppled" and plan.get("down") is not None:
+        if lm["outcome"] in ("toppled", "reoriented") and plan.get("down") is not None:
             self.exposed = {"name": "exposed", "direction": plan["down"]}
             self.supplement_left = self.cfg.rules.supplement_views
             self.replan_left = False
@@ -248,6 +252,7 @@ class AirPlanner(Planner):
     def _situation(self, ctx: PlanContext, state: MapState, world) -> Situation:
         """What the reasoner is told; ``world``: the object estimate in the world frame."""
         ok, why = can_topple(world)
+        grasps_, no_grasp = top_grasps(world.points, ctx.table_z)
         fovx = 2 * math.atan(ctx.width / 2 / ctx.K[0, 0])
         kr = kappa_r(ctx.radius, fovx, self.cfg.views.fill, self.cfg.map.r_min, self.cfg.map.r_max)
         exposed = None
@@ -275,6 +280,8 @@ class AirPlanner(Planner):
             exposed=exposed,
             supplement_left=self.supplement_left,
             decision_index=sum(r["event"] == "decision" for r in self.records),
+            can_reorient=bool(grasps_),
+            reorient_why=no_grasp,
         )
 
     def _images(self, ctx: PlanContext, state: MapState) -> list[np.ndarray]:
@@ -351,6 +358,8 @@ class AirPlanner(Planner):
         self, ctx: PlanContext, state: MapState, world, und: Understanding, rec: dict
     ) -> tuple[ManipulationAction | None, str]:
         plan = und.manipulation
+        if plan.kind == "reorient":
+            return self._plan_reorientation(ctx, state, und, rec)
         T_ow = inverse(ctx.T_world_object)
         u = (state.samples - state.center) / np.linalg.norm(state.samples - state.center, axis=1, keepdims=True)
 
@@ -392,6 +401,26 @@ class AirPlanner(Planner):
         return ManipulationAction(
             m.waypoints, kind=plan.kind, reason=und.reason, expected_tilt_deg=expected, direction=m.direction
         ), ""
+
+    def _plan_reorientation(
+        self, ctx: PlanContext, state: MapState, und: Understanding, rec: dict
+    ) -> tuple[ManipulationAction | None, str]:
+        """The best executable pick-turn-place (``planners.reorient``), grasps tried before skipped."""
+        action, why = reorient_action(ctx, self.tried_grasps, reason=und.reason)
+        if action is None:
+            return None, f"no executable reorientation: {why}"
+        self.tried_grasps.append(action.grasp)
+        replanned = self.last_outcome is not None and self.last_outcome.get("kind") == "reorient" and self.replan_left
+        self.last_plan = {
+            "kind": "reorient",
+            "down": state.down.tolist(),
+            "replanned": replanned,
+            "expected_tilt_deg": action.expected_tilt_deg,
+            "turn_deg": action.turn_deg,
+        }
+        self.replan_left = False
+        rec["manipulation"] = {"turn_deg": action.turn_deg, **action.grasp}
+        return action, ""
 
     # ------------------------------------------------------------------ closed loop
     def verify_view(

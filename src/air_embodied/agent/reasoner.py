@@ -4,12 +4,15 @@ A reasoner is anything with ``decide(situation, images) -> Understanding`` (``Re
 The ``rule`` reasoner is the offline, deterministic default: the paper's logic as explicit
 rules, in the order they are tried (docs/agent.md):
 
-1. re-plan once: a knock-over that did not topple the object is tried again, higher;
-2. supplement: views of the face a knock-over exposed;
-3. knock over: the contact face is uncertain or was never seen, no reachable view sees it, the object can
-   topple, a manipulation is left and enough views remain to use it (once half the view
-   budget is spent, or when only the views it needs are left);
-   (a squat object, or no manipulation left: no manipulation, and the reason is kept);
+1. re-plan once: a knock-over that did not topple the object is tried again, higher; a
+   grasp that failed, with another grasp;
+2. supplement: views of the face a manipulation exposed;
+3. knock over or reorient: the contact face is uncertain or was never seen, no reachable
+   view sees it, a manipulation is left and enough views remain to use it (once half the
+   view budget is spent, or when only the views it needs are left): knock it over if the
+   tipping test says it can topple, else reorient it (pick, turn, place) if it fits the
+   gripper (else no manipulation, and the reason is kept); a failed grasp is tried once
+   more with another;
 4. views: the observable regions of highest priority (uncertain and far from the views
    taken, ``RuleConfig.priority``), spread apart;
 5. stop: every region below ``omega_stop``.
@@ -38,7 +41,9 @@ class Situation:
 
     regions: ``Region.summary()`` dicts (object frame). height, footprint (long, short):
     the estimated object in the world (m); can_topple, topple_why: the static tipping test.
-    kappa_r: the framing distance (m); kappa_m: the view spacing (m).
+    can_reorient, reorient_why: whether a grasp from above fits the observed object
+    (``grasps.top_grasps``) and, if not, why. kappa_r: the framing distance (m); kappa_m:
+    the view spacing (m).
     last_manipulation: the observed outcome of the last one (kind, outcome, tilt_deg,
     displacement_m, contact_height, direction) or None; replan_left: a failed knock-over
     may be retried. exposed: the region a knock-over exposed and supplement_left: views
@@ -63,6 +68,8 @@ class Situation:
     exposed: dict | None = None
     supplement_left: int = 0
     decision_index: int = 0
+    can_reorient: bool = False
+    reorient_why: str = ""
 
     @property
     def views_left(self) -> int:
@@ -94,6 +101,7 @@ class Situation:
             long_mm=1000 * self.footprint[0],
             short_mm=1000 * self.footprint[1],
             topple=self.topple_why,
+            grasp="a grasp from above fits it" if self.can_reorient else f"no grasp: {self.reorient_why}",
             views_taken=self.views_taken,
             views_total=self.views_total,
             views_left=self.views_left,
@@ -134,6 +142,15 @@ class RuleReasoner:
         notes = []
         # 1. re-plan once
         lm = s.last_manipulation
+        if lm and lm["kind"] == "reorient" and lm["outcome"] == "grasp_failed" and s.replan_left:
+            if s.manipulations_left > 0 and s.views_left > s.reperception_views:
+                return Understanding(
+                    targets=[self._target(contact, "contact face", "the last grasp did not lift the object")],
+                    decision="manipulation",
+                    reason="re-plan once: the grasp failed; another grasp",
+                    manipulation=ManipulationPlan(kind="reorient", contact_height=0.5),
+                )
+            notes.append("the grasp failed and cannot be tried again (no manipulation or views left)")
         if lm and lm["kind"] == "knock_over" and lm["outcome"] not in ("toppled",) and s.replan_left:
             if (
                 s.manipulations_left > 0
@@ -185,19 +202,26 @@ class RuleReasoner:
                 why_not = "manipulation is disabled"
             elif s.manipulations_left <= 0:
                 why_not = "no manipulation left"
-            elif not s.can_topple:
-                why_not = f"the object is squat ({s.topple_why})"
+            elif not s.can_topple and not s.can_reorient:
+                why_not = f"the object is squat ({s.topple_why}) and {s.reorient_why}"
             elif s.views_left < needed:
                 why_not = f"only {s.views_left} views left, {needed} needed to re-perceive and view the exposed face"
             # the standing object first; knock once half the budget is left, or when only
             # the views the knock-over needs remain
             if why_not is None and s.views_left <= max(needed, s.views_total // 2):
+                seen = f"omega {contact['omega']:.2f}{', never seen' if never_seen else ''}, no reachable view"
+                if s.can_topple:
+                    return Understanding(
+                        targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
+                        decision="manipulation",
+                        reason=f"knock over to expose the contact face ({seen})",
+                        manipulation=ManipulationPlan(kind="knock_over", direction=None, contact_height=2 / 3),
+                    )
                 return Understanding(
                     targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
                     decision="manipulation",
-                    reason="knock over to expose the contact face (omega "
-                    f"{contact['omega']:.2f}{', never seen' if never_seen else ''}, no reachable view)",
-                    manipulation=ManipulationPlan(kind="knock_over", direction=None, contact_height=2 / 3),
+                    reason=f"reorient to expose the contact face ({seen}): {s.topple_why}",
+                    manipulation=ManipulationPlan(kind="reorient", contact_height=0.5),
                 )
             if why_not is not None:
                 notes.append(f"hidden contact face left hidden: {why_not}")

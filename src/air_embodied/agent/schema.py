@@ -56,10 +56,11 @@ class Constraints(BaseModel):
 class ManipulationPlan(BaseModel):
     """What to do to the object: push it or knock it over, along ``direction`` (world,
     horizontal part used; null: the synthesis chooses), touching it at ``contact_height``
-    of its height."""
+    of its height; or reorient it (pick it up, turn it onto a side, put it down: the
+    synthesis chooses the grasp and the turn, direction and contact_height are not used)."""
 
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["knock_over", "push"]
+    kind: Literal["knock_over", "push", "reorient"]
     direction: list[float] | None = Field(default=None, min_length=3, max_length=3)
     contact_height: float = Field(ge=0.2, le=0.95)
 
@@ -105,5 +106,9 @@ class Understanding(BaseModel):
         if self.decision == "views":
             d = f"{self.constraints.n_views} view(s) at {self.constraints.distance_m:.2f} m"
         elif self.decision == "manipulation":
-            d = f"{self.manipulation.kind} at {self.manipulation.contact_height:.2f} of the height"
+            d = (
+                "reorient (pick, turn onto a side, place)"
+                if self.manipulation.kind == "reorient"
+                else f"{self.manipulation.kind} at {self.manipulation.contact_height:.2f} of the height"
+            )
         return f"targets: {t} -> {d}: {self.reason}"

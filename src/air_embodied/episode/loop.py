@@ -596,7 +596,7 @@ class Episode:
         planned = a
         if grasping and res.grip != "held":  # the object is not where the plan put it: look for it without a prior
             self.log(f"  {a.kind}: {res.detail}")
-            a = replace(a, expected_up=None, expected_center=None)
+            a = replace(a, expected_up=None, expected_rotation=None, expected_center=None)
         # re-perceive: find the object, view it, register the views to the model
         T_prev = self.T_wo
         budget = min(cfg.reperception_views, cfg.views - len(self.views))

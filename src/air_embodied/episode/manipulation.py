@@ -124,7 +124,11 @@ class ManipulationChain:
         tgt, tgt_col = voxel_downsample(tgt, REGISTRATION_VOXEL, tgt_col)
         up = rp.expected_up(a)  # e.g. after a topple the up axis points along the push
         kind = "registration_again" if again else "registration"
-        reg = self.journaled(kind, lambda: register(src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up))
+        R = None if a.expected_rotation is None else np.asarray(a.expected_rotation).T  # world to model
+        reg = self.journaled(
+            kind,
+            lambda: register(src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up, expected_rotation=R),
+        )
         if self.accept is None:
             return reg, None
         return self.journaled(

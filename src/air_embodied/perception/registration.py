@@ -234,9 +234,15 @@ def _same_pose(A: np.ndarray, B: np.ndarray) -> bool:
     return rotation_angle(A[:3, :3], B[:3, :3]) < math.radians(5) and float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < 0.005
 
 
-def _plausible(T: np.ndarray, expected_up: np.ndarray | None, max_deg: float) -> bool:
+def _plausible(
+    T: np.ndarray, expected_up: np.ndarray | None, max_deg: float, expected_rotation: np.ndarray | None = None
+) -> bool:
     """Whether the fit puts the model's up axis (z) within ``max_deg`` of ``expected_up``
-    (source frame): T maps source to model, so that axis is T's third row."""
+    (source frame: T maps source to model, so that axis is T's third row) and, when
+    ``expected_rotation`` [3,3] (source to model) is given, turns by less than ``max_deg``
+    away from it."""
+    if expected_rotation is not None and rotation_angle(T[:3, :3], expected_rotation) > math.radians(max_deg):
+        return False
     if expected_up is None:
         return True
     u = T[2, :3] / np.linalg.norm(T[2, :3])
@@ -259,6 +265,7 @@ def register(
     expected_up: np.ndarray | None = None,
     prior_deg: float = 60.0,
     icp: Callable[..., ICP] | None = None,
+    expected_rotation: np.ndarray | None = None,
 ) -> RegistrationResult:
     """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
     target model points [M,3] with colours [M,3].
@@ -272,7 +279,10 @@ def register(
     frame; after a knock-over, along the push). Fits within ``prior_deg`` of it are
     preferred, at both stages; if none is, all compete. This settles the half-turn
     ambiguity of objects whose texture does not (a bottle that fell away from the pusher
-    cannot have its top towards it).
+    cannot have its top towards it). ``expected_rotation`` [3,3] (source to model): the
+    whole rotation the motion should have left, when the robot knows it (an object it
+    carried in its hand and turned); it joins the hypotheses and, like ``expected_up``,
+    makes fits within ``prior_deg`` of it preferred.
 
     ``icp(tgt, tgt_normals, tree)`` builds the ICP engine for a model (default: our
     point-to-plane ``icp_point_to_plane``); ``benchmarks/registration.py`` swaps in
@@ -285,6 +295,9 @@ def register(
             f"registration needs at least 20 points on each side, got {len(src)} new and {len(tgt)} model points"
         )
     hyps = topple_hypotheses() if hypotheses is None else np.asarray(hypotheses)
+    if expected_rotation is not None:
+        hyps = np.concatenate([np.asarray(expected_rotation, dtype=np.float64)[None], hyps])
+    plausible = lambda T: _plausible(T, expected_up, prior_deg, expected_rotation)
     tree = cKDTree(tgt)
     normals = estimate_normals(tgt, cfg.normal_k, tree)
     if cfg.inlier_dist is None:
@@ -301,7 +314,7 @@ def register(
     for h, R in enumerate(hyps):
         T = fit(sub, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2))
         coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg)[0], h, T))
-    coarse.sort(key=lambda x: (not _plausible(x[2], expected_up, prior_deg), x[0], x[1]))
+    coarse.sort(key=lambda x: (not plausible(x[2]), x[0], x[1]))
     distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
     for c in coarse:
         if not any(_same_pose(c[2], d[2]) for d in distinct):
@@ -312,7 +325,7 @@ def register(
     for _, h, T in distinct:
         T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
         best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
-    rank = lambda x: (not _plausible(x[1], expected_up, prior_deg), -x[2], x[0])  # prior first, then fitness
+    rank = lambda x: (not plausible(x[1]), -x[2], x[0])  # prior first, then fitness
     if cfg.symmetry_partners and best:
         # the half-turns about the model's principal axes: the poses a near-symmetric shape
         # cannot tell from the best one, which only appearance can (``render_check``)
@@ -324,7 +337,7 @@ def register(
     alternatives: list[Fit] = []  # refits from different starts may meet at one pose: keep each pose once
     for h, T, f, geo, rmse, col in best:
         if not any(_same_pose(T, a.T) for a in alternatives):
-            alternatives.append(Fit(T, f, geo, rmse, col, int(h), _plausible(T, expected_up, prior_deg)))
+            alternatives.append(Fit(T, f, geo, rmse, col, int(h), plausible(T)))
     a = alternatives[0]
     return RegistrationResult(
         **{k: getattr(a, k) for k in Fit.__dataclass_fields__},

@@ -38,7 +38,8 @@ class ManipulationAction:
     tilt the planner expects (> 45: a topple); direction: horizontal push direction
     (world). A reorientation (``grasps.Reorientation``) also has: phases, one name per
     waypoint (the gripper's actions between them); expected_up [3], where the object's up
-    axis should point after it, and expected_center [3], where it should be (world);
+    axis should point after it, expected_rotation [3,3], the model-to-world rotation it
+    should have then, and expected_center [3], where it should be (world);
     turn_deg, the planned turn about the grasp axis; grasp: its width, quality and pose
     (for the log)."""
 
@@ -49,6 +50,7 @@ class ManipulationAction:
     direction: np.ndarray | None = None
     phases: tuple[str, ...] | None = None
     expected_up: np.ndarray | None = None
+    expected_rotation: np.ndarray | None = None
     expected_center: np.ndarray | None = None
     turn_deg: float | None = None
     grasp: dict | None = None

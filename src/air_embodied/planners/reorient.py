@@ -80,6 +80,7 @@ def to_action(r: Reorientation, T_world_object: np.ndarray, reason: str = "") ->
         direction=None,
         phases=r.phases,
         expected_up=r.motion[:3, :3] @ np.asarray(T_world_object)[:3, 2],
+        expected_rotation=r.motion[:3, :3] @ np.asarray(T_world_object)[:3, :3],
         expected_center=r.place_center,
         turn_deg=r.turn_deg,
         grasp={

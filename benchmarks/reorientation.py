@@ -10,10 +10,12 @@ then stops: the outcome is read as the robot reads it (the gripper's report, the
 registered motion), and the simulator's true motion scores it. ``--knock-objects`` run
 ``uniform-knock`` the same way, for a knock-over's robot time beside a reorientation's.
 
-Printed per episode: whether a grasp fitted (the planner's reason when not), the outcome,
-the true tilt, the registration's true error, the robot time; then the share
-``reoriented`` among the episodes whose object fits the gripper, and every other
-outcome by kind.
+Printed per episode: whether a grasp fitted (the planner's reason when not), the outcome
+as the robot concluded it, the true tilt and the true angle between the object's up axis
+and the planned one ("up err"), the registration's true error, the robot time; then the
+share ``reoriented`` among the episodes where a grasp was offered, the share truly on the
+planned side (a refused registration leaves the robot's outcome "unknown" whatever
+happened), and every outcome by kind.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ import sys
 import tempfile
 
 BUILTIN = ("block", "cup", "can")
+TRUE_REORIENTED_DEG = (
+    30.0  # the true up axis this close to the planned one: the turn went as planned (the robot's own test)
+)
 
 
 class _Done(Exception):
@@ -83,6 +88,7 @@ def run_one(job: tuple) -> dict:
                         )
                     },
                     "true_tilt_deg": s.get("true_tilt_deg"),
+                    "true_up_error_deg": s.get("true_up_error_deg"),
                     "robot_time_s": s["cost"]["time_s"] if "cost" in s else None,
                     "tool_m": s["cost"]["tool_m"] if "cost" in s else None,
                     "max_penetration_mm": 1000 * s.get("true_max_penetration_m", 0.0),
@@ -100,7 +106,7 @@ def outcome_of(row: dict) -> str:
 
 
 def report(rows: list[dict]) -> dict:
-    head = f"{'object':>22} {'planner':>16} {'seed':>4}  {'outcome':<14} {'tilt':>5} {'reg mm/deg':>12}"
+    head = f"{'object':>22} {'planner':>16} {'seed':>4}  {'outcome':<14} {'tilt':>5} {'up err':>6} {'reg mm/deg':>12}"
     print(f"{head} {'robot s':>8}  note")
     for r in rows:
         o = outcome_of(r)
@@ -116,10 +122,11 @@ def report(rows: list[dict]) -> dict:
             note = "registration refused " + note
         if len(r["manipulations"]) > 1:
             note = f"after {len(r['manipulations']) - 1} failed grasp(s) " + note
-        tilt = last.get("true_tilt_deg")
+        tilt, up = last.get("true_tilt_deg"), last.get("true_up_error_deg")
         print(
             f"{r['object']:>22} {r['planner']:>16} {r['seed']:>4}  {o:<14} "
-            f"{'-' if tilt is None else f'{tilt:.0f}':>5} {reg:>12} {t:>8.1f}  {note[:90]}"
+            f"{'-' if tilt is None else f'{tilt:.0f}':>5} {'-' if up is None else f'{up:.0f}':>6} {reg:>12} "
+            f"{t:>8.1f}  {note[:90]}"
         )
     summary = {}
     for planner in sorted({r["planner"] for r in rows}):
@@ -129,16 +136,22 @@ def report(rows: list[dict]) -> dict:
         good = "reoriented" if planner == "uniform-reorient" else "toppled"
         times = sorted(m["robot_time_s"] for r in offered for m in r["manipulations"] if m["robot_time_s"])
         median = times[len(times) // 2] if times else None
+        truly = sum(
+            1 for r in offered if (r["manipulations"][-1].get("true_up_error_deg") or 180.0) <= TRUE_REORIENTED_DEG
+        )
         summary[planner] = {
             "episodes": len(mine),
             "offered": len(offered),
             f"share_{good}_of_offered": (kinds[good] / len(offered)) if offered else None,
+            "share_truly_on_the_planned_side_of_offered": (truly / len(offered)) if offered else None,
             "outcomes": dict(kinds),
             "median_robot_time_s": median,
         }
         share = f"{kinds[good] / len(offered):.0%}" if offered else "-"
+        true_share = f"{truly / len(offered):.0%}" if offered and planner == "uniform-reorient" else "-"
         print(
-            f"\n{planner}: {len(mine)} episodes, a manipulation in {len(offered)}; {good} {share} of those; "
+            f"\n{planner}: {len(mine)} episodes, a manipulation in {len(offered)}; {good} {share} of those "
+            f"(truly within {TRUE_REORIENTED_DEG:.0f} deg of the planned up axis: {true_share}); "
             f"outcomes {dict(kinds)}; median robot time per manipulation "
             f"{'-' if median is None else f'{median:.1f} s'}"
         )

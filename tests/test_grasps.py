@@ -88,7 +88,8 @@ def test_an_object_too_wide_for_the_gripper_gets_no_grasp_and_the_reason():
 def test_the_planned_turn_puts_the_object_down_on_a_side_with_the_gripper_clear(sign):
     size = np.array([0.08, 0.05, 0.06])
     pts = box_cloud(size, yaw_deg=0.0)
-    g = grasps.top_grasps(pts, 0.0)[0][0]
+    gs = grasps.top_grasps(pts, 0.0)[0]
+    g = min(gs, key=lambda g: float(np.linalg.norm(g.center[:2] - [0.45, 0.0])) + (1 - abs(g.axis[1])))  # the middle
     r, why = grasps.reorientation(g, sign, pts, 0.0)
     assert r is not None, why
     assert len(r.phases) == len(r.waypoints) and r.phases[:3] == ("standoff", "grasp", "lift")

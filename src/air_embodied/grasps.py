@@ -41,7 +41,7 @@ class GripperGeometry:
     tip_clearance: the fingertips stay this far above the table at the grasp."""
 
     max_opening: float = 0.085
-    margin: float = 0.004
+    margin: float = 0.002
     pad_length: float = 0.035
     finger_width: float = 0.028
     body: tuple = (
@@ -159,7 +159,7 @@ def top_grasps(
     if top - table_z < gripper.tip_clearance + 0.01:
         return [], f"the object is {100 * (top - table_z):.1f} cm high: too low for the fingers to close on"
     c_xy = np.median(pts[:, :2], axis=0)
-    widest = 0.0
+    narrowest, oblique = math.inf, 0
     out: list[Grasp] = []
     half_w = gripper.finger_width / 2
     for k in range(yaws):
@@ -180,13 +180,14 @@ def top_grasps(
                 continue
             lo_u, hi_u = float(us[above].min()), float(us[above].max())
             width = hi_u - lo_u
-            widest = max(widest, width)
+            narrowest = min(narrowest, width)
             if width > gripper.max_width:
                 continue
             pad = above & (z <= tip + gripper.pad_length)
             sides = [_contact(us[pad], vs[pad], z[pad] - tip, s, half_w, gripper.pad_length) for s in (-1, 1)]
             if any(q is None or q[1] > MAX_CONTACT_DEG for q in sides):
-                continue  # a side the pad would not meet squarely: the object would be squeezed out
+                oblique += 1  # a side the pad would not meet squarely: the object would be squeezed out
+                continue
             quality = min(q[0] * math.cos(math.radians(q[1])) for q in sides)
             center_xy = c_xy + g[:2] * (lo_u + hi_u) / 2 + d[:2] * off
             center = np.array([*center_xy, tip + gripper.pad_length / 2])
@@ -194,10 +195,15 @@ def top_grasps(
             R = np.stack([g, np.cross([0.0, 0.0, -1.0], g), [0.0, 0.0, -1.0]], axis=1)
             out.append(Grasp(make_pose(R, [*center_xy, tip]), center, width, quality, float(z.max())))
     if not out:
-        if widest > gripper.max_width:
+        if narrowest > gripper.max_width:
             return [], (
-                f"the object is at least {widest * 1000:.0f} mm wide between the fingers wherever they close; "
+                f"the object is at least {narrowest * 1000:.0f} mm wide between the fingers wherever they close; "
                 f"the gripper takes {gripper.max_width * 1000:.0f} mm"
+            )
+        if oblique:
+            return [], (
+                f"where the object fits between the fingers ({oblique} places), a pad would meet its surface more "
+                f"than {MAX_CONTACT_DEG:.0f} deg from square and squeeze it out"
             )
         return [], "no pair of observed surfaces for the pads to close on"
     return sorted(out, key=lambda g_: -g_.quality), ""

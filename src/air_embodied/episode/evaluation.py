@@ -93,6 +93,14 @@ class Evaluation:
         """Ground-truth tilt (deg) and displacement (m) of a ``ManipulationResult``, for the log."""
         return {"true_tilt_deg": result.tilt_deg, "true_displacement_m": result.displacement}
 
+    @staticmethod
+    def up_error_deg(result, planned_up) -> float:
+        """Ground truth, for the log: the angle (deg) between the object's true up axis
+        after ``result`` (its mesh z: objects start upright) and ``planned_up`` (world)."""
+        up = np.asarray(result.object_after)[:3, 2]
+        e = np.asarray(planned_up, dtype=np.float64)
+        return float(np.degrees(np.arccos(np.clip(up @ e / np.linalg.norm(e), -1.0, 1.0))))
+
     def curve_quality(self, render) -> dict:
         """Mean PSNR over the curve subset of the test views; ``render(c2w) -> (rgb, depth, alpha)``."""
         return {"psnr": float(np.mean([psnr(render(self.test_poses[i])[0], self.gt[i][0]) for i in self.curve_idx]))}

@@ -586,7 +586,12 @@ class Episode:
         }
         if grasping:
             summary.update(turn_deg=a.turn_deg, grip=res.grip or None)
-            rec.update(grip=res.grip, events=res.events, true_max_penetration_m=res.max_penetration_m)
+            rec.update(
+                grip=res.grip,
+                events=res.events,
+                true_max_penetration_m=res.max_penetration_m,
+                true_up_error_deg=self.eval.up_error_deg(res, a.expected_up),
+            )
         if res.waypoints_done == 0:
             summary["outcome"] = rp.not_executed(a.kind, res.failure)
             self.manipulations.append(summary)

@@ -17,12 +17,17 @@ from air_embodied.world import SimWorld
 KNOCK = EpisodeConfig(object="tall_box", planner="uniform-knock", views=16, profile="smoke", seed=3)
 
 
+def runs_against_uniform(tmp_path_factory, cfg: EpisodeConfig, name: str):
+    """(folder, metrics of ``cfg``'s run in folder/name, metrics of ``uniform`` on the same seed)."""
+    d = tmp_path_factory.mktemp(name)
+    acting = run_episode(cfg, d / name, **QUIET)
+    without = run_episode(EpisodeConfig(**{**cfg.__dict__, "planner": "uniform"}), d / "uniform", **QUIET)
+    return d, acting, without
+
+
 @pytest.fixture(scope="module")
 def knock_runs(tmp_path_factory):
-    d = tmp_path_factory.mktemp("knock")
-    with_knock = run_episode(KNOCK, d / "knock", **QUIET)
-    without = run_episode(EpisodeConfig(**{**KNOCK.__dict__, "planner": "uniform"}), d / "uniform", **QUIET)
-    return d, with_knock, without
+    return runs_against_uniform(tmp_path_factory, KNOCK, "knock")
 
 
 @pytest.mark.slow

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 from test_episode import QUIET, _kill_once, _Killed, assert_same_run, count_calls
+from test_manipulation import runs_against_uniform
 
 from air_embodied import grasps
 from air_embodied.episode import EpisodeConfig, run_episode
@@ -55,10 +56,7 @@ def test_a_block_picked_turned_and_put_down_lands_on_the_planned_face():
 
 @pytest.fixture(scope="module")
 def reorient_runs(tmp_path_factory):
-    d = tmp_path_factory.mktemp("reorient")
-    with_turn = run_episode(REORIENT, d / "reorient", **QUIET)
-    without = run_episode(EpisodeConfig(**{**REORIENT.__dict__, "planner": "uniform"}), d / "uniform", **QUIET)
-    return d, with_turn, without
+    return runs_against_uniform(tmp_path_factory, REORIENT, "reorient")
 
 
 @pytest.mark.slow

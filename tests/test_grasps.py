@@ -90,7 +90,7 @@ def test_the_planned_turn_puts_the_object_down_on_a_side_with_the_gripper_clear(
     pts = box_cloud(size, yaw_deg=0.0)
     gs = grasps.top_grasps(pts, 0.0)[0]
     g = min(gs, key=lambda g: float(np.linalg.norm(g.center[:2] - [0.45, 0.0])) + (1 - abs(g.axis[1])))  # the middle
-    r, why = grasps.reorientation(g, sign, pts, 0.0)
+    r, why = grasps.reorientation(g, sign, grasps.support_points(pts, 0.0), 0.0)
     assert r is not None, why
     assert len(r.phases) == len(r.waypoints) and r.phases[:3] == ("standoff", "grasp", "lift")
     assert r.phases[-3:] == ("place", "descend", "retreat")

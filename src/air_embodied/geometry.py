@@ -76,6 +76,13 @@ def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(math.acos(max(-1.0, min(1.0, c))))
 
 
+def angle_between(a, b) -> float:
+    """Angle in radians between two non-zero 3-vectors (normalised here)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    c = float(a @ b) / (float(np.linalg.norm(a)) * float(np.linalg.norm(b)))
+    return float(math.acos(max(-1.0, min(1.0, c))))
+
+
 def tilt_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Angle in radians between the z axes of two rotations (how far an object's up axis
     turned: above ~45 deg it toppled)."""

@@ -253,14 +253,13 @@ def _contact(u, v, z, side: int, half_w: float, pad_length: float, cells: int = 
 def reorientation(
     grasp: Grasp,
     turn_sign: int,
-    points: np.ndarray,
+    hull: np.ndarray,
     table_z: float,
     gripper: GripperGeometry = GRIPPER,
 ) -> tuple[Reorientation | None, str]:
     """The pick, turn by ``turn_sign`` x (90 - beta) degrees about the grasp axis and place
-    for ``grasp`` (see the module docstring), or None and why not. ``points``: the
-    observed object (world), whose turned copy must touch down on the table."""
-    hull = support_points(points, table_z)
+    for ``grasp`` (see the module docstring), or None and why not. ``hull``: what of the
+    object may touch the table once turned (``support_points`` of the observed cloud, world)."""
     c = grasp.center
     g = grasp.axis
     r_max = float(np.linalg.norm(hull - c, axis=1).max())
@@ -334,10 +333,11 @@ def reorientations(
     c = np.median(points, axis=0)
     to_base = np.array([*(np.asarray(base_xy, float) - c[:2]), 0.0])
     to_base /= max(float(np.linalg.norm(to_base)), 1e-9)
+    hull = support_points(points, table_z)
     out, reasons = [], []
     for gr in grasps:
         for sign in (1, -1):
-            r, why = reorientation(gr, sign, points, table_z, gripper)
+            r, why = reorientation(gr, sign, hull, table_z, gripper)
             if r is None:
                 reasons.append(why)
                 continue

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from ..eval.geometry import point_metrics, sample_surface, tsdf_fusion, tsdf_mesh
 from ..eval.images import LPIPS, psnr, ssim
-from ..geometry import inverse, pose_error, random_sphere_poses
+from ..geometry import angle_between, inverse, pose_error, random_sphere_poses
 from .config import EpisodeConfig, Profile
 
 # a face "points downward" when its unit normal's z is below this (within ~45 deg of straight down)
@@ -97,9 +97,7 @@ class Evaluation:
     def up_error_deg(result, planned_up) -> float:
         """Ground truth, for the log: the angle (deg) between the object's true up axis
         after ``result`` (its mesh z: objects start upright) and ``planned_up`` (world)."""
-        up = np.asarray(result.object_after)[:3, 2]
-        e = np.asarray(planned_up, dtype=np.float64)
-        return float(np.degrees(np.arccos(np.clip(up @ e / np.linalg.norm(e), -1.0, 1.0))))
+        return float(np.degrees(angle_between(np.asarray(result.object_after)[:3, 2], planned_up)))
 
     def curve_quality(self, render) -> dict:
         """Mean PSNR over the curve subset of the test views; ``render(c2w) -> (rgb, depth, alpha)``."""

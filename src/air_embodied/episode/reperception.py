@@ -11,7 +11,8 @@ import math
 
 import numpy as np
 
-from ..geometry import look_at, rotation_angle, tilt_angle, transform_points
+from ..geometry import angle_between, look_at, rotation_angle, tilt_angle, transform_points
+from ..world.base import Failure
 
 SEARCH_HEIGHT = 0.45  # m above the table for a search view looking straight down
 MIN_OBJECT_PIXELS = 20  # fewer object pixels than this: the object is not in view
@@ -82,13 +83,13 @@ def expected_up(action) -> np.ndarray | None:
     return fall_direction(action.direction, action.expected_tilt_deg)
 
 
-def not_executed(kind: str, failure) -> str:
+def not_executed(kind: str, failure: Failure | None) -> str:
     """The outcome of a manipulation the robot's planner refused before anything moved
-    (``world.base.Failure``): a grasp "collided" or was "not_reachable"; any other kind
+    (why not: ``failure``): a grasp "collided" or was "not_reachable"; any other kind
     "not_executed"."""
     if kind != "reorient":
         return "not_executed"
-    return "collided" if failure is not None and failure.value == "collision" else "not_reachable"
+    return "collided" if failure is Failure.COLLISION else "not_reachable"
 
 
 REORIENTED_DEG = 30.0  # the up axis within this of the planned one: the turn went as planned
@@ -106,8 +107,7 @@ def reorientation_outcome(
     label, tilt, disp = outcome(T_before, T_after, center_obj)
     if grip in ("grasp_failed", "dropped"):
         return grip, tilt, disp
-    up = T_after[:3, 2] / np.linalg.norm(T_after[:3, 2])
-    if math.degrees(math.acos(float(np.clip(up @ planned_up, -1.0, 1.0)))) <= REORIENTED_DEG:
+    if math.degrees(angle_between(T_after[:3, 2], planned_up)) <= REORIENTED_DEG:
         return "reoriented", tilt, disp
     if tilt > TURNED_DEG:
         return "turned_partly", tilt, disp

@@ -643,9 +643,10 @@ class SimWorld:
             and abs(float(self.d.qvel[self.grip_dof])) < 0.05
         )
 
-    def _grasp(self) -> tuple[bool, MotionCost]:
+    def _grasp(self, watch: Callable[[], object] = lambda: None) -> tuple[bool, MotionCost]:
         """Close the fingers with the actuator until they hold the object (at most
-        ``GRASP_TIMEOUT`` s), then let the force build for a moment. (held, cost)."""
+        ``GRASP_TIMEOUT`` s), then let the force build for a moment. (held, cost);
+        ``watch()`` is called every 20 ms."""
         self.d.ctrl[self.grip_act] = GRIP_CLOSED
         dt = self.m.opt.timestep
         chunk = max(1, int(round(0.02 / dt)))
@@ -653,8 +654,10 @@ class SimWorld:
         while t < GRASP_TIMEOUT:
             mujoco.mj_step(self.m, self.d, nstep=chunk)
             t += chunk * dt
+            watch()
             if t > 0.1 and self._fingers_hold():
                 self._step(0.15)
+                watch()
                 return True, MotionCost(time_s=t + 0.15)
         return False, MotionCost(time_s=t)
 
@@ -696,20 +699,26 @@ class SimWorld:
             return ManipulationResult(False, before, self._object_pose(), fail, detail, 0, cost=MotionCost())
         profile = self.cfg.manipulation_profile
         events: list[str] = []
-        grip, deepest, done = "held", 0.0, 0
+        grip, done = "held", 0
+        deepest = [0.0]
+
+        def watch() -> bool:  # every 10 ms of motion: how deep the gripper is in the object (ground truth)
+            deepest[0] = max(deepest[0], self._penetration())
+            return False
+
         for i, q in enumerate(qs):
             phase = phases[max(0, i - detour)]
             if phase == "descend":
-                cost = cost + self._drive(q, profile="linear", speed=DESCENT_SPEED, until=self._object_on_table)
+                touched = lambda: watch() or self._object_on_table()
+                cost = cost + self._drive(q, profile="linear", speed=DESCENT_SPEED, until=touched)
                 events.append("touched the table" if self._object_on_table() else "released above the table")
             else:
-                cost = cost + self._drive(q, profile=profile, settle=profile != "smooth")
-            deepest = max(deepest, self._penetration())
+                cost = cost + self._drive(q, profile=profile, settle=profile != "smooth", until=watch)
+            watch()
             done = max(done, i - detour + 1)
             if phase == "grasp":
-                held, c = self._grasp()
+                held, c = self._grasp(watch)
                 cost = cost + c
-                deepest = max(deepest, self._penetration())
                 events.append("fingers hold" if held else "fingers closed without a hold")
             elif phase == "lift" and not self._holding():
                 grip = "grasp_failed"
@@ -743,7 +752,7 @@ class SimWorld:
             cost,
             grip,
             events,
-            deepest,
+            deepest[0],
         )
 
     def _object_on_table(self) -> bool:

@@ -131,7 +131,6 @@ def _situation(
         reperception_views=3,
         kappa_r=0.3,
         kappa_m=0.1,
-        n_taken=10,
     )
     return Situation(**{**base, **kw})
 

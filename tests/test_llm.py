@@ -49,26 +49,71 @@ def _toolbox():
     return Toolbox(st, est, est, None)
 
 
+def _crafted() -> list:
+    """Ten situations a decision meets: views, manipulation or stop open or ruled out."""
+    from test_agent import _estimate
+    from test_agent import _situation as S
+
+    tall, block, cup = _estimate("tall_box"), _estimate("block"), _estimate("cup")
+    return [
+        _situation(),
+        S(tall, {"+y": 0.9, "contact": 0.7}, views_taken=2),
+        S(tall, {}, views_taken=3),
+        S(tall, {"-x": 0.6, "+z": 0.4}, views_taken=14, manipulations_left=0),
+        S(block, {"contact": 0.9, "-x": 0.5}, views_taken=10),
+        S(block, {"contact": 0.9}, views_taken=18),
+        S(cup, {"+x+y": 0.8}, views_taken=5, manipulation_allowed=False),
+        S(cup, {"contact": 0.9}, observable=lambda d: False, views_taken=6),
+        S(
+            block,
+            {"contact": 0.9},
+            views_taken=8,
+            last_manipulation={"kind": "knock_over", "outcome": "slid", "direction": [1.0, 0.0, 0.0]},
+            replan_left=True,
+        ),
+        S(block, {}, observable=lambda d: False, views_taken=19, manipulations_left=0),
+    ]
+
+
 @pytest.mark.slow
 @pytest.mark.llm
-def test_a_real_reply_is_validated_or_falls_back_with_a_reason(llm_server):
-    r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server, max_tokens=300))
+def test_ten_decisions_in_crafted_situations_are_valid_and_are_what_the_model_said(llm_server):
+    from air_embodied.agent import answer
+
+    r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server))
+    for s in _crafted():
+        u = r.decide(s)
+        events = [e["event"] for e in r.transcript]
+        assert "fallback" not in events and events[-1] == "validated", r.transcript
+        req = [e for e in r.transcript if e["event"] == "request"]
+        assert req[-1]["finish_reason"] == "stop"
+        assert req[0]["prompt_tokens"] + answer.max_tokens(answer.answer_schema(s)) <= 2048  # a 2k context holds it
+        # the model's own choice is what the planner gets, not the rules'
+        said = answer.to_understanding(answer.parse(parse_json(req[-1]["reply"]), s), s)
+        assert u == said and "rule fallback" not in u.reason
+        assert u.decision in answer.choices(s).decisions
+        assert all(any(t.region == x["name"] and x["observable"] for x in s.regions) for t in u.targets) or (
+            u.decision != "views"
+        )
+        assert all("api_key" not in json.dumps(e) for e in r.transcript)
+        r.transcript = []
+
+
+@pytest.mark.slow
+@pytest.mark.llm
+def test_a_real_reply_cut_short_by_a_tiny_max_tokens_falls_back_with_that_reason(llm_server):
+    r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server, max_tokens=5))
     u = r.decide(_situation())
-    assert isinstance(u, Understanding)
-    events = [e["event"] for e in r.transcript]
-    assert events[0] == "request" and r.transcript[0]["reply"]
-    assert events[-1] in ("validated", "fallback")
-    if events[-1] == "fallback":
-        assert r.transcript[-1]["reason"] and "rule fallback" in u.reason
-    assert all("api_key" not in json.dumps(e) for e in r.transcript)
+    assert r.transcript[0]["finish_reason"] == "length" and r.transcript[0]["completion_tokens"] == 5
+    assert [e["event"] for e in r.transcript] == ["request", "fallback"]
+    assert r.transcript[-1]["kind"] == "cut_short" and "max_tokens=5" in r.transcript[-1]["reason"]
+    assert u.decision == RuleReasoner().decide(_situation()).decision
 
 
 @pytest.mark.slow
 @pytest.mark.llm
 def test_a_tool_call_round_trip(llm_server):
-    r = OpenAIReasoner(
-        LLMConfig(model="smollm2", base_url=llm_server, max_tokens=200, require_tool_first=True, max_tool_calls=1)
-    )
+    r = OpenAIReasoner(LLMConfig(model="smollm2", base_url=llm_server, require_tool_first=True, max_tool_calls=1))
     tb = _toolbox()
     r.decide(_situation(), tools=tb)
     calls = [e for e in r.transcript if e["event"] == "tool_call"]
@@ -103,14 +148,23 @@ def test_an_air_episode_on_the_server_completes_and_replays_bit_for_bit(llm_serv
 
     cfg = dict(object="tall_box", planner="air", views=7, profile="smoke", seed=1)
     m = run_episode(
-        EpisodeConfig(**cfg, reasoner="openai", llm={"model": "smollm2", "base_url": llm_server, "max_tokens": 300}),
+        EpisodeConfig(**cfg, reasoner="openai", llm={"model": "smollm2", "base_url": llm_server}),
         tmp_path / "llm",
         **QUIET,
     )
     assert m["n_views"] <= 7
     log = [json.loads(x) for x in (tmp_path / "llm/agent/log.jsonl").read_text().splitlines()]
     dec = [r for r in log if r["event"] == "decision"]
-    assert dec and all(r["llm"] and r["llm"][-1]["event"] in ("validated", "fallback") for r in dec)
+    assert dec and all(r["llm"] and r["llm"][-1]["event"] == "validated" for r in dec)
+    assert m["reasoner_decisions"] == m["reasoner_valid"] == len(dec) and m["reasoner_fallbacks"] == {}
+    # each valid answer was executed: views toward the regions it named, or the stop it gave
+    for r in dec:
+        u = Understanding.model_validate(r["understanding"])
+        if u.decision == "views":
+            named = {t.region for t in u.targets}
+            assert r["viewpoints"] and all(v["target"] in named | {"fallback"} for v in r["viewpoints"])
+    if dec[-1]["understanding"]["decision"] == "stop":
+        assert dec[-1]["understanding"]["reason"] in str(m["stop_reason"])
     again = run_episode(
         EpisodeConfig(**cfg, reasoner="replay", llm={"replay": str(tmp_path / "llm")}), tmp_path / "replay", **QUIET
     )
@@ -172,7 +226,7 @@ def test_an_image_reaches_the_vision_model(vlm_server):
 
 @pytest.mark.llm
 def test_the_reasoner_sends_images_and_validates_the_reply(vlm_server):
-    r = OpenAIReasoner(LLMConfig(model="tiny-vlm", base_url=vlm_server, max_tokens=200, vision=True, max_fixes=1))
+    r = OpenAIReasoner(LLMConfig(model="tiny-vlm", base_url=vlm_server, vision=True, max_fixes=1))
     imgs = [np.random.default_rng(s).random((48, 48, 3)).astype(np.float32) for s in (0, 1)]
     u = r.decide(_situation(), images=imgs)
     assert isinstance(u, Understanding)
@@ -184,5 +238,5 @@ def test_the_reasoner_sends_images_and_validates_the_reply(vlm_server):
     # the server took the images
     assert not any(e["event"] == "fallback" and "endpoint failed" in e["reason"] for e in r.transcript)
     assert r.transcript[-1]["event"] in ("validated", "fallback")
-    if r.transcript[-1]["event"] == "fallback":  # noise from random weights: refused with the validation error
-        assert "invalid replies" in r.transcript[-1]["reason"]
+    if r.transcript[-1]["event"] == "fallback":  # noise from random weights: refused, with the reason
+        assert r.transcript[-1]["kind"] in ("invalid", "cut_short") and r.transcript[-1]["reason"]

@@ -1,16 +1,21 @@
 """The reasoner on any OpenAI-compatible endpoint (a hosted model, vLLM, Ollama, a
 llama.cpp server), through the official ``openai`` client.
 
-One decision is a short conversation: the system prompt (``prompts/system.md``) with the
-answer's JSON schema, the situation (``prompts/situation.md``), and, with ``vision``,
-renders of the model as base64 PNG data URLs. The model answers either with L_H or with a
-tool request (``tools.ToolRequest``; servers that return native ``tool_calls`` are served
-too); tool results go back as messages, at most ``max_tool_calls`` per decision. The
-answer is parsed and validated (``schema.Understanding``); a failure is explained to the
-model up to ``max_fixes`` times, then the decision falls back to the ``rule`` reasoner
-with the reason recorded. Timeouts and connection errors are retried with exponential
-backoff. Every request, reply and tool call is recorded (``transcript``) with SHA-256
-hashes and timings; the API key is never recorded. Nothing the model writes is executed.
+One decision is a short conversation: the system prompt (``prompts/system.md``), the
+situation (``prompts/situation.md``), and, with ``vision``, renders of the model as base64
+PNG data URLs. The model answers in the situation's own answer schema (``answer``: built
+per decision, sent as ``response_format`` so that a server's grammar can only produce
+answers the validator accepts in shape) or with a tool request (``tools.ToolRequest``;
+servers that return native ``tool_calls`` are served too); tool results go back as
+messages, at most ``max_tool_calls`` per decision, after which the schema allows the
+answer only. ``max_tokens`` is derived from the longest answer the schema allows. The
+answer is validated and turned into L_H (``answer.to_understanding``); a failure is
+explained to the model up to ``max_fixes`` times, then the decision falls back to the
+``rule`` reasoner with the reason recorded (``FALLBACKS``); a reply cut short at
+``max_tokens`` falls back at once. Timeouts and connection errors are retried with
+exponential backoff. Every request, reply and tool call is recorded (``transcript``) with
+SHA-256 hashes, timings and token counts; the API key is never recorded. Nothing the
+model writes is executed.
 """
 
 from __future__ import annotations
@@ -27,9 +32,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import ValidationError
 
+from . import answer
 from .reasoner import Reasoner, RuleReasoner, Situation, prompt
 from .schema import Understanding
 from .tools import Toolbox, ToolRequest, openai_tools, tool_request_schema
+
+# Why a decision fell back to the rules (the ``kind`` of a transcript's ``fallback`` event).
+FALLBACKS = ("cut_short", "invalid", "endpoint")
 
 
 class LLMError(RuntimeError):
@@ -41,9 +50,10 @@ class LLMConfig:
     """model / base_url: the endpoint (``OPENAI_BASE_URL`` when empty); the API key comes from
     ``api_key`` or ``OPENAI_API_KEY`` and is never stored in a run directory. vision: send
     images. timeout_s per request; retries with backoff_s x 2^k between them. max_tokens
-    per reply (the answer is ~150 tokens; pretty-printed JSON cut short fails the schema).
-    require_tool_first: the first reply must be a tool request (a server-independent way
-    to make the model look before it answers)."""
+    per reply: 0 derives it from the longest reply the schema sent allows
+    (``answer.max_tokens``); a reply cut short falls back. require_tool_first: the first
+    reply must be a tool request (a server-independent way to make the model look before it
+    answers)."""
 
     model: str = ""
     base_url: str = ""
@@ -52,7 +62,7 @@ class LLMConfig:
     timeout_s: float = 60.0
     retries: int = 2
     backoff_s: float = 1.0
-    max_tokens: int = 400
+    max_tokens: int = 0
     max_tool_calls: int = 4
     max_fixes: int = 2
     temperature: float = 0.0
@@ -90,14 +100,13 @@ def parse_json(text: str):
     return obj
 
 
-def _schema(allow_tool: bool, tool_only: bool) -> dict:
+def _schema(situation: Situation, allow_tool: bool, tool_only: bool) -> dict:
     if tool_only:
         return tool_request_schema()
-    u = Understanding.model_json_schema()
+    u = answer.answer_schema(situation)
     if not allow_tool:
         return u
-    defs = u.pop("$defs", {})
-    return {"anyOf": [u, *tool_request_schema()["anyOf"]], "$defs": defs}
+    return {"anyOf": [*u.get("anyOf", [u]), *tool_request_schema()["anyOf"]]}
 
 
 class OpenAIReasoner:
@@ -132,18 +141,18 @@ class OpenAIReasoner:
     def _record(self, **ev) -> None:
         self.transcript.append({"t": time.time(), **ev})
 
-    def _request(self, messages: list[dict], schema: dict | None, tools: bool):
-        """One chat completion with retries; returns (message, seconds)."""
+    def _request(self, messages: list[dict], schema: dict, tools: bool):
+        """One chat completion with retries; returns (choice, usage, seconds)."""
         import openai
 
         kw = dict(
             model=self.cfg.model,
             messages=messages,
-            max_tokens=self.cfg.max_tokens,
+            max_tokens=self.cfg.max_tokens or answer.max_tokens(schema),
             temperature=self.cfg.temperature,
             seed=self.cfg.seed,
         )
-        if schema is not None and self.structured:
+        if self.structured:
             kw["response_format"] = {"type": "json_schema", "json_schema": {"name": "answer", "schema": schema}}
         if tools:
             kw["tools"] = openai_tools()
@@ -151,7 +160,7 @@ class OpenAIReasoner:
             t0 = time.perf_counter()
             try:
                 r = self.client().chat.completions.create(**kw)
-                return r.choices[0].message, time.perf_counter() - t0
+                return r.choices[0], getattr(r, "usage", None), time.perf_counter() - t0
             except openai.BadRequestError as e:
                 if "response_format" in kw:  # a server without structured output: JSON in text
                     self.structured = False
@@ -175,9 +184,7 @@ class OpenAIReasoner:
     ) -> Understanding:
         system = prompt("system")
         if not self.structured:  # the server does not enforce the schema: show it
-            system += "\n\nAnswer schema (JSON):\n" + json.dumps(
-                Understanding.model_json_schema(), separators=(",", ":")
-            )
+            system += "\n\nAnswer schema (JSON):\n" + json.dumps(answer.answer_schema(situation), separators=(",", ":"))
         if tools is not None:
             system += '\n\nTo call a tool instead, answer {"tool": NAME, "arguments": {...}}. Tools: ' + "; ".join(
                 f"{t['function']['name']}: {t['function']['description']}" for t in openai_tools()
@@ -204,7 +211,9 @@ class OpenAIReasoner:
                     }
                     for m in messages
                 ]
-                msg, dt = self._request(messages, _schema(allow_tool, tool_only), allow_tool and not self.structured)
+                schema = _schema(situation, allow_tool, tool_only)
+                choice, usage, dt = self._request(messages, schema, allow_tool and not self.structured)
+                msg = choice.message
                 reply = msg.content or ""
                 native = [
                     {"name": c.function.name, "arguments": c.function.arguments, "id": c.id}
@@ -218,7 +227,13 @@ class OpenAIReasoner:
                     reply_sha256=_sha(reply),
                     native_tool_calls=native,
                     seconds=dt,
+                    finish_reason=getattr(choice, "finish_reason", None),
+                    prompt_tokens=getattr(usage, "prompt_tokens", None),
+                    completion_tokens=getattr(usage, "completion_tokens", None),
                 )
+                if getattr(choice, "finish_reason", None) == "length" and not native:
+                    limit = self.cfg.max_tokens or answer.max_tokens(schema)
+                    return self._fall_back(situation, f"the reply was cut short at max_tokens={limit}", "cut_short")
                 if native and tools is not None and allow_tool:
                     messages.append(
                         {
@@ -252,15 +267,15 @@ class OpenAIReasoner:
                             {"role": "user", "content": f"Result of {req.tool}: {json.dumps(res)}"},
                         ]
                         continue
-                    u = Understanding.model_validate(obj)
-                    self._record(event="validated", decision=u.decision)
+                    u = answer.to_understanding(answer.parse(obj, situation), situation)
+                    self._record(event="validated", decision=u.decision, fixes=fixes)
                     return u
                 except (ValueError, ValidationError) as e:  # pydantic's ValidationError is a ValueError too
                     fixes += 1
                     err = str(e)[:600]
                     self._record(event="invalid", attempt=fixes, error=err)
                     if fixes > self.cfg.max_fixes:
-                        return self._fall_back(situation, f"{fixes} invalid replies, the last: {err[:200]}")
+                        return self._fall_back(situation, f"{fixes} invalid replies, the last: {err[:200]}", "invalid")
                     messages += [
                         {"role": "assistant", "content": reply[:2000]},
                         {
@@ -271,12 +286,12 @@ class OpenAIReasoner:
         except LLMError:
             raise
         except Exception as e:  # the endpoint failed after its retries: decide offline, say why
-            return self._fall_back(situation, f"the endpoint failed: {type(e).__name__}: {str(e)[:200]}")
+            return self._fall_back(situation, f"the endpoint failed: {type(e).__name__}: {str(e)[:200]}", "endpoint")
 
-    def _fall_back(self, situation: Situation, why: str) -> Understanding:
+    def _fall_back(self, situation: Situation, why: str, kind: str) -> Understanding:
         why = " ".join(why.split())
         u = self.fallback.decide(situation)
-        self._record(event="fallback", reason=why, decision=u.decision)
+        self._record(event="fallback", kind=kind, reason=why, decision=u.decision)
         return u.model_copy(update={"reason": f"[rule fallback: {why[:150]}] {u.reason}"[:500]})
 
 

@@ -274,7 +274,6 @@ class AirPlanner(Planner):
             reperception_views=ctx.reperception_views,
             kappa_r=kr,
             kappa_m=self.cfg.views.kappa_m,
-            n_taken=len(ctx.trainer.views),
             last_manipulation=self.last_outcome,
             replan_left=self.replan_left,
             exposed=exposed,
@@ -446,6 +445,12 @@ class AirPlanner(Planner):
         return chk
 
     # ------------------------------------------------------------------ bookkeeping
+    def summary(self) -> dict:
+        """The reasoner's record: decisions, how many a valid answer of the reasoner itself
+        decided (a rule or replayed decision is valid by construction), and the fallbacks to
+        the rules by kind (``llm.FALLBACKS``) with their reasons."""
+        return reasoner_summary([r for r in self.records if r["event"] == "decision"], self.reasoner.name)
+
     def _log(self, rec: dict) -> None:
         self.records.append(rec)
         if self.run_dir is not None:
@@ -461,6 +466,28 @@ class AirPlanner(Planner):
                 setattr(self, k, state[k])
         self._surface = None
         self._map = None
+
+
+def reasoner_summary(decisions: list[dict], name: str) -> dict:
+    """``summary`` of decision records (``agent/log.jsonl``): each LLM decision's transcript
+    ends in ``validated`` or ``fallback``."""
+    fallbacks: dict[str, int] = {}
+    reasons: list[str] = []
+    for d in decisions:
+        last = (d.get("llm") or [{}])[-1]
+        if last.get("event") == "fallback":
+            kind = last.get("kind", "invalid")
+            fallbacks[kind] = fallbacks.get(kind, 0) + 1
+            reasons.append(last.get("reason", ""))
+    s = [d["reason_s"] for d in decisions if "reason_s" in d]
+    return {
+        "reasoner": name,
+        "reasoner_decisions": len(decisions),
+        "reasoner_valid": len(decisions) - len(reasons),
+        "reasoner_fallbacks": fallbacks,
+        "reasoner_fallback_reasons": reasons[:20],
+        "reasoner_s_median": float(np.median(s)) if s else None,
+    }
 
 
 class AirNoManipPlanner(AirPlanner):

@@ -62,7 +62,6 @@ class Situation:
     reperception_views: int
     kappa_r: float
     kappa_m: float
-    n_taken: int
     last_manipulation: dict | None = None
     replan_left: bool = False
     exposed: dict | None = None
@@ -86,15 +85,15 @@ class Situation:
                 f"{'one re-plan left' if self.replan_left else 'no re-plan left'}.\n"
             )
         ex = (
-            f"Exposed by the last knock-over: region {self.exposed['name']} {self.exposed['direction']}, "
+            f"Exposed by the last manipulation: region {self.exposed['name']}, "
             f"{self.supplement_left} supplement view(s) planned.\n"
             if self.exposed
             else ""
         )
         rows = "\n".join(
-            f"  {r['name']:>8} {r['direction']}: omega {r['omega']:.3f}, nearest view {r.get('seen_deg', 180.0):.0f} "
-            f"deg, {'observable' if r['observable'] else 'NOT observable'}{' (contact face)' if r['contact'] else ''}"
-            for r in self.regions
+            f"{r['name']}: omega {r['omega']:.2f}, {r.get('seen_deg', 180.0):.0f} deg, "
+            f"{'observable' if r['observable'] else 'not observable'}"
+            for r in sorted(self.regions, key=lambda r: -r["omega"])
         )
         return prompt("situation").format(
             height_mm=1000 * self.height,
@@ -108,7 +107,6 @@ class Situation:
             manipulations_left=self.manipulations_left,
             manipulation_allowed="" if self.manipulation_allowed else " (manipulation is disabled)",
             kappa_r=self.kappa_r,
-            n_taken=self.n_taken,
             last_manipulation=lm,
             exposed=ex,
             regions=rows,

@@ -765,6 +765,7 @@ class Episode:
             "corrective_moves": sum(s.get("corrective_moves", 0) for s in self.steps),
             **self._pose_error_summary(),
             "curve": [{"n_views": s["n_views"], "psnr": s["psnr"]} for s in curve],
+            **self.planner.summary(),
             "renders_png": "top row: the model, bottom row: ground truth; left: test views above the object's centre, "
             "right: below",
         }

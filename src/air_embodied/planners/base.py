@@ -176,6 +176,10 @@ class Planner(ABC):
         None: no check (the baselines)."""
         return None
 
+    def summary(self) -> dict:
+        """What the planner adds to the episode's ``metrics.json`` (JSON-ready; default none)."""
+        return {}
+
     def state_dict(self) -> dict:
         return {}
 

@@ -240,3 +240,39 @@ def test_the_reasoner_sends_images_and_validates_the_reply(vlm_server):
     assert r.transcript[-1]["event"] in ("validated", "fallback")
     if r.transcript[-1]["event"] == "fallback":  # noise from random weights: refused, with the reason
         assert r.transcript[-1]["kind"] in ("invalid", "cut_short") and r.transcript[-1]["reason"]
+
+
+def test_a_repeated_tool_call_is_not_run_again_and_the_answer_is_forced():
+    pytest.importorskip("openai", reason="pip install -e '.[llm]'")
+    from types import SimpleNamespace
+
+    from air_embodied.agent import answer
+
+    replies = [
+        '{"tool": "get_bbox", "arguments": {}}',
+        '{"tool": "get_bbox", "arguments": {}}',
+        '{"decision": "stop", "reason": "done"}',
+    ]
+    sent = []
+
+    def create(**kw):
+        sent.append(kw)
+        msg = SimpleNamespace(content=replies.pop(0), tool_calls=None)
+        return SimpleNamespace(choices=[SimpleNamespace(message=msg, finish_reason="stop")], usage=None)
+
+    client = SimpleNamespace(chat=SimpleNamespace(completions=SimpleNamespace(create=create)))
+    r = OpenAIReasoner(LLMConfig(model="m", max_tool_calls=4), client=client)
+    s = _situation()
+    u = r.decide(s, tools=_toolbox())
+    assert [e["event"] for e in r.transcript] == [
+        "request",
+        "tool_call",
+        "request",
+        "tool_repeat",
+        "request",
+        "validated",
+    ]
+    assert u.decision == "stop" and u.reason == "done"
+    schemas = [k["response_format"]["json_schema"]["schema"] for k in sent]
+    assert any("tool" in json.dumps(b) for b in schemas[0]["anyOf"])  # tools offered at first
+    assert schemas[2] == answer.answer_schema(s)  # after the repeat: the answer only

@@ -7,8 +7,8 @@ PNG data URLs. The model answers in the situation's own answer schema (``answer`
 per decision, sent as ``response_format`` so that a server's grammar can only produce
 answers the validator accepts in shape) or with a tool request (``tools.ToolRequest``;
 servers that return native ``tool_calls`` are served too); tool results go back as
-messages, at most ``max_tool_calls`` per decision, after which the schema allows the
-answer only. ``max_tokens`` is derived from the longest answer the schema allows. The
+messages, at most ``max_tool_calls`` per decision (a repeated call ends them), after
+which the schema allows the answer only. ``max_tokens`` is derived from the longest answer the schema allows. The
 answer is validated and turned into L_H (``answer.to_understanding``); a failure is
 explained to the model up to ``max_fixes`` times, then the decision falls back to the
 ``rule`` reasoner with the reason recorded (``FALLBACKS``); a reply cut short at
@@ -196,6 +196,7 @@ class OpenAIReasoner:
             ]
         messages = [{"role": "system", "content": system}, {"role": "user", "content": content}]
         calls = fixes = 0
+        done: set[str] = set()  # the tool calls made, to catch a repeat
         try:
             while True:
                 tool_only = tools is not None and self.cfg.require_tool_first and calls == 0
@@ -250,18 +251,14 @@ class OpenAIReasoner:
                         }
                     )
                     for c in native:
-                        calls += 1
-                        res = tools.call(c["name"], c["arguments"])
-                        self._record(event="tool_call", tool=c["name"], arguments=str(c["arguments"])[:500], result=res)
+                        res, calls = self._tool(tools, c["name"], c["arguments"], done, calls)
                         messages.append({"role": "tool", "tool_call_id": c["id"], "content": json.dumps(res)})
                     continue
                 try:
                     obj = parse_json(reply)
                     if "tool" in obj and tools is not None and allow_tool:
                         req = ToolRequest.model_validate(obj)
-                        calls += 1
-                        res = tools.call(req.tool, req.arguments)
-                        self._record(event="tool_call", tool=req.tool, arguments=req.arguments, result=res)
+                        res, calls = self._tool(tools, req.tool, req.arguments, done, calls)
                         messages += [
                             {"role": "assistant", "content": reply},
                             {"role": "user", "content": f"Result of {req.tool}: {json.dumps(res)}"},
@@ -287,6 +284,21 @@ class OpenAIReasoner:
             raise
         except Exception as e:  # the endpoint failed after its retries: decide offline, say why
             return self._fall_back(situation, f"the endpoint failed: {type(e).__name__}: {str(e)[:200]}", "endpoint")
+
+    def _tool(self, tools: Toolbox, name: str, arguments, done: set[str], calls: int) -> tuple[dict, int]:
+        """Run one tool call; (its result, the calls made). A call repeated with the same
+        arguments is not run again: the model is told so and must answer next (small models
+        otherwise repeat one call until the limit)."""
+        key = json.dumps([name, arguments], sort_keys=True, default=str)
+        if key in done:
+            self._record(event="tool_repeat", tool=name, arguments=str(arguments)[:500])
+            return {"error": f"{name} was already called with these arguments; its result is above. Answer now."}, (
+                self.cfg.max_tool_calls
+            )
+        done.add(key)
+        res = tools.call(name, arguments)
+        self._record(event="tool_call", tool=name, arguments=str(arguments)[:500], result=res)
+        return res, calls + 1
 
     def _fall_back(self, situation: Situation, why: str, kind: str) -> Understanding:
         why = " ".join(why.split())

@@ -12,10 +12,15 @@ GGUF file. Any other llama.cpp ``llama-server``, vLLM or Ollama endpoint works t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
+import socket
+import subprocess
 import sys
 import time
+import urllib.request
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,6 +105,38 @@ def serve(
     if mmproj is not None:
         p.mmproj.path = str(mmproj)
     return x.Server(p)
+
+
+@contextlib.contextmanager
+def local_server(args: list[str], timeout_s: float = 120.0, log=subprocess.DEVNULL) -> Iterator[str]:
+    """This module's server in a child process on 127.0.0.1 and a free port, with the command
+    line ``args`` (``--port`` is chosen here); yields the base URL (``.../v1``) once /health
+    answers, and stops the process on exit. Raises RuntimeError if it exits or never answers."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "air_embodied.agent.llm_server", "--port", str(port), *args], stdout=log, stderr=log
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        t0 = time.monotonic()
+        while True:
+            try:
+                if urllib.request.urlopen(url + "/health", timeout=1).status == 200:
+                    break
+            except OSError:
+                if proc.poll() is not None:
+                    raise RuntimeError(f"the llm server ({' '.join(args)}) exited with {proc.returncode}") from None
+                if time.monotonic() - t0 > timeout_s:
+                    raise RuntimeError(
+                        f"the llm server ({' '.join(args)}) did not answer within {timeout_s:.0f} s"
+                    ) from None
+                time.sleep(0.5)
+        yield url + "/v1"
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
 
 
 def main(argv=None) -> int:

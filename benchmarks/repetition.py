@@ -70,7 +70,7 @@ def main() -> int:
         "planners": {},
     }
     for pl in args.planners:
-        plans, acr = [], []
+        plans, acr, runs = [], [], []
         for obj in args.objects:
             for s in args.seeds:
                 out = Path(args.out) / args.reasoner / pl / obj / f"seed{s}"
@@ -91,14 +91,27 @@ def main() -> int:
                 )
                 plans.append(directions(out))
                 acr.append(m["acr"])
+                runs.append(
+                    {
+                        "object": obj,
+                        "seed": s,
+                        "acr": m["acr"],
+                        "psnr": m["psnr"],
+                        **{k: m.get(k) for k in ("reasoner_decisions", "reasoner_valid", "reasoner_s_median")},
+                    }
+                )
         report["planners"][pl] = {
             "runs": len(plans),
             "repetition_rate": repetition_rate(plans),
             "acr_mean": float(np.mean(acr)),
+            "decisions": sum(r["reasoner_decisions"] or 0 for r in runs),
+            "valid": sum(r["reasoner_valid"] or 0 for r in runs),
+            "per_run": runs,
         }
+        rep = report["planners"][pl]
         print(
-            f"{pl:10s} {len(plans)} runs: repetition rate {report['planners'][pl]['repetition_rate']:.2f}, ACR "
-            f"{np.mean(acr):.2f}%",
+            f"{pl:10s} {len(plans)} runs: repetition rate {rep['repetition_rate']:.2f}, ACR {np.mean(acr):.2f}%, "
+            f"{rep['valid']}/{rep['decisions']} decisions answered by the reasoner itself",
             flush=True,
         )
     Path(args.out).mkdir(parents=True, exist_ok=True)

@@ -276,3 +276,26 @@ def test_a_repeated_tool_call_is_not_run_again_and_the_answer_is_forced():
     schemas = [k["response_format"]["json_schema"]["schema"] for k in sent]
     assert any("tool" in json.dumps(b) for b in schemas[0]["anyOf"])  # tools offered at first
     assert schemas[2] == answer.answer_schema(s)  # after the repeat: the answer only
+
+
+@pytest.mark.slow
+@pytest.mark.llm
+def test_gemma_answers_validly_too(gemma_server):
+    from air_embodied.agent import answer
+
+    r = OpenAIReasoner(LLMConfig(model="gemma3-270m", base_url=gemma_server))
+    for s in _crafted()[:4]:
+        u = r.decide(s)
+        assert [e["event"] for e in r.transcript][-1] == "validated", r.transcript
+        req = [e for e in r.transcript if e["event"] == "request"]
+        assert u == answer.to_understanding(answer.parse(parse_json(req[-1]["reply"]), s), s)
+        r.transcript = []
+
+
+def test_the_server_names_its_models_and_refuses_what_it_cannot_serve(capsys, tmp_path):
+    from air_embodied.agent import llm_server
+
+    with pytest.raises(LookupError, match="known: smollm2, gemma3-270m"):
+        llm_server.model_path("llama-70b")
+    assert llm_server.main(["--model", str(tmp_path / "missing.gguf")]) == 2
+    assert "neither a known model (smollm2, gemma3-270m) nor a .gguf file" in capsys.readouterr().err

@@ -8,11 +8,11 @@ per decision, sent as ``response_format`` so that a server's grammar can only pr
 answers the validator accepts in shape) or with a tool request (``tools.ToolRequest``;
 servers that return native ``tool_calls`` are served too); tool results go back as
 messages, at most ``max_tool_calls`` per decision (a repeated call ends them), after
-which the schema allows the answer only. ``max_tokens`` is derived from the longest answer the schema allows. The
-answer is validated and turned into L_H (``answer.to_understanding``); a failure is
-explained to the model up to ``max_fixes`` times, then the decision falls back to the
-``rule`` reasoner with the reason recorded (``FALLBACKS``); a reply cut short at
-``max_tokens`` falls back at once. Timeouts and connection errors are retried with
+which the schema allows the answer only. ``max_tokens`` is derived from the longest
+answer the schema allows. The answer is validated and turned into L_H
+(``answer.to_understanding``); a failure is explained to the model up to ``max_fixes``
+times, then the decision falls back to the ``rule`` reasoner with the reason recorded
+(``FALLBACKS``); a reply cut short at ``max_tokens`` falls back at once. Timeouts and connection errors are retried with
 exponential backoff. Every request, reply and tool call is recorded (``transcript``) with
 SHA-256 hashes, timings and token counts; the API key is never recorded. Nothing the
 model writes is executed.

@@ -30,7 +30,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, create_model
 
-from .reasoner import Situation
+from .reasoner import Situation, cause_of
 from .schema import Constraints, ManipulationPlan, Target, Understanding
 
 REASON_CHARS = 160
@@ -202,7 +202,7 @@ def _target(r: dict, cause: str | None = None) -> Target:
     return Target(
         region=r["name"],
         direction=r["direction"],
-        cause=cause or ("unseen" if omega >= 0.5 else "under-sampled" if omega >= 0.15 else "blurry"),
+        cause=cause or cause_of(omega),
         omega=omega,
         observable=bool(r["observable"]),
         evidence="the model's choice",

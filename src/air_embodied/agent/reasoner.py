@@ -123,7 +123,8 @@ class Reasoner(Protocol):
     def decide(self, situation: Situation, images: list[np.ndarray] | None = None, tools=None) -> Understanding: ...
 
 
-def _cause(omega: float) -> str:
+def cause_of(omega: float) -> str:
+    """A region's cause from its Omega (``schema.Cause``)."""
     return "unseen" if omega >= 0.5 else "under-sampled" if omega >= 0.15 else "blurry"
 
 
@@ -240,7 +241,7 @@ class RuleReasoner:
                 targets=[
                     self._target(
                         r,
-                        _cause(r["omega"]),
+                        cause_of(r["omega"]),
                         f"{r['n_samples']} map samples, mean omega {r['omega']:.2f}, nearest view "
                         f"{r.get('seen_deg', 180.0):.0f} deg away",
                     )

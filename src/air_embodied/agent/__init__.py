@@ -2,7 +2,8 @@
 
 - ``voxelmap``: the voxel map gamma, a mapping object with read/write and a rigid move;
 - ``mapping``: Omega sampled around the object into the map, summarised by direction;
-- ``schema``: the reasoner's answer L_H, validated;
+- ``schema``: the reasoner's answer L_H, validated; ``answer``: the compact answer a
+  language model writes, its schema built per decision from the situation;
 - ``reasoner``: the reasoner protocol, the situation it is told, the ``rule`` backend;
 - ``llm``: the OpenAI-compatible backend and the replay of a recorded run; ``tools``: what
   a model may ask for; ``backends``: the reasoners by name;

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 
-def run_row(name: str, obj: str, seed: int, metrics: dict) -> dict:
+def run_row(name: str, seed: int, metrics: dict) -> dict:
     """One run's row from its ``metrics.json`` (``AirPlanner.summary``)."""
     return {
         "object": name,
@@ -109,24 +109,22 @@ def main(argv=None) -> int:
                     progress=False,
                     log=lambda *x: None,
                 )
-                row = run_row(name, obj, seed, m)
+                row = run_row(name, seed, m)
                 report["runs"].append(row)
                 print(
                     f"{name} seed {seed}: {row['valid']}/{row['decisions']} valid, "
                     f"fallbacks {row['fallbacks'] or '-'}, {_s(row['s_per_decision'])} per decision",
                     flush=True,
                 )
+                report["total"] = summarise(report["runs"])
                 if args.json:  # after every run: nothing measured is lost on a crash
                     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-                    Path(args.json).write_text(json.dumps({**report, "total": summarise(report["runs"])}, indent=1))
-    report["total"] = summarise(report["runs"])
+                    Path(args.json).write_text(json.dumps(report, indent=1))
     t = report["total"]
     print(
         f"{alias}: {t['valid']}/{t['decisions']} decisions valid ({100 * t['valid_share']:.0f}%), fallbacks "
         f"{t['fallbacks'] or 'none'}, median {_s(t['s_per_decision_median'])} per decision"
     )
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=1))
     return 0
 
 

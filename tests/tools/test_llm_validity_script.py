@@ -34,7 +34,7 @@ def test_a_rule_episode_gives_a_row_with_every_decision_valid(tmp_path):
         progress=False,
         log=lambda *a: None,
     )
-    row = script.run_row("tall_box", "tall_box", 0, m)
+    row = script.run_row("tall_box", 0, m)
     assert row["decisions"] >= 1 and row["valid"] == row["decisions"] and row["fallbacks"] == {}
     assert m["reasoner"] == "rule" and row["s_per_decision"] > 0
 

@@ -9,9 +9,9 @@ sent is the schema checked: a discriminated union on ``decision``
 - ``{"decision": "views", "targets": [REGION, ...], "n_views": N, "distance_m": D,
   "min_spacing_m": S, "reason": TEXT}``: the targets are names of observable regions;
 - ``{"decision": "manipulation", "kind": KIND, "direction": DIR, "contact_height": H,
-  "reason": TEXT}``: the kinds the object allows (``knock_over`` and ``push`` when it can
-  topple, ``push`` always, ``reorient`` when a grasp fits); DIR is ``auto`` (the synthesis
-  chooses), ``last`` (the last manipulation's, after one) or a horizontal world axis;
+  "reason": TEXT}``: the kinds the object allows (``push`` always, ``knock_over`` when it
+  can topple, ``reorient`` when a grasp fits); DIR is ``auto`` (the synthesis chooses),
+  ``last`` (the last manipulation's, after one) or a horizontal world axis;
 - ``{"decision": "stop", "reason": TEXT}``,
 
 where every number is one of a few values (enums: llama.cpp's grammar cannot bound a
@@ -23,6 +23,7 @@ manipulation can be executed) is still checked by the planner.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -30,8 +31,8 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, create_model
 
-from .reasoner import Situation, cause_of
-from .schema import Constraints, ManipulationPlan, Target, Understanding
+from .reasoner import Situation, region_target
+from .schema import Constraints, ManipulationPlan, Understanding
 
 REASON_CHARS = 160
 # One byte a character (so the answer's length bounds its tokens); no quotes or escapes.
@@ -72,7 +73,7 @@ def choices(s: Situation) -> Choices:
             distances=_grid([0.8 * s.kappa_r, s.kappa_r, 1.25 * s.kappa_r], 0.15, 0.5),
             spacings=_grid([0.5 * s.kappa_m, s.kappa_m, 2 * s.kappa_m], 0.0, 0.3),
         )
-    if s.manipulation_allowed and s.manipulations_left > 0 and s.views_left > s.reperception_views:
+    if s.manipulation_allowed and s.manipulation_usable:
         kinds = (("knock_over",) if s.can_topple else ()) + ("push",) + (("reorient",) if s.can_reorient else ())
         last = s.last_manipulation or {}
         dirs = ("auto",) + (("last",) if last.get("direction") is not None else ()) + tuple(AXES)
@@ -175,7 +176,7 @@ def to_understanding(a: BaseModel, s: Situation) -> Understanding:
     by_name = {r["name"]: r for r in s.regions}
     if a.decision == "views":
         names = list(dict.fromkeys(a.targets))  # repeats add nothing
-        targets = [_target(by_name[n]) for n in names]
+        targets = [region_target(by_name[n], None, "the model's choice") for n in names]
         return Understanding(
             targets=targets,
             decision="views",
@@ -189,24 +190,12 @@ def to_understanding(a: BaseModel, s: Situation) -> Understanding:
         else:
             direction = list(AXES[a.direction]) if a.direction in AXES else None
         return Understanding(
-            targets=[_target(contact, "contact face")] if contact else [],
+            targets=[region_target(contact, "contact face", "the model's choice")] if contact else [],
             decision="manipulation",
             reason=a.reason,
             manipulation=ManipulationPlan(kind=a.kind, direction=direction or None, contact_height=a.contact_height),
         )
     return Understanding(decision="stop", reason=a.reason, targets=[])
-
-
-def _target(r: dict, cause: str | None = None) -> Target:
-    omega = min(max(float(r["omega"]), 0.0), 1.0)
-    return Target(
-        region=r["name"],
-        direction=r["direction"],
-        cause=cause or cause_of(omega),
-        omega=omega,
-        observable=bool(r["observable"]),
-        evidence="the model's choice",
-    )
 
 
 # ------------------------------------------------------------------ the longest answer
@@ -258,6 +247,4 @@ def max_tokens(schema: dict, margin: float = 1.2, extra: int = 16) -> int:
 
 
 def _dumps(v) -> str:
-    import json
-
     return json.dumps(v)

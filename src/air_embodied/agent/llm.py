@@ -12,10 +12,10 @@ which the schema allows the answer only. ``max_tokens`` is derived from the long
 answer the schema allows. The answer is validated and turned into L_H
 (``answer.to_understanding``); a failure is explained to the model up to ``max_fixes``
 times, then the decision falls back to the ``rule`` reasoner with the reason recorded
-(``FALLBACKS``); a reply cut short at ``max_tokens`` falls back at once. Timeouts and connection errors are retried with
-exponential backoff. Every request, reply and tool call is recorded (``transcript``) with
-SHA-256 hashes, timings and token counts; the API key is never recorded. Nothing the
-model writes is executed.
+(``FALLBACKS``); a reply cut short at ``max_tokens`` falls back at once. Timeouts and
+connection errors are retried with exponential backoff. Every request, reply and tool
+call is recorded (``transcript``) with SHA-256 hashes, timings and token counts; the API
+key is never recorded. Nothing the model writes is executed.
 """
 
 from __future__ import annotations
@@ -141,14 +141,14 @@ class OpenAIReasoner:
     def _record(self, **ev) -> None:
         self.transcript.append({"t": time.time(), **ev})
 
-    def _request(self, messages: list[dict], schema: dict, tools: bool):
+    def _request(self, messages: list[dict], schema: dict, tools: bool, max_tokens: int):
         """One chat completion with retries; returns (choice, usage, seconds)."""
         import openai
 
         kw = dict(
             model=self.cfg.model,
             messages=messages,
-            max_tokens=self.cfg.max_tokens or answer.max_tokens(schema),
+            max_tokens=max_tokens,
             temperature=self.cfg.temperature,
             seed=self.cfg.seed,
         )
@@ -213,7 +213,8 @@ class OpenAIReasoner:
                     for m in messages
                 ]
                 schema = _schema(situation, allow_tool, tool_only)
-                choice, usage, dt = self._request(messages, schema, allow_tool and not self.structured)
+                limit = self.cfg.max_tokens or answer.max_tokens(schema)
+                choice, usage, dt = self._request(messages, schema, allow_tool and not self.structured, limit)
                 msg = choice.message
                 reply = msg.content or ""
                 native = [
@@ -233,7 +234,6 @@ class OpenAIReasoner:
                     completion_tokens=getattr(usage, "completion_tokens", None),
                 )
                 if getattr(choice, "finish_reason", None) == "length" and not native:
-                    limit = self.cfg.max_tokens or answer.max_tokens(schema)
                     return self._fall_back(situation, f"the reply was cut short at max_tokens={limit}", "cut_short")
                 if native and tools is not None and allow_tool:
                     messages.append(

@@ -74,6 +74,11 @@ class Situation:
     def views_left(self) -> int:
         return self.views_total - self.views_taken
 
+    @property
+    def manipulation_usable(self) -> bool:
+        """A manipulation is left and more views than its re-perception takes."""
+        return self.manipulations_left > 0 and self.views_left > self.reperception_views
+
     def text(self) -> str:
         """The situation as the prompt template ``situation.md`` words it."""
         lm = ""
@@ -128,6 +133,20 @@ def cause_of(omega: float) -> str:
     return "unseen" if omega >= 0.5 else "under-sampled" if omega >= 0.15 else "blurry"
 
 
+def region_target(r: dict, cause: str | None, evidence: str) -> Target:
+    """A target on a region of the situation (``Region.summary()`` dict), its Omega clipped
+    to [0, 1]; cause None: from Omega (``cause_of``)."""
+    omega = min(max(float(r["omega"]), 0.0), 1.0)
+    return Target(
+        region=r["name"],
+        direction=r["direction"],
+        cause=cause or cause_of(omega),
+        omega=omega,
+        observable=bool(r["observable"]),
+        evidence=evidence,
+    )
+
+
 @dataclass
 class RuleReasoner:
     """The offline, deterministic reasoner (module docstring)."""
@@ -142,20 +161,16 @@ class RuleReasoner:
         # 1. re-plan once
         lm = s.last_manipulation
         if lm and lm["kind"] == "reorient" and lm["outcome"] == "grasp_failed" and s.replan_left:
-            if s.manipulations_left > 0 and s.views_left > s.reperception_views:
+            if s.manipulation_usable:
                 return Understanding(
-                    targets=[self._target(contact, "contact face", "the last grasp did not lift the object")],
+                    targets=[region_target(contact, "contact face", "the last grasp did not lift the object")],
                     decision="manipulation",
                     reason="re-plan once: the grasp failed; another grasp",
                     manipulation=ManipulationPlan(kind="reorient", contact_height=0.5),
                 )
             notes.append("the grasp failed and cannot be tried again (no manipulation or views left)")
         if lm and lm["kind"] == "knock_over" and lm["outcome"] not in ("toppled",) and s.replan_left:
-            if (
-                s.manipulations_left > 0
-                and s.views_left > s.reperception_views
-                and lm["outcome"] in ("slid", "not_moved", "not_executed")
-            ):
+            if s.manipulation_usable and lm["outcome"] in ("slid", "not_moved", "not_executed"):
                 h = (
                     min(0.9, lm.get("contact_height", 2 / 3) + 0.15)
                     if lm["outcome"] != "not_executed"
@@ -163,7 +178,7 @@ class RuleReasoner:
                 )
                 d = lm.get("direction") if lm["outcome"] != "not_executed" else None
                 return Understanding(
-                    targets=[self._target(contact, "contact face", "the last knock-over did not turn the object")],
+                    targets=[region_target(contact, "contact face", "the last knock-over did not turn the object")],
                     decision="manipulation",
                     reason=f"re-plan once: the knock-over {lm['outcome']}; contact moved to {h:.2f} of the height"
                     + ("" if d else ", another direction"),
@@ -211,13 +226,13 @@ class RuleReasoner:
                 seen = f"omega {contact['omega']:.2f}{', never seen' if never_seen else ''}, no reachable view"
                 if s.can_topple:
                     return Understanding(
-                        targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
+                        targets=[region_target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
                         decision="manipulation",
                         reason=f"knock over to expose the contact face ({seen})",
                         manipulation=ManipulationPlan(kind="knock_over", direction=None, contact_height=2 / 3),
                     )
                 return Understanding(
-                    targets=[self._target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
+                    targets=[region_target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
                     decision="manipulation",
                     reason=f"reorient to expose the contact face ({seen}): {s.topple_why}",
                     manipulation=ManipulationPlan(kind="reorient", contact_height=0.5),
@@ -239,7 +254,7 @@ class RuleReasoner:
         if picked:
             return Understanding(
                 targets=[
-                    self._target(
+                    region_target(
                         r,
                         cause_of(r["omega"]),
                         f"{r['n_samples']} map samples, mean omega {r['omega']:.2f}, nearest view "
@@ -254,15 +269,4 @@ class RuleReasoner:
         # 5. stop
         return Understanding(
             decision="stop", reason=f"every observable region is below omega {c.omega_stop}{note}", targets=[]
-        )
-
-    @staticmethod
-    def _target(r: dict, cause: str, evidence: str) -> Target:
-        return Target(
-            region=r["name"],
-            direction=r["direction"],
-            cause=cause,
-            omega=min(max(r["omega"], 0.0), 1.0),
-            observable=r["observable"],
-            evidence=evidence,
         )

@@ -17,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-from air_embodied.bench import paired_table, summarise
+from air_embodied.bench import paired_table, summarise, table_rows
 
 ORDER = [
     "air",
@@ -61,18 +61,11 @@ def main() -> None:
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summarise(res, out)
+    summarise(res, out, against=args.against)
     md = (out / "results.md").read_text()
     table = md[md.index("| object | planner") :]
     print(f"{len(res)} episodes ({replaced} replaced by a later folder's re-run)\n\n" + table[: table.index("\n\n")])
-    rows = [
-        dict(
-            r,
-            object=r.get("object_name") or r["object"].rstrip("/").split("/")[-1],
-            motion_time_s=(r.get("motion_cost") or {}).get("time_s"),
-        )
-        for r in res
-    ]
+    rows = table_rows(res)
     for b in args.against:
         print("\n" + paired_table(rows, b))
 

@@ -40,13 +40,33 @@ def test_summary_table_is_mean_and_std_over_seeds(tmp_path):
     row = next(line for line in table.splitlines() if line.startswith("| cup | random |"))
     assert "21.00 ± 1.00" in row  # PSNR mean ± population std of 20 and 22
     assert "3.00 ± 1.00" in row  # Chamfer in mm
-    assert "n/a" in row  # LPIPS unavailable stays n/a
+    assert "n/a" in row  # PSNR bottom absent stays n/a
     with open(tmp_path / "results.csv") as f:
         rows = list(csv.DictReader(f))
     r = next(r for r in rows if r["object"] == "cup" and r["planner"] == "random")
     assert float(r["psnr_mean"]) == pytest.approx(21.0) and float(r["chamfer_std"]) == pytest.approx(0.001)
     assert any(r["object"] == "all" and r["planner"] == "uniform" for r in rows)
-    assert (tmp_path / "results.md").read_text().count("| all |") == 2
+    md = (tmp_path / "results.md").read_text()
+    assert md.count("| all |") == 4  # the main table and the diagnostics table, one row per planner each
+
+
+def test_tables_name_the_manipulations_and_the_motion(tmp_path):
+    from air_embodied.bench import manipulation_outcomes, table_rows
+
+    a = _result("cup", "air", 0, 25.0, 0.001)
+    a["manipulations"] = [
+        {"kind": "knock_over", "outcome": "toppled"},
+        {"kind": "reorient", "outcome": "reoriented", "registration_refused": True},
+    ]
+    a["motion_cost"] = {"joint_rad": 3.0, "tool_m": 1.5, "time_s": 40.0}
+    b = dict(_result("cup", "air", 1, 24.0, 0.001), manipulations=[{"kind": "knock_over", "outcome": "toppled"}])
+    assert manipulation_outcomes([a, b]) == "knock_over: toppled 2, reorient: refused 1"
+    assert manipulation_outcomes([_result("cup", "uniform", 0, 25.0, 0.001)]) == "none"
+    r = table_rows([a])[0]
+    assert r["motion_time_s"] == 40.0 and r["tcp_path_m"] == 1.5
+    table = summarise([a, b], tmp_path)
+    row = next(line for line in table.splitlines() if line.startswith("| cup | air |"))
+    assert row.endswith("| knock_over: toppled 2, reorient: refused 1 |")
 
 
 def test_run_rejects_unknown_planner(capsys, tmp_path):

@@ -25,6 +25,27 @@ def test_point_metrics_hand_computed():
     assert m.fscore == pytest.approx(1 / 3)
     empty = point_metrics(np.zeros((0, 3)), gt)
     assert empty.fscore == 0 and np.isinf(empty.chamfer)
+    # further thresholds: at 2 mm only the 1 mm pair counts each way (the 3 mm one does not),
+    # at 5 mm both; the same as asking for that tau alone
+    m = point_metrics(rec, gt, tau=0.002, taus=(0.0015, 0.005))
+    assert m.fscores[0.0015] == pytest.approx(1 / 3) and m.fscores[0.005] == pytest.approx(2 / 3)
+    assert m.fscores[0.005] == pytest.approx(point_metrics(rec, gt, tau=0.005).fscore)
+    assert point_metrics(np.zeros((0, 3)), gt, taus=(0.005,)).fscores == {0.005: 0.0}
+
+
+def test_quality_at_reads_the_curve():
+    from air_embodied.episode.evaluation import quality_at
+
+    curve = [{"n_views": 4, "psnr": 20.0, "ssim": 0.8}, {"n_views": 5, "psnr": 21.0, "ssim": 0.81}]
+    curve += [{"n_views": n, "psnr": 20.0 + n / 5, "ssim": 0.9} for n in (7, 9, 10, 12)]
+    q = quality_at(curve, budget=12)
+    assert q["psnr_at_5"] == 21.0 and q["ssim_at_5"] == 0.81
+    assert q["psnr_at_10"] == pytest.approx(22.0)  # the point at exactly 10 views
+    assert q["psnr_at_20"] is None and q["ssim_at_20"] is None  # beyond the budget
+    # an episode that stopped at 9 of 20 views keeps its last model for 10 and 20
+    q = quality_at(curve[:4], budget=20)
+    assert q["psnr_at_10"] == q["psnr_at_20"] == pytest.approx(20.0 + 9 / 5)
+    assert quality_at(curve, budget=20, at=(3,)) == {"psnr_at_3": None, "ssim_at_3": None}
 
 
 def test_identical_surfaces_score_perfectly():

@@ -23,34 +23,47 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Metric:
-    """A column of the results table: key in an episode's metrics, header, the factor
-    from the stored unit to the shown one (1000: m -> mm) and the decimals shown."""
+    """A column of the results tables: key in an episode's metrics, header, the factor
+    from the stored unit to the shown one (1000: m -> mm), the decimals shown and whether
+    it belongs to the main table (the others are in the diagnostics table and the CSV)."""
 
     key: str
     header: str
     scale: float = 1.0
     digits: int = 2
+    main: bool = False
 
 
 METRICS = (
-    Metric("psnr", "PSNR↑"),
-    Metric("ssim", "SSIM↑", digits=3),
+    Metric("psnr", "PSNR↑", main=True),
+    Metric("ssim", "SSIM↑", digits=3, main=True),
     Metric("lpips", "LPIPS↓", digits=3),
     Metric("psnr_below", "PSNR below↑"),
-    Metric("psnr_bottom", "PSNR bottom↑"),
+    Metric("psnr_bottom", "PSNR bottom↑", main=True),
+    Metric("psnr_at_5", "PSNR@5↑", main=True),
+    Metric("psnr_at_10", "PSNR@10↑", main=True),
+    Metric("psnr_at_20", "PSNR@20↑", main=True),
+    Metric("ssim_at_5", "SSIM@5↑", digits=3),
+    Metric("ssim_at_10", "SSIM@10↑", digits=3),
+    Metric("ssim_at_20", "SSIM@20↑", digits=3),
     Metric("accuracy", "Acc↓ (mm)", 1000.0),
     Metric("completeness", "Comp↓ (mm)", 1000.0),
-    Metric("chamfer", "Chamfer↓ (mm)", 1000.0),
+    Metric("chamfer", "Chamfer↓ (mm)", 1000.0, main=True),
     Metric("fscore", "F-score↑", digits=3),
-    Metric("completeness_bottom", "Comp bottom↓ (mm)", 1000.0),
+    Metric("fscore_2mm", "F@2mm↑", digits=3, main=True),
+    Metric("fscore_5mm", "F@5mm↑", digits=3, main=True),
+    Metric("fscore_10mm", "F@10mm↑", digits=3, main=True),
+    Metric("completeness_bottom", "Comp bottom↓ (mm)", 1000.0, main=True),
     Metric("registration_error_mm", "reg. err (mm)"),
     Metric("acr", "ACR↑ (%)"),
-    Metric("motion_time_s", "motion (s)"),
+    Metric("motion_time_s", "robot time (s)", main=True),
+    Metric("tcp_path_m", "TCP path (m)", main=True),
     Metric("failed_views", "failed views"),
     Metric("rejected_picks", "turned-down picks"),
     Metric("n_views", "views"),
     Metric("wall_s", "wall (s)"),
     Metric("select_s_mean", "decision (s/step)"),
+    Metric("select_s_median", "decision median (s)", main=True),
     Metric("corrective_moves", "corrective moves"),
     Metric("camera_error_mm_mean", "camera err (mm)"),
     Metric("train_pose_error_mm_mean", "trained-pose err (mm)"),
@@ -195,46 +208,87 @@ def _fmt(vals: list, metric: Metric) -> str:
     return f"{m:.{nd}f} ± {s:.{nd}f}" if len(v) > 1 else f"{m:.{nd}f}"
 
 
-def summarise(results: list[dict], out: Path, execution: dict | None = None) -> str:
-    """Markdown table + CSV; distances in mm, ACR in %. ``execution``: how the episodes
-    ran (workers, threads), stated in results.md."""
-    rows = []
-    results = [
-        dict(
-            r,
-            object=r.get("object_name") or _slug(r["object"]),
-            motion_time_s=(r.get("motion_cost") or {}).get("time_s"),
+def table_rows(results: list[dict]) -> list[dict]:
+    """Episode metrics as the tables read them: ``object`` the short name, and the motion
+    cost's robot time and TCP path as columns (older runs lack the flat keys)."""
+    out = []
+    for r in results:
+        mc = r.get("motion_cost") or {}
+        out.append(
+            dict(
+                r,
+                object=r.get("object_name") or _slug(r["object"]),
+                motion_time_s=mc.get("time_s"),
+                tcp_path_m=mc.get("tool_m"),
+            )
         )
-        for r in results
-    ]
+    return out
+
+
+def manipulation_outcomes(results: list[dict]) -> str:
+    """The manipulations of some episodes by kind and outcome, e.g. "knock_over: toppled 3"
+    ("none" without any); a refused registration is counted as "refused"."""
+    counts: dict[str, int] = {}
+    for r in results:
+        for m in r.get("manipulations") or []:
+            k = f"{m.get('kind', '?')}: {'refused' if m.get('registration_refused') else m.get('outcome', '?')}"
+            counts[k] = counts.get(k, 0) + 1
+    return ", ".join(f"{k} {n}" for k, n in sorted(counts.items())) or "none"
+
+
+def _markdown_table(rows: list[tuple[str, str, list[dict]]], metrics: list[Metric], outcomes: bool) -> str:
+    head = (
+        "| object | planner | " + " | ".join(m.header for m in metrics) + (" | manipulations |" if outcomes else " |")
+    )
+    lines = [head, "|" + "---|" * (2 + len(metrics) + outcomes)]
+    for obj, pl, rs in rows:
+        cells = [_fmt([r.get(m.key) for r in rs], m) for m in metrics] + (
+            [manipulation_outcomes(rs)] if outcomes else []
+        )
+        lines.append(f"| {obj} | {pl} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def summarise(results: list[dict], out: Path, execution: dict | None = None, against=("uniform", "fisherrf")) -> str:
+    """Markdown tables + CSV; distances in mm, ACR in %. The main table (``Metric.main``
+    columns and the manipulations' outcomes), the paired differences from each planner in
+    ``against`` that ran, then the diagnostics table (every other column); results.csv has
+    every column. ``execution``: how the episodes ran (workers, threads), stated in results.md."""
+    results = table_rows(results)
     objects = sorted({r["object"] for r in results})
     planners = list(dict.fromkeys(r["planner"] for r in results))
+    rows = []
     for obj in objects + ["all"]:
         for pl in planners:
             rs = [r for r in results if r["planner"] == pl and (obj == "all" or r["object"] == obj)]
             if rs:
                 rows.append((obj, pl, rs))
-    head = "| object | planner | " + " | ".join(m.header for m in METRICS) + " |"
-    lines = [head, "|" + "---|" * (2 + len(METRICS))]
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["object", "planner", "n"] + [f"{m.key}_mean" for m in METRICS] + [f"{m.key}_std" for m in METRICS])
+        w.writerow(
+            ["object", "planner", "n"]
+            + [f"{m.key}_mean" for m in METRICS]
+            + [f"{m.key}_std" for m in METRICS]
+            + ["manipulations"]
+        )
         for obj, pl, rs in rows:
-            cells = [_fmt([r.get(m.key) for r in rs], m) for m in METRICS]
-            lines.append(f"| {obj} | {pl} | " + " | ".join(cells) + " |")
             vals = [[r[m.key] for r in rs if r.get(m.key) is not None] for m in METRICS]
             w.writerow(
                 [obj, pl, len(rs)]
                 + [float(np.mean(v)) if v else "" for v in vals]
                 + [float(np.std(v)) if v else "" for v in vals]
+                + [manipulation_outcomes(rs)]
             )
-    table = "\n".join(lines)
-    paired = paired_table(results)
+    table = _markdown_table(rows, [m for m in METRICS if m.main], outcomes=True)
+    diagnostics = _markdown_table(rows, [m for m in METRICS if not m.main], outcomes=False)
+    paired = "\n\n".join(t for t in (paired_table(results, b) for b in against) if t)
     (out / "results.md").write_text(
-        f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm; ACR over PSNR on the curve test "
-        "views; PSNR below: test views below the object's centre; "
+        f"# Benchmark\n\nF-score at τ = {results[0]['fscore_tau'] * 1000:.0f} mm (F-score) and at 2, 5 and 10 mm; "
+        "PSNR@k: PSNR on the curve test views once k views were taken (the final model where an episode stopped "
+        "short of k); ACR over PSNR on the curve test views; PSNR below: test views below the object's centre; "
+        "PSNR bottom: test views below its lowest point; "
         "Comp bottom: Completeness over the faces that point down at the initial pose; reg. err: worst registration "
-        "error after a manipulation; motion: robot time; "
+        "error after a manipulation; robot time and TCP path: the arm's motion, manipulations included; "
         "failed views: picks whose execution failed (they cost no budget); turned-down picks: picks the motion planner "
         "found no path to from where the arm was, set aside before moving; views: views captured (the budget unless an "
         "episode stopped short); decision: planner time per pick; "
@@ -243,12 +297,12 @@ def summarise(results: list[dict], out: Path, execution: dict | None = None) -> 
         "Per-object rows: mean ± std over seeds; 'all' rows: mean ± std over every episode of the planner (objects x "
         "seeds).\n\n"
         + (f"Ran as: {', '.join(f'{k} {v}' for k, v in execution.items())}.\n\n" if execution else "")
-        + f"{table}\n\n{paired}\n"
+        + f"{table}\n\n{paired}\n\n## Diagnostics\n\n{diagnostics}\n"
     )
     return table + "\n\n" + paired
 
 
-PAIRED = ("psnr", "psnr_below", "psnr_bottom", "chamfer", "fscore", "completeness_bottom", "motion_time_s")
+PAIRED = ("psnr", "psnr_at_10", "psnr_bottom", "chamfer", "fscore_5mm", "completeness_bottom", "motion_time_s")
 
 
 def bootstrap_interval(d, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float]:

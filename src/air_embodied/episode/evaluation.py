@@ -21,8 +21,26 @@ from ..eval.images import LPIPS, psnr, ssim
 from ..geometry import angle_between, inverse, pose_error, random_sphere_poses
 from .config import EpisodeConfig, Profile
 
+# F-score thresholds reported beside the configured one (m): what the field reports
+FSCORE_TAUS = (0.002, 0.005, 0.010)
+# view counts at which the curve's quality is reported (``quality_at``)
+CURVE_AT = (5, 10, 20)
+
 # a face "points downward" when its unit normal's z is below this (within ~45 deg of straight down)
 BOTTOM_NORMAL_Z = -0.7
+
+
+def quality_at(curve: list[dict], budget: int, at=CURVE_AT) -> dict:
+    """The curve's quality when ``k`` views had been taken, for each k in ``at``:
+    ``psnr_at_K`` and ``ssim_at_K`` (curve test views). curve: [{n_views, psnr, ssim?}] in
+    order. The value is the last point with at most k views (an episode that stopped
+    short of k keeps its model); None where k exceeds the budget or no point has <= k views."""
+    out = {}
+    for k in at:
+        pts = [c for c in curve if c["n_views"] <= k] if k <= budget else []
+        for key in ("psnr", "ssim"):
+            out[f"{key}_at_{k}"] = pts[-1].get(key) if pts else None
+    return out
 
 
 @dataclass
@@ -100,8 +118,13 @@ class Evaluation:
         return float(np.degrees(angle_between(np.asarray(result.object_after)[:3, 2], planned_up)))
 
     def curve_quality(self, render) -> dict:
-        """Mean PSNR over the curve subset of the test views; ``render(c2w) -> (rgb, depth, alpha)``."""
-        return {"psnr": float(np.mean([psnr(render(self.test_poses[i])[0], self.gt[i][0]) for i in self.curve_idx]))}
+        """Mean PSNR and SSIM over the curve subset of the test views; ``render(c2w) -> (rgb, depth, alpha)``."""
+        rgb = [render(self.test_poses[i])[0] for i in self.curve_idx]
+        gt = [self.gt[i][0] for i in self.curve_idx]
+        return {
+            "psnr": float(np.mean([psnr(a, b) for a, b in zip(rgb, gt)])),
+            "ssim": float(np.mean([ssim(a, b) for a, b in zip(rgb, gt)])),
+        }
 
     # ---------------------------------------------------------------- at the end
     def final(self, render, K: np.ndarray, log=print) -> tuple[dict, Renders, object]:
@@ -120,7 +143,9 @@ class Evaluation:
         )
         mesh = tsdf_mesh(tsdf, w, origin, self.p.tsdf_voxel)
         rec = sample_surface(mesh, 50_000, seed=1)
-        geo = point_metrics(rec, sample_surface(self.gt_mesh, 50_000, seed=2), tau=self.cfg.fscore_tau)
+        geo = point_metrics(
+            rec, sample_surface(self.gt_mesh, 50_000, seed=2), tau=self.cfg.fscore_tau, taus=FSCORE_TAUS
+        )
         if len(self.bottom_points) and len(rec):
             comp_bottom = float(cKDTree(rec).query(self.bottom_points)[0].mean())
         else:
@@ -140,6 +165,7 @@ class Evaluation:
             "chamfer": geo.chamfer,
             "fscore": geo.fscore,
             "fscore_tau": geo.tau,
+            **{f"fscore_{round(t * 1000)}mm": f for t, f in geo.fscores.items()},
             "completeness_bottom": comp_bottom,
         }
         return m, r, mesh

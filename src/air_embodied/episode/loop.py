@@ -49,7 +49,7 @@ from ..world.scene import SceneConfig
 from . import reperception as rp
 from .candidates import BAND_DEG, CandidateSet, candidate_poses
 from .config import PROFILES, EpisodeConfig
-from .evaluation import Evaluation
+from .evaluation import Evaluation, quality_at
 from .journal import Journal
 from .manipulation import EXTRA_VIEWS, ManipulationChain, sees_object
 from .model import Reconstruction
@@ -740,6 +740,7 @@ class Episode:
         m, renders, mesh = self.eval.final(self._render_for_evaluation, self.K, self.log)
         curve = [s for s in self.steps if "psnr" in s]
         reg = [mv for mv in self.manipulations if "registration_error_mm" in mv]
+        select_s = [s["select_s"] for s in self.steps if s.get("kind") in ("view", "manipulation")]
         metrics = {
             "object": cfg.object,
             "planner": cfg.planner,
@@ -757,14 +758,16 @@ class Episode:
             "registration_error_mm": max((mv["registration_error_mm"] for mv in reg), default=None),
             "registration_error_deg": max((mv["registration_error_deg"] for mv in reg), default=None),
             "motion_cost": self.cost.as_dict(),
+            "robot_time_s": self.cost.time_s,
+            "tcp_path_m": self.cost.tool_m,
             "wall_s": time.perf_counter() - self.t_start,
-            "select_s_mean": float(
-                np.mean([s["select_s"] for s in self.steps if s.get("kind") in ("view", "manipulation")] or [0.0])
-            ),
+            "select_s_mean": float(np.mean(select_s or [0.0])),
+            "select_s_median": float(np.median(select_s or [0.0])),
             "views_unspent": cfg.views - len(self.views),
             "corrective_moves": sum(s.get("corrective_moves", 0) for s in self.steps),
             **self._pose_error_summary(),
-            "curve": [{"n_views": s["n_views"], "psnr": s["psnr"]} for s in curve],
+            "curve": [{"n_views": s["n_views"], "psnr": s["psnr"], "ssim": s.get("ssim")} for s in curve],
+            **quality_at(curve, cfg.views),
             **self.planner.summary(),
             "renders_png": "top row: the model, bottom row: ground truth; left: test views above the object's centre, "
             "right: below",

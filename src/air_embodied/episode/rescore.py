@@ -21,7 +21,7 @@ from ..eval.images import average_contribution_rate
 from ..fileio import atomic_write
 from ..world.objects import ObjectError
 from .config import PROFILES, EpisodeConfig
-from .evaluation import Evaluation
+from .evaluation import Evaluation, quality_at
 from .loop import episode_world
 from .model import load_checkpoint, render_model
 
@@ -43,6 +43,12 @@ RESCORED_KEYS = (
     "fscore_tau",
     "completeness_bottom",
     "acr",
+    "fscore_2mm",
+    "fscore_5mm",
+    "fscore_10mm",
+    "psnr_at_5",
+    "psnr_at_10",
+    "psnr_at_20",
 )
 
 
@@ -105,15 +111,16 @@ def rescore(run: str | Path, log=print) -> dict:
         curve = []
         for ck in ckpts:  # one model in memory at a time
             trainer = load_checkpoint(ck)
-            curve.append(ev.curve_quality(renderer(trainer))["psnr"])
+            curve.append(ev.curve_quality(renderer(trainer)))
         m, renders, _ = ev.final(renderer(trainer), K, log)
     finally:
         world.close()
     new = {
         **m,
-        "acr": average_contribution_rate(curve),
-        "curve": [{"n_views": s["n_views"], "psnr": c} for s, c in zip(curve_steps, curve)],
+        "acr": average_contribution_rate([c["psnr"] for c in curve]),
+        "curve": [{"n_views": s["n_views"], **c} for s, c in zip(curve_steps, curve)],
     }
+    new.update(quality_at(new["curve"], cfg.views))
     if not (run / ASRUN).exists():
         atomic_write(run / ASRUN, json.dumps(metrics, indent=1).encode())
     changed = {k: [metrics.get(k), new.get(k)] for k in RESCORED_KEYS if _differs(metrics.get(k), new.get(k))}

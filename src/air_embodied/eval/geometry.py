@@ -3,7 +3,7 @@ Chamfer / F-score against the ground-truth mesh (docs/episode.md)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -14,7 +14,8 @@ from scipy.spatial import cKDTree
 class GeometryMetrics:
     """Distances in metres. accuracy: mean reconstruction->GT; completeness: mean
     GT->reconstruction; chamfer = (accuracy + completeness) / 2; fscore at ``tau`` m:
-    harmonic mean of precision (rec points within tau of GT) and recall (GT within tau)."""
+    harmonic mean of precision (rec points within tau of GT) and recall (GT within tau);
+    fscores: the F-score at each further threshold asked for, {tau (m): F}."""
 
     accuracy: float
     completeness: float
@@ -23,19 +24,28 @@ class GeometryMetrics:
     precision: float
     recall: float
     tau: float
+    fscores: dict = field(default_factory=dict)
 
 
-def point_metrics(rec: np.ndarray, gt: np.ndarray, tau: float = 0.005) -> GeometryMetrics:
-    """Metrics between two point sets [N,3], [M,3] (m). An empty reconstruction scores
-    infinite distances and F-score 0."""
+def _fscore(d_rg: np.ndarray, d_gr: np.ndarray, tau: float) -> tuple[float, float, float]:
+    """(F, precision, recall) at ``tau`` m from the two directions' nearest distances."""
+    p, r = float((d_rg < tau).mean()), float((d_gr < tau).mean())
+    return (2 * p * r / (p + r) if p + r > 0 else 0.0), p, r
+
+
+def point_metrics(rec: np.ndarray, gt: np.ndarray, tau: float = 0.005, taus: tuple = ()) -> GeometryMetrics:
+    """Metrics between two point sets [N,3], [M,3] (m); ``taus``: further F-score
+    thresholds (m). An empty reconstruction scores infinite distances and F-score 0."""
     if len(rec) == 0:
-        return GeometryMetrics(float("inf"), float("inf"), float("inf"), 0.0, 0.0, 0.0, tau)
+        inf = float("inf")
+        return GeometryMetrics(inf, inf, inf, 0.0, 0.0, 0.0, tau, {float(t): 0.0 for t in taus})
     d_rg, _ = cKDTree(gt).query(rec)
     d_gr, _ = cKDTree(rec).query(gt)
     acc, comp = float(d_rg.mean()), float(d_gr.mean())
-    p, r = float((d_rg < tau).mean()), float((d_gr < tau).mean())
-    f = 2 * p * r / (p + r) if p + r > 0 else 0.0
-    return GeometryMetrics(acc, comp, (acc + comp) / 2, f, p, r, tau)
+    f, p, r = _fscore(d_rg, d_gr, tau)
+    return GeometryMetrics(
+        acc, comp, (acc + comp) / 2, f, p, r, tau, {float(t): _fscore(d_rg, d_gr, t)[0] for t in taus}
+    )
 
 
 @numba.njit(parallel=True, cache=True)

@@ -15,6 +15,7 @@ from pydantic import ValidationError
 
 from air_embodied.agent.closed_loop import ModelSurface, check_view
 from air_embodied.agent.config import LoopConfig, MapConfig, ViewConfig, kappa_r
+from air_embodied.agent.gain import estimate_gain
 from air_embodied.agent.mapping import build_map
 from air_embodied.agent.planner import AirNoLoopPlanner
 from air_embodied.agent.reasoner import RuleReasoner, Situation
@@ -82,11 +83,35 @@ def _estimate(name: str):
     return estimate_from_points(pts, np.full_like(pts, 0.5), support_z=0.0)
 
 
+def _ring(n: int, c: np.ndarray, elev_deg: float | None = None, r: float = 0.3) -> np.ndarray:
+    """[n,3] camera positions around ``c``: the first four at 30 deg elevation, the rest at
+    50 deg (turned a little), or all at ``elev_deg``."""
+    out = []
+    for i in range(n):
+        e = math.radians(elev_deg if elev_deg is not None else (30.0 if i < 4 else 50.0))
+        t = 2 * math.pi * i / n + (0.3 if i >= 4 else 0.0)
+        out.append(c + r * np.array([math.cos(e) * math.cos(t), math.cos(e) * math.sin(t), math.sin(e)]))
+    return np.array(out).reshape(-1, 3)
+
+
+def _gain(est, views_taken: int, views_total: int, kinds: list[str], taken=None) -> dict:
+    """The gain estimate of a standing object (world = object frame) seen from ``taken``
+    (default: ``_ring(views_taken)``), the robot's candidates on rings above the table."""
+    c = est.obb_pose[:3, 3]
+    cands = np.concatenate([_ring(8, c, e) for e in (10.0, 35.0, 60.0, 85.0)])
+    taken = _ring(views_taken, c) if taken is None else taken
+    g = estimate_gain(
+        est.obb_pose, est.obb_extents, taken, cands, np.array([0, 0, 1.0]), views_total - views_taken, 3, 2, kinds
+    )
+    return {**g.summary(), "batch": 2}
+
+
 def _situation(
     est, omega: dict[str, float], observable=lambda d: d[2] > -0.5, seen: dict[str, float] | None = None, **kw
 ) -> Situation:
     """A standing object: every region 20 deg from a view taken, the contact face 100 deg
-    (views are above the table), unless ``seen`` says otherwise."""
+    (views are above the table), unless ``seen`` says otherwise; the gain estimate of its
+    box seen from ``_ring(views_taken)`` where a manipulation is possible."""
     from air_embodied.agent.mapping import region_directions
 
     seen = {"contact": 100.0, **(seen or {})}
@@ -132,21 +157,56 @@ def _situation(
         kappa_r=0.3,
         kappa_m=0.1,
     )
-    return Situation(**{**base, **kw})
+    s = Situation(**{**base, **kw})
+    kinds = [k for k, fits in (("knock_over", s.can_topple), ("reorient", s.can_reorient)) if fits]
+    if "gain" not in kw and kinds and s.manipulation_allowed and s.manipulation_usable:
+        s.gain = _gain(est, s.views_taken, s.views_total, kinds)
+    return s
 
 
-def test_a_hidden_bottom_on_tall_box_is_knocked_over():
-    u = RuleReasoner().decide(_situation(_estimate("tall_box"), {"contact": 0.8, "+x": 0.2}))
+def test_a_hidden_bottom_on_tall_box_is_knocked_over_once_it_pays():
+    est = _estimate("tall_box")
+    # with 6 of 20 views left, a knock-over now beats views and beats waiting
+    s = _situation(est, {"contact": 0.8, "+x": 0.2}, views_taken=14)
+    assert s.gain["act"] == "knock_over" and s.gain["now"]["knock_over"] > s.gain["views"]
+    assert "Expected surface coverage by the end" in s.text()
+    u = RuleReasoner().decide(s)
     assert u.decision == "manipulation" and u.manipulation.kind == "knock_over"
     assert u.targets[0].cause == "contact face" and not u.targets[0].observable
+    assert "now pays" in u.reason
+    # at half the budget the sides that stay in view are worth two more views first
+    s = _situation(est, {"contact": 0.8, "+x": 0.2}, views_taken=10)
+    assert s.gain["act"] is None and s.gain["later"]["knock_over"] > s.gain["now"]["knock_over"]
+    u = RuleReasoner().decide(s)
+    assert u.decision == "views" and "pays, after 2 more view(s)" in u.reason
 
 
-def test_a_hidden_bottom_on_block_is_reoriented_and_says_why():
-    s = _situation(_estimate("block"), {"contact": 0.8, "+x": 0.2})
-    assert s.can_reorient and "a grasp from above fits it" in s.text()
+def test_a_squat_object_with_half_its_budget_left_is_reoriented_and_says_why():
+    s = _situation(_estimate("block"), {"contact": 0.8, "+x": 0.2}, views_taken=5, views_total=10)
+    assert s.can_reorient and not s.can_topple and "a grasp from above fits it" in s.text()
+    assert s.gain["act"] == "reorient" and s.gain["later"]["reorient"] < 0  # no later: too few views then
     u = RuleReasoner().decide(s)
     assert u.decision == "manipulation" and u.manipulation.kind == "reorient"
     assert "squat" in u.reason and u.targets[0].cause == "contact face"
+
+
+def test_a_tall_object_with_three_views_left_takes_views_and_says_why():
+    s = _situation(_estimate("tall_box"), {"contact": 0.8, "+x": 0.3}, views_taken=17)
+    assert s.gain is None  # the re-perception alone would take every view left
+    u = RuleReasoner().decide(s)
+    assert u.decision == "views" and "only 3 views left, 4 needed" in u.reason
+
+
+def test_an_object_seen_from_every_side_is_not_manipulated():
+    est = _estimate("block")
+    c = est.obb_pose[:3, 3]
+    every_side = np.concatenate([_ring(8, c), c + 0.3 * np.array([[0, 0, -1.0], [0.3, 0, -0.95], [-0.3, 0, -0.95]])])
+    g = _gain(est, len(every_side), 20, ["reorient"], taken=every_side)
+    assert g["act"] is None and "views pay more" in g["why"]
+    # the contact face was seen (after an earlier manipulation): views, no manipulation
+    s = _situation(est, {"contact": 0.05, "+x": 0.3}, seen={"contact": 10.0}, views_taken=11, gain=g)
+    u = RuleReasoner().decide(s)
+    assert u.decision == "views" and u.manipulation is None
 
 
 def test_a_squat_object_no_grasp_fits_is_not_manipulated_and_says_why():
@@ -199,12 +259,13 @@ def test_low_uncertainty_everywhere_stops_early_and_early_knock_waits():
     for r in low.regions:
         if r["contact"]:
             r["seen_deg"] = 100.0
-    low.views_taken = 12
+    low.views_taken = 14
+    low.gain = _gain(est, 14, 20, ["knock_over", "reorient"])
     u = RuleReasoner().decide(low)
     assert u.decision == "manipulation" and "never seen" in u.reason
-    # before half the budget is spent the standing object is viewed first
+    # early on the standing object is viewed first: views gain more than a knock-over now
     u = RuleReasoner().decide(_situation(est, {"contact": 0.8, "+x": 0.4}, views_taken=5))
-    assert u.decision == "views"
+    assert u.decision == "views" and "hidden contact face left hidden: views pay more" in u.reason
 
 
 def test_a_knock_over_that_slid_is_replanned_once_higher():

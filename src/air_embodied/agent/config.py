@@ -120,9 +120,38 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class GainConfig:
+    """n_points: box surface samples. grazing_deg: the largest angle between a point's
+    normal and the direction to a camera that sees it. saturation: views of a point until
+    it is worth 1 - 1/e. success: the chance a manipulation of each kind turns the object as
+    planned and its registration is accepted, with a model that knows what stays in view
+    (knock-overs 5 of 6 and reorientations about half in BENCHMARKS.md's manipulation
+    tables). ready_saturation: readiness' saturation (views). margin: the coverage a
+    manipulation must add over views. ring_elev_deg: the re-perception ring's elevation.
+    unseen_weight: a point no view has seen yet weighs this many times its area: the model
+    fills an unseen face with whatever the other views leave there, which costs more than
+    the face's area (Table I: `tall_box` kept F-score 0.80 without its bottom, 7% of its
+    area)."""
+
+    n_points: int = 384
+    grazing_deg: float = 70.0
+    saturation: float = 2.0
+    success: tuple[tuple[str, float], ...] = (("knock_over", 0.8), ("reorient", 0.5))
+    ready_saturation: float = 1.0
+    margin: float = 0.01
+    ring_elev_deg: float = 40.0
+    camera_distance: float = 0.3  # m, where the modelled re-perception cameras stand
+    unseen_weight: float = 3.0
+
+    def p_success(self, kind: str) -> float:
+        return dict(self.success)[kind]
+
+
+@dataclass(frozen=True)
 class AgentConfig:
     map: MapConfig = MapConfig()
     rules: RuleConfig = RuleConfig()
+    gain: GainConfig = GainConfig()
     views: ViewConfig = ViewConfig()
     loop: LoopConfig = LoopConfig()
     manipulate: bool = True

@@ -29,6 +29,7 @@ from ..planners.reorient import reorient_action
 from .backends import make_reasoner
 from .closed_loop import ModelSurface, check_view, offset_estimate
 from .config import AgentConfig, kappa_r
+from .gain import estimate_gain
 from .manipulation import synthesize_manipulation
 from .mapping import MapState, build_map
 from .reasoner import Reasoner, Situation
@@ -204,6 +205,7 @@ class AirPlanner(Planner):
                 "n_views": len(ctx.trainer.views),
                 "reasoner": self.reasoner.name,
                 "situation": sit.text(),
+                "gain": sit.gain,
                 "understanding": und.model_dump(),
                 "map_reused": reused or attempt > 0,
             }
@@ -261,6 +263,23 @@ class AirPlanner(Planner):
                 self.exposed["name"], np.asarray(self.exposed["direction"]), self.cfg.map.cone_deg
             ).summary()
         regions = [r.summary() for r in state.regions] + ([exposed] if exposed else [])
+        kinds = [k for k, fits in (("knock_over", ok), ("reorient", bool(grasps_))) if fits]
+        allowed = self.cfg.manipulate and not self.no_manip and ctx.manipulations_left > 0
+        gain = None
+        if allowed and kinds and ctx.views_total - len(ctx.trainer.views) > ctx.reperception_views:
+            g = estimate_gain(
+                ctx.estimate.obb_pose,
+                ctx.estimate.obb_extents,
+                _view_positions(ctx),
+                state.samples[state.sample_observable],
+                -state.down,
+                ctx.views_total - len(ctx.trainer.views),
+                ctx.reperception_views,
+                self.cfg.rules.max_views,
+                kinds,
+                self.cfg.gain,
+            )
+            gain = {**g.summary(), "batch": self.cfg.rules.max_views}
         return Situation(
             regions=regions,
             height=world.height,
@@ -281,6 +300,7 @@ class AirPlanner(Planner):
             decision_index=sum(r["event"] == "decision" for r in self.records),
             can_reorient=bool(grasps_),
             reorient_why=no_grasp,
+            gain=gain,
         )
 
     def _images(self, ctx: PlanContext, state: MapState) -> list[np.ndarray]:

@@ -8,11 +8,12 @@ rules, in the order they are tried (docs/agent.md):
    grasp that failed, with another grasp;
 2. supplement: views of the face a manipulation exposed;
 3. knock over or reorient: the contact face is uncertain or was never seen, no reachable
-   view sees it, a manipulation is left and enough views remain to use it (once half the
-   view budget is spent, or when only the views it needs are left): knock it over if the
-   tipping test says it can topple, else reorient it (pick, turn, place) if it fits the
-   gripper (else no manipulation, and the reason is kept); a failed grasp is tried once
-   more with another;
+   view sees it, a manipulation is left, enough views remain to use it, and the expected
+   gain says it pays now (``gain``: the coverage expected by the end with views only,
+   with a manipulation now and after one more batch of views; the kind that gains most
+   among those the object allows: a knock-over if the tipping test says it can topple, a
+   reorientation (pick, turn, place) if a grasp fits); without a gain estimate, at once
+   (knock over if it can topple, else reorient). Otherwise views, and the reason is kept;
 4. views: the observable regions of highest priority (uncertain and far from the views
    taken, ``RuleConfig.priority``), spread apart;
 5. stop: every region below ``omega_stop``.
@@ -47,7 +48,9 @@ class Situation:
     last_manipulation: the observed outcome of the last one (kind, outcome, tilt_deg,
     displacement_m, contact_height, direction) or None; replan_left: a failed knock-over
     may be retried. exposed: the region a knock-over exposed and supplement_left: views
-    still meant for it.
+    still meant for it. gain: ``gain.GainEstimate.summary()``, whether a manipulation pays
+    (the expected coverage of the perceived box by the end under each option), or None
+    where none was estimated.
     """
 
     regions: list[dict]
@@ -69,6 +72,7 @@ class Situation:
     decision_index: int = 0
     can_reorient: bool = False
     reorient_why: str = ""
+    gain: dict | None = None
 
     @property
     def views_left(self) -> int:
@@ -95,6 +99,15 @@ class Situation:
             if self.exposed
             else ""
         )
+        gain = ""
+        if self.gain and self.gain.get("now"):
+            g = self.gain
+            opts = "; ".join(
+                f"{k} now {v:.2f} (success {g['p'][k]:.2f})"
+                + (f", after {g.get('batch', 2)} more views {g['later'][k]:.2f}" if g["later"].get(k, -1) >= 0 else "")
+                for k, v in g["now"].items()
+            )
+            gain = f"Expected surface coverage by the end (0-1): views only {g['views']:.2f}; {opts}.\n"
         rows = "\n".join(
             f"{r['name']}: omega {r['omega']:.2f}, {r.get('seen_deg', 180.0):.0f} deg, "
             f"{'observable' if r['observable'] else 'not observable'}"
@@ -114,6 +127,7 @@ class Situation:
             kappa_r=self.kappa_r,
             last_manipulation=lm,
             exposed=ex,
+            gain=gain,
             regions=rows,
         )
 
@@ -220,11 +234,17 @@ class RuleReasoner:
                 why_not = f"the object is squat ({s.topple_why}) and {s.reorient_why}"
             elif s.views_left < needed:
                 why_not = f"only {s.views_left} views left, {needed} needed to re-perceive and view the exposed face"
-            # the standing object first; knock once half the budget is left, or when only
-            # the views the knock-over needs remain
-            if why_not is None and s.views_left <= max(needed, s.views_total // 2):
+            kind = "knock_over" if s.can_topple else "reorient"
+            if why_not is None and s.gain is not None:  # when, and which, by expected gain
+                if s.gain.get("act") is None:
+                    why_not = s.gain["why"]
+                else:
+                    kind = s.gain["act"]
+            if why_not is None:
                 seen = f"omega {contact['omega']:.2f}{', never seen' if never_seen else ''}, no reachable view"
-                if s.can_topple:
+                if s.gain is not None:
+                    seen += f"; {s.gain['why']}"
+                if kind == "knock_over":
                     return Understanding(
                         targets=[region_target(contact, "contact face", f"no reachable view sees it; {s.topple_why}")],
                         decision="manipulation",

@@ -126,3 +126,19 @@ def test_acr_on_a_synthetic_curve():
     assert average_contribution_rate([20.0]) == 0.0
     # not a finite-looking number from a broken curve
     assert math.isnan(average_contribution_rate([20.0, float("inf"), 22.0]))
+
+
+def test_renders_png_names_its_rows_and_columns():
+    from PIL import Image
+
+    from air_embodied.episode.evaluation import label
+
+    grid = Image.new("RGB", (6 * 64, 2 * 64), "gray")
+    out = label(grid, 64, 64, 3, {"planner": "air", "object": "cup", "psnr": 25.0})
+    assert out.size == (6 * 64 + 92, 2 * 64 + 30)
+    a = np.asarray(out)
+    assert (a[30:, 92:] == 128).all()  # the renders themselves untouched
+    # text in the margin beside each row and above the columns
+    for rows in ((30, 94), (94, 158)):
+        assert (a[rows[0] : rows[1], :92] < 100).any()
+    assert (a[14:30, 92:] < 100).any() and (a[:14] < 100).any()

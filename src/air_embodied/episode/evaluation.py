@@ -30,6 +30,30 @@ CURVE_AT = (5, 10, 20)
 BOTTOM_NORMAL_Z = -0.7
 
 
+def label(grid, row_h: int, col_w: int, n_above: int, metrics: dict):
+    """``grid`` (PIL image: the model's renders above, the ground truth below, one column a
+    test view) with a margin naming the rows and a header naming the columns (test views
+    above or below the object's centre) and the planner, object and PSNR."""
+    from PIL import Image, ImageDraw
+
+    left, head = 92, 30
+    out = Image.new("RGB", (grid.width + left, grid.height + head), "white")
+    out.paste(grid, (left, head))
+    d = ImageDraw.Draw(out)
+    d.text((4, head + row_h // 2 - 6), "model", fill="black")
+    d.text((4, head + row_h + row_h // 2 - 6), "ground truth", fill="black")
+    n = grid.width // max(col_w, 1)
+    for j in range(n):
+        d.text((left + j * col_w + 4, head - 14), "above" if j < n_above else "below", fill="black")
+    d.text(
+        (4, 2),
+        f"{metrics.get('planner', '')} on {metrics.get('object', '')}: PSNR {metrics.get('psnr', float('nan')):.2f} dB "
+        "over every test view; columns: test views above / below the object's centre",
+        fill="black",
+    )
+    return out
+
+
 def quality_at(curve: list[dict], budget: int, at=CURVE_AT) -> dict:
     """The curve's quality when ``k`` views had been taken, for each k in ``at``:
     ``psnr_at_K`` and ``ssim_at_K`` (curve test views). curve: [{n_views, psnr, ssim?}] in
@@ -194,6 +218,6 @@ class Evaluation:
         idx = np.concatenate([spread(np.flatnonzero(~self.below)), spread(np.flatnonzero(self.below))])
         top = np.concatenate([renders.rgb[i] for i in idx], 1)
         bottom = np.concatenate([self.gt[i][0] for i in idx], 1)
-        Image.fromarray((np.clip(np.concatenate([top, bottom], 0), 0, 1) * 255).astype(np.uint8)).save(
-            out / "renders.png"
-        )
+        grid = Image.fromarray((np.clip(np.concatenate([top, bottom], 0), 0, 1) * 255).astype(np.uint8))
+        n_above = int((~self.below[idx]).sum())
+        label(grid, top.shape[0], top.shape[1] // len(idx), n_above, metrics).save(out / "renders.png")

@@ -87,6 +87,8 @@ def vlm_server():
             str(TINY_VLM / "tiny-vlm-mmproj.gguf"),
             "--alias",
             "tiny-vlm",
+            "--ctx",
+            "4096",  # two images and the situation: the test is of the images' way, not of fitting 2k
         ],
         "vision llm",
     )

@@ -169,7 +169,7 @@ def test_a_hidden_bottom_on_tall_box_is_knocked_over_once_it_pays():
     # with 6 of 20 views left, a knock-over now beats views and beats waiting
     s = _situation(est, {"contact": 0.8, "+x": 0.2}, views_taken=14)
     assert s.gain["act"] == "knock_over" and s.gain["now"]["knock_over"] > s.gain["views"]
-    assert "Expected surface coverage by the end" in s.text()
+    assert "Coverage expected by the end" in s.text()
     u = RuleReasoner().decide(s)
     assert u.decision == "manipulation" and u.manipulation.kind == "knock_over"
     assert u.targets[0].cause == "contact face" and not u.targets[0].observable

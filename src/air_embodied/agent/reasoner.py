@@ -103,11 +103,11 @@ class Situation:
         if self.gain and self.gain.get("now"):
             g = self.gain
             opts = "; ".join(
-                f"{k} now {v:.2f} (success {g['p'][k]:.2f})"
-                + (f", after {g.get('batch', 2)} more views {g['later'][k]:.2f}" if g["later"].get(k, -1) >= 0 else "")
+                f"{k} now {v:.2f}"
+                + (f", after {g.get('batch', 2)} views {g['later'][k]:.2f}" if g["later"].get(k, -1) >= 0 else "")
                 for k, v in g["now"].items()
             )
-            gain = f"Expected surface coverage by the end (0-1): views only {g['views']:.2f}; {opts}.\n"
+            gain = f"Coverage expected by the end (0-1): views only {g['views']:.2f}; {opts}.\n"
         rows = "\n".join(
             f"{r['name']}: omega {r['omega']:.2f}, {r.get('seen_deg', 180.0):.0f} deg, "
             f"{'observable' if r['observable'] else 'not observable'}"

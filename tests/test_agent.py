@@ -103,7 +103,7 @@ def _gain(est, views_taken: int, views_total: int, kinds: list[str], taken=None)
     g = estimate_gain(
         est.obb_pose, est.obb_extents, taken, cands, np.array([0, 0, 1.0]), views_total - views_taken, 3, 2, kinds
     )
-    return {**g.summary(), "batch": 2}
+    return g.summary()
 
 
 def _situation(

@@ -146,12 +146,14 @@ class GainEstimate:
     """The options' expected coverage at the end of the episode (module docstring).
 
     seen: coverage now; views: views only; now / later: {kind: coverage} of the kinds
-    considered (later: after ``batch`` more views); turn: {kind: the turn assumed};
+    considered (later: after ``batch`` more views, -1 where too few views would be left
+    then); batch: the views of one more decision; turn: {kind: the turn assumed};
     p: {kind: chance of success used}; act: the kind chosen, or None; why: the comparison
     in words, for the decision's log and the reasoner."""
 
     seen: float
     views: float
+    batch: int
     now: dict = field(default_factory=dict)
     later: dict = field(default_factory=dict)
     turn: dict = field(default_factory=dict)
@@ -164,6 +166,7 @@ class GainEstimate:
         return {
             "seen": round(self.seen, 4),
             "views": round(self.views, 4),
+            "batch": self.batch,
             "now": r(self.now),
             "later": r(self.later),
             "turn": dict(self.turn),
@@ -204,19 +207,26 @@ def estimate_gain(
     vis_here = visibility(s, candidates, cfg.grazing_deg)
     seen = coverage(s, counts0, sat)
     views = coverage(s, greedy(s, counts0, vis_here, views_left, sat), sat)
-    out = GainEstimate(seen=seen, views=views)
+    out = GainEstimate(seen=seen, views=views, batch=batch)
     contact = s.normals @ (-np.asarray(up, float) / np.linalg.norm(up)) > 0.7  # the face on the table
+    rel = np.asarray(candidates, float).reshape(-1, 3) - center
+    seen_after: dict[tuple[str, int], tuple] = {}  # (turn, re-perception views) -> what they see
+
+    def after_turn(name: str, M: np.ndarray, n_rep: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(re-perception visibility [n_rep,N], candidates' visibility [C,N], the points the
+        registration has to go on [N]) once the object is turned by M; once per turn."""
+        if (name, n_rep) not in seen_after:
+            # a camera at world-relative place q sees, after the turn, what stood at M^T q
+            vis_rep = visibility(s, center + reperception_cameras(np.zeros(3), up, n_rep, cfg) @ M, cfg.grazing_deg)
+            vis_new = visibility(s, center + rel @ M, cfg.grazing_deg)
+            seen_after[(name, n_rep)] = (vis_rep, vis_new, vis_rep.any(0) & ~contact)
+        return seen_after[(name, n_rep)]
 
     def manipulate(counts: np.ndarray, left: int, kind: str) -> tuple[float, str, float]:
         """(expected coverage, turn, p) of the best turn of ``kind`` with ``left`` views left."""
-        rel = np.asarray(candidates, float).reshape(-1, 3) - center
         best = (-1.0, "", 0.0)
         for name, M in turns(kind, box_pose, up):
-            # a camera at world-relative place q sees, after the turn, what stood at M^T q
-            rep = center + (reperception_cameras(np.zeros(3), up, min(reperception, left), cfg)) @ M
-            vis_rep = visibility(s, rep, cfg.grazing_deg)
-            vis_new = visibility(s, center + rel @ M, cfg.grazing_deg)
-            ready_pts = vis_rep.any(0) & ~contact
+            vis_rep, vis_new, ready_pts = after_turn(name, M, min(reperception, left))
             ready = (
                 float(s.weights[ready_pts] @ (1 - np.exp(-counts[ready_pts] / cfg.ready_saturation)))
                 / float(s.weights[ready_pts].sum())
@@ -230,11 +240,11 @@ def estimate_gain(
                 best = (v, name, p)
         return best
 
+    k = min(batch, views_left)
+    later_counts = greedy(s, counts0, vis_here, k, sat)
     for kind in kinds:
         v, name, p = manipulate(counts0, views_left, kind)
         out.now[kind], out.turn[kind], out.p[kind] = v, name, p
-        k = min(batch, views_left)
-        later_counts = greedy(s, counts0, vis_here, k, sat)
         out.later[kind] = manipulate(later_counts, views_left - k, kind)[0] if views_left - k > reperception else -1.0
     if out.now:
         kind = max(out.now, key=out.now.get)
@@ -243,7 +253,7 @@ def estimate_gain(
             out.why = f"views pay more: coverage {views:.3f} with views only against {v:.3f} with a {kind} now"
         elif out.later[kind] > v:
             out.why = (
-                f"a {kind} pays, after {min(batch, views_left)} more view(s): coverage {out.later[kind]:.3f} then, "
+                f"a {kind} pays, after {k} more view(s): coverage {out.later[kind]:.3f} then, "
                 f"{v:.3f} now, {views:.3f} with views only"
             )
         else:

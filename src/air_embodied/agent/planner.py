@@ -265,21 +265,21 @@ class AirPlanner(Planner):
         regions = [r.summary() for r in state.regions] + ([exposed] if exposed else [])
         kinds = [k for k, fits in (("knock_over", ok), ("reorient", bool(grasps_))) if fits]
         allowed = self.cfg.manipulate and not self.no_manip and ctx.manipulations_left > 0
+        views_left = ctx.views_total - len(ctx.trainer.views)
         gain = None
-        if allowed and kinds and ctx.views_total - len(ctx.trainer.views) > ctx.reperception_views:
-            g = estimate_gain(
+        if allowed and kinds and views_left > ctx.reperception_views:
+            gain = estimate_gain(
                 ctx.estimate.obb_pose,
                 ctx.estimate.obb_extents,
-                _view_positions(ctx),
+                state.taken,  # the views taken, as the map was built from them
                 state.samples[state.sample_observable],
                 -state.down,
-                ctx.views_total - len(ctx.trainer.views),
+                views_left,
                 ctx.reperception_views,
                 self.cfg.rules.max_views,
                 kinds,
                 self.cfg.gain,
-            )
-            gain = {**g.summary(), "batch": self.cfg.rules.max_views}
+            ).summary()
         return Situation(
             regions=regions,
             height=world.height,

@@ -104,7 +104,7 @@ class Situation:
             g = self.gain
             opts = "; ".join(
                 f"{k} now {v:.2f}"
-                + (f", after {g.get('batch', 2)} views {g['later'][k]:.2f}" if g["later"].get(k, -1) >= 0 else "")
+                + (f", after {g['batch']} views {g['later'][k]:.2f}" if g["later"].get(k, -1) >= 0 else "")
                 for k, v in g["now"].items()
             )
             gain = f"Coverage expected by the end (0-1): views only {g['views']:.2f}; {opts}.\n"

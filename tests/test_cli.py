@@ -15,7 +15,7 @@ def test_a_first_run_compiles_the_kernels_first_and_says_so(tmp_path, monkeypatc
     from air_embodied.splat.binning import bin_gaussians
 
     calls = []
-    monkeypatch.setattr(precompile, "precompile", lambda n, log: calls.append(n) or 12.3)
+    monkeypatch.setattr(precompile, "precompile", lambda n, log, progress: calls.append(n) or progress("  p") or 12.3)
     means2d = np.array([[8.0, 8.0]], np.float32)  # float32, as training: the suite compiles that one anyway
     bins = bin_gaussians(means2d, np.array([1.0]), np.array([[3, 3]]), 16, 16, 16)
     f32 = lambda *a: np.array(*a, np.float32)
@@ -45,6 +45,55 @@ def test_a_first_run_compiles_the_kernels_first_and_says_so(tmp_path, monkeypatc
     out = capsys.readouterr().out
     assert calls == [min(parallel.cores(), len(precompile.PARTS))]
     assert "compiling the CPU kernels" in out and str(tmp_path) in out and "compiled in 12 s" in out
+    assert "\n  p\n" in out  # precompile's progress lines are shown
+
+
+def _metrics(**extra) -> dict:
+    m = {
+        "planner": "air",
+        "object": "tall_box",
+        "n_views": 20,
+        "wall_s": 41.2,
+        "psnr": 28.514,
+        "ssim": 0.9687,
+        "lpips": None,
+        "chamfer": 0.00143,
+        "fscore_tau": 0.005,
+        "fscore": 0.9291,
+        "acr": 1.069,
+        "manipulations": [],
+        "psnr_below": None,
+        "stop_reason": None,
+    }
+    return {**m, **extra}
+
+
+def test_the_run_summary_names_its_test_views_acr_and_the_reasoner_fallbacks():
+    from air_embodied.cli import summary_lines
+    from air_embodied.episode import EpisodeConfig
+
+    cfg = EpisodeConfig(object="tall_box", planner="air", profile="default")
+    (line,) = summary_lines(_metrics(), cfg)
+    assert "PSNR 28.51 dB, SSIM 0.969, LPIPS n/a over the 120 test views" in line
+    assert "sphere of 0.25 m" in line and "progress bar's PSNR is over 12 of them" in line
+    assert "Chamfer 1.43 mm, F-score@5mm 0.929" in line and "ACR 1.07% (average contribution rate" in line
+    smoke = summary_lines(_metrics(), EpisodeConfig(object="tall_box", planner="air", profile="smoke"))
+    assert "over the 24 test views" in smoke[0] and "over 6 of them" in smoke[0]
+    lines = summary_lines(
+        _metrics(
+            reasoner="openai",
+            reasoner_decisions=9,
+            reasoner_fallbacks={"invalid": 2, "timeout": 1},
+            stop_reason="no reachable candidate view is left",
+        ),
+        cfg,
+    )
+    assert lines[1] == (
+        "the openai reasoner fell back to the rules in 3 of 9 decisions (invalid: 2, timeout: 1; the reasons are in "
+        "metrics.json and agent/log.jsonl)"
+    )
+    assert lines[2] == "stopped early: no reachable candidate view is left"
+    assert len(summary_lines(_metrics(reasoner="rule", reasoner_fallbacks={}), cfg)) == 1  # no fallback, no line
 
 
 def test_bad_arguments_leave_nothing_in_out_and_name_what_is_wrong(tmp_path, capsys):

@@ -142,3 +142,33 @@ def test_renders_png_names_its_rows_and_columns():
     for rows in ((30, 94), (94, 158)):
         assert (a[rows[0] : rows[1], :92] < 100).any()
     assert (a[14:30, 92:] < 100).any() and (a[:14] < 100).any()
+
+
+def test_lpips_is_na_with_the_reason_when_it_cannot_be_had(monkeypatch, tmp_path):
+    """No package, a package that does not import (a torchvision built for another torch),
+    no VGG16 weights: each gives ``available`` False, a reason that says what to do, and
+    None for a pair of images, never a substitute number."""
+    import sys
+    import types
+
+    import torch
+
+    from air_embodied.eval.images import LPIPS
+
+    img = np.zeros((8, 8, 3), np.float32)
+    monkeypatch.setitem(sys.modules, "lpips", None)  # import lpips -> ImportError
+    lp = LPIPS()
+    assert not lp.available and lp(img, img) is None and 'pip install -e ".[lpips]"' in lp.reason
+
+    monkeypatch.delitem(sys.modules, "lpips")
+    (tmp_path / "lpips.py").write_text('raise RuntimeError("operator torchvision::nms does not exist")\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    lp = LPIPS()
+    assert not lp.available and "operator torchvision::nms does not exist" in lp.reason
+    assert "torchvision built for this torch" in lp.reason
+
+    monkeypatch.setitem(sys.modules, "lpips", types.ModuleType("lpips"))  # imports; the weights are missing
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    lp = LPIPS()
+    assert not lp.available and lp(img, img) is None
+    assert f"VGG16 ImageNet weights are not in {tmp_path}/checkpoints" in lp.reason

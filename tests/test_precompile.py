@@ -42,6 +42,19 @@ def test_a_part_that_fails_is_reported_and_left_to_its_first_call(monkeypatch):
     assert "unknown precompile parts ['no-such-part']" in said[1]
 
 
+def test_each_compiled_part_is_reported_as_it_finishes(monkeypatch):
+    """A part compiled here and one compiled in a child each give one progress line, with
+    the count of parts done; the failures' log stays empty."""
+    monkeypatch.setattr(precompile, "PARTS", (Part("here", _noop, 2.0), Part("losses", precompile._losses, 1.0)))
+    said: list[str] = []
+    lines: list[str] = []
+    precompile.precompile(2, log=said.append, progress=lines.append)
+    assert said == []
+    assert len(lines) == 2, lines
+    assert {line.split()[1] for line in lines} == {"here", "losses"}
+    assert "(1/2 parts" in lines[0] and "(2/2 parts" in lines[1]
+
+
 _EPISODES_AFTER_PRECOMPILE = r"""
 import json, sys
 from numba.core.registry import CPUDispatcher

@@ -441,9 +441,7 @@ def _execution(cfg: BenchConfig) -> dict:
 def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
     """Run every episode (resuming unfinished ones), then write the tables and curves.
     Raises BenchError after writing them if some episodes failed."""
-    from tqdm import tqdm
-
-    from . import parallel
+    from . import parallel, progress
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -466,12 +464,12 @@ def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
             f"bench: {len(jobs)} episodes, {cfg.workers} at a time, {execution['threads_per_episode']} thread(s) each"
         )
     results: dict[int, dict] = {}
-    for i, ok, payload in tqdm(runs, total=len(jobs), desc="bench", unit="episode"):
+    for i, ok, payload in progress.track(runs, len(jobs), "bench", "episode"):
         if ok:
             results[i] = dict(payload, object_name=jobs[i].name)
         else:
             record["failed"][jobs[i].out] = payload
-            tqdm.write(f"episode {jobs[i].out} failed:\n{payload}")
+            progress.write(f"episode {jobs[i].out} failed:\n{payload}")
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     (out / "bench.json").write_text(json.dumps(record, indent=1))
     done = [results[i] for i in sorted(results)]

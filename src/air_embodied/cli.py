@@ -14,8 +14,8 @@ from .environment import setup_env
 
 def cmd_capture(args: argparse.Namespace) -> int:
     import numpy as np
-    from tqdm import tqdm
 
+    from . import progress
     from .dataset import DatasetWriter
     from .world import CameraConfig, SimWorld, WorldConfig
     from .world.viewpoints import spread_views
@@ -34,11 +34,11 @@ def cmd_capture(args: argparse.Namespace) -> int:
     (out / "object.json").write_text(json.dumps(world.object_record(out), indent=1))
     failed = 0
     errs = []
-    for c2w in tqdm(poses, desc="capture", unit="view"):
+    for c2w in progress.track(poses, len(poses), "capture", "view"):
         obs = world.move_camera(c2w)
         if not obs.success:
             failed += 1
-            tqdm.write(f"  view skipped: {obs.failure.value}: {obs.detail}")
+            progress.write(f"  view skipped: {obs.failure.value}: {obs.detail}")
             continue
         errs.append(obs.pose_error)
         writer.add(obs.rgb, obs.depth, obs.mask, obs.c2w, obs.c2w_commanded, extra={"joints": obs.joints.tolist()})
@@ -64,24 +64,28 @@ def _set_threads() -> None:
 
 def _compile_first() -> None:
     """On a first run (numba's disk cache holds no compiled kernel), compile the CPU
-    kernels before the work, in parallel processes (``precompile``), and say so: the
-    compilation shows no progress of its own. Nothing when the cache is warm."""
+    kernels before the work, in parallel processes (``precompile``), with a line per part
+    compiled. Nothing when the cache is warm."""
     from . import precompile
 
     if not precompile.cache_is_cold():
         return
     n = precompile.default_processes()
     print(
-        f"first run: compiling the CPU kernels in {n} process{'es' if n > 1 else ''} (about 30 s on 2 cores, 55 s on "
-        f"one; cached in {precompile.cache_dir()} for later runs) ...",
+        f"first run: compiling the CPU kernels ({len(precompile.PARTS)} parts) in {n} process{'es' if n > 1 else ''}, "
+        f"about 30 s on 2 idle cores; cached in {precompile.cache_dir()} for later runs",
         flush=True,
     )
-    seconds = precompile.precompile(n, log=_warn)
+    seconds = precompile.precompile(n, log=_warn, progress=_say)
     print(f"compiled in {seconds:.0f} s", flush=True)
 
 
 def _warn(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
+
+
+def _say(message: str) -> None:
+    print(message, flush=True)
 
 
 def cmd_compile(args: argparse.Namespace) -> int:
@@ -90,7 +94,7 @@ def cmd_compile(args: argparse.Namespace) -> int:
     n = args.processes or precompile.default_processes()
     if n < 1:
         raise ValueError(f"--processes must be at least 1, got {n}")
-    seconds = precompile.precompile(n, log=_warn)
+    seconds = precompile.precompile(n, log=_warn, progress=_say)
     print(
         f"the CPU kernels are compiled and cached in {precompile.cache_dir()} ({seconds:.1f} s, {n} "
         f"process{'es' if n > 1 else ''})"
@@ -153,33 +157,55 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         if viewer is not None:
             viewer.refresh()
-    lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
+    for line in summary_lines(m, cfg):
+        print(line)
     print(
-        f"{m['planner']} on {m['object']} ({m['n_views']} views, {m['wall_s']:.0f} s): PSNR {m['psnr']:.2f} dB, SSIM "
-        f"{m['ssim']:.3f}, LPIPS {lp}, "
-        f"Chamfer {m['chamfer'] * 1000:.2f} mm, F-score@{m['fscore_tau'] * 1000:.0f}mm {m['fscore']:.3f}, ACR "
-        f"{m['acr']:.2f}%"
+        f"results in {args.out}: metrics.json, steps.jsonl, estimates.jsonl, gaussians.ply, mesh.ply, curve.png, "
+        "renders.png"
     )
+    return 0
+
+
+def summary_lines(m: dict, cfg) -> list[str]:
+    """What ``run`` prints at the end of an episode, from its ``metrics.json`` and config:
+    the scores with the test views they are over, the manipulations, the view from below,
+    the reasoner's fallbacks and an early stop."""
+    from .episode.config import PROFILES
+
+    p = PROFILES[cfg.profile]
+    lp = "n/a" if m["lpips"] is None else f"{m['lpips']:.3f}"
+    lines = [
+        f"{m['planner']} on {m['object']} ({m['n_views']} views, {m['wall_s']:.0f} s): PSNR {m['psnr']:.2f} dB, SSIM "
+        f"{m['ssim']:.3f}, LPIPS {lp} over the {p.n_test_views} test views (random on a sphere of "
+        f"{cfg.test_radius:.2f} m around the object, none of them a training view; the progress bar's PSNR is over "
+        f"{p.curve_views} of them); Chamfer {m['chamfer'] * 1000:.2f} mm, F-score@{m['fscore_tau'] * 1000:.0f}mm "
+        f"{m['fscore']:.3f}; ACR {m['acr']:.2f}% (average contribution rate: the mean relative PSNR gain of an added "
+        "view)"
+    ]
     for mv in m["manipulations"]:
         err = (
             ""
             if mv.get("registration_error_mm") is None
             else f", registration error {mv['registration_error_mm']:.1f} mm / {mv['registration_error_deg']:.2f} deg"
         )
-        print(f"{mv['kind']} after {mv['at_view']} views: {mv['outcome']}{err}")
+        lines.append(f"{mv['kind']} after {mv['at_view']} views: {mv['outcome']}{err}")
     if m["psnr_below"] is not None:
         bottom = f", from under it {m['psnr_bottom']:.2f} dB" if m.get("psnr_bottom") is not None else ""
-        print(
-            f"from below the object's centre: PSNR {m['psnr_below']:.2f} dB{bottom}; Completeness of the bottom faces "
-            f"{m['completeness_bottom'] * 1000:.2f} mm; motion {m['motion_cost']['time_s']:.0f} s of robot time"
+        lines.append(
+            f"from below the object's centre ({m['n_test_below']} test views): PSNR {m['psnr_below']:.2f} dB{bottom}; "
+            f"Completeness of the bottom faces {m['completeness_bottom'] * 1000:.2f} mm; motion "
+            f"{m['motion_cost']['time_s']:.0f} s of robot time"
+        )
+    fallbacks = m.get("reasoner_fallbacks") or {}
+    if fallbacks:
+        kinds = ", ".join(f"{k}: {n}" for k, n in sorted(fallbacks.items()))
+        lines.append(
+            f"the {m['reasoner']} reasoner fell back to the rules in {sum(fallbacks.values())} of "
+            f"{m['reasoner_decisions']} decisions ({kinds}; the reasons are in metrics.json and agent/log.jsonl)"
         )
     if m["stop_reason"]:
-        print(f"stopped early: {m['stop_reason']}")
-    print(
-        f"results in {args.out}: metrics.json, steps.jsonl, estimates.jsonl, gaussians.ply, mesh.ply, curve.png, "
-        "renders.png"
-    )
-    return 0
+        lines.append(f"stopped early: {m['stop_reason']}")
+    return lines
 
 
 def cmd_view(args: argparse.Namespace) -> int:

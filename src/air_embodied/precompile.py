@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -230,14 +231,15 @@ def split(parts: tuple[Part, ...], processes: int) -> list[list[Part]]:
     return [g for g in groups if g]
 
 
-def run_parts(names: list[str]) -> None:
-    """Compile the named parts in this process, in order."""
+def run_parts(names: list[str], done: Callable[[str], None] = lambda name: None) -> None:
+    """Compile the named parts in this process, in order; ``done(name)`` after each."""
     by_name = {p.name: p for p in PARTS}
     unknown = [n for n in names if n not in by_name]
     if unknown:
         raise ValueError(f"unknown precompile parts {unknown}; choose from {sorted(by_name)}")
     for n in names:
         by_name[n].run()
+        done(n)
 
 
 def default_processes() -> int:
@@ -247,13 +249,24 @@ def default_processes() -> int:
     return min(cores(), len(PARTS))
 
 
-def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
+def precompile(
+    processes: int = 2, log: Callable[[str], None] = print, progress: Callable[[str], None] = lambda line: None
+) -> float:
     """Compile every kernel an episode uses, the parts split among ``processes`` processes
-    (this one and children); returns the wall time in seconds. A part that fails, here or
-    in a child, is reported through ``log`` and its kernels are left to their first call;
-    Ctrl-C ends the children too."""
+    (this one and children); returns the wall time in seconds. Each part compiled, here or
+    in a child, is reported through ``progress`` as it finishes (a first compile takes a
+    minute or more on a loaded machine). A part that fails is reported through ``log`` and
+    its kernels are left to their first call; Ctrl-C ends the children too."""
     t0 = time.perf_counter()
     groups = split(PARTS, processes)
+    finished: list[str] = []
+    lock = threading.Lock()
+
+    def done(name: str) -> None:
+        with lock:
+            finished.append(name)
+            progress(f"  compiled {name} ({len(finished)}/{len(PARTS)} parts, {time.perf_counter() - t0:.0f} s)")
+
     # the children import this same tree (its kernels' cache is keyed by their source files)
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     path = os.pathsep.join(d for d in (here, os.environ.get("PYTHONPATH", "")) if d)
@@ -264,15 +277,19 @@ def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
             subprocess.Popen(
                 [sys.executable, "-m", "air_embodied.precompile", *[p.name for p in g]],
                 env=env,
-                stdout=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,
             ),
         )
         for g in groups[1:]
     ]
+    # a child prints each part's name when it is compiled; its stderr is read once it ends
+    readers = [threading.Thread(target=_report, args=(child.stdout, done), daemon=True) for _, child in children]
+    for r in readers:
+        r.start()
     try:
-        run_parts([p.name for p in groups[0]])
+        run_parts([p.name for p in groups[0]], done)
     except Exception as e:  # a part that fails costs only time, as in a child
         log(
             f"precompiling {', '.join(p.name for p in groups[0])} failed ({type(e).__name__}: {e}); those kernels "
@@ -283,8 +300,10 @@ def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
             child.kill()
             child.communicate()
         raise
-    for g, child in children:
-        _, err = child.communicate()
+    for (g, child), reader in zip(children, readers):
+        err = child.stderr.read()
+        child.wait()
+        reader.join()
         if child.returncode != 0:
             tail = "\n".join(err.strip().splitlines()[-5:])
             log(
@@ -294,10 +313,18 @@ def precompile(processes: int = 2, log: Callable[[str], None] = print) -> float:
     return time.perf_counter() - t0
 
 
+def _report(stream, done: Callable[[str], None]) -> None:
+    """``done(name)`` for each part name a child prints (one a line)."""
+    names = {p.name for p in PARTS}
+    for line in stream:
+        if line.strip() in names:
+            done(line.strip())
+
+
 def main(argv: list[str] | None = None) -> int:
     names = list(sys.argv[1:] if argv is None else argv) or [p.name for p in PARTS]
     try:
-        run_parts(names)
+        run_parts(names, lambda name: print(name, flush=True))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

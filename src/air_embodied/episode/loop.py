@@ -41,6 +41,8 @@ from ..fileio import atomic_write, write_jsonl
 from ..geometry import farthest_point_order, inverse, look_at
 from ..perception import RGBD, AcceptPolicy, RegistrationResult, Verdict, estimate_object
 from ..planners import ManipulationAction, PlanContext, PlannerSetup, ViewAction
+from ..progress import bar as progress_bar
+from ..progress import write as write_line
 from ..splat.ply import save_ply
 from ..splat.trainer import Trainer, View
 from ..world import CameraConfig, SimWorld, WorldConfig
@@ -101,7 +103,7 @@ class Episode:
     simulator's ground truth (``GroundTruth`` methods), nothing else does.
     """
 
-    def __init__(self, cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=print, world=None) -> None:
+    def __init__(self, cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=write_line, world=None) -> None:
         self.cfg = cfg
         self.p = PROFILES[cfg.profile]
         self.out = Path(out)
@@ -382,17 +384,11 @@ class Episode:
         )
 
     def run(self) -> dict:
-        from tqdm import tqdm
-
         cfg = self.cfg
         self.initial_views()
         self._journaled("reset", lambda: self.planner.reset(self._context()))
-        bar = tqdm(
-            total=cfg.views,
-            initial=len(self.views),
-            desc=f"{cfg.planner} on {self.world.obj.name}",
-            unit="view",
-            disable=not self.progress,
+        bar = progress_bar(
+            cfg.views, f"{cfg.planner} on {self.world.obj.name}", "view", len(self.views), disable=not self.progress
         )
         attempts = 0
         while len(self.views) < cfg.views and self.stop_reason is None:
@@ -421,9 +417,9 @@ class Episode:
                 self._manipulate(a, res)
             else:
                 self._take_view(a, res)
-            bar.update(len(self.views) - n0)
             if self.steps and "psnr" in self.steps[-1]:
-                bar.set_postfix(psnr=f"{self.steps[-1]['psnr']:.2f}")
+                bar.set_postfix(refresh=False, psnr=f"{self.steps[-1]['psnr']:.2f}")
+            bar.update(len(self.views) - n0)
         bar.close()
         if self.stop_reason:
             self.log(f"  stopped with {len(self.views)} of {cfg.views} views: {self.stop_reason}")
@@ -780,7 +776,7 @@ class Episode:
         return metrics
 
 
-def run_episode(cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=print) -> dict:
+def run_episode(cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=write_line) -> dict:
     ep = Episode(cfg, out, progress=progress, log=log)
     try:
         return ep.run()

@@ -18,33 +18,38 @@ def ssim(img: np.ndarray, ref: np.ndarray) -> float:
 
 
 class LPIPS:
-    """LPIPS-VGG via the ``lpips`` package, only if it and its backbone weights are
-    available locally (no downloads). ``available`` is False otherwise and ``reason``
-    says why; callers record null, never a substitute value."""
+    """LPIPS-VGG via the ``lpips`` package (extra ``lpips``), only if it imports and the
+    VGG16 ImageNet weights it builds on are on disk (no downloads). ``available`` is False
+    otherwise and ``reason`` says why and what to do; callers record null, never a
+    substitute value."""
 
     def __init__(self) -> None:
         self.model = None
         self.reason = ""
         try:
-            import lpips  # noqa: F401
+            import lpips
         except ImportError:
+            self.reason = 'the lpips package is not installed (pip install -e ".[lpips]", keeping your torch version)'
+            return
+        except Exception as e:  # e.g. a torchvision built for another torch: "operator torchvision::nms does not exist"
             self.reason = (
-                "the lpips package is not installed (pip install lpips; it needs the VGG16 ImageNet weights "
-                "in the torch hub cache)"
+                f"lpips does not import ({type(e).__name__}: {e}); install the torchvision built for this torch "
+                f"({torch.__version__})"
             )
             return
         import os
 
         hub = os.path.join(torch.hub.get_dir(), "checkpoints")
         if not os.path.isdir(hub) or not any(f.startswith("vgg16") for f in os.listdir(hub)):
-            self.reason = f"VGG16 ImageNet weights not found in {hub} (no internet to fetch them)"
+            self.reason = (
+                f"the VGG16 ImageNet weights are not in {hub}; on a machine with internet, "
+                "python -c 'import torchvision; torchvision.models.vgg16(weights=\"IMAGENET1K_V1\")' puts them there"
+            )
             return
         try:
-            import lpips
-
             self.model = lpips.LPIPS(net="vgg", verbose=False).eval()
         except Exception as e:  # weights present but unusable
-            self.reason = f"lpips could not load: {e}"
+            self.reason = f"lpips could not load ({type(e).__name__}: {e})"
 
     @property
     def available(self) -> bool:

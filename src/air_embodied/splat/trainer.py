@@ -228,9 +228,12 @@ class Trainer:
             raise RuntimeError("Trainer.train: no views; call add_views first")
         from tqdm import tqdm
 
+        from ..progress import interactive
+
         c = self.cfg
         stats = []
-        bar = tqdm(range(iterations), desc="train", unit="it", disable=not progress, leave=False)
+        # a bar inside the episode's bar only on a terminal: in a log file its redraws would pile up
+        bar = tqdm(range(iterations), desc="train", unit="it", disable=not (progress and interactive()), leave=False)
         for _ in bar:
             vi = int(torch.randint(len(self.views), (1,), generator=self.gen))
             v = self.views[vi]

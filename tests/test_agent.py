@@ -561,7 +561,7 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert m["registration_error_mm"] < 3 and m["n_views"] == 16
     assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
     # from under it, the only views that see the face it stood on, the agent is ahead (seeds
-    # 0-4 at this profile and budget: +0.88 dB [+0.64, +1.11], BENCHMARKS.md); over all the
+    # 0-4 at this profile and budget: +0.88 dB [+0.64, +1.11] when it was written); over all the
     # views below the object's centre it is level with Uniform (+0.20 [-0.13, +0.52]; at
     # 12 views -0.06 [-0.27, +0.15]), so one seed may fall either side: not far behind
     assert m["psnr_bottom"] > u["psnr_bottom"], (m["psnr_bottom"], u["psnr_bottom"])

@@ -56,7 +56,7 @@ def set_threads(n: int, torch_threads: int = TORCH_THREADS) -> dict:
     Torch gets one thread by default: in training its ops are small (the losses, Adam, the
     autograd graph of SH and features on [N] tensors and 128^2 images), and with passive
     OpenMP waiting (``thread_env``) each parallel op pays for waking a sleeping thread.
-    Measured (BENCHMARKS.md, "Training's own overhead"): a second torch thread made a
+    Measured (the commit that set it): a second torch thread made a
     default episode 1.5x slower and training slower at every size tried."""
     import torch
 
@@ -129,7 +129,7 @@ def run_local(
     spawned processes that take the next job as they finish one (none for ``workers`` =
     1). A spawned worker first pays ~3 s of CPU for its imports and more to load the
     compiled kernels; sparing one of them brought K = 2 level with K = 1 for short
-    episodes beside a busy process (BENCHMARKS.md, "The bench's own process as a worker").
+    episodes beside a busy process (docs/sweeps.md).
     A worker's result that comes in while this process runs a job is yielded after that
     job. Spawned workers end within ``PARENT_POLL_S`` of this process's death."""
     n = threads_per_job(workers, threads)

@@ -3,7 +3,7 @@
 numba compiles a kernel at its first call, one function at a time per process, and keeps
 it in its disk cache (``NUMBA_CACHE_DIR``, or ``__pycache__`` next to the source). A first
 run on a machine therefore spends most of its time compiling, on one core (about 52 s of
-the quick start's 64 s on 2 cores, 2026-12-18: BENCHMARKS.md). ``precompile`` calls every kernel an
+the quick start's 64 s on 2 cores when measured). ``precompile`` calls every kernel an
 episode uses on tiny inputs, split into parts run side by side: one in this process, the
 others in child processes (``python -m air_embodied.precompile PART ...``), each writing
 what it compiled to the shared cache. Later calls, in this process or any other, load
@@ -203,7 +203,7 @@ def _losses() -> None:
 @dataclass(frozen=True)
 class Part:
     """A set of kernels compiled together; ``seconds``: its compile time on 2 cores with a
-    cold cache (measured, BENCHMARKS.md), for splitting the parts among processes."""
+    cold cache (measured when written: git log), for splitting the parts among processes."""
 
     name: str
     run: Callable[[], None]

@@ -10,7 +10,7 @@ A view (object frame throughout):
        the capture onto the model, so the camera truly was at A = T @ reported.
 ICP is trusted with enough points, enough of them within ``inlier_m`` of the model. Its
 camera-frame correction E_i = reported^-1 A of every view is collected: one view's ICP is
-noisy (~1 mm, measured: BENCHMARKS.md), but a hand-eye calibration error is the same in
+noisy (~1 mm, measured: git log), but a hand-eye calibration error is the same in
 every view, so the views are trained with reported x mean(E) once the mean is clearly
 non-zero (``offset_estimate``), and with the reported pose (exact forward kinematics)
 otherwise. If A is off the desired pose D by more than the tolerance, a

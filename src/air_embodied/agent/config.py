@@ -125,8 +125,8 @@ class GainConfig:
     normal and the direction to a camera that sees it. saturation: views of a point until
     it is worth 1 - 1/e. success: the chance a manipulation of each kind turns the object as
     planned and its registration is accepted, with a model that knows what stays in view
-    (knock-overs 5 of 6 and reorientations about half in BENCHMARKS.md's manipulation
-    tables). ready_saturation: readiness' saturation (views). margin: the coverage a
+    (knock-overs 5 of 6 and reorientations about half when it was set; in Table I,
+    BENCHMARKS.md, 12 of 12 and 3 of 11). ready_saturation: readiness' saturation (views). margin: the coverage a
     manipulation must add over views. ring_elev_deg: the re-perception ring's elevation.
     unseen_weight: a point no view has seen yet weighs this many times its area: the model
     fills an unseen face with whatever the other views leave there, which costs more than

@@ -24,7 +24,7 @@ class Profile:
     tsdf_voxel: float  # m
     sh_degree: int = 1
     fisher_samples: int = (
-        64  # FisherRF's Hutchinson probes on CUDA (the CPU diagonal is exact): ~1% error per score, BENCHMARKS.md
+        64  # FisherRF's Hutchinson probes on CUDA (the CPU diagonal is exact): ~1% error per score (BENCHMARKS.md)
     )
     # the render check's score a registration needs to be merged (perception.AcceptPolicy): it
     # depends on the images' size and the model's sharpness, so it is measured per profile

@@ -165,7 +165,7 @@ def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 12) -> np.ndarray:
     The roll is stepped finely (30°) because ICP corrects the roll of a nearly
     revolution-symmetric body lying down only from a close start (its geometry barely
     changes as it rolls), and the colour criterion can only pick among the starts: with 4
-    rolls a fallen `glue_2` registered 29 mm / 24° off (BENCHMARKS.md, "Registration
+    rolls a fallen `glue_2` registered 29 mm / 24° off (measured; "Registration
     engines")."""
     az = [2 * math.pi * i / n_azimuth for i in range(n_azimuth)]
     out = [axis_angle((0, 0, 1), a) for a in az]

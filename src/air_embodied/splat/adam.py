@@ -3,7 +3,7 @@
 Every method of a ``torch.optim`` optimizer is wrapped in ``torch._disable_dynamo``, whose
 first call imports ``torch._dynamo`` (and sympy): constructing ``torch.optim.Adam`` took
 3 s and 72 MB of peak memory in every process here, as much as importing torch itself
-(BENCHMARKS.md, "Adam without torch.optim"). So the trainer has its own: the update of
+(docs/performance-notes.md). So the trainer has its own: the update of
 ``torch.optim.Adam`` without weight decay or AMSGrad,
 
     m <- m + (1 - beta1) (g - m)        v <- beta2 v + (1 - beta2) g^2

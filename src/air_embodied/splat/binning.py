@@ -5,9 +5,9 @@ radii reach, cut, when the caller gives them, to those its footprint box holds p
 of (``kernel.footprint_boxes``: the pixels where its alpha can reach 1/255). The radii
 are 3.33 sigma whatever the opacity; the boxes drop the (tile, Gaussian) entries that no
 pixel of the tile could take (19% of them at 128^2 / 20k, 18% on an episode's sphere),
-and with them the kernels' time on them (BENCHMARKS.md). Deterministic: Gaussians are
+and with them the kernels' time on them (measured when written: git log). Deterministic: Gaussians are
 ordered by a stable sort on depth (ties broken by index; ``stable_argsort``, a radix
-sort: numpy's stable argsort took 3.6x its time at 5k Gaussians, BENCHMARKS.md), then
+sort: numpy's stable argsort took 3.6x its time at 5k Gaussians, measured when written: git log), then
 bucketed per tile with a counting sort.
 """
 

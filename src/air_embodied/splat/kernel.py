@@ -103,7 +103,7 @@ def footprint_boxes(means2d, conics, opacities, width, height):
     test lets through. Empty (first > last) for zero opacity or off the image; the whole
     image for a conic that is not positive definite. (It was widened by a whole pixel, a
     margin left from the 4x4 blocks: 1.37x the pixel tests at 128^2 / 20k and 1.67x on an
-    episode's sphere, BENCHMARKS.md.)"""
+    episode's sphere.)"""
     n = means2d.shape[0]
     cut = np.empty(n, means2d.dtype)
     box = np.empty((n, 4), np.int64)
@@ -233,14 +233,14 @@ def _footprint_hits(mx, my, a, b, c, s_cut, i0, i1, j0, j1, cx, cy, x0, tile, li
     quadratic in x, widened by FOOTPRINT_PAD), a superset of the pixels that pass the
     exact test in float32, as the box of ``footprint_boxes`` is. Other footprints test whole
     rows of the box: a span's root costs more than the few pixels it saves there
-    (BENCHMARKS.md).
+    (measured when written: git log).
     The test is exact and branch-free: about half of a box's pixels pass, in no pattern a
     branch predictor learns.
 
     Indices in the loops per pixel and per hit are cast to unsigned (np.uintp, here and in
     ``_forward_tile``): numba wraps a negative signed index around, a test and an add per
     access that LLVM does not prove away; without them the forward ran 1.10-1.17x faster
-    (BENCHMARKS.md, "Against C++"). None of them is ever negative."""
+    (tools/perf/native.py). None of them is ever negative."""
     a64 = np.float64(a)
     b64 = np.float64(b)
     det = a64 * np.float64(c) - b64 * b64
@@ -322,7 +322,7 @@ def _forward_tile(
             ent_hi[start + k] = 0
     # the features of list entries k - k % CHUNK .. of the walk, a chunk at a time: the rows
     # stay in L1 beside the pixels' arrays, and a tile whose pixels all stop early gathers
-    # no more than it walked (forward 1.09-1.25x at 128^2 / 20k, BENCHMARKS.md)
+    # no more than it walked (forward 1.09-1.25x at 128^2 / 20k, measured when written: git log)
     lf = _feature_rows(feats, CHUNK)
     Kp = lf.shape[1]
     # the tile's pixels, p = j * tile + i; live[p] = 1 while pixel p takes Gaussians, 0
@@ -486,11 +486,11 @@ def _forward(means2d, conics, opacities, feats, offsets, ids, width, height, til
     of its stretch, and np.empty's pages that nothing writes take no memory. Not itself
     parallel: there numba makes each np.zeros and array expression a parallel region,
     and with passive waiting each wakes the other thread (eight wake-ups with
-    ``_box_areas``' loop, ~0.2 ms a call on an episode's model, BENCHMARKS.md); only the
+    ``_box_areas``' loop, ~0.2 ms a call on an episode's model, measured when written: git log); only the
     tiles' loop (``_forward_tiles``) is. The outputs and the entries' ranges are
     np.empty, and each tile writes all of its own on its thread (zeroed here on one
     thread, the 6 MB of features at 256^2 / 23 channels made the forward on two threads
-    2-4% slower than before, BENCHMARKS.md)."""
+    2-4% slower than before, measured when written: git log)."""
     K = feats.shape[1]
     dtype = feats.dtype
     out_feat = np.empty((height, width, K), dtype)
@@ -538,7 +538,7 @@ class Contributions(NamedTuple):
     list entry e (of ``ids``) contributed at rec_p[ent_lo[e]:ent_hi[e]] (pixels j * tile +
     i of its tile, in the order the forward took them) with falloffs exp(-sigma)
     rec_g[ent_lo[e]:ent_hi[e]] (the features' dtype). Recorded, the backward neither
-    tests footprints nor evaluates exp again (about half its time, BENCHMARKS.md)."""
+    tests footprints nor evaluates exp again (about half its time, measured when written: git log)."""
 
     ent_lo: np.ndarray  # [n_isect] int64
     ent_hi: np.ndarray  # [n_isect] int64
@@ -727,7 +727,7 @@ def _backward_tile(
             py_c[j * tile + i] = cy[j]
     # the pairs' arithmetic in the features' precision, as gsplat's backward: with float64
     # constants numba took alpha, 1 / (1 - alpha) and the gradients to float64 (the
-    # backward 1.09-1.12x faster at 4 channels, 0.96-1.08x at 23, BENCHMARKS.md)
+    # backward 1.09-1.12x faster at 4 channels, 0.96-1.08x at 23, measured when written: git log)
     zero = np.zeros(1, dtype)[0]
     one = dtype.type(1.0)
     half = dtype.type(0.5)
@@ -769,7 +769,7 @@ def _backward_tile(
             # the pixel's own, rec[p] carries r . g, a scalar, and the channel loop only dots
             # f_k with g and sums the features' gradient over the tile, in the features'
             # precision so that it vectorises (no K-wide r to load and store per pair:
-            # the backward 1.10-1.13x at 128^2 / 20k, BENCHMARKS.md)
+            # the backward 1.10-1.13x at 128^2 / 20k, measured when written: git log)
             fg = zero
             w_c = dtype.type(w)
             for ch in range(Kp):
@@ -890,7 +890,7 @@ def _buffer_rows(ids, ent_lo, ent_hi):
     Only entries with pairs get a row: at 128^2 / 20k 30% of them (66% on an episode's
     sphere), so the buffer (7 MB there, 104 MB for the Fisher diagonal's outer products),
     its zeroing and page faults and the serial reduction shrink alike (the backward
-    1.05x on one thread and 1.06-1.08x on two there, BENCHMARKS.md). The reduction's
+    1.05x on one thread and 1.06-1.08x on two there, measured when written: git log). The reduction's
     order over a Gaussian's rows is the list's, as before: the same bits."""
     rows = np.full(ids.shape[0], -1, np.int64)
     gid = np.empty(ids.shape[0], np.int64)

@@ -3,7 +3,7 @@
 Per view the trainer adds three L1 terms to SSIM: the colours against the capture over
 the background, the rendered alpha against the object mask, and the depth against the
 sensor's where it has data on the object. As torch ops that is ~25 small ops forward and
-backward, 1.6 ms at 128^2 on one thread (BENCHMARKS.md), for work that is one pass over
+backward, 1.6 ms at 128^2 on one thread (measured when written: git log), for work that is one pass over
 the pixels. ``losses.view_l1`` calls it on CPU tensors; its torch form
 (``losses._view_l1_torch``) is the reference and the path for CUDA tensors.
 
@@ -23,7 +23,7 @@ def _sign(e):
     return (e > 0.0) * 1.0 - (e < 0.0) * 1.0
 
 
-@numba.njit(cache=True, fastmath=True)  # fastmath: the sums vectorise (2.3x here, BENCHMARKS.md)
+@numba.njit(cache=True, fastmath=True)  # fastmath: the sums vectorise (2.3x here, measured when written: git log)
 def view_l1_value_grad(img, alpha, depth, rgb, mask, ref_depth, ignore, background, w_rgb, w_mask, w_depth):
     """value = w_rgb mean_{pixels, channels} |img - target| + w_mask mean_pixels |alpha - mask|
     + w_depth mean_valid |depth - ref_depth|, and its gradients.

@@ -4,7 +4,7 @@ in one call.
 The same quantity as ``losses._SSIM`` (3DGS's SSIM: a Gaussian window applied as two
 zero-padded 1D passes, C1 = 0.01^2, C2 = 0.03^2, mean over pixels and channels), without
 torch's per-op overhead: at 128^2 the torch version is ~30 small ops and four grouped
-convolutions, a third of a training iteration (BENCHMARKS.md). With the moments
+convolutions, a third of a training iteration (measured when written: git log). With the moments
 mu_x = B x, e_xx = B x^2, e_xy = B xy (B the blur, symmetric, so its own adjoint) and
 s = A1 A2 / (D1 D2) per pixel, dS/dx = B(G_mu) + 2x B(G_xx) + y B(G_xy), G_* being the
 derivatives of s / n with respect to each moment.

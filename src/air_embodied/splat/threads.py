@@ -4,12 +4,11 @@ calling thread.
 With passive OpenMP waiting (``parallel.thread_env``: what keeps two threads from
 collapsing beside a busy process) every parallel region first wakes its sleeping
 threads; on the smallest models that is more than the second thread saves. Measured
-(``python tools/perf/threads.py --per-gaussian``, four processes, BENCHMARKS.md,
-2026-12-20), forward+backward on two threads against one: the projection 0.89x at 2k,
-1.04-1.06x at 3k, 1.21-1.67x at 5k; SH 0.67-0.69x at 3k, 0.88-1.32x at 5k, 1.13x at
-7.5k. Before each kernel had parallel regions only for its loops (its np.zeros had
-regions of their own), SH at 5k took 0.34 ms on one thread and 0.69 ms on two, and the
-threshold was 10k.
+(``python tools/perf/threads.py --per-gaussian``, four processes), forward+backward on two
+threads against one: the projection 0.89x at 2k, 1.04-1.06x at 3k, 1.21-1.67x at 5k; SH
+0.67-0.69x at 3k, 0.88-1.32x at 5k, 1.13x at 7.5k. Before each kernel had parallel
+regions only for its loops (its np.zeros had regions of their own), SH at 5k took 0.34 ms
+on one thread and 0.69 ms on two, and the threshold was 10k.
 """
 
 from __future__ import annotations

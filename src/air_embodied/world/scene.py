@@ -126,10 +126,9 @@ def _add_lights(spec: mujoco.MjSpec, lights: str = "world") -> None:
     """The world's two directional lights (world frame, no shadows), besides the headlight.
 
     The capture world and the ground-truth scene share them, so a test view shows the
-    object as a camera at that pose in the robot's world would see it. (Until 2026-12-16
-    the ground-truth scene had its own key light and a fill light from below that the
-    world does not have: the faces a knock-over exposes were scored against a lighting no
-    capture could reproduce.) ``lights="headlight"``: none (``SceneConfig.lights``)."""
+    object as a camera at that pose in the robot's world would see it (with lights of its
+    own, the faces a knock-over exposes would be scored against a lighting no capture can
+    reproduce). ``lights="headlight"``: none (``SceneConfig.lights``)."""
     if lights == "headlight":
         return
     directional = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL

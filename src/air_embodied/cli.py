@@ -73,7 +73,7 @@ def _compile_first() -> None:
     n = precompile.default_processes()
     print(
         f"first run: compiling the CPU kernels ({len(precompile.PARTS)} parts) in {n} process{'es' if n > 1 else ''}, "
-        f"about 30 s on 2 idle cores; cached in {precompile.cache_dir()} for later runs",
+        f"half a minute to a minute and a half on 2 cores; cached in {precompile.cache_dir()} for later runs",
         flush=True,
     )
     seconds = precompile.precompile(n, log=_warn, progress=_say)

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry import axis_angle
 from .config import GainConfig
 
 
@@ -102,13 +103,6 @@ def greedy(s: Surface, counts: np.ndarray, vis: np.ndarray, n: int, saturation: 
     return counts
 
 
-def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """[3,3] rotation by ``angle`` (rad) about the unit ``axis`` (Rodrigues)."""
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
-
-
 def turns(kind: str, box_pose: np.ndarray, up: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """The turns a manipulation of ``kind`` may make, as (name, M) with M [3,3] the
     object's rotation in the object frame: a knock-over tips the top 90 deg toward each
@@ -122,9 +116,9 @@ def turns(kind: str, box_pose: np.ndarray, up: np.ndarray) -> list[tuple[str, np
         d = horiz[:, i] / np.linalg.norm(horiz[:, i])
         for sign in (1.0, -1.0):
             axis = np.cross(up, sign * d)
-            out.append((f"tip {'+-'[sign < 0]}{'xyz'[i]}", rotation(axis, math.pi / 2)))
+            out.append((f"tip {'+-'[sign < 0]}{'xyz'[i]}", axis_angle(axis, math.pi / 2)))
         if kind == "reorient":
-            out.append((f"flip {'xyz'[i]}", rotation(np.cross(up, d), math.pi)))
+            out.append((f"flip {'xyz'[i]}", axis_angle(np.cross(up, d), math.pi)))
     return out
 
 

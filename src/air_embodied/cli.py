@@ -334,7 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--planner",
         default="air",
         help="air (the agent) | air-no-manip | air-no-loop | llm-only | random | uniform | uniform-knock | "
-        "uncertainty | uncertainty-footprint | fisherrf (docs/episode.md)",
+        "uniform-reorient | uncertainty | uncertainty-footprint | fisherrf; ablations: air-no-manip-fisher, "
+        "air-no-manip-coverage (docs/episode.md)",
     )
     r.add_argument(
         "--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views"

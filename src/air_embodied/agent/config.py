@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+MEASURES = ("omega", "fisher", "coverage")  # ViewConfig.measure (view_value)
+
 
 @dataclass(frozen=True)
 class MapConfig:
@@ -62,17 +64,22 @@ class ViewConfig:
     """Viewpoint synthesis (paper eqs. 8-11 and eq. 1's path cost).
 
     fill: the share of the image width the object's bounding sphere should span; with the
-    camera's field of view it sets kappa_r = R / (fill tan(fov/2)), clipped to the map's
-    shell. lambda_kappa = 1 / (2 sigma_kappa^2). kappa_m: views closer than this to a view
-    already taken are penalised by W_varkappa, with lambda_varkappa = 1/(2 sigma_m^2).
-    cone_deg: the option set W_Phi holds shell voxels within this of a target direction
-    (widened to each of ``cone_wide_deg`` in turn when none is reachable). path_lambda: eq. 1's lambda per
-    rad of joint motion. shortlist: the IK check takes the option set this many voxels at a
+    camera's field of view it sets kappa_r (``kappa_r``), clipped to the map's shell. Near
+    1 the object is as large in the image as it can be while staying whole in it (0.95
+    against 0.75: +0.16 dB PSNR on ten objects, docs/agent.md). lambda_kappa =
+    1 / (2 sigma_kappa^2). kappa_m: views closer than this to a view already taken are
+    penalised by W_varkappa, with lambda_varkappa = 1/(2 sigma_m^2). cone_deg: the option
+    set W_Phi holds shell voxels within this of a target direction (widened to each of
+    ``cone_wide_deg`` in turn when none is reachable). path_lambda: eq. 1's lambda per rad
+    of joint motion. shortlist: the IK check takes the option set this many voxels at a
     time, best phi first, and stops at the first chunk that holds a reachable view, after at
-    most ``max_ik_checks`` voxels per cone.
+    most ``max_ik_checks`` voxels per cone. measure: what picks the view among a chunk's
+    reachable voxels (``view_value``): ``omega`` (phi itself, the paper's), ``fisher``
+    (FisherRF's information gain on the model) or ``coverage`` (the perceived box's surface
+    the view adds); the chunk is phi's shortlist either way.
     """
 
-    fill: float = 0.75
+    fill: float = 0.95
     sigma_kappa: float = 0.05
     kappa_m: float = 0.10
     sigma_m: float = 0.05
@@ -82,6 +89,11 @@ class ViewConfig:
     shortlist: int = 12
     max_ik_checks: int = 96  # ~2-6 ms each on the simulated arm
     min_camera_z: float = 0.05  # m above the table
+    measure: str = "omega"
+
+    def __post_init__(self) -> None:
+        if self.measure not in MEASURES:
+            raise ValueError(f"ViewConfig.measure must be one of {', '.join(MEASURES)}, got {self.measure!r}")
 
     @property
     def lambda_kappa(self) -> float:

@@ -98,9 +98,16 @@ def greedy(s: Surface, counts: np.ndarray, vis: np.ndarray, n: int, saturation: 
     if len(vis) == 0:
         return counts
     for _ in range(n):
-        gain = (vis * (s.weights * (np.exp(-counts / saturation) * (1 - np.exp(-1.0 / saturation))))).sum(1)
-        counts = counts + vis[int(np.argmax(gain))]
+        counts = counts + vis[int(np.argmax(added_coverage(s, counts, vis, saturation)))]
     return counts
+
+
+def added_coverage(s: Surface, counts: np.ndarray, vis: np.ndarray, saturation: float) -> np.ndarray:
+    """[C] the coverage each candidate with visibility ``vis`` [C,N] adds to points seen
+    ``counts`` [N] times."""
+    return (
+        vis * (s.weights * (np.exp(-np.asarray(counts, float) / saturation) * (1 - np.exp(-1.0 / saturation))))
+    ).sum(1)
 
 
 def turns(kind: str, box_pose: np.ndarray, up: np.ndarray) -> list[tuple[str, np.ndarray]]:

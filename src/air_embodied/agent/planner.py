@@ -28,13 +28,14 @@ from ..planners.knock import can_topple
 from ..planners.reorient import reorient_action
 from .backends import make_reasoner
 from .closed_loop import ModelSurface, check_view, offset_estimate
-from .config import AgentConfig, kappa_r
+from .config import AgentConfig, ViewConfig, kappa_r
 from .gain import estimate_gain
 from .manipulation import synthesize_manipulation
 from .mapping import MapState, build_map
 from .reasoner import Reasoner, Situation
 from .schema import Understanding
 from .tools import Toolbox
+from .view_value import CoverageValue, FisherValue, ViewValue
 from .viewpoints import synthesize_views
 
 _STATE = (
@@ -347,6 +348,7 @@ class AirPlanner(Planner):
             vc,
             (self.cfg.map.r_min, self.cfg.map.r_max),
             blocked,
+            self._view_value(ctx, state),
         )
         self.queue = [{"c2w": v.c2w, "target": v.target, "terms": v.terms} for v in vps]
         if self.exposed is not None and any(t.region == self.exposed["name"] for t in und.targets):
@@ -372,6 +374,16 @@ class AirPlanner(Planner):
             {"target": q["target"], "position": q["c2w"][:3, 3].tolist(), **q["terms"]} for q in self.queue
         ]
         return notes
+
+    def _view_value(self, ctx: PlanContext, state: MapState) -> ViewValue | None:
+        """The measure ``ViewConfig.measure`` names, on what the robot has now (None: phi)."""
+        m = self.cfg.views.measure
+        if m == "fisher":
+            taken = [np.asarray(v.c2w, np.float64) for v in ctx.trainer.views]
+            return FisherValue(ctx.trainer.gaussians, taken, ctx.K, ctx.width, ctx.height, seed=ctx.step)
+        if m == "coverage":
+            return CoverageValue(ctx.estimate.obb_pose, ctx.estimate.obb_extents, state.taken, self.cfg.gain)
+        return None
 
     def _plan_manipulation(
         self, ctx: PlanContext, state: MapState, world, und: Understanding, rec: dict
@@ -532,3 +544,19 @@ class AirNoLoopPlanner(AirPlanner):
 
     name = "air-no-loop"
     variant = {"closed_loop": False}
+
+
+class AirNoManipFisherPlanner(AirPlanner):
+    """``air-no-manip`` whose views are picked by FisherRF's information gain on the model
+    (``ViewConfig.measure="fisher"``): an ablation of the view measure."""
+
+    name = "air-no-manip-fisher"
+    variant = {"manipulate": False, "views": ViewConfig(measure="fisher")}
+
+
+class AirNoManipCoveragePlanner(AirPlanner):
+    """``air-no-manip`` whose views are picked by the perceived box's coverage
+    (``ViewConfig.measure="coverage"``): an ablation of the view measure."""
+
+    name = "air-no-manip-coverage"
+    variant = {"manipulate": False, "views": ViewConfig(measure="coverage")}

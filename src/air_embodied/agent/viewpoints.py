@@ -31,6 +31,7 @@ import numpy as np
 from ..geometry import look_at
 from .config import ViewConfig
 from .mapping import MapState
+from .view_value import ViewValue
 
 
 def w_kappa(kappa_p: np.ndarray, kappa_r: float, lam: float) -> np.ndarray:
@@ -76,6 +77,7 @@ def synthesize_views(
     cfg: ViewConfig,
     r_band: tuple[float, float],
     blocked: np.ndarray | None = None,
+    value: ViewValue | None = None,
 ) -> tuple[list[Viewpoint], list[str]]:
     """Up to ``n_views`` viewpoints for ``targets`` [(name, unit direction)] taken in turn.
 
@@ -83,6 +85,9 @@ def synthesize_views(
     blocked [B,3]: camera positions (object frame) the motion planner turned down from
     the arm's current joints; a voxel within 1 mm of one is not an option (IK can find a
     configuration for a view whose every path collides: asked again, it would fail again).
+    value: a measure (``view_value``) that picks among a chunk's reachable voxels in
+    place of phi_Omega (score = value / the chunk's largest x W_kappa x W_varkappa - lambda
+    zeta); None: phi itself.
     Returns the viewpoints and notes on targets that got none.
     """
     centers = state.map.centers()
@@ -135,8 +140,17 @@ def synthesize_views(
                 zeta = zeta_of(order, poses)
                 score = phi[order] - cfg.path_lambda * zeta
                 if np.isfinite(score).any():
+                    terms = {}
+                    if value is not None:
+                        ok = np.isfinite(score)
+                        v = np.zeros(len(order))
+                        v[ok] = value(poses[ok], np.stack([p.c2w for p in out]) if out else np.zeros((0, 4, 4)))
+                        rel = v / max(float(v.max()), 1e-30)
+                        score = np.where(ok, rel * wk[order] * wm[order] - cfg.path_lambda * zeta, -np.inf)
                     b = int(np.argmax(np.where(np.isfinite(score), score, -np.inf)))
                     j = order[b]
+                    if value is not None:
+                        terms = {"measure": cfg.measure, "value": float(v[b]), "value_rel": float(rel[b])}
                     picked = Viewpoint(
                         poses[b],
                         name,
@@ -148,6 +162,7 @@ def synthesize_views(
                             "score": float(score[b]),
                             "cone_deg": cone,
                             "kappa_p": float(kappa_p[j]),
+                            **terms,
                         },
                     )
                     break

@@ -15,7 +15,14 @@ import your module too).
 
 from __future__ import annotations
 
-from ..agent.planner import AirNoLoopPlanner, AirNoManipPlanner, AirPlanner, LLMOnlyPlanner
+from ..agent.planner import (
+    AirNoLoopPlanner,
+    AirNoManipCoveragePlanner,
+    AirNoManipFisherPlanner,
+    AirNoManipPlanner,
+    AirPlanner,
+    LLMOnlyPlanner,
+)
 from ..planners.base import Planner, PlannerSetup
 from ..planners.heuristic import RandomPlanner, UniformKnockPlanner, UniformPlanner, UniformReorientPlanner
 from ..planners.information import FisherRFPlanner, UncertaintyFootprintPlanner, UncertaintyPlanner
@@ -27,6 +34,8 @@ PLANNERS: dict[str, type[Planner]] = {
         AirNoManipPlanner,
         AirNoLoopPlanner,
         LLMOnlyPlanner,
+        AirNoManipFisherPlanner,
+        AirNoManipCoveragePlanner,
         RandomPlanner,
         UniformPlanner,
         UniformKnockPlanner,

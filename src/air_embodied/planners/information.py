@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from ..splat.fisher import FISHERRF_PARAMS, Activation, Method, fisher_diagonal, flatten
+from ..splat.gaussians import Gaussians
 from ..uncertainty import UncertaintyConfig, entropy_map
 from .base import Decision, PlanContext, Planner, PlannerSetup, ViewAction, best_available
 
@@ -48,6 +49,35 @@ def expected_information_gain(H_train: torch.Tensor, H_cands: list[torch.Tensor]
     return np.array([float((h * inv).sum()) for h in H_cands])
 
 
+def view_fisher(
+    g: Gaussians,
+    c2w: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    params: Sequence[str] = FISHERRF_PARAMS,
+    method: Method | None = None,
+    n_samples: int = 64,
+    generator: torch.Generator | None = None,
+    activation: Activation = "exact",
+) -> torch.Tensor:
+    """[P] the diagonal Fisher information of ``g`` rendered from camera-to-world ``c2w``
+    [4,4] with intrinsics ``K`` at ``width`` x ``height`` px, flattened over ``params``."""
+    H = fisher_diagonal(
+        g,
+        np.linalg.inv(c2w),
+        K,
+        width,
+        height,
+        params=params,
+        method=method,
+        n_samples=n_samples,
+        generator=generator,
+        activation=activation,
+    )
+    return flatten(H, params)
+
+
 class FisherRFPlanner(Planner):
     """FisherRF's acquisition: the candidate maximising sum(H_cand / (H_train + lambda)),
     H the diagonal Fisher information of a rendered view (``splat.fisher``); greedy for
@@ -83,19 +113,18 @@ class FisherRFPlanner(Planner):
 
     def diagonal(self, ctx: PlanContext, c2w: np.ndarray, gen: torch.Generator) -> torch.Tensor:
         """[P] Fisher diagonal of the model seen from camera-to-world ``c2w``."""
-        H = fisher_diagonal(
+        return view_fisher(
             ctx.trainer.gaussians,
-            np.linalg.inv(c2w),
+            c2w,
             ctx.K,
             ctx.width,
             ctx.height,
-            params=self.params,
+            self.params,
             method=self.method,
             n_samples=self.n_samples,
             generator=gen,
             activation=self.activation,
         )
-        return flatten(H, self.params)
 
     @classmethod
     def from_setup(cls, setup: PlannerSetup) -> FisherRFPlanner:

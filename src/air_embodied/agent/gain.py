@@ -77,6 +77,18 @@ def box_surface(pose: np.ndarray, extents: np.ndarray, n: int) -> Surface:
     return Surface(np.concatenate(pts), np.concatenate(nrm), np.concatenate(w))
 
 
+def seen_surface(
+    box_pose: np.ndarray, extents: np.ndarray, taken: np.ndarray, cfg: GainConfig
+) -> tuple[Surface, np.ndarray]:
+    """The box's surface samples (``box_surface``) with the weights the coverage uses (a
+    point no view in ``taken`` [T,3] sees weighs ``unseen_weight`` times its area, sum 1)
+    and how many of those views see each point [N]."""
+    s = box_surface(box_pose, extents, cfg.n_points)
+    counts = visibility(s, np.asarray(taken, float).reshape(-1, 3), cfg.grazing_deg).sum(0).astype(float)
+    w = s.weights * np.where(counts == 0, cfg.unseen_weight, 1.0)
+    return Surface(s.points, s.normals, w / w.sum()), counts
+
+
 def visibility(s: Surface, cams: np.ndarray, grazing_deg: float) -> np.ndarray:
     """[C,N] bool: camera positions ``cams`` [C,3] that see each point."""
     cams = np.asarray(cams, float).reshape(-1, 3)
@@ -198,13 +210,9 @@ def estimate_gain(
     the views of one more decision; kinds: the manipulations allowed (knock_over, reorient).
     """
     cfg = cfg or GainConfig()
-    s = box_surface(box_pose, extents, cfg.n_points)
+    s, counts0 = seen_surface(box_pose, extents, taken, cfg)
     sat = cfg.saturation
     center = np.asarray(box_pose)[:3, 3]
-    taken = np.asarray(taken, float).reshape(-1, 3)
-    counts0 = visibility(s, taken, cfg.grazing_deg).sum(0).astype(float)
-    w = s.weights * np.where(counts0 == 0, cfg.unseen_weight, 1.0)
-    s = Surface(s.points, s.normals, w / w.sum())
     vis_here = visibility(s, candidates, cfg.grazing_deg)
     seen = coverage(s, counts0, sat)
     views = coverage(s, greedy(s, counts0, vis_here, views_left, sat), sat)

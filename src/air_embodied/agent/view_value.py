@@ -26,7 +26,7 @@ from ..planners.information import expected_information_gain, view_fisher
 from ..splat.fisher import FISHERRF_PARAMS
 from ..splat.gaussians import Gaussians
 from .config import GainConfig
-from .gain import Surface, added_coverage, box_surface, visibility
+from .gain import added_coverage, seen_surface, visibility
 
 ViewValue = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -79,11 +79,8 @@ class CoverageValue:
     perceived box (object frame); taken [T,3]: camera positions of the views taken."""
 
     def __init__(self, box_pose: np.ndarray, extents: np.ndarray, taken: np.ndarray, cfg: GainConfig) -> None:
-        s = box_surface(box_pose, extents, cfg.n_points)
+        self.s, self.counts = seen_surface(box_pose, extents, taken, cfg)
         self.grazing, self.sat = cfg.grazing_deg, cfg.saturation
-        self.counts = visibility(s, taken, cfg.grazing_deg).sum(0).astype(float)
-        w = s.weights * np.where(self.counts == 0, cfg.unseen_weight, 1.0)
-        self.s = Surface(s.points, s.normals, w / w.sum())
 
     def __call__(self, poses: np.ndarray, planned: np.ndarray) -> np.ndarray:
         counts = self.counts + visibility(self.s, np.asarray(planned).reshape(-1, 4, 4)[:, :3, 3], self.grazing).sum(0)

@@ -140,7 +140,7 @@ def synthesize_views(
                 zeta = zeta_of(order, poses)
                 score = phi[order] - cfg.path_lambda * zeta
                 if np.isfinite(score).any():
-                    terms = {}
+                    rel = None
                     if value is not None:
                         ok = np.isfinite(score)
                         v = np.zeros(len(order))
@@ -149,8 +149,11 @@ def synthesize_views(
                         score = np.where(ok, rel * wk[order] * wm[order] - cfg.path_lambda * zeta, -np.inf)
                     b = int(np.argmax(np.where(np.isfinite(score), score, -np.inf)))
                     j = order[b]
-                    if value is not None:
-                        terms = {"measure": cfg.measure, "value": float(v[b]), "value_rel": float(rel[b])}
+                    terms = (
+                        {}
+                        if rel is None
+                        else {"measure": cfg.measure, "value": float(v[b]), "value_rel": float(rel[b])}
+                    )
                     picked = Viewpoint(
                         poses[b],
                         name,

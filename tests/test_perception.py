@@ -196,3 +196,63 @@ def test_the_push_direction_settles_a_half_turn_that_nothing_else_can():
     assert pose_error(inverse(r.T), T, at=p.mean(0))[0] < 1e-3
     r_flip = register(moved, grey_q, p, grey_p, expected_up=(-1.0, 0.0, 0.0))
     assert inverse(r_flip.T)[:3, 2][0] < -0.99  # the prior decides
+
+
+def _cup_cloud(n=12000, seed=0, r=0.04, h=0.09, wall=0.006):
+    """Points on a thin-walled cup (bottom at z=0) with their outward normals, by part:
+    0 outer wall, 1 outer bottom, 2 rim, 3 inner wall, 4 inner floor."""
+    rng = np.random.default_rng(seed)
+    part = rng.choice(5, n, p=[0.4, 0.12, 0.04, 0.3, 0.14])
+    a = rng.uniform(0, 2 * np.pi, n)
+    c, s = np.cos(a), np.sin(a)
+    z = rng.uniform(wall, h, n)
+    rad = np.where(part == 0, r, r - wall)
+    rad = np.where(part == 1, (r - 0.002) * np.sqrt(rng.uniform(0, 1, n)), rad)
+    rad = np.where(part == 4, (r - wall - 0.002) * np.sqrt(rng.uniform(0, 1, n)), rad)
+    rad = np.where(part == 2, rng.uniform(r - wall, r, n), rad)
+    z = np.select([part == 0, part == 1, part == 2, part == 4], [rng.uniform(0, h, n), 0.0, h, wall], z)
+    p = np.column_stack([rad * c, rad * s, z])
+    radial = np.column_stack([c, s, np.zeros(n)])
+    up = np.tile([0.0, 0.0, 1.0], (n, 1))
+    normal = np.select([part[:, None] == k for k in range(5)], [radial, -up, up, -radial, up])
+    return p, normal, part
+
+
+def test_oriented_normals_keep_an_unseen_cup_bottom_off_the_inside_of_its_floor():
+    from air_embodied.perception import oriented_normals
+
+    p, normal, part = _cup_cloud()
+    eyes = p + 0.3 * normal  # each point seen from outside the solid
+    n = oriented_normals(p, eyes)
+    assert np.mean(np.einsum("ij,ij->i", n, normal) > 0) > 0.95  # they point out of the solid
+    model = part != 1  # the bottom stood on the table: never seen
+    grey = np.full((len(p), 3), 0.5)
+    # the cup laid on its side and moved; the new views see its outside, the bottom included
+    T_move = make_pose(axis_angle((1, 0, 0), math.pi / 2), [0.4, 0.05, 0.04])
+    seen = (part <= 2) & (np.einsum("ij,j->i", normal @ T_move[:3, :3].T, [0.0, 0.0, 1.0]) > -0.2)
+    q = transform_points(T_move, p[seen])
+    start = T_move[:3, :3].T[None]  # the rotation known: only ICP's refinement is tested
+    kw = dict(hypotheses=start, cfg=ICPConfig(symmetry_partners=False))
+    plain = register(q, grey[seen], p[model], grey[model], **kw)
+    oriented = register(
+        q,
+        grey[seen],
+        p[model],
+        grey[model],
+        **kw,
+        src_normals=oriented_normals(q, transform_points(T_move, eyes[seen])),
+        tgt_normals=n[model],
+    )
+
+    # the cup's roll about its own axis is free (a body of revolution): compare where each
+    # fit puts the cup's centre (m) and its axis (deg)
+    def errors(fit):
+        A, c = inverse(fit.T), np.array([[0.0, 0.0, 0.045]])
+        axis = math.degrees(math.acos(np.clip(A[:3, 2] @ T_move[:3, 2], -1.0, 1.0)))
+        return float(np.linalg.norm(transform_points(A, c) - transform_points(T_move, c))), axis
+
+    # without orientation the bottom is pulled onto the inside of the floor, a wall's
+    # thickness (6 mm) away (measured 8.9 mm); with it the fit stays on the cup (0.2 mm)
+    assert errors(plain)[0] > 0.004, errors(plain)
+    e_mm, e_deg = errors(oriented)
+    assert e_mm < 0.001 and e_deg < 1.0, (e_mm, e_deg)

@@ -82,6 +82,7 @@ class BenchConfig:
     threads: int = 0  # numba's threads per local episode (torch's: parallel.TORCH_THREADS); 0 = cores / workers
     manipulations: int = 2
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # m, deg: hidden camera calibration error, for every planner alike
+    shading_degree: int = 0  # the model's world shading (EpisodeConfig.shading_degree), for every planner alike
     ray: str = ""  # a Ray cluster's address (or "auto"): every episode a task there instead of local processes
     cpus_per_episode: int = 1  # a Ray task's CPUs, and its threads
 
@@ -401,6 +402,7 @@ def jobs_of(cfg: BenchConfig, out: Path) -> list[EpisodeJob]:
                     profile=cfg.profile,
                     manipulations=cfg.manipulations,
                     hand_eye_error=tuple(cfg.hand_eye_error),
+                    shading_degree=cfg.shading_degree,
                 )
             ),
             str(out / n / p / f"seed{s}"),

@@ -235,6 +235,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             threads=args.threads,
             manipulations=args.manipulations,
             hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0),
+            shading_degree=args.shading,
             ray=args.ray,
             cpus_per_episode=args.cpus_per_episode,
         ),
@@ -289,6 +290,17 @@ def _pose_error_arg(p: argparse.ArgumentParser) -> None:
         choices=["realistic", "exact"],
         default="realistic",
         help="the arm's achieved camera pose: servo sag as a real arm's (realistic) or exactly the commanded one",
+    )
+
+
+def _shading_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--shading",
+        type=int,
+        choices=[0, 1, 2],
+        default=0,
+        help="the model's world shading, so that colours stay right after the object turns under the room's lights: 0 "
+        "off, 1 or 2 the degree of the lighting model (docs/splat.md)",
     )
 
 
@@ -350,14 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="a hidden hand-eye calibration error of 5 mm / 1 deg in the world",
     )
-    r.add_argument(
-        "--shading",
-        type=int,
-        choices=[0, 1, 2],
-        default=0,
-        help="the model's world shading, so that colours stay right after the object turns under the room's lights: 0 "
-        "off, 1 or 2 the degree of the lighting model (docs/splat.md)",
-    )
+    _shading_arg(r)
     r.add_argument(
         "--lighting",
         choices=["world", "headlight"],
@@ -406,6 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--views", type=int, default=20, help="each episode's view budget (as run --views)")
     b.add_argument("--manipulations", type=int, default=2, help="each episode's manipulation budget")
     _profile_arg(b, "default")
+    _shading_arg(b)
     b.add_argument(
         "--workers",
         type=int,

@@ -24,7 +24,8 @@ from ..perception import (
     Verdict,
     check_registration,
     estimate_object,
-    observed_points,
+    observed_cloud,
+    oriented_normals,
     register,
     voxel_downsample,
 )
@@ -119,15 +120,18 @@ class ManipulationChain:
         frame) and, when ``accept`` is set, check the fits by rendering the model into them
         with ``render`` (``perception.check_registration``; None verdict: not checked)."""
         frames = [RGBD.of(o) for o in found]
-        src, src_col = observed_points(frames)
-        tgt, tgt_col = observed_points([RGBD.of(v) for v in views])
-        tgt, tgt_col = voxel_downsample(tgt, REGISTRATION_VOXEL, tgt_col)
+        src, src_col, src_eye = observed_cloud(frames)
+        tgt, tgt_col, tgt_eye = observed_cloud([RGBD.of(v) for v in views])
+        tgt, tgt_col, tgt_eye = voxel_downsample(tgt, REGISTRATION_VOXEL, tgt_col, tgt_eye)
+        normals = {"src_normals": oriented_normals(src, src_eye), "tgt_normals": oriented_normals(tgt, tgt_eye)}
         up = rp.expected_up(a)  # e.g. after a topple the up axis points along the push
         kind = "registration_again" if again else "registration"
         R = None if a.expected_rotation is None else np.asarray(a.expected_rotation).T  # world to model
         reg = self.journaled(
             kind,
-            lambda: register(src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up, expected_rotation=R),
+            lambda: register(
+                src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up, expected_rotation=R, **normals
+            ),
         )
         if self.accept is None:
             return reg, None

@@ -102,21 +102,35 @@ class Reconstruction:
         self._stale = True
 
     def render(
-        self, c2w: np.ndarray, background: tuple[float, float, float] | None = None
+        self,
+        c2w: np.ndarray,
+        R_world: np.ndarray | None = None,
+        background: tuple[float, float, float] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb [H,W,3], depth [H,W], alpha [H,W]) of the current model at the capture
-        resolution; rgb over ``background`` (None: the training background)."""
-        return render_model(self.trainer, c2w, self.K, self.p.resolution, background)
+        resolution, shaded for the object at rotation ``R_world`` (``render_model``); rgb
+        over ``background`` (None: the training background)."""
+        return render_model(self.trainer, c2w, self.K, self.p.resolution, background, R_world)
 
 
 def render_model(
-    trainer: Trainer, c2w: np.ndarray, K: np.ndarray, res: int, background: tuple[float, float, float] | None = None
+    trainer: Trainer,
+    c2w: np.ndarray,
+    K: np.ndarray,
+    res: int,
+    background: tuple[float, float, float] | None = None,
+    R_world: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rgb [res,res,3], depth [res,res] m, alpha [res,res]) of ``trainer``'s model from the
     camera-to-object pose ``c2w`` [4,4] (OpenCV axes) with intrinsics ``K`` [3,3]; rgb over
-    ``background`` (None: the training background)."""
+    ``background`` (None: the training background). ``R_world`` [3,3]: the object-to-world
+    rotation to shade the model for, when it has world shading (None: the first pose, as
+    the evaluation renders it)."""
+    R = None if R_world is None else torch.as_tensor(np.asarray(R_world, np.float64))
     with torch.no_grad():
-        out = trainer.render(torch.as_tensor(c2w), torch.as_tensor(K, dtype=torch.float32), res, res, depth=True)
+        out = trainer.render(
+            torch.as_tensor(c2w), torch.as_tensor(K, dtype=torch.float32), res, res, depth=True, R_world=R
+        )
     rgb, alpha = out.colors[0].numpy(), out.alphas[0].numpy()
     if background is not None:
         rgb = rgb + (1.0 - alpha) * (

@@ -11,6 +11,7 @@ from .object import (
     estimate_from_points,
     estimate_object,
     mask_in_view,
+    observed_cloud,
     observed_points,
     voxel_downsample,
 )
@@ -20,6 +21,7 @@ from .registration import (
     RegistrationResult,
     estimate_normals,
     icp_point_to_plane,
+    oriented_normals,
     register,
     topple_hypotheses,
 )
@@ -49,7 +51,9 @@ __all__ = [
     "estimate_object",
     "icp_point_to_plane",
     "mask_in_view",
+    "observed_cloud",
     "observed_points",
+    "oriented_normals",
     "register",
     "topple_hypotheses",
     "voxel_downsample",

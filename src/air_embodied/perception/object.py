@@ -42,14 +42,22 @@ class RGBD:
 
 def observed_points(frames: list[RGBD]) -> tuple[np.ndarray, np.ndarray]:
     """Object points [N,3] (frame of the poses) and their colours [N,3] from masked depth."""
-    pts, cols = [], []
+    pts, cols, _ = observed_cloud(frames)
+    return pts, cols
+
+
+def observed_cloud(frames: list[RGBD]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``observed_points`` and, for each point, the centre [N,3] of the camera that saw it
+    (frame of the poses): the side of the surface the point lies on is the camera's."""
+    pts, cols, eyes = [], [], []
     for f in frames:
         sel = np.asarray(f.mask, bool) & (np.asarray(f.depth) > 0)
         pts.append(backproject(np.asarray(f.depth), np.asarray(f.K), np.asarray(f.c2w), sel))
         cols.append(np.asarray(f.rgb)[sel])
+        eyes.append(np.broadcast_to(np.asarray(f.c2w, np.float64)[:3, 3], pts[-1].shape))
     if not pts:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    return np.concatenate(pts), np.concatenate(cols).astype(np.float64)
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(pts), np.concatenate(cols).astype(np.float64), np.concatenate(eyes)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, *values: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -42,6 +42,11 @@ class ICPConfig:
     not yet seen match nothing in any pose. symmetry_partners: also refit the best fit
     turned by half a turn about each of the model's principal axes (``half_turns``), so
     that the pose a near-symmetric shape confuses with it is among the alternatives.
+    normal_deg: with oriented normals on both sides (``register``'s ``src_normals`` and
+    ``tgt_normals``), a source point corresponds to a model point only if their normals are
+    within this angle: the outside of a cup's bottom, never seen before it turned, would
+    otherwise be pulled onto the inside of its floor, one wall's thickness away, and slide
+    the whole fit along the cup's axis (measured: docs/perception.md).
     """
 
     coarse_points: int = 800
@@ -56,6 +61,7 @@ class ICPConfig:
     shading_ratio: float = 2.0
     normal_k: int = 12
     symmetry_partners: bool = True
+    normal_deg: float = 60.0
 
 
 @dataclass
@@ -124,6 +130,26 @@ def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = Non
     return vec[:, :, 0]
 
 
+def oriented_normals(points: np.ndarray, eyes: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
+    """Unit normals [N,3] of ``points`` [N,3] (``estimate_normals``) turned towards the
+    camera centre ``eyes`` [N,3] each point was seen from: a surface is seen from its
+    outside, so they point out of the object."""
+    n = estimate_normals(points, k, tree)
+    n[np.einsum("ij,ij->i", eyes - points, n) < 0] *= -1.0
+    return n
+
+
+def _compatible(
+    src_normals: np.ndarray | None, tgt_normals: np.ndarray, R: np.ndarray, j: np.ndarray, min_cos: float
+) -> np.ndarray | bool:
+    """[n] bool: do the source normals [n,3], turned by R [3,3], face the same way (within
+    ``min_cos``) as the target normals they correspond to (rows ``j``)? True without source
+    normals."""
+    if src_normals is None:
+        return True
+    return np.einsum("ij,ij->i", src_normals @ R.T, tgt_normals[j]) > min_cos
+
+
 def icp_point_to_plane(
     src: np.ndarray,
     tgt: np.ndarray,
@@ -132,9 +158,13 @@ def icp_point_to_plane(
     iters: int,
     max_dist: tuple[float, float],
     tree: cKDTree | None = None,
+    src_normals: np.ndarray | None = None,
+    min_cos: float = 0.5,
 ) -> np.ndarray:
     """Point-to-plane ICP (Gauss-Newton on sum ((R p + t - q) . n)^2 over correspondences
-    closer than the cut-off). Returns the refined T [4,4] (source -> target)."""
+    closer than the cut-off). With ``src_normals`` [n,3] (oriented, as ``tgt_normals``
+    then are), a correspondence also needs the two normals within ``min_cos`` (cosine).
+    Returns the refined T [4,4] (source -> target)."""
     tree = tree or cKDTree(tgt)
     T = T0.copy()
     for it in range(iters):
@@ -142,6 +172,8 @@ def icp_point_to_plane(
         p = src @ T[:3, :3].T + T[:3, 3]
         d, j = tree.query(p, distance_upper_bound=cut)
         ok = np.isfinite(d)
+        if src_normals is not None:
+            ok[ok] &= _compatible(src_normals[ok], tgt_normals, T[:3, :3], j[ok], min_cos)
         if ok.sum() < 6:
             break
         p, q, n = p[ok], tgt[j[ok]], tgt_normals[j[ok]]
@@ -209,11 +241,15 @@ def _score(
     T: np.ndarray,
     inlier: float,
     cfg: ICPConfig,
+    normals: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[float, float, float, float]:
-    """(fitness, geometric fitness, rmse m, median RGB error) of the fit T."""
+    """(fitness, geometric fitness, rmse m, median RGB error) of the fit T; with oriented
+    ``normals`` (source [n,3], target [M,3]) a match also needs them to agree."""
     p = src @ T[:3, :3].T + T[:3, 3]
     d, j = tree.query(p, distance_upper_bound=inlier)
     ok = np.isfinite(d)
+    if normals is not None:
+        ok[ok] &= _compatible(normals[0][ok], normals[1], T[:3, :3], j[ok], math.cos(math.radians(cfg.normal_deg)))
     if not ok.any():
         return 0.0, 0.0, float("inf"), 1.0
     a, b = src_col[ok], tgt_col[j[ok]]
@@ -225,8 +261,10 @@ def _score(
     )
 
 
-def _scipy_icp(tgt: np.ndarray, normals: np.ndarray, tree: cKDTree) -> ICP:
-    return lambda src, T0, iters, cut: icp_point_to_plane(src, tgt, normals, T0, iters, cut, tree)
+def _scipy_icp(tgt: np.ndarray, normals: np.ndarray, tree: cKDTree, min_cos: float = 0.5) -> ICP:
+    return lambda src, T0, iters, cut, src_normals=None: icp_point_to_plane(
+        src, tgt, normals, T0, iters, cut, tree, src_normals, min_cos
+    )
 
 
 def _same_pose(A: np.ndarray, B: np.ndarray) -> bool:
@@ -250,8 +288,9 @@ def _plausible(
     return float(u @ e / np.linalg.norm(e)) >= math.cos(math.radians(max_deg))
 
 
-ICP = Callable[[np.ndarray, np.ndarray, int, tuple[float, float]], np.ndarray]
-"""An ICP engine: (source points [n,3], start T [4,4], iterations, (first, last) cut-off m) -> T."""
+ICP = Callable[..., np.ndarray]
+"""An ICP engine: (source points [n,3], start T [4,4], iterations, (first, last) cut-off m
+[, source normals [n,3], oriented, given only when ``register`` has them]) -> T."""
 
 
 def register(
@@ -266,6 +305,8 @@ def register(
     prior_deg: float = 60.0,
     icp: Callable[..., ICP] | None = None,
     expected_rotation: np.ndarray | None = None,
+    src_normals: np.ndarray | None = None,
+    tgt_normals: np.ndarray | None = None,
 ) -> RegistrationResult:
     """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
     target model points [M,3] with colours [M,3].
@@ -284,6 +325,11 @@ def register(
     carried in its hand and turned); it joins the hypotheses and, like ``expected_up``,
     makes fits within ``prior_deg`` of it preferred.
 
+    ``src_normals`` [N,3] and ``tgt_normals`` [M,3]: oriented normals (``oriented_normals``)
+    of both clouds; with them a correspondence and a match need the normals to agree
+    (``ICPConfig.normal_deg``). Without them normals are estimated, unoriented, and only
+    distance and colour count.
+
     ``icp(tgt, tgt_normals, tree)`` builds the ICP engine for a model (default: our
     point-to-plane ``icp_point_to_plane``); ``benchmarks/registration.py`` swaps in
     Open3D's to compare engines under the same hypotheses and selection.
@@ -299,21 +345,27 @@ def register(
         hyps = np.concatenate([np.asarray(expected_rotation, dtype=np.float64)[None], hyps])
     plausible = lambda T: _plausible(T, expected_up, prior_deg, expected_rotation)
     tree = cKDTree(tgt)
-    normals = estimate_normals(tgt, cfg.normal_k, tree)
+    oriented = src_normals is not None and tgt_normals is not None
+    normals = np.asarray(tgt_normals, np.float64) if oriented else estimate_normals(tgt, cfg.normal_k, tree)
+    pairs = (np.asarray(src_normals, np.float64), normals) if oriented else None
     if cfg.inlier_dist is None:
         spacing = float(np.median(tree.query(tgt[:: max(1, len(tgt) // 2000)], k=2)[0][:, 1]))
         inlier = max(1.5 * spacing, 0.002)
     else:
         inlier = cfg.inlier_dist
-    fit = (icp or _scipy_icp)(tgt, normals, tree)
+    min_cos = math.cos(math.radians(cfg.normal_deg))
+    fit = icp(tgt, normals, tree) if icp is not None else _scipy_icp(tgt, normals, tree, min_cos)
     rng = np.random.default_rng(seed)
     pick = rng.permutation(len(src))[: cfg.coarse_points]
     sub, sub_col = src[pick], src_col[pick]
+    sub_pairs = None if pairs is None else (pairs[0][pick], normals)
+    n_sub = {} if sub_pairs is None else {"src_normals": sub_pairs[0]}  # oriented only: other engines take none
+    n_all = {} if pairs is None else {"src_normals": pairs[0]}
     cs, ct = src.mean(0), tgt.mean(0)
     coarse = []
     for h, R in enumerate(hyps):
-        T = fit(sub, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2))
-        coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg)[0], h, T))
+        T = fit(sub, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2), **n_sub)
+        coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg, sub_pairs)[0], h, T))
     coarse.sort(key=lambda x: (not plausible(x[2]), x[0], x[1]))
     distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
     for c in coarse:
@@ -323,16 +375,16 @@ def register(
             break
     best = []
     for _, h, T in distinct:
-        T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
-        best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
+        T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), **n_all)
+        best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg, pairs)))
     rank = lambda x: (not plausible(x[1]), -x[2], x[0])  # prior first, then fitness
     if cfg.symmetry_partners and best:
         # the half-turns about the model's principal axes: the poses a near-symmetric shape
         # cannot tell from the best one, which only appearance can (``render_check``)
         top = min(best, key=rank)
         for F in half_turns(tgt):
-            T = fit(src, F @ top[1], cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end))
-            best.append((top[0], T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg)))
+            T = fit(src, F @ top[1], cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), **n_all)
+            best.append((top[0], T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg, pairs)))
     best.sort(key=rank)
     alternatives: list[Fit] = []  # refits from different starts may meet at one pose: keep each pose once
     for h, T, f, geo, rmse, col in best:

@@ -32,8 +32,10 @@ from ..geometry import principal_axes, rotation_about
 from .object import RGBD
 from .registration import Fit, ICPConfig, RegistrationResult, colour_match
 
-Renderer = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
-"""c2w [4,4] (OpenCV, the model's frame) -> (rgb [H,W,3] in [0,1], depth [H,W] m, alpha [H,W])."""
+Renderer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+"""(c2w [4,4] (OpenCV, the model's frame), R_world [3,3] (the object-to-world rotation of the
+pose the model is rendered in, for a model with world shading; others ignore it)) -> (rgb
+[H,W,3] in [0,1], depth [H,W] m, alpha [H,W])."""
 
 
 @dataclass(frozen=True)
@@ -106,12 +108,16 @@ def render_agreement(
 ) -> RenderAgreement:
     """Render the model at the pose T [4,4] (maps the frames' frame, e.g. the world, onto
     the model's frame: a camera at c2w sits at ``T @ c2w`` in the model) into every frame
-    and compare with the capture over the object's pixels (``RenderAgreement``)."""
+    and compare with the capture over the object's pixels (``RenderAgreement``). The model
+    is shaded as the world's lights would light it at that pose (object-to-world rotation
+    T's inverse, the frames being world ones)."""
     cfg = cfg or RenderCheckConfig()
+    T = np.asarray(T, np.float64)
+    R_world = T[:3, :3].T
     union = agree = depth_ok_n = inter = colour_n = 0
     ncc_sum, ncc_n = 0.0, 0
     for f in frames:
-        rgb, depth, alpha = render(np.asarray(T, np.float64) @ f.c2w)
+        rgb, depth, alpha = render(T @ f.c2w, R_world)
         obs = np.asarray(f.mask, bool) & (f.depth > 0)
         ren = (alpha > cfg.alpha_min) & (depth > 0)
         both = obs & ren

@@ -117,6 +117,24 @@ def test_a_finished_episode_of_another_config_is_not_reused(tmp_path):
         )
 
 
+def test_a_setting_an_episode_does_not_record_counts_as_its_default():
+    """A run recorded before a setting existed had that setting's default: it is the run
+    asked for when the default is asked for, a different one otherwise."""
+    import json
+    from dataclasses import asdict
+
+    from air_embodied.episode import EpisodeConfig
+    from air_embodied.episode.config import config_differences
+
+    cfg = EpisodeConfig(object="tall_box", planner="uniform", views=20, profile="default")
+    recorded = json.loads(json.dumps(asdict(cfg)))
+    del recorded["register_later"], recorded["shading_degree"]
+    assert config_differences(recorded, cfg) == {}
+    asked = EpisodeConfig(object="tall_box", planner="uniform", views=20, profile="default", shading_degree=1)
+    assert config_differences(recorded, asked) == {"shading_degree": ("(not set)", 1)}
+    assert config_differences({**recorded, "gone": 1}, cfg) == {"gone": (1, "(unknown)")}
+
+
 def test_paired_differences_with_a_bootstrap_interval(tmp_path):
     from air_embodied.bench import paired_differences, paired_table
 

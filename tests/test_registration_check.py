@@ -146,8 +146,9 @@ def test_the_hard_objects_look_alike_in_shape_and_differ_in_appearance():
 @pytest.mark.slow
 def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_before(tmp_path, monkeypatch):
     """The failure seen on a held-out tube (130 mm / 39 deg at fitness 0.09): forced here by
-    an ICP that returns such a fit. The check refuses it, no view after the knock-over is
-    merged, and the final model is the checkpoint from before the knock-over."""
+    an ICP that returns such a fit. The check refuses it and every retry with the views
+    after it, no view after the knock-over is merged, and the final model is the
+    checkpoint from before the knock-over."""
     import air_embodied.episode.manipulation as chain
 
     real = chain.register
@@ -169,8 +170,11 @@ def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_befor
     [mv] = m["manipulations"]
     assert mv["registration_refused"] and "ICP fitness 0.09" in mv["refusal_reason"], mv
     assert mv["registration_error_mm"] > 100  # it was wrong (ground truth, logged only)
-    assert m["n_views"] == mv["at_view"] and "registration refused" in m["stop_reason"]
+    # every view after it waited for a registration it could trust, and none came
+    assert m["n_views"] == mv["at_view"] and m["stop_reason"] is None
+    assert m["unmerged_views"] == cfg.views - mv["at_view"]
     assert any("registration refused" in line for line in lines), lines
+    assert any("never trusted" in line for line in lines), lines
     # the model at the end is the one from before the knock-over, bit for bit
     before = torch.load(tmp_path / "checkpoints" / f"model_{mv['at_view'] - cfg.n_initial:03d}.pt", weights_only=False)
     assert not (tmp_path / "checkpoints" / f"model_{mv['at_view'] - cfg.n_initial + 1:03d}.pt").exists()
@@ -182,3 +186,71 @@ def test_a_registration_with_fitness_0_1_is_refused_and_the_model_stays_as_befor
     assert "reperception" not in [s["kind"] for s in steps]
     # the planner sees the refusal as an observation
     assert ep._context().last_manipulation["registration_refused"] is True
+
+
+def _rigged_check(monkeypatch, refused: int, kill_at: int | None = None) -> list[int]:
+    """The render check with its first ``refused`` verdicts made untrusted (and, with
+    ``kill_at``, the process 'killed' before that call, once); returns the frame counts of
+    its calls."""
+    from test_episode import _Killed
+
+    import air_embodied.episode.manipulation as chain
+
+    real, calls = chain.check_registration, []
+
+    def doubtful(reg, frames, render, policy, **kw):
+        if kill_at is not None and len(calls) == kill_at - 1 and not getattr(doubtful, "fired", False):
+            doubtful.fired = True
+            raise _Killed("check_registration")
+        reg, v = real(reg, frames, render, policy, **kw)
+        calls.append(len(frames))
+        if len(calls) <= refused:
+            v = replace(v, accepted=False, reason="rigged: not trusted yet")
+        return reg, v
+
+    monkeypatch.setattr(chain, "check_registration", doubtful)
+    return calls
+
+
+@pytest.mark.slow
+def test_a_refused_registration_is_tried_again_with_each_view_and_merged_once_trusted(tmp_path, monkeypatch):
+    """The first registrations after a knock-over are made untrusted; the episode goes on,
+    each view tries again with every capture since, and once one is trusted they are all
+    trained on at the registered pose: no view is lost."""
+    calls = _rigged_check(monkeypatch, refused=3)  # the first, again with more views, the first retry
+    cfg = EpisodeConfig(object="tall_box", planner="uniform-knock", views=16, profile="smoke", seed=0)
+    ep = Episode(cfg, tmp_path, progress=False, log=lambda *a: None)
+    try:
+        m = ep.run()
+    finally:
+        ep.world.close()
+    [mv] = m["manipulations"]
+    assert len(calls) == 4 and calls[2:] == [calls[1] + 1, calls[1] + 2], calls
+    assert not mv["registration_refused"] and mv["outcome"] == "toppled", mv
+    assert mv["registered_after_views"] == calls[-1] and "rigged" in mv["first_refusal"]
+    assert mv["registration_error_mm"] < 5 and mv["registration_error_deg"] < 3  # ground truth
+    assert m["n_views"] == cfg.views and m["unmerged_views"] == 0 and m["stop_reason"] is None
+    steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
+    waited = [s for s in steps if s.get("unregistered")]
+    assert len(waited) == 2 and [s["registration_again"]["accepted"] for s in waited] == [False, True]
+    assert "psnr" not in waited[0]  # not trained while the pose was unknown
+    assert sum(1 for s in steps if s.get("registered_late")) == 2
+    assert [s["kind"] for s in steps].count("registration") == 1
+    assert ep._context().last_manipulation["registered_after_views"] == calls[-1]
+
+
+@pytest.mark.slow
+def test_a_run_killed_while_views_wait_for_a_registration_resumes_to_the_same_final_state(tmp_path, monkeypatch):
+    from test_episode import QUIET, _Killed, assert_same_run
+
+    from air_embodied.episode import run_episode
+
+    cfg = EpisodeConfig(object="tall_box", planner="uniform-knock", views=16, profile="smoke", seed=0)
+    _rigged_check(monkeypatch, refused=3)
+    ref = run_episode(cfg, tmp_path / "ref", **QUIET)
+    _rigged_check(monkeypatch, refused=3, kill_at=4)  # killed before the retry that is trusted
+    with pytest.raises(_Killed):
+        run_episode(cfg, tmp_path / "run", **QUIET)
+    again = run_episode(cfg, tmp_path / "run", **QUIET)
+    assert again["manipulations"][0]["registered_after_views"] == ref["manipulations"][0]["registered_after_views"]
+    assert_same_run(ref, again, tmp_path / "ref", tmp_path / "run")

@@ -152,3 +152,40 @@ def test_a_lambertian_sphere_seen_in_two_poses_is_rendered_better_in_the_first_w
                 )
             )
     assert errors[1] < 0.5 * errors[0], errors
+
+
+def test_shading_waits_for_a_view_of_the_object_turned():
+    """Views all in the first pose train the same model, to the bit, with world shading on
+    or off (the colours hold the shading); a view in another pose turns it on, and a
+    checkpoint keeps that."""
+    means, quats, scales, albedo = _sphere(n=200)
+    K = intrinsics(24, 24, 30.0)
+    poses = [look_at((0.2 * math.cos(a), 0.2 * math.sin(a), 0.05)) for a in np.linspace(0, 2 * math.pi, 5)[:-1]]
+    first = [View(rgb=torch.full((24, 24, 3), 0.6), c2w=c, K=K.float(), R_world=torch.eye(3)) for c in poses]
+
+    def trainer(degree):
+        g = Gaussians(
+            means.float().clone(),
+            quats.float().clone(),
+            scales.log().float().clone(),
+            torch.zeros(len(means)),
+            ((albedo - 0.5) / C0)[:, None].float(),
+            torch.zeros(len(means), 3, 3),
+        )
+        return Trainer(g, TrainConfig(shading_degree=degree, lr_shading=0.05, seed=0), scene_scale=0.05)
+
+    plain, shaded = trainer(0), trainer(1)
+    for tr in (plain, shaded):
+        tr.add_views(first)
+        tr.train(20)
+    assert not shaded.turned
+    for a, b in zip(plain.gaussians.params().values(), shaded.gaussians.params().values()):
+        assert torch.equal(a, b)
+    assert torch.equal(shaded.light, torch.zeros(3))
+    turned = torch.as_tensor(axis_angle((1, 0, 0), math.pi / 2), dtype=torch.float32)
+    shaded.add_views([View(rgb=torch.full((24, 24, 3), 0.3), c2w=poses[0], K=K.float(), R_world=turned)])
+    shaded.train(20)
+    assert shaded.turned and shaded.light.abs().max() > 0  # the lights are fitted now
+    again = trainer(1)
+    again.load_state_dict(shaded.state_dict())
+    assert again.turned

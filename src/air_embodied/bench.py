@@ -82,7 +82,8 @@ class BenchConfig:
     threads: int = 0  # numba's threads per local episode (torch's: parallel.TORCH_THREADS); 0 = cores / workers
     manipulations: int = 2
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # m, deg: hidden camera calibration error, for every planner alike
-    shading_degree: int = 0  # the model's world shading (EpisodeConfig.shading_degree), for every planner alike
+    shading_degree: int = 1  # the model's world shading (EpisodeConfig.shading_degree), for every planner alike
+    register_later: bool = True  # EpisodeConfig.register_later, for every planner alike
     ray: str = ""  # a Ray cluster's address (or "auto"): every episode a task there instead of local processes
     cpus_per_episode: int = 1  # a Ray task's CPUs, and its threads
 
@@ -155,15 +156,17 @@ def _slug(obj: str) -> str:
     return object_name(obj)[0]
 
 
-def _check_reuse(out: Path, expected: dict) -> None:
-    """A finished episode is reused only if its recorded config is the one asked for."""
+def _check_reuse(out: Path, cfg) -> None:
+    """A finished episode is reused only if its recorded config is the ``EpisodeConfig``
+    asked for (a setting it does not record had its default: ``config_differences``)."""
+    from .episode.config import config_differences
+
     path = out / "config.json"
     if not path.exists():
         raise ValueError(
             f"{out}: has metrics.json but no config.json; it is not an episode of this bench, use another --out"
         )
-    old = json.loads(path.read_text())
-    diff = {k: (old.get(k), v) for k, v in expected.items() if old.get(k) != v}
+    diff = config_differences(json.loads(path.read_text()), cfg)
     if diff:
         raise ValueError(
             f"{out}: holds a different episode "
@@ -193,7 +196,7 @@ def _one(job: EpisodeJob) -> dict:
     cfg = EpisodeConfig(**job.config)
     metrics_path = Path(job.out) / "metrics.json"
     if metrics_path.exists():
-        _check_reuse(Path(job.out), json.loads(json.dumps(asdict(cfg))))
+        _check_reuse(Path(job.out), cfg)
         return json.loads(metrics_path.read_text())
     from .episode import run_episode
 
@@ -228,11 +231,13 @@ def table_rows(results: list[dict]) -> list[dict]:
 
 def manipulation_outcomes(results: list[dict]) -> str:
     """The manipulations of some episodes by kind and outcome, e.g. "knock_over: toppled 3"
-    ("none" without any); a refused registration is counted as "refused"."""
+    ("none" without any); a refused registration is counted as "refused", one trusted only
+    after more views ("registered late") under its outcome with " late"."""
     counts: dict[str, int] = {}
     for r in results:
         for m in r.get("manipulations") or []:
-            k = f"{m.get('kind', '?')}: {'refused' if m.get('registration_refused') else m.get('outcome', '?')}"
+            late = " late" if m.get("registered_after_views") else ""
+            k = f"{m.get('kind', '?')}: {'refused' if m.get('registration_refused') else m.get('outcome', '?') + late}"
             counts[k] = counts.get(k, 0) + 1
     return ", ".join(f"{k} {n}" for k, n in sorted(counts.items())) or "none"
 
@@ -403,6 +408,7 @@ def jobs_of(cfg: BenchConfig, out: Path) -> list[EpisodeJob]:
                     manipulations=cfg.manipulations,
                     hand_eye_error=tuple(cfg.hand_eye_error),
                     shading_degree=cfg.shading_degree,
+                    register_later=cfg.register_later,
                 )
             ),
             str(out / n / p / f"seed{s}"),

@@ -139,6 +139,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             reasoner=args.reasoner,
             llm=llm,
             shading_degree=args.shading,
+            register_later=not args.stop_at_refusal,
             lighting=args.lighting,
         )
     _set_threads()
@@ -236,6 +237,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             manipulations=args.manipulations,
             hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0),
             shading_degree=args.shading,
+            register_later=not args.stop_at_refusal,
             ray=args.ray,
             cpus_per_episode=args.cpus_per_episode,
         ),
@@ -293,12 +295,21 @@ def _pose_error_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _refusal_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--stop-at-refusal",
+        action="store_true",
+        help="end an episode when a registration after a manipulation is refused, instead of trying again with each "
+        "later view (docs/perception.md)",
+    )
+
+
 def _shading_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--shading",
         type=int,
         choices=[0, 1, 2],
-        default=0,
+        default=1,
         help="the model's world shading, so that colours stay right after the object turns under the room's lights: 0 "
         "off, 1 or 2 the degree of the lighting model (docs/splat.md)",
     )
@@ -363,6 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a hidden hand-eye calibration error of 5 mm / 1 deg in the world",
     )
     _shading_arg(r)
+    _refusal_arg(r)
     r.add_argument(
         "--lighting",
         choices=["world", "headlight"],
@@ -412,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--manipulations", type=int, default=2, help="each episode's manipulation budget")
     _profile_arg(b, "default")
     _shading_arg(b)
+    _refusal_arg(b)
     b.add_argument(
         "--workers",
         type=int,

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
+from dataclasses import MISSING, asdict, dataclass, field, fields
 
 
 @dataclass(frozen=True)
@@ -98,13 +99,14 @@ class EpisodeConfig:
     candidate_elev_deg: tuple[float, float] = (-75.0, 75.0)
     fscore_tau: float = 0.005  # m
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # hidden camera calibration error (m, deg); see world/sim.py
-    shading_degree: int = 0  # the model's world shading after a manipulation (splat/shading.py): 0 off, 1 or 2
+    shading_degree: int = 1  # the model's world shading once the object turned (splat/shading.py): 0 off, 1, 2
     lighting: str = (
         "world"  # "world": the room's lights; "headlight": lights that move with the camera (a probe; world/scene.py)
     )
     verify_registration: bool = (
         True  # render the model into the re-perception views to check a registration; refuse to merge an untrusted one
     )
+    register_later: bool = True  # after a refused registration, views go on (untrained) and each one tries again
     reasoner: str = "rule"  # the agent's reasoner: rule | openai | replay (air planners only)
     llm: dict = field(default_factory=dict)  # agent.llm.LLMConfig fields (never the API key), or {"replay": RUN_DIR}
 
@@ -131,3 +133,23 @@ class EpisodeConfig:
             raise ValueError(
                 "EpisodeConfig.llm must not hold the API key (it would be written to config.json); set OPENAI_API_KEY"
             )
+
+
+def config_differences(recorded: dict, cfg: EpisodeConfig) -> dict[str, tuple]:
+    """{setting: (recorded value, ``cfg``'s)} where the config a run directory recorded
+    (``config.json``) is not ``cfg``. A setting it does not record was added since: the run
+    had its default then. One it records that ``cfg`` lacks is "(unknown)"."""
+    new = json.loads(json.dumps(asdict(cfg)))
+    default = {
+        f.name: f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
+        for f in fields(EpisodeConfig)
+        if f.default is not MISSING or f.default_factory is not MISSING
+    }
+    default = json.loads(json.dumps(default))
+    out = {
+        k: (recorded.get(k, "(not set)"), v)
+        for k, v in new.items()
+        if recorded.get(k, default.get(k, "(not set)")) != v
+    }
+    out.update({k: (v, "(unknown)") for k, v in recorded.items() if k not in new})
+    return out

@@ -50,10 +50,10 @@ from ..world.base import MotionCost, Observation
 from ..world.scene import SceneConfig
 from . import reperception as rp
 from .candidates import BAND_DEG, CandidateSet, candidate_poses
-from .config import PROFILES, EpisodeConfig
+from .config import PROFILES, EpisodeConfig, config_differences
 from .evaluation import Evaluation, quality_at
 from .journal import Journal
-from .manipulation import EXTRA_VIEWS, ManipulationChain, sees_object
+from .manipulation import EXTRA_VIEWS, ManipulationChain, Unregistered, sees_object
 from .model import Reconstruction
 from .planners import make_planner, planner_class
 
@@ -71,6 +71,7 @@ OBSERVED_OUTCOME = (
     "registration_fitness",
     "registration_refused",
     "refusal_reason",
+    "registered_after_views",
     "grip",
     "turn_deg",
 )
@@ -113,11 +114,7 @@ class Episode:
         # reasoner setting leaves no directory behind to block the corrected command
         cfg_path = self.out / "config.json"
         if cfg_path.exists():
-            old = json.loads(cfg_path.read_text())
-            new = json.loads(json.dumps(asdict(cfg)))
-            # a setting added since takes its default
-            differ = {k: (old.get(k, "(not set)"), v) for k, v in new.items() if old.get(k, v) != v}
-            differ.update({k: (v, "(unknown)") for k, v in old.items() if k not in new})
+            differ = config_differences(json.loads(cfg_path.read_text()), cfg)
             if differ:
                 said = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in differ.items())
                 raise ValueError(
@@ -169,6 +166,7 @@ class Episode:
         self.rejected_picks = 0
         self.cands: CandidateSet | None = None  # set with the initial views
         self.stop_reason: str | None = None
+        self.unregistered: Unregistered | None = None  # a manipulation whose registration was refused, waiting
         self.chain = ManipulationChain(
             move=self._move,
             journaled=self._journaled,
@@ -221,6 +219,12 @@ class Episode:
     @property
     def views(self) -> list[View]:
         return self.model.views
+
+    @property
+    def views_left(self) -> int:
+        """Views the budget still allows; captures waiting for a registration count."""
+        waiting = len(self.unregistered.found) if self.unregistered else 0
+        return self.cfg.views - len(self.views) - waiting
 
     def _ensure_trainer(self) -> Trainer:
         return self.model.current(self.radius)
@@ -286,12 +290,12 @@ class Episode:
             height=s,
             center=self.estimate.center,
             radius=self.radius,
-            budget_left=self.cfg.views - len(self.views),
+            budget_left=self.views_left,
             rng=self.rng,
             step=len(self.steps),
             estimate=self.estimate,
             T_world_object=self.T_wo.copy(),
-            manipulations_left=self.manip_left,
+            manipulations_left=0 if self.unregistered else self.manip_left,
             views_total=self.cfg.views,
             can_execute=self.world.tcp_reachable,
             can_grasp=lambda w: self.world.tcp_reachable(w, gripper_closed=False),
@@ -388,10 +392,14 @@ class Episode:
         self.initial_views()
         self._journaled("reset", lambda: self.planner.reset(self._context()))
         bar = progress_bar(
-            cfg.views, f"{cfg.planner} on {self.world.obj.name}", "view", len(self.views), disable=not self.progress
+            cfg.views,
+            f"{cfg.planner} on {self.world.obj.name}",
+            "view",
+            cfg.views - self.views_left,
+            disable=not self.progress,
         )
         attempts = 0
-        while len(self.views) < cfg.views and self.stop_reason is None:
+        while self.views_left > 0 and self.stop_reason is None:
             if attempts >= 4 * cfg.views:
                 self.stop_reason = f"{attempts} planner picks without filling the budget"
                 break
@@ -412,17 +420,23 @@ class Episode:
                 )
                 break
             a = res["actions"][0]
-            n0 = len(self.views)
+            n0 = self.views_left
             if isinstance(a, ManipulationAction):
                 self._manipulate(a, res)
             else:
                 self._take_view(a, res)
             if self.steps and "psnr" in self.steps[-1]:
                 bar.set_postfix(refresh=False, psnr=f"{self.steps[-1]['psnr']:.2f}")
-            bar.update(len(self.views) - n0)
+            bar.update(n0 - self.views_left)
         bar.close()
         if self.stop_reason:
             self.log(f"  stopped with {len(self.views)} of {cfg.views} views: {self.stop_reason}")
+        if self.unregistered is not None:
+            u = self.unregistered
+            self.log(
+                f"  the registration after the {u.action.kind} was never trusted: the {len(u.found)} views since are "
+                "not merged, the model is as it was before it"
+            )
         return self.finish()
 
     def _select(self) -> dict:
@@ -501,6 +515,9 @@ class Episode:
             return
         if a.candidate is not None:
             self.cands.used[a.candidate] = True
+        if self.unregistered is not None:  # no closed loop: it would check the view against a guessed pose
+            self._wait_for_registration(obs, rec)
+            return
         obs, c2w_train, checks = self._closed_loop(a, obs)
         rec["achieved"] = obs.c2w.tolist()
         rec["pose_error_m"], rec["pose_error_rad"] = obs.pose_error
@@ -552,8 +569,9 @@ class Episode:
         }
         if plan.get("rejected"):
             rec["rejected"] = plan["rejected"]
-        if self.manip_left <= 0:
-            self._add_step({**rec, "success": False, "detail": "refused: the manipulation budget is spent"})
+        if self.manip_left <= 0 or self.unregistered is not None:
+            why = "the manipulation budget is spent" if self.manip_left <= 0 else "the object's pose is unknown"
+            self._add_step({**rec, "success": False, "detail": f"refused: {why}"})
             return
         self.manip_left -= 1
         self.log(f"  {a.kind}: {a.reason}")
@@ -600,7 +618,7 @@ class Episode:
             a = replace(a, expected_up=None, expected_rotation=None, expected_center=None)
         # re-perceive: find the object, view it, register the views to the model
         T_prev = self.T_wo
-        budget = min(cfg.reperception_views, cfg.views - len(self.views))
+        budget = min(cfg.reperception_views, self.views_left)
         before = self.estimate.transformed(T_prev, support_z=self.world.table_z)
         seen = self.chain.reperceive(a, before, budget) if budget > 0 else None
         found = seen.found if seen else []
@@ -617,30 +635,44 @@ class Episode:
         if self.chain.accept is not None:
             self._ensure_trainer()  # the check renders the model as it is now
         reg, verdict = self.chain.register(a, found, self.views, self.model.render)
-        extra = min(EXTRA_VIEWS, cfg.views - len(self.views) - len(found), len(seen.spare))
+        extra = min(EXTRA_VIEWS, self.views_left - len(found), len(seen.spare))
         if verdict is not None and not verdict.accepted and extra > 0:
             self.log(f"  registration not trusted ({verdict.reason}); {extra} more view(s) of the object")
             self.chain.more_views(seen, extra)
             reg, verdict = self.chain.register(a, found, self.views, self.model.render, again=True)
-        # ground truth: logged, never used
-        truth = [
+        u = Unregistered(a, planned, res.grip if grasping else None, T_prev, rec, summary, found)
+        self.manipulations.append(summary)
+        if verdict is not None and not verdict.accepted:
+            self._refuse(u, reg, verdict)
+            return
+        self._registered(u, reg, verdict)
+
+    def _truth(self, reg: RegistrationResult) -> list[dict]:
+        """Each alternative's true error (ground truth: logged, never used)."""
+        return [
             dict(zip(("error_mm", "error_deg"), self.eval.registration_error(inverse(f.T)))) for f in reg.alternatives
         ]
-        if verdict is not None and not verdict.accepted:
-            self._refuse(a, rec, summary, reg, verdict, truth, found)
-            return
+
+    def _registered(
+        self, u: Unregistered, reg: RegistrationResult, verdict: Verdict | None, late: bool = False
+    ) -> None:
+        """The registration after ``u``'s manipulation is trusted: the object's new pose is
+        known, its outcome is named and every capture since is trained on. ``late``: it
+        was refused first, the views since waited for this one."""
+        truth = self._truth(reg)
         self.T_wo = inverse(reg.T)
-        if grasping:
+        if u.grip is not None:
             label, tilt, disp = rp.reorientation_outcome(
-                res.grip, T_prev, self.T_wo, rp.expected_up(planned), self.estimate.center
+                u.grip, u.T_prev, self.T_wo, rp.expected_up(u.planned), self.estimate.center
             )
         else:
-            label, tilt, disp = rp.outcome(T_prev, self.T_wo, self.estimate.center)
+            label, tilt, disp = rp.outcome(u.T_prev, self.T_wo, self.estimate.center)
         err_mm, err_deg = truth[0]["error_mm"], truth[0]["error_deg"]  # of the chosen fit
         self.cands.refresh_reach(self.T_wo, self.world.reachable)
         if not self.cands.available.any():
             label = "out_of_reach"
-        summary.update(
+        first = u.summary.pop("refusal_reason", None)
+        u.summary.update(
             outcome=label,
             tilt_deg=tilt,
             displacement_m=disp,
@@ -649,46 +681,45 @@ class Episode:
             registration_check=verdict.score if verdict else None,
             registration_error_mm=err_mm,
             registration_error_deg=err_deg,
-            true_tilt_deg=rec["true_tilt_deg"],
-            true_displacement_m=rec["true_displacement_m"],
+            true_tilt_deg=u.rec["true_tilt_deg"],
+            true_displacement_m=u.rec["true_displacement_m"],
         )
-        self.manipulations.append(summary)
+        if late:
+            u.summary.update(first_refusal=first, registered_after_views=len(u.found))
         checked = f", {verdict.reason}" if verdict else ""
+        when = f" with the {len(u.found)} views since the {u.action.kind}" if late else ""
         self.log(
-            f"  outcome: {label} (tilt {tilt:.0f} deg, moved {disp * 1000:.0f} mm); registration fitness "
+            f"  outcome: {label} (tilt {tilt:.0f} deg, moved {disp * 1000:.0f} mm); registration{when} fitness "
             f"{reg.fitness:.2f}{checked}; error {err_mm:.1f} mm / {err_deg:.2f} deg"
         )
+        head = {"kind": "registration", "manipulation": u.action.kind, "at_view": len(self.views)} if late else u.rec
         self._add_step(
             {
-                **rec,
-                **{k: v for k, v in summary.items() if k != "kind"},
+                **head,
+                **{k: v for k, v in u.summary.items() if k != "kind"},
                 "registration": reg.summary(),
                 "registration_verdict": verdict.summary() if verdict else None,
                 "alternatives_truth": truth,
             }
         )
-        for o in found:
-            self._integrate(
-                [self._commit(o, "reperception")],
-                {"kind": "reperception", "select_s": 0.0, "cost": o.cost.as_dict(), "achieved": o.c2w.tolist()},
-            )
+        for o, kind in zip(u.found, u.kinds):
+            rec = {"kind": kind, "select_s": 0.0, "achieved": o.c2w.tolist()}
+            if kind == "reperception":  # a waiting view's cost is in its own record already
+                rec["cost"] = o.cost.as_dict()
+            else:
+                rec["registered_late"] = True
+            self._integrate([self._commit(o, kind)], rec)
         self._perceive(self.views)
         self._record_estimate("registration", registration=reg.summary(), outcome=label)
         self._journaled("replan", lambda: self.planner.object_moved(self._context()))
 
-    def _refuse(
-        self,
-        a: ManipulationAction,
-        rec: dict,
-        summary: dict,
-        reg: RegistrationResult,
-        verdict: Verdict,
-        truth: list[dict],
-        found: list[Observation],
-    ) -> None:
+    def _refuse(self, u: Unregistered, reg: RegistrationResult, verdict: Verdict) -> None:
         """Keep the model as it was before the manipulation: the new views are not merged (a
-        wrong merge would corrupt it), the object's pose is unknown, so the episode ends."""
-        summary.update(
+        wrong merge would corrupt it). With ``register_later`` and views left, the episode
+        goes on: the views wait, untrained, and each tries the registration again with all
+        of them (``_wait_for_registration``); otherwise it ends."""
+        truth = self._truth(reg)
+        u.summary.update(
             outcome="unknown",
             registration_refused=True,
             refusal_reason=verdict.reason,
@@ -696,28 +727,60 @@ class Episode:
             registration_check=verdict.score,
             registration_error_mm=truth[0]["error_mm"],
             registration_error_deg=truth[0]["error_deg"],
-            true_tilt_deg=rec["true_tilt_deg"],
-            true_displacement_m=rec["true_displacement_m"],
+            true_tilt_deg=u.rec["true_tilt_deg"],
+            true_displacement_m=u.rec["true_displacement_m"],
         )
-        self.manipulations.append(summary)
-        self.stop_reason = (
-            f"registration refused after the {a.kind} ({verdict.reason}): the model is kept as it was "
-            f"before it, and the {len(found)} views taken since are not merged"
-        )
-        self.log(
-            f"  registration refused: {verdict.reason}; the model stays as it was before the {a.kind} (true error of "
-            f"the refused fit {truth[0]['error_mm']:.1f} mm / {truth[0]['error_deg']:.1f} deg)"
-        )
+        wait = self.cfg.register_later and self.views_left > 0
+        what = f"true error of the refused fit {truth[0]['error_mm']:.1f} mm / {truth[0]['error_deg']:.1f} deg"
+        if wait:
+            self.unregistered = u
+            # a guess, to aim the views at the object: nothing is trained with it
+            self.T_wo = inverse(reg.T)
+            self.cands.refresh_reach(self.T_wo, self.world.reachable)
+            self.log(
+                f"  registration refused: {verdict.reason}; the model stays as it was before the {u.action.kind}, the "
+                f"views go on untrained and each tries again ({what})"
+            )
+        else:
+            self.stop_reason = (
+                f"registration refused after the {u.action.kind} ({verdict.reason}): the model is kept as it was "
+                f"before it, and the {len(u.found)} views taken since are not merged"
+            )
+            self.log(
+                f"  registration refused: {verdict.reason}; the model stays as it was before the {u.action.kind} "
+                f"({what})"
+            )
         self._add_step(
             {
-                **rec,
-                **{k: v for k, v in summary.items() if k != "kind"},
+                **u.rec,
+                **{k: v for k, v in u.summary.items() if k != "kind"},
                 "registration": reg.summary(),
                 "registration_verdict": verdict.summary(),
                 "alternatives_truth": truth,
-                "unmerged_views": len(found),
+                "unmerged_views": len(u.found),
             }
         )
+
+    def _wait_for_registration(self, obs: Observation, rec: dict) -> None:
+        """A view while the object's pose is unknown: kept untrained, then the registration
+        is tried again with every capture since the manipulation; trusted, they are all
+        trained on (``_registered``)."""
+        u = self.unregistered
+        u.found.append(obs)
+        u.kinds.append("view")
+        reg, verdict = self.chain.register(u.action, u.found, self.views, self.model.render, again=True)
+        truth = self._truth(reg)
+        rec.update(
+            achieved=obs.c2w.tolist(),
+            unregistered=True,
+            registration_again={"accepted": verdict.accepted, "reason": verdict.reason, **truth[0]},
+        )
+        self._add_step(rec)
+        if verdict.accepted:
+            self.unregistered = None
+            self._registered(u, reg, verdict, late=True)
+        else:
+            self.log(f"  registration with {len(u.found)} views still not trusted: {verdict.reason}")
 
     def _pose_error_summary(self) -> dict:
         """Mean true camera errors over the planner's views (ground truth, mm / deg): where
@@ -759,7 +822,8 @@ class Episode:
             "wall_s": time.perf_counter() - self.t_start,
             "select_s_mean": float(np.mean(select_s or [0.0])),
             "select_s_median": float(np.median(select_s or [0.0])),
-            "views_unspent": cfg.views - len(self.views),
+            "views_unspent": self.views_left,
+            "unmerged_views": len(self.unregistered.found) if self.unregistered else 0,
             "corrective_moves": sum(s.get("corrective_moves", 0) for s in self.steps),
             **self._pose_error_summary(),
             "curve": [{"n_views": s["n_views"], "psnr": s["psnr"], "ssim": s.get("ssim")} for s in curve],

@@ -54,6 +54,30 @@ class Reperception:
 
 
 @dataclass
+class Unregistered:
+    """The object after a manipulation whose registration was refused: its pose is unknown,
+    so every capture since waits, untrained, for a registration trusted with all of them.
+
+    action: the manipulation as registered (its priors); planned: as planned; grip: the
+    gripper's report (a reorientation) or None; T_prev: T_world_object before it [4,4];
+    rec: its step record; summary: its entry in the manipulations (updated once it is
+    registered); found: the captures since, world frame; kinds: what each of them was
+    ("reperception", or "view": a planner's view while the pose was unknown)."""
+
+    action: ManipulationAction
+    planned: ManipulationAction
+    grip: str | None
+    T_prev: np.ndarray
+    rec: dict
+    summary: dict
+    found: list[Observation]
+    kinds: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.kinds = self.kinds or ["reperception"] * len(self.found)
+
+
+@dataclass
 class ManipulationChain:
     """move(c2w_world) -> Observation: a journaled camera move; journaled(kind, fn): ``fn()``'s
     result, recorded (or replayed); reachable(poses [N,4,4]) -> [N] bool: the robot's IK;

@@ -127,6 +127,9 @@ class Trainer:
         self.density_log: list[dict] = []  # one record per densify_and_prune round (not checkpointed)
         self.g = Gaussians(**{k: v.detach().clone().requires_grad_(True) for k, v in gaussians.params().items()})
         self.light = torch.zeros(basis_size(self.cfg.shading_degree), dtype=means.dtype, requires_grad=True)
+        # world shading is applied (and its lights fitted) once a view shows the object in
+        # another pose than the first: before that the colours hold the shading exactly
+        self.turned = False
         self._make_optimizer()
         self._reset_stats()
 
@@ -164,6 +167,10 @@ class Trainer:
     def add_views(self, views: list[View]) -> None:
         """Append captures; training continues on all views seen so far."""
         self.views.extend(views)
+        eye = torch.eye(3, dtype=torch.float64)
+        self.turned = self.turned or any(
+            v.R_world is not None and not torch.allclose(v.R_world.to(torch.float64), eye, atol=1e-9) for v in views
+        )
 
     # ---------------------------------------------------------------- training
     def _means_lr(self) -> float:
@@ -190,7 +197,7 @@ class Trainer:
         is a rigid camera-to-world pose (OpenCV), as ``View`` checks. ``R_world`` [3,3]:
         the object's rotation for world shading (``View.R_world``; None: the first pose)."""
         a = self.g.activated()
-        if len(self.light):
+        if len(self.light) and self.turned:
             n = gaussian_normals(a["means"], a["quats"], a["scales"], c2w[:3, 3])
             if R_world is not None:
                 n = n @ R_world.to(n.dtype).T
@@ -426,6 +433,7 @@ class Trainer:
             "grad_count": self.grad_count.clone(),
             "config": asdict(self.cfg),
             "light": self.light.detach().clone(),
+            "turned": self.turned,
             "light_optimizer": copy.deepcopy(self.light_opt.state_dict()) if self.light_opt is not None else None,
         }
 
@@ -433,6 +441,8 @@ class Trainer:
         self.g = Gaussians(**{k: v.clone().requires_grad_(True) for k, v in state["params"].items()})
         if "light" in state:  # (checkpoints from before world shading have none)
             self.light = state["light"].clone().requires_grad_(True)
+        # (checkpoints from before ``turned`` shaded whenever they had lights)
+        self.turned = bool(state.get("turned", len(self.light) > 0))
         self.step = int(state["step"])
         self.scene_scale = float(state["scene_scale"])
         self._make_optimizer()

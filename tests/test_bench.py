@@ -130,8 +130,8 @@ def test_a_setting_an_episode_does_not_record_counts_as_its_default():
     recorded = json.loads(json.dumps(asdict(cfg)))
     del recorded["register_later"], recorded["shading_degree"]
     assert config_differences(recorded, cfg) == {}
-    asked = EpisodeConfig(object="tall_box", planner="uniform", views=20, profile="default", shading_degree=1)
-    assert config_differences(recorded, asked) == {"shading_degree": ("(not set)", 1)}
+    asked = EpisodeConfig(object="tall_box", planner="uniform", views=20, profile="default", shading_degree=0)
+    assert config_differences(recorded, asked) == {"shading_degree": ("(not set)", 0)}
     assert config_differences({**recorded, "gone": 1}, cfg) == {"gone": (1, "(unknown)")}
 
 

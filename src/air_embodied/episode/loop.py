@@ -642,10 +642,11 @@ class Episode:
             reg, verdict = self.chain.register(a, found, self.views, self.model.render, again=True)
         u = Unregistered(a, planned, res.grip if grasping else None, T_prev, rec, summary, found)
         self.manipulations.append(summary)
+        truth = self._truth(reg)
         if verdict is not None and not verdict.accepted:
-            self._refuse(u, reg, verdict)
+            self._refuse(u, reg, verdict, truth)
             return
-        self._registered(u, reg, verdict)
+        self._registered(u, reg, verdict, truth)
 
     def _truth(self, reg: RegistrationResult) -> list[dict]:
         """Each alternative's true error (ground truth: logged, never used)."""
@@ -653,13 +654,43 @@ class Episode:
             dict(zip(("error_mm", "error_deg"), self.eval.registration_error(inverse(f.T)))) for f in reg.alternatives
         ]
 
+    def _record_registration(
+        self,
+        u: Unregistered,
+        reg: RegistrationResult,
+        verdict: Verdict | None,
+        truth: list[dict],
+        head: dict,
+        **extra,
+    ) -> None:
+        """The registration's numbers into ``u``'s summary (beside the outcome the caller
+        set), and its step: ``head``, the summary, the registration, its verdict, each
+        alternative's true error and ``extra``."""
+        u.summary.update(
+            registration_fitness=reg.fitness,
+            registration_check=verdict.score if verdict else None,
+            registration_error_mm=truth[0]["error_mm"],
+            registration_error_deg=truth[0]["error_deg"],
+            true_tilt_deg=u.rec["true_tilt_deg"],
+            true_displacement_m=u.rec["true_displacement_m"],
+        )
+        self._add_step(
+            {
+                **head,
+                **{k: v for k, v in u.summary.items() if k != "kind"},
+                "registration": reg.summary(),
+                "registration_verdict": verdict.summary() if verdict else None,
+                "alternatives_truth": truth,
+                **extra,
+            }
+        )
+
     def _registered(
-        self, u: Unregistered, reg: RegistrationResult, verdict: Verdict | None, late: bool = False
+        self, u: Unregistered, reg: RegistrationResult, verdict: Verdict | None, truth: list[dict], late: bool = False
     ) -> None:
         """The registration after ``u``'s manipulation is trusted: the object's new pose is
         known, its outcome is named and every capture since is trained on. ``late``: it
-        was refused first, the views since waited for this one."""
-        truth = self._truth(reg)
+        was refused first, the views since waited for this one. ``truth``: ``_truth(reg)``."""
         self.T_wo = inverse(reg.T)
         if u.grip is not None:
             label, tilt, disp = rp.reorientation_outcome(
@@ -672,18 +703,7 @@ class Episode:
         if not self.cands.available.any():
             label = "out_of_reach"
         first = u.summary.pop("refusal_reason", None)
-        u.summary.update(
-            outcome=label,
-            tilt_deg=tilt,
-            displacement_m=disp,
-            registration_fitness=reg.fitness,
-            registration_refused=False,
-            registration_check=verdict.score if verdict else None,
-            registration_error_mm=err_mm,
-            registration_error_deg=err_deg,
-            true_tilt_deg=u.rec["true_tilt_deg"],
-            true_displacement_m=u.rec["true_displacement_m"],
-        )
+        u.summary.update(outcome=label, tilt_deg=tilt, displacement_m=disp, registration_refused=False)
         if late:
             u.summary.update(first_refusal=first, registered_after_views=len(u.found))
         checked = f", {verdict.reason}" if verdict else ""
@@ -693,15 +713,7 @@ class Episode:
             f"{reg.fitness:.2f}{checked}; error {err_mm:.1f} mm / {err_deg:.2f} deg"
         )
         head = {"kind": "registration", "manipulation": u.action.kind, "at_view": len(self.views)} if late else u.rec
-        self._add_step(
-            {
-                **head,
-                **{k: v for k, v in u.summary.items() if k != "kind"},
-                "registration": reg.summary(),
-                "registration_verdict": verdict.summary() if verdict else None,
-                "alternatives_truth": truth,
-            }
-        )
+        self._record_registration(u, reg, verdict, truth, head)
         for o, kind in zip(u.found, u.kinds):
             rec = {"kind": kind, "select_s": 0.0, "achieved": o.c2w.tolist()}
             if kind == "reperception":  # a waiting view's cost is in its own record already
@@ -713,23 +725,12 @@ class Episode:
         self._record_estimate("registration", registration=reg.summary(), outcome=label)
         self._journaled("replan", lambda: self.planner.object_moved(self._context()))
 
-    def _refuse(self, u: Unregistered, reg: RegistrationResult, verdict: Verdict) -> None:
+    def _refuse(self, u: Unregistered, reg: RegistrationResult, verdict: Verdict, truth: list[dict]) -> None:
         """Keep the model as it was before the manipulation: the new views are not merged (a
         wrong merge would corrupt it). With ``register_later`` and views left, the episode
         goes on: the views wait, untrained, and each tries the registration again with all
-        of them (``_wait_for_registration``); otherwise it ends."""
-        truth = self._truth(reg)
-        u.summary.update(
-            outcome="unknown",
-            registration_refused=True,
-            refusal_reason=verdict.reason,
-            registration_fitness=reg.fitness,
-            registration_check=verdict.score,
-            registration_error_mm=truth[0]["error_mm"],
-            registration_error_deg=truth[0]["error_deg"],
-            true_tilt_deg=u.rec["true_tilt_deg"],
-            true_displacement_m=u.rec["true_displacement_m"],
-        )
+        of them (``_wait_for_registration``); otherwise it ends. ``truth``: ``_truth(reg)``."""
+        u.summary.update(outcome="unknown", registration_refused=True, refusal_reason=verdict.reason)
         wait = self.cfg.register_later and self.views_left > 0
         what = f"true error of the refused fit {truth[0]['error_mm']:.1f} mm / {truth[0]['error_deg']:.1f} deg"
         if wait:
@@ -750,16 +751,7 @@ class Episode:
                 f"  registration refused: {verdict.reason}; the model stays as it was before the {u.action.kind} "
                 f"({what})"
             )
-        self._add_step(
-            {
-                **u.rec,
-                **{k: v for k, v in u.summary.items() if k != "kind"},
-                "registration": reg.summary(),
-                "registration_verdict": verdict.summary(),
-                "alternatives_truth": truth,
-                "unmerged_views": len(u.found),
-            }
-        )
+        self._record_registration(u, reg, verdict, truth, u.rec, unmerged_views=len(u.found))
 
     def _wait_for_registration(self, obs: Observation, rec: dict) -> None:
         """A view while the object's pose is unknown: kept untrained, then the registration
@@ -778,7 +770,7 @@ class Episode:
         self._add_step(rec)
         if verdict.accepted:
             self.unregistered = None
-            self._registered(u, reg, verdict, late=True)
+            self._registered(u, reg, verdict, truth, late=True)
         else:
             self.log(f"  registration with {len(u.found)} views still not trusted: {verdict.reason}")
 

@@ -140,13 +140,10 @@ def oriented_normals(points: np.ndarray, eyes: np.ndarray, k: int = 12, tree: cK
 
 
 def _compatible(
-    src_normals: np.ndarray | None, tgt_normals: np.ndarray, R: np.ndarray, j: np.ndarray, min_cos: float
-) -> np.ndarray | bool:
+    src_normals: np.ndarray, tgt_normals: np.ndarray, R: np.ndarray, j: np.ndarray, min_cos: float
+) -> np.ndarray:
     """[n] bool: do the source normals [n,3], turned by R [3,3], face the same way (within
-    ``min_cos``) as the target normals they correspond to (rows ``j``)? True without source
-    normals."""
-    if src_normals is None:
-        return True
+    ``min_cos``) as the target normals they correspond to (rows ``j``)?"""
     return np.einsum("ij,ij->i", src_normals @ R.T, tgt_normals[j]) > min_cos
 
 
@@ -359,7 +356,8 @@ def register(
     pick = rng.permutation(len(src))[: cfg.coarse_points]
     sub, sub_col = src[pick], src_col[pick]
     sub_pairs = None if pairs is None else (pairs[0][pick], normals)
-    n_sub = {} if sub_pairs is None else {"src_normals": sub_pairs[0]}  # oriented only: other engines take none
+    # the engine gets source normals only when they are oriented (other engines take none)
+    n_sub = {} if pairs is None else {"src_normals": pairs[0][pick]}
     n_all = {} if pairs is None else {"src_normals": pairs[0]}
     cs, ct = src.mean(0), tgt.mean(0)
     coarse = []

@@ -256,3 +256,39 @@ def test_oriented_normals_keep_an_unseen_cup_bottom_off_the_inside_of_its_floor(
     assert errors(plain)[0] > 0.004, errors(plain)
     e_mm, e_deg = errors(oriented)
     assert e_mm < 0.001 and e_deg < 1.0, (e_mm, e_deg)
+
+
+def _marked_can(n=6000, seed=1, r=0.035, h=0.1):
+    """Points on a closed cylinder (axis z, bottom at z=0) and their colours: grey, with a
+    red stripe over a quarter of its side (what makes its roll observable)."""
+    rng = np.random.default_rng(seed)
+    side = rng.uniform(0, 1, n) < 0.7
+    a = rng.uniform(0, 2 * np.pi, n)
+    rad = np.where(side, r, r * np.sqrt(rng.uniform(0, 1, n)))
+    z = np.where(side, rng.uniform(0, h, n), np.where(rng.uniform(0, 1, n) < 0.5, 0.0, h))
+    p = np.column_stack([rad * np.cos(a), rad * np.sin(a), z])
+    col = np.where((side & (np.cos(a) > math.cos(math.pi / 4)))[:, None], [0.8, 0.1, 0.1], [0.5, 0.5, 0.5])
+    return p, col, side
+
+
+def test_a_can_that_rolled_after_it_was_put_down_is_registered_with_its_roll_free():
+    """A reorientation plans the whole rotation, but a round body let go of on its side
+    rolls: the truth is then 70 deg from the planned rotation with its axis where planned.
+    Judged against the planned rotation, only wrong fits count as plausible; judged by its
+    axis alone (``roll_free``), the stripe finds the roll."""
+    p, col, _ = _marked_can()
+    model = p[:, 2] > 0.0  # it stood on its bottom: never seen
+    lay = make_pose(axis_angle((1, 0, 0), math.pi / 2), [0.45, 0.0, 0.035])  # the planned turn, onto its side
+    rolled = lay @ make_pose(axis_angle((0, 0, 1), math.radians(70)), [0.0, 0.0, 0.0])  # about its own axis
+    q = transform_points(rolled, p)
+    seen = q[:, 2] > 0.035 - 0.01  # the camera above sees the upper part
+    kw = dict(expected_up=lay[:3, 2], expected_rotation=lay[:3, :3].T, seed=0)
+    fixed = register(q[seen], col[seen], p[model], col[model], **kw)
+    free = register(q[seen], col[seen], p[model], col[model], **kw, roll_free=True)
+
+    def roll_error_deg(fit):
+        return math.degrees(math.acos(np.clip((np.trace(fit.T[:3, :3] @ rolled[:3, :3]) - 1) / 2, -1, 1)))
+
+    # measured: 31.9 deg (the nearest fit the planned rotation allows) against 1.8 deg
+    assert roll_error_deg(fixed) > 20.0, roll_error_deg(fixed)
+    assert roll_error_deg(free) < 3.0, roll_error_deg(free)

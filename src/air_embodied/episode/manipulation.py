@@ -154,7 +154,15 @@ class ManipulationChain:
         reg = self.journaled(
             kind,
             lambda: register(
-                src, src_col, tgt, tgt_col, seed=self.seed, expected_up=up, expected_rotation=R, **normals
+                src,
+                src_col,
+                tgt,
+                tgt_col,
+                seed=self.seed,
+                expected_up=up,
+                expected_rotation=R,
+                roll_free=True,  # let go of on the table, it may roll about its up axis
+                **normals,
             ),
         )
         if self.accept is None:

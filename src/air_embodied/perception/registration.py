@@ -304,6 +304,7 @@ def register(
     expected_rotation: np.ndarray | None = None,
     src_normals: np.ndarray | None = None,
     tgt_normals: np.ndarray | None = None,
+    roll_free: bool = False,
 ) -> RegistrationResult:
     """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
     target model points [M,3] with colours [M,3].
@@ -320,7 +321,12 @@ def register(
     cannot have its top towards it). ``expected_rotation`` [3,3] (source to model): the
     whole rotation the motion should have left, when the robot knows it (an object it
     carried in its hand and turned); it joins the hypotheses and, like ``expected_up``,
-    makes fits within ``prior_deg`` of it preferred.
+    makes fits within ``prior_deg`` of it preferred. ``roll_free``: the object may have
+    turned about its up axis since the motion left it (a reorientation lets go of it on
+    the table, and a round body laid on its side rolls: Table I's `blue_cup` ended 35 deg
+    and more from the planned rotation with its axis within 8 deg of the planned one), so
+    ``expected_rotation`` only joins the hypotheses and the fits are judged by
+    ``expected_up`` alone.
 
     ``src_normals`` [N,3] and ``tgt_normals`` [M,3]: oriented normals (``oriented_normals``)
     of both clouds; with them a correspondence and a match need the normals to agree
@@ -340,7 +346,7 @@ def register(
     hyps = topple_hypotheses() if hypotheses is None else np.asarray(hypotheses)
     if expected_rotation is not None:
         hyps = np.concatenate([np.asarray(expected_rotation, dtype=np.float64)[None], hyps])
-    plausible = lambda T: _plausible(T, expected_up, prior_deg, expected_rotation)
+    plausible = lambda T: _plausible(T, expected_up, prior_deg, None if roll_free else expected_rotation)
     tree = cKDTree(tgt)
     oriented = src_normals is not None and tgt_normals is not None
     normals = np.asarray(tgt_normals, np.float64) if oriented else estimate_normals(tgt, cfg.normal_k, tree)

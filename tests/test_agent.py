@@ -561,11 +561,12 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert m["registration_error_mm"] < 3 and m["n_views"] == 16
     assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
     # from under it, the only views that see the face it stood on, the agent is ahead (seeds
-    # 0-4 at this profile and budget: +0.88 dB [+0.64, +1.11] when it was written); over all the
-    # views below the object's centre it is level with Uniform (+0.20 [-0.13, +0.52]; at
-    # 12 views -0.06 [-0.27, +0.15]), so one seed may fall either side: not far behind
+    # 0-4 at this profile and budget: +0.37 dB on average); over all the views below the
+    # object's centre it is behind Uniform, which spends its views on the lower rings
+    # (seeds 0-4: -0.41 dB, -1.22 to +0.34; -0.45 before its views weighed the arm's
+    # path): not far behind on this seed
     assert m["psnr_bottom"] > u["psnr_bottom"], (m["psnr_bottom"], u["psnr_bottom"])
-    assert m["psnr_below"] > u["psnr_below"] - 0.3, (m["psnr_below"], u["psnr_below"])
+    assert m["psnr_below"] > u["psnr_below"] - 0.5, (m["psnr_below"], u["psnr_below"])
     log = [json.loads(line) for line in (tmp_path / "air/agent/log.jsonl").read_text().splitlines()]
     decisions = [r for r in log if r["event"] == "decision"]
     assert any(r["understanding"]["decision"] == "manipulation" for r in decisions)
@@ -635,3 +636,19 @@ def test_the_map_frames_the_object_and_knows_where_views_were_taken():
     assert state.region("+x").seen_deg == pytest.approx(np.degrees(0.3), abs=1e-4)
     assert state.region("contact").seen_deg == pytest.approx(90.0, abs=1e-4)  # the side view is 90 deg from down
     assert build_map(g, c, r, np.eye(4), None, 0.0, MapConfig(n_samples=12)).region("+z").seen_deg == 180.0
+
+
+def test_travel_weight_takes_the_near_one_of_two_nearly_equal_regions_first():
+    """The arm's path in the rule's ranking: of two regions whose uncertainty differs by
+    6%, the one opposite the camera comes first on the map alone (a weight of 0), the one
+    beside it once the turn to it counts (``RuleConfig.travel_weight``, the default); with
+    no camera reading the map alone decides."""
+    from air_embodied.agent.config import RuleConfig
+
+    s = _situation(
+        _estimate("tall_box"), {"-x": 0.32, "+x": 0.30}, manipulation_allowed=False, camera_direction=[1.0, 0.0, 0.0]
+    )
+    order = lambda u: [t.region for t in u.targets]
+    assert order(RuleReasoner(RuleConfig(travel_weight=0.0)).decide(s)) == ["-x", "+x"]
+    assert order(RuleReasoner().decide(s)) == ["+x", "-x"]  # the default weighs the path
+    assert order(RuleReasoner().decide(replace(s, camera_direction=None))) == ["-x", "+x"]

@@ -45,6 +45,10 @@ class RuleConfig:
     the map's uncertainty, discounted where a view was already taken nearby (the reasoner's
     side of eq. 10's density term). omega_prior keeps the ranking a spread when the map is
     flat, which it is once the silhouette is covered (BENCHMARKS.md, Table I).
+    travel_weight: each pick's priority is also scaled by 1 - travel_weight x (the angle
+    from where the camera is, or the previous pick, to the region, over 180 deg): the arm's
+    path between views (0: the map alone; 0.6 against 0 on Table I's objects: robot time
+    -6.8 s an episode, PSNR level, BENCHMARKS.md "The arm's path in the view choice").
     """
 
     omega_stop: float = 0.03
@@ -54,6 +58,7 @@ class RuleConfig:
     supplement_views: int = 1
     omega_prior: float = 0.03
     spread_deg: float = 30.0
+    travel_weight: float = 0.6
 
     def priority(self, omega: float, seen_deg: float) -> float:
         return (omega + self.omega_prior) * (1.0 - math.exp(-((seen_deg / self.spread_deg) ** 2)))

@@ -64,6 +64,15 @@ def _view_positions(ctx: PlanContext) -> np.ndarray:
     return np.stack(pos) if pos else np.zeros((0, 3))
 
 
+def _camera_direction(ctx: PlanContext) -> list[float] | None:
+    """Unit [3] from the object's centre to the camera of the last view (object frame)."""
+    if not ctx.trainer.views:
+        return None
+    d = ctx.trainer.views[-1].c2w[:3, 3].numpy() - np.asarray(ctx.center, float)
+    n = float(np.linalg.norm(d))
+    return None if n < 1e-9 else (d / n).tolist()
+
+
 class AirPlanner(Planner):
     """The AIR agent (module docstring; docs/agent.md)."""
 
@@ -302,6 +311,7 @@ class AirPlanner(Planner):
             can_reorient=bool(grasps_),
             reorient_why=no_grasp,
             gain=gain,
+            camera_direction=_camera_direction(ctx),
         )
 
     def _images(self, ctx: PlanContext, state: MapState) -> list[np.ndarray]:

@@ -21,6 +21,7 @@ rules, in the order they are tried (docs/agent.md):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Protocol
@@ -50,7 +51,8 @@ class Situation:
     may be retried. exposed: the region a knock-over exposed and supplement_left: views
     still meant for it. gain: ``gain.GainEstimate.summary()``, whether a manipulation pays
     (the expected coverage of the perceived box by the end under each option), or None
-    where none was estimated.
+    where none was estimated. camera_direction: unit [3], object frame, from the object's
+    centre to the camera now (the arm's own reading), or None.
     """
 
     regions: list[dict]
@@ -73,6 +75,7 @@ class Situation:
     can_reorient: bool = False
     reorient_why: str = ""
     gain: dict | None = None
+    camera_direction: list[float] | None = None
 
     @property
     def views_left(self) -> int:
@@ -260,16 +263,26 @@ class RuleReasoner:
             if why_not is not None:
                 notes.append(f"hidden contact face left hidden: {why_not}")
         # 4. views of the most uncertain observable regions, spread apart
-        cand = sorted(
-            (r for r in s.regions if r["observable"] and not r["contact"] and r["omega"] >= c.omega_stop),
-            key=lambda r: -c.priority(r["omega"], r.get("seen_deg", 180.0)),
-        )
+        cand = [r for r in s.regions if r["observable"] and not r["contact"] and r["omega"] >= c.omega_stop]
         picked: list[dict] = []
-        for r in cand:
-            if all(np.dot(r["direction"], p["direction"]) < np.cos(np.radians(45)) for p in picked):
-                picked.append(r)
-            if len(picked) >= min(c.max_views, s.views_left):
+        here = None if s.camera_direction is None else np.asarray(s.camera_direction, float)
+
+        def rank(r: dict) -> float:
+            p = c.priority(r["omega"], r.get("seen_deg", 180.0))
+            if here is None or c.travel_weight == 0.0:
+                return p
+            angle = math.acos(float(np.clip(np.dot(r["direction"], here), -1.0, 1.0)))
+            return p * (1.0 - c.travel_weight * angle / math.pi)
+
+        while len(picked) < min(c.max_views, s.views_left):
+            free = [
+                r for r in cand if all(np.dot(r["direction"], p["direction"]) < np.cos(np.radians(45)) for p in picked)
+            ]
+            if not free:
                 break
+            best = max(free, key=rank)  # the first of equals, as the sorted order had it
+            picked.append(best)
+            here = np.asarray(best["direction"], float) if here is not None else None
         note = ("; " + "; ".join(notes)) if notes else ""
         if picked:
             return Understanding(

@@ -49,6 +49,9 @@ RESCORED_KEYS = (
     "psnr_at_5",
     "psnr_at_10",
     "psnr_at_20",
+    "ssim_at_5",
+    "ssim_at_10",
+    "ssim_at_20",
 )
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from air_embodied.episode import Episode, EpisodeConfig
 from air_embodied.episode import reperception as rp
-from air_embodied.geometry import axis_angle, inverse, make_pose, pose_error, transform_points
+from air_embodied.geometry import axis_angle, inverse, make_pose, pose_error, rotation_angle, transform_points
 from air_embodied.perception import ICPConfig, estimate_from_points, mask_in_view, register, topple_hypotheses
 from air_embodied.perception.registration import colour_match
 
@@ -268,7 +268,7 @@ def _marked_can(n=6000, seed=1, r=0.035, h=0.1):
     z = np.where(side, rng.uniform(0, h, n), np.where(rng.uniform(0, 1, n) < 0.5, 0.0, h))
     p = np.column_stack([rad * np.cos(a), rad * np.sin(a), z])
     col = np.where((side & (np.cos(a) > math.cos(math.pi / 4)))[:, None], [0.8, 0.1, 0.1], [0.5, 0.5, 0.5])
-    return p, col, side
+    return p, col
 
 
 def test_a_can_that_rolled_after_it_was_put_down_is_registered_with_its_roll_free():
@@ -276,7 +276,7 @@ def test_a_can_that_rolled_after_it_was_put_down_is_registered_with_its_roll_fre
     rolls: the truth is then 70 deg from the planned rotation with its axis where planned.
     Judged against the planned rotation, only wrong fits count as plausible; judged by its
     axis alone (``roll_free``), the stripe finds the roll."""
-    p, col, _ = _marked_can()
+    p, col = _marked_can()
     model = p[:, 2] > 0.0  # it stood on its bottom: never seen
     lay = make_pose(axis_angle((1, 0, 0), math.pi / 2), [0.45, 0.0, 0.035])  # the planned turn, onto its side
     rolled = lay @ make_pose(axis_angle((0, 0, 1), math.radians(70)), [0.0, 0.0, 0.0])  # about its own axis
@@ -286,8 +286,8 @@ def test_a_can_that_rolled_after_it_was_put_down_is_registered_with_its_roll_fre
     fixed = register(q[seen], col[seen], p[model], col[model], **kw)
     free = register(q[seen], col[seen], p[model], col[model], **kw, roll_free=True)
 
-    def roll_error_deg(fit):
-        return math.degrees(math.acos(np.clip((np.trace(fit.T[:3, :3] @ rolled[:3, :3]) - 1) / 2, -1, 1)))
+    def roll_error_deg(fit):  # fit.T maps the rolled can back onto the model
+        return math.degrees(rotation_angle(fit.T[:3, :3].T, rolled[:3, :3]))
 
     # measured: 31.9 deg (the nearest fit the planned rotation allows) against 1.8 deg
     assert roll_error_deg(fixed) > 20.0, roll_error_deg(fixed)

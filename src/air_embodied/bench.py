@@ -4,7 +4,8 @@ Writes ``results.md`` and ``results.csv`` (mean ± std over seeds per object and
 plus an all-objects row per planner), ``curves.png`` (quality vs views per planner) and
 one run directory per episode (``<object>/<planner>/seed<k>``) and ``bench.json`` (the
 config, how the episodes ran: workers and threads or the Ray cluster, and any failures).
-Episodes already finished are read back, unfinished ones resume. Episodes run in this
+Episodes already finished by the same code are read back (others only with
+``reuse_other_code``), unfinished ones resume. Episodes run in this
 process, in local worker processes or as tasks on a Ray cluster (``parallel``).
 """
 
@@ -84,6 +85,7 @@ class BenchConfig:
     hand_eye_error: tuple[float, float] = (0.0, 0.0)  # m, deg: hidden camera calibration error, for every planner alike
     shading_degree: int = 1  # the model's world shading (EpisodeConfig.shading_degree), for every planner alike
     register_later: bool = True  # EpisodeConfig.register_later, for every planner alike
+    reuse_other_code: bool = False  # read back finished episodes run by other code (``other_code``)
     ray: str = ""  # a Ray cluster's address (or "auto"): every episode a task there instead of local processes
     cpus_per_episode: int = 1  # a Ray task's CPUs, and its threads
 
@@ -420,6 +422,21 @@ def jobs_of(cfg: BenchConfig, out: Path) -> list[EpisodeJob]:
     ]
 
 
+def other_code(jobs: list[EpisodeJob]) -> dict[str, str]:
+    """{run directory: the source digest that ran it, or "unrecorded"} of the finished
+    episodes among ``jobs`` that other code ran (``provenance``)."""
+    from .provenance import same_code
+
+    out = {}
+    for job in jobs:
+        path = Path(job.out) / "metrics.json"
+        if path.exists():
+            code = json.loads(path.read_text()).get("code")
+            if not same_code(code):
+                out[job.out] = (code or {}).get("source", "unrecorded")
+    return out
+
+
 def _execution(cfg: BenchConfig) -> dict:
     """How the episodes run, for bench.json and results.md."""
     from . import parallel
@@ -454,12 +471,23 @@ def run_bench(cfg: BenchConfig, out: str | Path) -> list[dict]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = jobs_of(cfg, out)
+    stale = other_code(jobs)
+    if stale and not cfg.reuse_other_code:
+        from .provenance import code_version
+
+        raise ValueError(
+            f"{out}: {len(stale)} of the {len(jobs)} episodes asked for were finished by other code than this "
+            f"(source {code_version()['source']}), e.g. {next(iter(stale))} (source {next(iter(stale.values()))}); "
+            "their config.json does not say what the code did with it, so they are not read back. Use another --out, "
+            "or --reuse-other-code where you know the change leaves them as they are (bench.json lists them)"
+        )
     execution = _execution(cfg)
     record = {
         "config": asdict(cfg),
         "execution": execution,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "failed": {},
+        **({"reused_other_code": stale} if stale else {}),
     }
     (out / "bench.json").write_text(json.dumps(record, indent=1))
     if cfg.ray:

@@ -238,6 +238,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             hand_eye_error=CALIBRATION_ERROR if args.calibration_error else (0.0, 0.0),
             shading_degree=args.shading,
             register_later=not args.stop_at_refusal,
+            reuse_other_code=args.reuse_other_code,
             ray=args.ray,
             cpus_per_episode=args.cpus_per_episode,
         ),
@@ -451,6 +452,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a hidden hand-eye calibration error of 5 mm / 1 deg, for every planner alike",
     )
     b.add_argument("--out", required=True, help="the bench's directory (an interrupted bench here is resumed)")
+    b.add_argument(
+        "--reuse-other-code",
+        action="store_true",
+        help="read back the finished episodes in --out that other code ran (by default that is an error: their "
+        "config does not say what the code did); bench.json lists them",
+    )
     b.set_defaults(func=cmd_bench)
     v = sub.add_parser("view", help="replay a finished or running episode in the browser (viser)")
     v.add_argument("run_dir", help="the --out of `air-embodied run`")

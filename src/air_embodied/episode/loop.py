@@ -11,6 +11,7 @@ estimated ``T_world_object``; the re-perception views count as views and are tra
 Run directory::
 
     config.json              what was run
+    code.json                the code that started it (``provenance.code_version``)
     journal/NNNNN_<kind>.pkl every world action, planner decision, registration and step,
                              with the states after it (see ``journal.py``)
     checkpoints/model_NNN.pt trainer state after integration unit NNN
@@ -43,6 +44,7 @@ from ..perception import RGBD, AcceptPolicy, RegistrationResult, Verdict, estima
 from ..planners import ManipulationAction, PlanContext, PlannerSetup, ViewAction
 from ..progress import bar as progress_bar
 from ..progress import write as write_line
+from ..provenance import code_version, same_code
 from ..splat.ply import save_ply
 from ..splat.trainer import Trainer, View
 from ..world import CameraConfig, SimWorld, WorldConfig
@@ -134,6 +136,7 @@ class Episode:
         self.out.mkdir(parents=True, exist_ok=True)
         if not cfg_path.exists():
             cfg_path.write_text(json.dumps(asdict(cfg), indent=1))
+        self.code_started = self._record_code()
         self.journal = Journal(self.out / "journal")
         self.writer = DatasetWriter(
             self.out / "capture",
@@ -812,6 +815,8 @@ class Episode:
             "robot_time_s": self.cost.time_s,
             "tcp_path_m": self.cost.tool_m,
             "wall_s": time.perf_counter() - self.t_start,
+            "code": code_version(),
+            **({"code_started": self.code_started} if self.code_started else {}),
             "select_s_mean": float(np.mean(select_s or [0.0])),
             "select_s_median": float(np.median(select_s or [0.0])),
             "views_unspent": self.views_left,
@@ -830,6 +835,22 @@ class Episode:
         atomic_write(self.out / "metrics.json", json.dumps(metrics, indent=1).encode())
         self.eval.plots(renders, metrics, self.out)
         return metrics
+
+    def _record_code(self) -> dict | None:
+        """Write ``code.json`` for a new run; for a resumed one started by other code, say
+        so and return that code's record (the episode then mixes both)."""
+        path = self.out / "code.json"
+        if not path.exists():
+            atomic_write(path, json.dumps(code_version(), indent=1).encode())
+            return None
+        started = json.loads(path.read_text())
+        if same_code(started):
+            return None
+        self.log(
+            f"warning: {self.out} was started by other code (source {started.get('source')}, this is "
+            f"{code_version()['source']}); it resumes, and its metrics.json records both (code_started)"
+        )
+        return started
 
 
 def run_episode(cfg: EpisodeConfig, out: str | Path, progress: bool = True, log=write_line) -> dict:

@@ -1,14 +1,17 @@
 """One results table from several bench folders, with paired differences against baselines.
 
     python benchmarks/tables.py OUT RUN[:PLANNER,...] ... [--against uniform fisherrf air]
+        [--best-of uniform-knock uniform-reorient]
 
 Each RUN is a bench's --out (its finished episodes are read from their metrics.json);
 ``:air,uniform`` keeps only those planners of it; an episode (object, planner, seed) that a
 later RUN holds too is taken from the later one (a re-run). Writes OUT/results.md and OUT/results.csv
 (the bench's own tables) and prints the main table and one paired table per --against
-planner (same object and seed, bootstrap 95% intervals). BENCHMARKS.md's Table I is
-``python benchmarks/tables.py /tmp/table1 runs/table1_v3:fisherrf,uniform runs/table1_v3b
-runs/table1_v4 runs/table1_v4a``.
+planner (same object and seed, bootstrap 95% intervals); with --best-of, one row per object
+of ``air`` against the better (by mean PSNR) of those planners there, and against
+``fisherrf``, with ``air``'s manipulations. BENCHMARKS.md's Table I is
+``python benchmarks/tables.py /tmp/table1 runs/table1 --against uniform fisherrf
+--best-of uniform-knock uniform-reorient``.
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ import argparse
 import json
 from pathlib import Path
 
-from air_embodied.bench import paired_table, summarise, table_rows
+import numpy as np
+
+from air_embodied.bench import bootstrap_interval, paired_table, summarise, table_rows
 
 ORDER = [
     "air",
@@ -25,6 +30,7 @@ ORDER = [
     "air-no-loop",
     "llm-only",
     "uniform-knock",
+    "uniform-reorient",
     "random",
     "uniform",
     "uncertainty",
@@ -42,11 +48,79 @@ def load(spec: str) -> list[dict]:
     return [m for m in runs if keep is None or m["planner"] in keep]
 
 
+def _by_pair(rows: list[dict], planner: str, key: str) -> dict:
+    """{(object, seed): value} of ``planner``'s episodes."""
+    return {(r["object"], r["seed"]): r[key] for r in rows if r["planner"] == planner and r.get(key) is not None}
+
+
+def _difference(a: dict, b: dict) -> str:
+    """Mean of a - b over their common keys with its bootstrap 95% interval, * where the
+    interval excludes 0 ("n/a" under 2 pairs)."""
+    d = np.array([a[k] - b[k] for k in a if k in b])
+    if len(d) < 2:
+        return "n/a"
+    lo, hi = bootstrap_interval(d)
+    return f"{d.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]{'*' if lo > 0 or hi < 0 else ''}"
+
+
+def _manipulations(rows: list[dict]) -> str:
+    """The manipulations of some episodes by kind, e.g. "knock-over at 13–14: toppled 3"
+    (after that many views; a refused registration counted as "registration refused")."""
+    by: dict[str, list[dict]] = {}
+    for r in rows:
+        for m in r.get("manipulations") or []:
+            by.setdefault(m["kind"], []).append(m)
+    parts = []
+    for kind, ms in sorted(by.items()):
+        at = sorted({m["at_view"] for m in ms})
+        span = f"{at[0]}" if len(at) == 1 else f"{at[0]}–{at[-1]}"
+        counts: dict[str, int] = {}
+        for m in ms:
+            k = "registration refused" if m.get("registration_refused") else str(m.get("outcome")).replace("_", " ")
+            counts[k] = counts.get(k, 0) + 1
+        parts.append(f"{kind.replace('_', '-')} at {span}: " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
+    return "; ".join(parts) or "none"
+
+
+def best_of_table(rows: list[dict], fixed: list[str], planner: str = "air", against: str = "fisherrf") -> str:
+    """Markdown, one row per object: ``planner`` against the better of ``fixed`` there (by
+    mean PSNR over seeds; "did none" where it executed no manipulation on the object) and
+    against ``against``, paired over seeds, with its manipulations; the last row pools
+    every object's pairs."""
+    lines = [
+        f"| object | better fixed | `{planner}` − it: Δ PSNR | Δ PSNR bottom | `{planner}` − `{against}`: Δ PSNR "
+        f"| `{planner}`'s manipulations |",
+        "|---|---|---|---|---|---|",
+    ]
+    best = {k: {} for k in ("psnr", "psnr_bottom")}  # (object, seed) -> the better fixed planner's value
+    for obj in dict.fromkeys(r["object"] for r in rows):
+        rs = [r for r in rows if r["object"] == obj]
+        means = {f: np.mean(list(_by_pair(rs, f, "psnr").values())) for f in fixed if _by_pair(rs, f, "psnr")}
+        if not means or not _by_pair(rs, planner, "psnr"):
+            continue
+        f = max(means, key=means.get)
+        acted = any(m.get("executed") for r in rs if r["planner"] == f for m in r.get("manipulations") or [])
+        cells = []
+        for k in best:
+            best[k].update(_by_pair(rs, f, k))
+            cells.append(_difference(_by_pair(rs, planner, k), _by_pair(rs, f, k)))
+        vs = _difference(_by_pair(rs, planner, "psnr"), _by_pair(rs, against, "psnr"))
+        mine = _manipulations([r for r in rs if r["planner"] == planner])
+        lines.append(f"| {obj} | {f}{'' if acted else ' (did none)'} | {cells[0]} | {cells[1]} | {vs} | {mine} |")
+    cells = [_difference(_by_pair(rows, planner, k), best[k]) for k in best]
+    vs = _difference(_by_pair(rows, planner, "psnr"), _by_pair(rows, against, "psnr"))
+    lines.append(f"| all ({len(best['psnr'])} pairs) | | {cells[0]} | {cells[1]} | {vs} | |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out")
     ap.add_argument("runs", nargs="+", metavar="RUN[:PLANNER,...]")
     ap.add_argument("--against", nargs="*", default=["uniform"], help="baselines of the paired tables")
+    ap.add_argument(
+        "--best-of", nargs="*", default=[], metavar="PLANNER", help="fixed planners of the per-object table"
+    )
     args = ap.parse_args()
     by_key: dict[tuple, dict] = {}
     replaced = 0
@@ -68,6 +142,8 @@ def main() -> None:
     rows = table_rows(res)
     for b in args.against:
         print("\n" + paired_table(rows, b))
+    if args.best_of:
+        print("\n" + best_of_table(rows, args.best_of))
 
 
 if __name__ == "__main__":

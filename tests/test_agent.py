@@ -370,17 +370,14 @@ def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
         np.testing.assert_allclose(vps[0].c2w[:3, 2], -p / np.linalg.norm(p), atol=1e-6)
 
 
-def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
-    """The map's most uncertain voxels toward a target lie low beside the table, out of
-    the arm's reach (as after a knock-over): the IK check goes on down the ranking, a chunk
-    at a time, each voxel checked once, until a reachable view turns up."""
+def _map_state(c: np.ndarray, omega):
+    """A MapState about ``c`` (0.4 m half-size, 5 cm voxels, no samples, no views taken,
+    down -z) whose Omega is ``omega(voxel centres [N,3]) -> [N]``."""
     from air_embodied.agent.mapping import MapState
 
-    c = np.zeros(3)
     vm = VoxelMap.around(c, 0.4, 0.05)
-    z = vm.centers()[:, 2]
-    vm.attrs["omega"] = np.exp(-5.0 * z).reshape(vm.shape).astype(np.float32)  # highest low down
-    state = MapState(
+    vm.attrs["omega"] = omega(vm.centers()).reshape(vm.shape).astype(np.float32)
+    return MapState(
         vm,
         c,
         0.05,
@@ -391,6 +388,14 @@ def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
         [],
         np.array([0.0, 0.0, -1.0]),
     )
+
+
+def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
+    """The map's most uncertain voxels toward a target lie low beside the table, out of
+    the arm's reach (as after a knock-over): the IK check goes on down the ranking, a chunk
+    at a time, each voxel checked once, until a reachable view turns up."""
+    c = np.zeros(3)
+    state = _map_state(c, lambda p: np.exp(-5.0 * p[:, 2]))  # highest low down
     checked = []
 
     def joint_distance(poses):
@@ -435,22 +440,8 @@ def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
     """IK can find a free configuration for a view whose every path collides; asked again
     from the same joints it fails again. A blocked position is not an option; the next
     best is picked, and with every option blocked none is."""
-    from air_embodied.agent.mapping import MapState
-
     c = np.zeros(3)
-    vm = VoxelMap.around(c, 0.4, 0.05)
-    vm.attrs["omega"] = np.exp(3.0 * vm.centers()[:, 0]).reshape(vm.shape).astype(np.float32)
-    state = MapState(
-        vm,
-        c,
-        0.05,
-        np.zeros((0, 3)),
-        np.zeros((0, 4, 4)),
-        np.zeros(0),
-        np.zeros(0, bool),
-        [],
-        np.array([0.0, 0.0, -1.0]),
-    )
+    state = _map_state(c, lambda p: np.exp(3.0 * p[:, 0]))
     u = np.array([1.0, 0.0, 0.0])
     cfg = ViewConfig(cone_wide_deg=())
 
@@ -473,11 +464,54 @@ def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
     p0 = first[0].c2w[:3, 3]
     again, _ = pick(p0[None] + 1e-4)  # within 1 mm of it: the same view
     assert np.linalg.norm(again[0].c2w[:3, 3] - p0) > 0.01
-    opts = vm.centers()[
-        option_set(vm.centers(), c, u, cfg.cone_deg, 0.2, 0.4) & (vm.centers()[:, 2] > -1.0 + cfg.min_camera_z)
+    opts = state.map.centers()[
+        option_set(state.map.centers(), c, u, cfg.cone_deg, 0.2, 0.4)
+        & (state.map.centers()[:, 2] > -1.0 + cfg.min_camera_z)
     ]
     none, notes = pick(opts)
     assert not none and "no reachable viewpoint" in notes[0]
+
+
+def test_a_view_already_taken_is_no_option_and_the_cone_widens_instead():
+    """The loop Table I's agent fell into: the narrow cone holds one reachable voxel, a
+    view was taken there (1 cm off the plan, as the arm reaches it), and W_varkappa alone
+    picks it again. Within repeat_m of a taken view a voxel is no option, so the cone
+    widens to the next reachable one; with every option taken and no wider cone, none is
+    picked and the note says why."""
+    c = np.zeros(3)
+    state = _map_state(c, lambda p: np.exp(3.0 * p[:, 0]))
+    centers = state.map.centers()
+    u = np.array([1.0, 0.0, 0.0])
+    cfg = ViewConfig(max_ik_checks=len(centers))  # every option is asked, however it ranks
+    above = centers[:, 2] > -1.0 + cfg.min_camera_z
+    narrow = option_set(centers, c, u, cfg.cone_deg, 0.2, 0.4) & above
+    wide = option_set(centers, c, u, cfg.cone_wide_deg[0], 0.2, 0.4) & above & ~narrow
+    p0 = centers[np.flatnonzero(narrow)[0]]
+    q = centers[np.flatnonzero(wide)[0]]
+
+    def reach(poses):  # world = object frame here; only p0 and q can be reached
+        at = poses[:, :3, 3]
+        near = lambda p: np.linalg.norm(at - p, axis=1) < 1e-6  # noqa: E731
+        return np.where(near(p0) | near(q), 1.0, np.inf)
+
+    def pick(taken, cfg):
+        return synthesize_views(state, [("t", u)], 1, 0.3, taken, np.eye(4), reach, -1.0, cfg, (0.2, 0.4))
+
+    first, _ = pick(np.zeros((0, 3)), cfg)
+    assert np.allclose(first[0].c2w[:3, 3], p0)
+    taken = p0[None] + np.array([[0.0, 0.01, 0.0]])
+    again, _ = pick(taken, replace(cfg, repeat_m=0.0))
+    assert np.allclose(again[0].c2w[:3, 3], p0)  # the repeat the density term lets through
+    exact, _ = pick(p0[None], replace(cfg, repeat_m=0.0))
+    assert np.allclose(exact[0].c2w[:3, 3], p0)  # 0: the condition is off, even on the spot itself
+    moved, _ = pick(taken, cfg)
+    assert np.allclose(moved[0].c2w[:3, 3], q) and moved[0].terms["cone_deg"] == cfg.cone_wide_deg[0]
+    assert np.linalg.norm(moved[0].c2w[:3, 3] - taken[0]) >= cfg.repeat_m
+
+    none, notes = pick(centers[narrow], replace(cfg, cone_wide_deg=()))
+    assert not none and "not a view taken" in notes[0]
+    with pytest.raises(ValueError, match="repeat_m"):
+        ViewConfig(repeat_m=-0.01)
 
 
 @pytest.mark.slow

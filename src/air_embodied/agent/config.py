@@ -81,7 +81,12 @@ class ViewConfig:
     most ``max_ik_checks`` voxels per cone. measure: what picks the view among a chunk's
     reachable voxels (``view_value``): ``omega`` (phi itself, the paper's), ``fisher``
     (FisherRF's information gain on the model) or ``coverage`` (the perceived box's surface
-    the view adds); the chunk is phi's shortlist either way.
+    the view adds); the chunk is phi's shortlist either way. repeat_m: a voxel within this
+    of a view taken (m) is no option: half a voxel of the map, above the arm's 10-20 mm
+    error in reaching a view; 0 turns the condition off (W_varkappa alone keeps views
+    apart, the paper's option set), which left the agent looping between two spots once
+    the regions still above omega_stop had only one reachable voxel each (docs/agent.md,
+    Stage II).
     """
 
     fill: float = 0.95
@@ -95,8 +100,11 @@ class ViewConfig:
     max_ik_checks: int = 96  # ~2-6 ms each on the simulated arm
     min_camera_z: float = 0.05  # m above the table
     measure: str = "omega"
+    repeat_m: float = 0.025
 
     def __post_init__(self) -> None:
+        if self.repeat_m < 0:
+            raise ValueError(f"ViewConfig.repeat_m must be >= 0 (m), got {self.repeat_m}")
         if self.measure not in MEASURES:
             raise ValueError(f"ViewConfig.measure must be one of {', '.join(MEASURES)}, got {self.measure!r}")
 

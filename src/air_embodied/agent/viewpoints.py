@@ -3,7 +3,8 @@
 For a target direction u (object frame) and every voxel centre p of the map:
 
     W_Phi(p)  = 1 if p lies in the option set (the viewing shell, within cone_deg of u,
-                the camera above the table), else 0                         (eq. 8)
+                the camera above the table, more than repeat_m from every view
+                taken), else 0                                              (eq. 8)
     W_kappa(p) = exp(-lambda_kappa (kappa_p - kappa_r)^2), kappa_p = |p - c|   (eq. 9)
     W_varkappa(p) = exp(-lambda_m (min(d_p, kappa_m) - kappa_m)^2),           (eq. 10)
                 d_p = distance to the nearest view taken, planned or failed
@@ -14,6 +15,11 @@ For a target direction u (object frame) and every voxel centre p of the map:
 Eq. 10 in the paper reuses kappa_p; we read it as the density term its text describes, a
 penalty on closeness to views already taken (d_p), saturating at kappa_m. The camera at
 p looks at the object's centre (up: the world's up), so the target region faces it.
+A view taken again from where one was taken adds nothing, and W_varkappa alone does not
+stop it when the cone holds no other reachable voxel (the map's voxels are 5 cm): a
+region whose Omega a view cannot lower would be viewed from the same spot until the
+budget ends, so the option set leaves out voxels within ``repeat_m`` of a taken view and
+the cone widens instead.
 The option set is IK-checked best phi first, ``shortlist`` voxels at a time, until a chunk
 holds a reachable view (at most ``max_ik_checks``; a high-Omega voxel low beside the
 table is often out of the arm's reach); batches are picked greedily (each pick counts as
@@ -120,15 +126,16 @@ def synthesize_views(
     for i in range(n_views):
         name, u = targets[i % len(targets)]
         picked = None
+        d_near = (
+            np.linalg.norm(centers[:, None] - taken[None], axis=2).min(1)
+            if len(taken)
+            else np.full(len(centers), np.inf)
+        )
+        fresh = d_near > cfg.repeat_m if cfg.repeat_m > 0 else np.ones(len(centers), bool)
         for cone in (cfg.cone_deg, *cfg.cone_wide_deg):
-            W_phi = option_set(centers, state.center, u, cone, *r_band) & above
+            W_phi = option_set(centers, state.center, u, cone, *r_band) & above & fresh
             if not W_phi.any():
                 continue
-            d_near = (
-                np.linalg.norm(centers[:, None] - taken[None], axis=2).min(1)
-                if len(taken)
-                else np.full(len(centers), np.inf)
-            )
             wm = w_density(d_near, cfg.kappa_m, cfg.lambda_m)
             phi = np.where(W_phi, phi_omega * wk * wm, -np.inf)
             # ties in phi (a flat map) go to the voxel closest to the direction
@@ -172,8 +179,10 @@ def synthesize_views(
             if picked is not None:
                 break
         if picked is None:
+            fresh_note = f" that is not a view taken (within {1000 * cfg.repeat_m:.0f} mm)" if cfg.repeat_m > 0 else ""
             notes.append(
                 f"no reachable viewpoint toward {name} within {max(cfg.cone_wide_deg, default=cfg.cone_deg):.0f} deg"
+                + fresh_note
             )
             continue
         out.append(picked)

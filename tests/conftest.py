@@ -92,3 +92,16 @@ def vlm_server():
         ],
         "vision llm",
     )
+
+
+@pytest.fixture
+def two_numba_threads():
+    """For the tests that pin numba's pool at 2 threads: a skip, with the reason, where the
+    environment caps the pool lower (NUMBA_NUM_THREADS set before the tests start)."""
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip(
+            f"needs 2 numba threads; NUMBA_NUM_THREADS={numba.config.NUMBA_NUM_THREADS} in the environment caps "
+            "the pool (unset it to run this test)"
+        )

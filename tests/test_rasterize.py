@@ -506,7 +506,7 @@ def test_the_depth_sort_is_numpy_s_stable_argsort():
         np.testing.assert_array_equal(stable_argsort(x), np.argsort(x, kind="stable"))
 
 
-def test_small_work_runs_on_the_calling_thread_with_the_same_result():
+def test_small_work_runs_on_the_calling_thread_with_the_same_result(two_numba_threads):
     """``serial_below``: one numba thread inside the block for small work, the caller's
     count again afterwards (also after an exception), and a per-Gaussian kernel gives the
     same bits either way."""

@@ -43,7 +43,7 @@ def _fails_on_one(arg: int) -> int:
 
 
 @pytest.mark.slow
-def test_local_workers_share_the_cores_and_a_failure_stops_nothing(tmp_path):
+def test_local_workers_share_the_cores_and_a_failure_stops_nothing(tmp_path, two_numba_threads):
     import numba
     import torch
 

@@ -22,7 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from air_embodied.bench import bootstrap_interval, paired_table, summarise, table_rows
+from air_embodied.bench import (
+    difference_cell,
+    manipulation_outcome,
+    paired_differences,
+    paired_table,
+    summarise,
+    table_rows,
+)
 
 ORDER = [
     "air",
@@ -48,24 +55,9 @@ def load(spec: str) -> list[dict]:
     return [m for m in runs if keep is None or m["planner"] in keep]
 
 
-def _by_pair(rows: list[dict], planner: str, key: str) -> dict:
-    """{(object, seed): value} of ``planner``'s episodes."""
-    return {(r["object"], r["seed"]): r[key] for r in rows if r["planner"] == planner and r.get(key) is not None}
-
-
-def _difference(a: dict, b: dict) -> str:
-    """Mean of a - b over their common keys with its bootstrap 95% interval, * where the
-    interval excludes 0 ("n/a" under 2 pairs)."""
-    d = np.array([a[k] - b[k] for k in a if k in b])
-    if len(d) < 2:
-        return "n/a"
-    lo, hi = bootstrap_interval(d)
-    return f"{d.mean():+.2f} [{lo:+.2f}, {hi:+.2f}]{'*' if lo > 0 or hi < 0 else ''}"
-
-
 def _manipulations(rows: list[dict]) -> str:
     """The manipulations of some episodes by kind, e.g. "knock-over at 13–14: toppled 3"
-    (after that many views; a refused registration counted as "registration refused")."""
+    (after that many views; each counted by ``manipulation_outcome``)."""
     by: dict[str, list[dict]] = {}
     for r in rows:
         for m in r.get("manipulations") or []:
@@ -76,40 +68,46 @@ def _manipulations(rows: list[dict]) -> str:
         span = f"{at[0]}" if len(at) == 1 else f"{at[0]}–{at[-1]}"
         counts: dict[str, int] = {}
         for m in ms:
-            k = "registration refused" if m.get("registration_refused") else str(m.get("outcome")).replace("_", " ")
+            k = manipulation_outcome(m).replace("_", " ")
             counts[k] = counts.get(k, 0) + 1
         parts.append(f"{kind.replace('_', '-')} at {span}: " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
     return "; ".join(parts) or "none"
 
 
+BEST = "the better fixed"  # the label of the better fixed planner's episodes, per object
+
+
 def best_of_table(rows: list[dict], fixed: list[str], planner: str = "air", against: str = "fisherrf") -> str:
     """Markdown, one row per object: ``planner`` against the better of ``fixed`` there (by
     mean PSNR over seeds; "did none" where it executed no manipulation on the object) and
-    against ``against``, paired over seeds, with its manipulations; the last row pools
-    every object's pairs."""
+    against ``against``, paired over seeds (``paired_differences``), with its
+    manipulations; the last row pools every object's pairs."""
     lines = [
         f"| object | better fixed | `{planner}` − it: Δ PSNR | Δ PSNR bottom | `{planner}` − `{against}`: Δ PSNR "
         f"| `{planner}`'s manipulations |",
         "|---|---|---|---|---|---|",
     ]
-    best = {k: {} for k in ("psnr", "psnr_bottom")}  # (object, seed) -> the better fixed planner's value
+    keys = ("psnr", "psnr_bottom")
+    pooled: list[dict] = []  # every object's planner, against and better-fixed episodes
     for obj in dict.fromkeys(r["object"] for r in rows):
         rs = [r for r in rows if r["object"] == obj]
-        means = {f: np.mean(list(_by_pair(rs, f, "psnr").values())) for f in fixed if _by_pair(rs, f, "psnr")}
-        if not means or not _by_pair(rs, planner, "psnr"):
+        means = {f: np.mean([r["psnr"] for r in rs if r["planner"] == f]) for f in fixed}
+        means = {f: v for f, v in means.items() if np.isfinite(v)}
+        if not means or not any(r["planner"] == planner for r in rs):
             continue
         f = max(means, key=means.get)
-        acted = any(m.get("executed") for r in rs if r["planner"] == f for m in r.get("manipulations") or [])
-        cells = []
-        for k in best:
-            best[k].update(_by_pair(rs, f, k))
-            cells.append(_difference(_by_pair(rs, planner, k), _by_pair(rs, f, k)))
-        vs = _difference(_by_pair(rs, planner, "psnr"), _by_pair(rs, against, "psnr"))
-        mine = _manipulations([r for r in rs if r["planner"] == planner])
-        lines.append(f"| {obj} | {f}{'' if acted else ' (did none)'} | {cells[0]} | {cells[1]} | {vs} | {mine} |")
-    cells = [_difference(_by_pair(rows, planner, k), best[k]) for k in best]
-    vs = _difference(_by_pair(rows, planner, "psnr"), _by_pair(rows, against, "psnr"))
-    lines.append(f"| all ({len(best['psnr'])} pairs) | | {cells[0]} | {cells[1]} | {vs} | |")
+        best = [dict(r, planner=BEST) for r in rs if r["planner"] == f]
+        acted = any(m.get("executed") for r in best for m in r.get("manipulations") or [])
+        mine = [r for r in rs if r["planner"] in (planner, against)] + best
+        pooled += mine
+        cells = [difference_cell(paired_differences(mine, planner, k, BEST)) for k in keys]
+        vs = difference_cell(paired_differences(mine, planner, "psnr", against))
+        done = _manipulations([r for r in rs if r["planner"] == planner])
+        lines.append(f"| {obj} | {f}{'' if acted else ' (did none)'} | {cells[0]} | {cells[1]} | {vs} | {done} |")
+    cells = [difference_cell(paired_differences(pooled, planner, k, BEST)) for k in keys]
+    vs = difference_cell(paired_differences(pooled, planner, "psnr", against))
+    n = sum(r["planner"] == BEST for r in pooled)
+    lines.append(f"| all ({n} pairs) | | {cells[0]} | {cells[1]} | {vs} | |")
     return "\n".join(lines)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -370,7 +371,7 @@ def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
         np.testing.assert_allclose(vps[0].c2w[:3, 2], -p / np.linalg.norm(p), atol=1e-6)
 
 
-def _map_state(c: np.ndarray, omega):
+def _map_state(c: np.ndarray, omega: Callable[[np.ndarray], np.ndarray]):
     """A MapState about ``c`` (0.4 m half-size, 5 cm voxels, no samples, no views taken,
     down -z) whose Omega is ``omega(voxel centres [N,3]) -> [N]``."""
     from air_embodied.agent.mapping import MapState
@@ -464,10 +465,8 @@ def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
     p0 = first[0].c2w[:3, 3]
     again, _ = pick(p0[None] + 1e-4)  # within 1 mm of it: the same view
     assert np.linalg.norm(again[0].c2w[:3, 3] - p0) > 0.01
-    opts = state.map.centers()[
-        option_set(state.map.centers(), c, u, cfg.cone_deg, 0.2, 0.4)
-        & (state.map.centers()[:, 2] > -1.0 + cfg.min_camera_z)
-    ]
+    centers = state.map.centers()
+    opts = centers[option_set(centers, c, u, cfg.cone_deg, 0.2, 0.4) & (centers[:, 2] > -1.0 + cfg.min_camera_z)]
     none, notes = pick(opts)
     assert not none and "no reachable viewpoint" in notes[0]
 

@@ -238,10 +238,17 @@ def manipulation_outcomes(results: list[dict]) -> str:
     counts: dict[str, int] = {}
     for r in results:
         for m in r.get("manipulations") or []:
-            late = " late" if m.get("registered_after_views") else ""
-            k = f"{m.get('kind', '?')}: {'refused' if m.get('registration_refused') else m.get('outcome', '?') + late}"
+            k = f"{m.get('kind', '?')}: {manipulation_outcome(m)}"
             counts[k] = counts.get(k, 0) + 1
     return ", ".join(f"{k} {n}" for k, n in sorted(counts.items())) or "none"
+
+
+def manipulation_outcome(m: dict) -> str:
+    """One manipulation's entry in the tables: "refused" where its registration was
+    refused, else its outcome (with " late" where it was registered only after more views)."""
+    if m.get("registration_refused"):
+        return "refused"
+    return m.get("outcome", "?") + (" late" if m.get("registered_after_views") else "")
 
 
 def _markdown_table(rows: list[tuple[str, str, list[dict]]], metrics: list[Metric], outcomes: bool) -> str:
@@ -341,6 +348,18 @@ def paired_differences(
     return float(d.mean()), *bootstrap_interval(d, n_boot, seed), len(d)
 
 
+def difference_cell(r: tuple[float, float, float, int] | None, scale: float = 1.0, digits: int = 2) -> str:
+    """A ``paired_differences`` result as a table cell, "mean [low, high]" times ``scale``,
+    * where the interval excludes 0; "n/a" without pairs, no interval with one."""
+    if r is None:
+        return "n/a"
+    m, lo, hi, n = r
+    if n < 2:  # one pair has no spread to resample: no interval, no verdict
+        return f"{m * scale:+.{digits}f} [n/a]"
+    star = "*" if lo > 0 or hi < 0 else ""
+    return f"{m * scale:+.{digits}f} [{lo * scale:+.{digits}f}, {hi * scale:+.{digits}f}]{star}"
+
+
 def paired_table(results: list[dict], baseline: str = "uniform") -> str:
     """Markdown: every planner's mean paired difference from ``baseline`` (same object and
     seed) with its bootstrap 95% interval (n/a with a single pair); * where the interval
@@ -359,15 +378,8 @@ def paired_table(results: list[dict], baseline: str = "uniform") -> str:
         cells, n = [], 0
         for k in PAIRED:
             r = paired_differences(results, pl, k, baseline)
-            if r is None:
-                cells.append("n/a")
-                continue
-            m, lo, hi, n = r
-            sc, nd = METRIC[k].scale, METRIC[k].digits
-            if n < 2:  # one pair has no spread to resample: no interval, no verdict
-                cells.append(f"{m * sc:+.{nd}f} [n/a]")
-                continue
-            cells.append(f"{m * sc:+.{nd}f} [{lo * sc:+.{nd}f}, {hi * sc:+.{nd}f}]{'*' if lo > 0 or hi < 0 else ''}")
+            n = r[3] if r is not None else n
+            cells.append(difference_cell(r, METRIC[k].scale, METRIC[k].digits))
         lines.append(f"| {pl} | {n} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -14,14 +14,14 @@ import pytest
 from helpers import benchmark_script
 from pydantic import ValidationError
 
-from air_embodied.agent.closed_loop import ModelSurface, check_view
+from air_embodied.agent.closed_loop import ModelSurface, check_view, constrained_motion
 from air_embodied.agent.config import LoopConfig, MapConfig, ViewConfig, kappa_r
 from air_embodied.agent.gain import estimate_gain
 from air_embodied.agent.mapping import build_map
 from air_embodied.agent.planner import AirNoLoopPlanner
 from air_embodied.agent.reasoner import RuleReasoner, Situation
 from air_embodied.agent.schema import Understanding
-from air_embodied.agent.viewpoints import option_set, synthesize_views, w_density, w_kappa
+from air_embodied.agent.viewpoints import option_points, option_set, synthesize_views, w_density, w_kappa
 from air_embodied.agent.voxelmap import VoxelMap
 from air_embodied.geometry import axis_angle, look_at, make_pose, pose_error
 from air_embodied.grasps import top_grasps
@@ -511,6 +511,81 @@ def test_a_view_already_taken_is_no_option_and_the_cone_widens_instead():
     assert not none and "not a view taken" in notes[0]
     with pytest.raises(ValueError, match="repeat_m"):
         ViewConfig(repeat_m=-0.01)
+
+
+def test_sphere_options_lie_at_the_framing_distance_the_stated_angle_apart():
+    """options="sphere": directions sphere_deg apart (nearest neighbours of a Fibonacci
+    lattice stand 1.0-1.2 x that apart), at the distance plus each offset, clipped to the
+    shell; "voxels": the map's centres unchanged."""
+    c = np.array([0.1, -0.2, 0.05])
+    vox = VoxelMap.around(c, 0.4, 0.05).centers()
+    cfg = ViewConfig(options="sphere")
+    pts = option_points(vox, c, 0.27, (0.2, 0.4), cfg)
+    r = np.linalg.norm(pts - c, axis=1)
+    assert np.allclose(np.unique(r.round(9)), [0.27, 0.32, 0.37])
+    u = (pts[np.isclose(r, 0.27)] - c) / 0.27
+    nn = np.degrees(np.arccos(np.clip(np.sort(u @ u.T, axis=1)[:, -2], -1, 1)))
+    assert 4.0 < np.median(nn) < 6.5 and nn.max() < 9.0
+    assert np.abs(u.mean(0)).max() < 0.01  # spread over the whole sphere
+    far = option_points(vox, c, 0.35, (0.2, 0.4), cfg)
+    assert np.allclose(np.unique(np.linalg.norm(far - c, axis=1).round(9)), [0.35, 0.40])  # 0.45 clipped onto 0.40
+    assert option_points(vox, c, 0.27, (0.2, 0.4), ViewConfig()) is vox
+    for bad, field in (
+        (dict(options="grid"), "options"),
+        (dict(sphere_deg=0.0), "sphere_deg"),
+        (dict(sphere_radii=()), "sphere_radii"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            ViewConfig(**bad)
+
+
+def test_on_sphere_options_a_view_goes_where_it_is_asked_not_to_the_nearest_voxel():
+    """The voxel centres put a view toward a direction between the map's voxels off it, and
+    at whatever distance the voxel has; on the sphere options, with a flat map, the view
+    stands within the lattice's spacing of the target direction at the framing distance.
+    (The distance of a voxel pick is whatever the grid gives: 2 mm off here, 15 mm on
+    `cup`, whose views stood at 0.215 m for a 0.20 m framing distance.)"""
+    c = np.zeros(3)
+    state = _map_state(c, lambda p: np.ones(len(p)))
+    e, a = math.radians(65.0), math.radians(20.0)
+    u = np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+
+    def pick(cfg):
+        vps, _ = synthesize_views(
+            state, [("t", u)], 1, 0.27, np.zeros((0, 3)), np.eye(4), lambda p: np.ones(len(p)), -1.0, cfg, (0.2, 0.4)
+        )
+        p = vps[0].c2w[:3, 3] - c
+        return math.degrees(math.acos(float(p @ u) / np.linalg.norm(p))), float(np.linalg.norm(p))
+
+    ang_s, r_s = pick(ViewConfig(options="sphere"))
+    ang_v, _ = pick(ViewConfig())
+    assert ang_s < 4.0 and abs(r_s - 0.27) < 1e-9
+    assert ang_v > 2 * ang_s  # 9.5 deg off on the 5 cm voxels
+
+
+def test_icp_is_trusted_only_along_the_motions_the_seen_surface_constrains():
+    """A can seen from one side does not fix a turn about its axis nor a slide along it:
+    of a motion made of both and a 3 mm shift toward the camera, only the shift stays.
+    Three faces of a box fix every motion: a small one is kept as it is."""
+    rng = np.random.default_rng(0)
+    th, z = rng.uniform(-1.2, 1.2, 2000), rng.uniform(-0.05, 0.05, 2000)
+    can = np.stack([0.03 * np.cos(th), 0.03 * np.sin(th), z], 1)  # axis z through 0, facing +x
+    normals = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], 1)
+    drift = make_pose(axis_angle(np.array([0.0, 0.0, 1.0]), math.radians(10.0)), [0.0, 0.0, 0.01])
+    T = make_pose(t=[0.003, 0.0, 0.0]) @ drift
+    kept, dropped = constrained_motion(T, can, normals, 0.01)
+    assert dropped == 2
+    assert np.allclose(kept[:3, 3], [0.003, 0.0, 0.0], atol=5e-4)
+    assert math.degrees(pose_error(kept, np.eye(4))[1]) < 0.2
+    assert constrained_motion(T, can, normals, 0.0) == (T, 0)  # 0: every direction trusted
+
+    u, v = rng.uniform(0, 0.04, (2, 600))
+    faces = [np.stack([np.zeros(600), u, v], 1), np.stack([u, np.zeros(600), v], 1), np.stack([u, v, np.zeros(600)], 1)]
+    box = np.concatenate(faces)
+    box_n = np.repeat(np.eye(3), 600, axis=0)
+    small = make_pose(axis_angle(np.array([1.0, 2.0, 3.0]), math.radians(1.0)), [0.002, -0.001, 0.001])
+    same, none = constrained_motion(small, box, box_n, 0.01)
+    assert none == 0 and np.allclose(same, small)
 
 
 @pytest.mark.slow

@@ -8,7 +8,13 @@ A view (object frame throughout):
     3. the captured depth aligned to the model's surface by point-to-plane ICP (the model's
        surface: the back-projected depth of the views it was trained on). ICP's motion T maps
        the capture onto the model, so the camera truly was at A = T @ reported.
-ICP is trusted with enough points, enough of them within ``inlier_m`` of the model. Its
+ICP is trusted with enough points, enough of them within ``inlier_m`` of the model, and
+only along the motions the seen surface constrains (``constrained_motion``): a surface of
+revolution seen from one side does not fix a turn about its axis nor a slide along it,
+and point-to-plane ICP drifts along such directions to wherever the model's noise pulls
+it (without a hand-eye error in the world, Table I's corrections had a 90th percentile of
+32 mm on `cup` and 46 mm on `large_marker`, 1 mm or less on the textured, asymmetric
+objects); the drift is dropped, and the arm's own reading stands there. Its
 camera-frame correction E_i = reported^-1 A of every view is collected: one view's ICP is
 noisy (~1 mm, measured: git log), but a hand-eye calibration error is the same in
 every view, so the views are trained with reported x mean(E) once the mean is clearly
@@ -60,20 +66,54 @@ def mask_stats(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return np.array([u.mean() + 0.5, v.mean() + 0.5]), int(len(u))
 
 
-def align_capture(capture: RGBD, surface: ModelSurface, cfg: LoopConfig) -> tuple[np.ndarray | None, float, int]:
+def constrained_motion(
+    T: np.ndarray, points: np.ndarray, normals: np.ndarray, min_ratio: float
+) -> tuple[np.ndarray, int]:
+    """The rigid motion ``T`` [4,4] of ``points`` [N,3] restricted to the directions a
+    point-to-plane fit of them constrains, and how many of the 6 it leaves out.
+
+    ``normals`` [N,3]: the surface's normals where the moved points meet it. A small motion
+    (rotation vector w about the points' centroid c, translation v) moves the residuals by
+    a_i . [w L, v] with a_i = [(p_i - c) x n_i / L, n_i] and L the points' RMS distance
+    from c (so that both halves are in metres); the directions of the 6x6 information
+    matrix sum a_i a_i^T whose eigenvalue is below ``min_ratio`` of the largest barely
+    change the fit (for a cylinder: the turn about its axis and the slide along it; for a
+    sphere: every turn; for a plane: both slides and the turn in it), so T's component
+    along them is dropped. 0 keeps T as it is."""
+    if min_ratio <= 0 or len(points) < 6:
+        return T, 0
+    c = points.mean(0)
+    r = points - c
+    L = max(float(np.sqrt((r**2).sum(1).mean())), 1e-9)
+    a = np.concatenate([np.cross(r, normals) / L, normals], 1)
+    w, V = np.linalg.eigh(a.T @ a / len(a))
+    keep = V[:, w >= min_ratio * w[-1]]
+    if keep.shape[1] == 6:
+        return T, 0
+    x = np.concatenate([so3_log(T[:3, :3]) * L, T[:3, :3] @ c + T[:3, 3] - c])
+    x = keep @ (keep.T @ x)
+    R = so3_exp(x[:3] / L)
+    return make_pose(R, c + x[3:] - R @ c), 6 - keep.shape[1]
+
+
+def align_capture(capture: RGBD, surface: ModelSurface, cfg: LoopConfig) -> tuple[np.ndarray | None, float, int, int]:
     """ICP of the capture's object points (at its reported pose) to the model surface:
-    (T [4,4] or None when untrusted, fitness, points)."""
+    (T [4,4] or None when untrusted, restricted to the motions the surface constrains
+    (``constrained_motion``), fitness, points, the motions left out)."""
     src = backproject(capture.depth, capture.K, capture.c2w, capture.mask & (capture.depth > 0))
     if len(src) < cfg.min_points or len(surface.points) < cfg.min_points:
-        return None, 0.0, len(src)
+        return None, 0.0, len(src), 0
     if len(src) > 3000:
         src = src[np.linspace(0, len(src) - 1, 3000).astype(int)]
     T = icp_point_to_plane(
         src, surface.points, surface.normals, np.eye(4), cfg.icp_iters, cfg.icp_max_dist, tree=surface.tree
     )
-    d, _ = surface.tree.query(src @ T[:3, :3].T + T[:3, 3])
+    d, j = surface.tree.query(src @ T[:3, :3].T + T[:3, 3])
     fit = float((d < cfg.inlier_m).mean())
-    return (T if fit >= cfg.min_fitness else None), fit, len(src)
+    if fit < cfg.min_fitness:
+        return None, fit, len(src), 0
+    T, dropped = constrained_motion(T, src, surface.normals[j], cfg.constrained_ratio)
+    return T, fit, len(src), dropped
 
 
 def offset_estimate(corrections: list[np.ndarray], cfg: LoopConfig) -> np.ndarray | None:
@@ -115,10 +155,11 @@ def check_view(
         mask_area_ratio=a_cap / a_mod if a_mod else None,
     )
     train = None if offset is None else rep @ offset
-    T, fit, n = align_capture(capture, surface, cfg)
+    T, fit, n, dropped = align_capture(capture, surface, cfg)
     rec.update(
         icp_fitness=fit,
         icp_points=n,
+        icp_unconstrained=dropped,
         trained_with="reported" if offset is None else "reported x estimated hand-eye offset",
     )
     if T is None:

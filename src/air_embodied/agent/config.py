@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 MEASURES = ("omega", "fisher", "coverage")  # ViewConfig.measure (view_value)
+OPTIONS = ("voxels", "sphere")  # ViewConfig.options (viewpoints.option_points)
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,11 @@ class ViewConfig:
     apart, the paper's option set), which left the agent looping between two spots once
     the regions still above omega_stop had only one reachable voxel each (docs/agent.md,
     Stage II).
+    options: where the option set's positions lie (``viewpoints.option_points``):
+    ``voxels``, the map's voxel centres in the shell (the paper's; 5 cm apart, so from one
+    centre they fall in a few rings of elevation and distance), or ``sphere``, directions
+    ``sphere_deg`` apart (a Fibonacci lattice) at the framing distance plus each of
+    ``sphere_radii`` (m), clipped to the shell.
     """
 
     fill: float = 0.95
@@ -101,8 +107,21 @@ class ViewConfig:
     min_camera_z: float = 0.05  # m above the table
     measure: str = "omega"
     repeat_m: float = 0.025
+    options: str = "voxels"
+    sphere_deg: float = 5.0
+    sphere_radii: tuple[float, ...] = (0.0, 0.05, 0.10)
 
     def __post_init__(self) -> None:
+        if self.options not in OPTIONS:
+            raise ValueError(f"ViewConfig.options must be one of {', '.join(OPTIONS)}, got {self.options!r}")
+        if not 0.5 <= self.sphere_deg <= 45.0:
+            raise ValueError(
+                f"ViewConfig.sphere_deg must be in [0.5, 45] (deg between option directions), got {self.sphere_deg}"
+            )
+        if not self.sphere_radii or min(self.sphere_radii) < 0:
+            raise ValueError(
+                f"ViewConfig.sphere_radii must be a non-empty tuple of offsets >= 0 (m), got {self.sphere_radii}"
+            )
         if self.repeat_m < 0:
             raise ValueError(f"ViewConfig.repeat_m must be >= 0 (m), got {self.repeat_m}")
         if self.measure not in MEASURES:
@@ -125,9 +144,12 @@ class LoopConfig:
     is within ``tol_m`` and ``tol_deg`` of the desired pose; otherwise up to
     ``max_moves`` corrective moves. ICP is trusted when at least ``min_fitness`` of the
     view's object points land within ``inlier_m`` of the model and ``min_points`` are
-    there. The per-view corrections estimate a persistent hand-eye offset once there are
-    ``offset_min_views`` of them and their mean exceeds ``offset_min_m`` / ``offset_min_deg``
-    and ``offset_z`` standard errors; views are then trained with it.
+    there, and only along the motions the seen surface constrains: directions of the fit's
+    information matrix below ``constrained_ratio`` of its largest eigenvalue are left out
+    (``closed_loop.constrained_motion``; 0 trusts all six). The per-view corrections
+    estimate a persistent hand-eye offset once there are ``offset_min_views`` of them and
+    their mean exceeds ``offset_min_m`` / ``offset_min_deg`` and ``offset_z`` standard
+    errors; views are then trained with it.
     """
 
     tol_m: float = 0.005
@@ -138,6 +160,7 @@ class LoopConfig:
     min_points: int = 150
     icp_iters: int = 30
     icp_max_dist: tuple[float, float] = (0.04, 0.004)
+    constrained_ratio: float = 0.01
     offset_min_views: int = 3
     offset_min_m: float = 0.002
     offset_min_deg: float = 0.3

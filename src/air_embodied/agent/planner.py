@@ -570,3 +570,12 @@ class AirNoManipCoveragePlanner(AirPlanner):
 
     name = "air-no-manip-coverage"
     variant = {"manipulate": False, "views": ViewConfig(measure="coverage")}
+
+
+class AirNoManipSpherePlanner(AirPlanner):
+    """``air-no-manip`` whose option set lies on spheres at the framing distance, directions
+    5 deg apart, instead of the map's voxel centres (``ViewConfig.options="sphere"``): an
+    ablation of where Stage II's candidate positions come from."""
+
+    name = "air-no-manip-sphere"
+    variant = {"manipulate": False, "views": ViewConfig(options="sphere")}

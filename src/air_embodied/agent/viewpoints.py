@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import look_at
+from ..geometry import fibonacci_sphere, look_at
 from .config import ViewConfig
 from .mapping import MapState
 from .view_value import ViewValue
@@ -59,6 +59,21 @@ def option_set(
     r = np.linalg.norm(rel, axis=1)
     cos = (rel @ direction) / np.maximum(r, 1e-9)
     return (r >= r_lo) & (r <= r_hi) & (cos >= math.cos(math.radians(cone_deg)))
+
+
+def option_points(
+    voxel_centers: np.ndarray, center: np.ndarray, distance: float, r_band: tuple[float, float], cfg: ViewConfig
+) -> np.ndarray:
+    """[P,3] the positions the option set is drawn from (object frame, m), by
+    ``cfg.options``: the map's ``voxel_centers`` [V,3] as they are, or directions
+    ``cfg.sphere_deg`` apart on spheres about ``center`` of radius ``distance`` plus each
+    of ``cfg.sphere_radii``, clipped to ``r_band`` (the same radius once)."""
+    if cfg.options == "voxels":
+        return voxel_centers
+    n = max(12, round(4 * math.pi / math.radians(cfg.sphere_deg) ** 2))
+    dirs = fibonacci_sphere(n, 1.0, np.zeros(3))
+    radii = np.unique(np.clip(distance + np.asarray(cfg.sphere_radii, float), *r_band))
+    return (np.asarray(center, float) + radii[:, None, None] * dirs[None]).reshape(-1, 3)
 
 
 @dataclass
@@ -96,7 +111,7 @@ def synthesize_views(
     zeta); None: phi itself.
     Returns the viewpoints and notes on targets that got none.
     """
-    centers = state.map.centers()
+    centers = option_points(state.map.centers(), state.center, distance, r_band, cfg)
     phi_omega = state.map.read("omega", centers)
     up = T_world_object[:3, :3].T @ np.array([0.0, 0.0, 1.0])
     z_world = centers @ T_world_object[2, :3] + T_world_object[2, 3]

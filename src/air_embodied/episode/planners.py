@@ -20,6 +20,7 @@ from ..agent.planner import (
     AirNoManipCoveragePlanner,
     AirNoManipFisherPlanner,
     AirNoManipPlanner,
+    AirNoManipSpherePlanner,
     AirPlanner,
     LLMOnlyPlanner,
 )
@@ -36,6 +37,7 @@ PLANNERS: dict[str, type[Planner]] = {
         LLMOnlyPlanner,
         AirNoManipFisherPlanner,
         AirNoManipCoveragePlanner,
+        AirNoManipSpherePlanner,
         RandomPlanner,
         UniformPlanner,
         UniformKnockPlanner,

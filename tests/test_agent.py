@@ -623,7 +623,7 @@ def test_the_closed_loop_cuts_a_2cm_3deg_camera_error_within_two_moves(world):
 
 
 def test_a_persistent_hand_eye_offset_is_estimated_and_noise_is_not():
-    from air_embodied.agent.closed_loop import offset_estimate
+    from air_embodied.agent.closed_loop import offset_estimate, training_offset
     from air_embodied.geometry import so3_log
 
     rng = np.random.default_rng(3)
@@ -638,6 +638,12 @@ def test_a_persistent_hand_eye_offset_is_estimated_and_noise_is_not():
     assert (
         np.linalg.norm(E[:3, 3] - true[:3]) < 0.001 and np.degrees(np.linalg.norm(so3_log(E[:3, :3]) - true[3:])) < 0.2
     )
+    # the views are trained with it only when asked to; the estimate is there either way
+    corrections = list(true + noise(10))
+    used, est = training_offset(corrections, cfg)
+    assert used is None and np.allclose(est, offset_estimate(corrections, cfg))
+    used, est = training_offset(corrections, replace(cfg, train_offset=True))
+    assert used is not None and np.allclose(used, est)
 
 
 def test_the_hand_eye_error_is_hidden_from_the_robot(world):

@@ -17,9 +17,10 @@ it (without a hand-eye error in the world, Table I's corrections had a 90th perc
 objects); the drift is dropped, and the arm's own reading stands there. Its
 camera-frame correction E_i = reported^-1 A of every view is collected: one view's ICP is
 noisy (~1 mm, measured: git log), but a hand-eye calibration error is the same in
-every view, so the views are trained with reported x mean(E) once the mean is clearly
-non-zero (``offset_estimate``), and with the reported pose (exact forward kinematics)
-otherwise. If A is off the desired pose D by more than the tolerance, a
+every view, so its mean estimates the hand-eye offset once the mean is clearly non-zero
+(``offset_estimate``); the views are trained with reported x mean(E) with
+``LoopConfig.train_offset`` (off by default: ``training_offset``), with the reported
+pose (exact forward kinematics) otherwise. If A is off the desired pose D by more than the tolerance, a
 corrective move is commanded: with the execution error E = C^-1 A of the command C, the
 new command C' = D E^-1 puts the camera at D if E repeats (a hand-eye offset or a sag
 does, nearly). At most ``max_moves`` of them.
@@ -129,6 +130,14 @@ def offset_estimate(corrections: list[np.ndarray], cfg: LoopConfig) -> np.ndarra
     clear_t = t > cfg.offset_min_m and t > cfg.offset_z * np.linalg.norm(se[:3])
     clear_r = r > np.radians(cfg.offset_min_deg) and r > cfg.offset_z * np.linalg.norm(se[3:])
     return make_pose(so3_exp(mean[3:]), mean[:3]) if clear_t or clear_r else None
+
+
+def training_offset(corrections: list[np.ndarray], cfg: LoopConfig) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(the offset [4,4] to train the next view with, or None: the reported pose; the
+    estimate ``offset_estimate`` makes, or None): the estimate is used only with
+    ``cfg.train_offset``."""
+    est = offset_estimate(corrections, cfg)
+    return (est if cfg.train_offset else None), est
 
 
 def check_view(

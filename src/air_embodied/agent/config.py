@@ -149,7 +149,11 @@ class LoopConfig:
     (``closed_loop.constrained_motion``; 0 trusts all six). The per-view corrections
     estimate a persistent hand-eye offset once there are ``offset_min_views`` of them and
     their mean exceeds ``offset_min_m`` / ``offset_min_deg`` and ``offset_z`` standard
-    errors; views are then trained with it.
+    errors; it is logged with every view check, and the views are trained with it only
+    with ``train_offset`` (off: on Table I's objects, with no hand-eye error in the world,
+    spurious estimates from ICP on symmetric objects put views up to 23 mm / 8 deg off the
+    truth, and under a real 5 mm / 1 deg error the views trained with it were no nearer the
+    truth, 5.3 mm against 5.2 without the loop: docs/agent.md, Stage III).
     """
 
     tol_m: float = 0.005
@@ -165,6 +169,7 @@ class LoopConfig:
     offset_min_m: float = 0.002
     offset_min_deg: float = 0.3
     offset_z: float = 3.0
+    train_offset: bool = False
 
 
 @dataclass(frozen=True)

@@ -20,14 +20,14 @@ import numpy as np
 import torch
 
 from ..fileio import write_jsonl
-from ..geometry import inverse, transform_points
+from ..geometry import inverse, pose_error, transform_points
 from ..grasps import top_grasps
 from ..perception import RGBD
 from ..planners.base import Decision, ManipulationAction, PlanContext, Planner, PlannerSetup, ViewAction, ViewCheck
 from ..planners.knock import can_topple
 from ..planners.reorient import reorient_action
 from .backends import make_reasoner
-from .closed_loop import ModelSurface, check_view, offset_estimate
+from .closed_loop import ModelSurface, check_view, training_offset
 from .config import AgentConfig, ViewConfig, kappa_r
 from .gain import estimate_gain
 from .manipulation import synthesize_manipulation
@@ -479,10 +479,13 @@ class AirPlanner(Planner):
             with torch.no_grad():
                 return ctx.trainer.render(torch.as_tensor(c2w), Kt, W, H, depth=False).alphas[0, ..., 0].numpy()
 
-        offset = offset_estimate(self.corrections, self.cfg.loop)
+        offset, estimate = training_offset(self.corrections, self.cfg.loop)
         chk = check_view(action.c2w, commanded, capture, self._surface[1], alpha, moves_done, self.cfg.loop, offset)
         if "camera_correction" in chk.record:
             self.corrections.append(np.asarray(chk.record["camera_correction"]))
+        if estimate is not None:
+            t, r = pose_error(estimate, np.eye(4))
+            chk.record["hand_eye_estimate"] = {"mm": 1000 * t, "deg": float(np.degrees(r))}
         self._log({"event": "view_check", "n_views": n, **chk.record})
         return chk
 

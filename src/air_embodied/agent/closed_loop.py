@@ -13,15 +13,16 @@ only along the motions the seen surface constrains (``constrained_motion``): a s
 revolution seen from one side does not fix a turn about its axis nor a slide along it,
 and point-to-plane ICP drifts along such directions to wherever the model's noise pulls
 it (without a hand-eye error in the world, Table I's corrections had a 90th percentile of
-32 mm on `cup` and 46 mm on `large_marker`, 1 mm or less on the textured, asymmetric
-objects); the drift is dropped, and the arm's own reading stands there. Its
-camera-frame correction E_i = reported^-1 A of every view is collected: one view's ICP is
-noisy (~1 mm, measured: git log), but a hand-eye calibration error is the same in
-every view, so its mean estimates the hand-eye offset once the mean is clearly non-zero
+46 mm on `large_marker` before this, 0.9 mm after; `cup`'s handle keeps its fit from
+looking degenerate, and it still slides: docs/agent.md, Stage III); the drift is
+dropped, and the arm's own reading stands there. Its camera-frame correction
+E_i = reported^-1 A of every view is collected: one view's ICP is noisy (~1 mm,
+measured: git log), but a hand-eye calibration error is the same in every view, so its
+mean estimates the hand-eye offset once the mean is clearly non-zero
 (``offset_estimate``); the views are trained with reported x mean(E) with
 ``LoopConfig.train_offset`` (off by default: ``training_offset``), with the reported
-pose (exact forward kinematics) otherwise. If A is off the desired pose D by more than the tolerance, a
-corrective move is commanded: with the execution error E = C^-1 A of the command C, the
+pose (exact forward kinematics) otherwise. If A is off the desired pose D by more than
+the tolerance, a corrective move is commanded: with the execution error E = C^-1 A of the command C, the
 new command C' = D E^-1 puts the camera at D if E repeats (a hand-eye offset or a sag
 does, nearly). At most ``max_moves`` of them.
 

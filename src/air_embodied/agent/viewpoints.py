@@ -1,6 +1,7 @@
 """Stage II, viewpoint synthesis in free space (paper eqs. 8-11, and eq. 1's path cost).
 
-For a target direction u (object frame) and every voxel centre p of the map:
+For a target direction u (object frame) and every option position p (``option_points``:
+the map's voxel centres by default):
 
     W_Phi(p)  = 1 if p lies in the option set (the viewing shell, within cone_deg of u,
                 the camera above the table, more than repeat_m from every view
@@ -111,19 +112,19 @@ def synthesize_views(
     zeta); None: phi itself.
     Returns the viewpoints and notes on targets that got none.
     """
-    centers = option_points(state.map.centers(), state.center, distance, r_band, cfg)
-    phi_omega = state.map.read("omega", centers)
+    points = option_points(state.map.centers(), state.center, distance, r_band, cfg)
+    phi_omega = state.map.read("omega", points)
     up = T_world_object[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-    z_world = centers @ T_world_object[2, :3] + T_world_object[2, 3]
+    z_world = points @ T_world_object[2, :3] + T_world_object[2, 3]
     above = z_world > table_z + cfg.min_camera_z
-    kappa_p = np.linalg.norm(centers - state.center, axis=1)
+    kappa_p = np.linalg.norm(points - state.center, axis=1)
     wk = w_kappa(kappa_p, distance, cfg.lambda_kappa)
     taken = np.asarray(taken, float).reshape(-1, 3)
     if blocked is not None and len(blocked):
-        above &= np.linalg.norm(centers[:, None] - np.asarray(blocked, float).reshape(1, -1, 3), axis=2).min(1) > 1e-3
+        above &= np.linalg.norm(points[:, None] - np.asarray(blocked, float).reshape(1, -1, 3), axis=2).min(1) > 1e-3
     out: list[Viewpoint] = []
     notes: list[str] = []
-    zetas: dict[int, float] = {}  # voxel -> zeta: the joints do not move within one call
+    zetas: dict[int, float] = {}  # option -> zeta: the joints do not move within one call
 
     def zeta_of(order: np.ndarray, poses: np.ndarray) -> np.ndarray:
         """zeta [n] of voxels ``order`` with camera poses [n,4,4]; one batched query for
@@ -142,23 +143,21 @@ def synthesize_views(
         name, u = targets[i % len(targets)]
         picked = None
         d_near = (
-            np.linalg.norm(centers[:, None] - taken[None], axis=2).min(1)
-            if len(taken)
-            else np.full(len(centers), np.inf)
+            np.linalg.norm(points[:, None] - taken[None], axis=2).min(1) if len(taken) else np.full(len(points), np.inf)
         )
-        fresh = d_near > cfg.repeat_m if cfg.repeat_m > 0 else np.ones(len(centers), bool)
+        fresh = d_near > cfg.repeat_m if cfg.repeat_m > 0 else np.ones(len(points), bool)
         for cone in (cfg.cone_deg, *cfg.cone_wide_deg):
-            W_phi = option_set(centers, state.center, u, cone, *r_band) & above & fresh
+            W_phi = option_set(points, state.center, u, cone, *r_band) & above & fresh
             if not W_phi.any():
                 continue
             wm = w_density(d_near, cfg.kappa_m, cfg.lambda_m)
             phi = np.where(W_phi, phi_omega * wk * wm, -np.inf)
-            # ties in phi (a flat map) go to the voxel closest to the direction
-            align = (centers - state.center) @ u / np.maximum(kappa_p, 1e-9)
+            # ties in phi (a flat map) go to the option closest to the direction
+            align = (points - state.center) @ u / np.maximum(kappa_p, 1e-9)
             ranked = np.lexsort((-align, -phi))[: min(cfg.max_ik_checks, int(W_phi.sum()))]
             for lo in range(0, len(ranked), cfg.shortlist):  # best phi first, until a chunk holds a reachable one
                 order = ranked[lo : lo + cfg.shortlist]
-                poses = np.stack([look_at(centers[j], state.center, up=up) for j in order])
+                poses = np.stack([look_at(points[j], state.center, up=up) for j in order])
                 zeta = zeta_of(order, poses)
                 score = phi[order] - cfg.path_lambda * zeta
                 if np.isfinite(score).any():

@@ -29,6 +29,7 @@ from air_embodied.perception import RGBD, estimate_from_points
 from air_embodied.planners.knock import can_topple
 
 QUIET = dict(progress=False, log=lambda *a: None)
+FREE = ViewConfig(options="voxels", measure="omega")  # the paper's free-space synthesis (Stage II)
 
 
 # ------------------------------------------------------------------ the map
@@ -226,6 +227,20 @@ def test_a_failed_grasp_is_tried_once_more():
     assert not again.reason.startswith("re-plan")
 
 
+def test_the_face_a_knock_over_exposed_gets_the_supplement_view_first():
+    """Rule 2: after a topple, the region it exposed is the target while supplement views
+    are left, before any other region or manipulation; then the rules go on as before."""
+    exposed = {"name": "exposed", "direction": [1.0, 0.0, 0.0], "omega": 0.6, "observable": True, "n_samples": 3}
+    toppled = {"kind": "knock_over", "outcome": "toppled", "tilt_deg": 88.0, "displacement_m": 0.1}
+    est = _estimate("tall_box")
+    kw = dict(last_manipulation=toppled, exposed=exposed, views_taken=14, manipulations_left=1)
+    u = RuleReasoner().decide(_situation(est, {"+y": 0.9, "contact": 0.8}, supplement_left=1, **kw))
+    assert u.decision == "views" and [t.region for t in u.targets] == ["exposed"]
+    assert u.constraints.n_views == 1 and "exposed" in u.reason and u.targets[0].cause == "contact face"
+    u = RuleReasoner().decide(_situation(est, {"+y": 0.9}, seen={"contact": 10.0}, supplement_left=0, **kw))
+    assert u.decision == "views" and "exposed" not in u.reason and u.targets[0].region == "+y"
+
+
 def test_an_unseen_side_gets_views_toward_it():
     u = RuleReasoner().decide(_situation(_estimate("tall_box"), {"+y": 0.9, "-x+y": 0.3}, views_taken=6))
     assert u.decision == "views" and u.targets[0].region == "+y" and u.targets[0].cause == "unseen"
@@ -361,7 +376,7 @@ def test_a_viewpoint_toward_a_named_direction_lands_within_15_degrees(world):
     for d in ([0.0, -0.6, 0.8], [-0.7, 0.0, 0.7], [0.5, 0.7, 0.5]):
         u = np.asarray(d) / np.linalg.norm(d)
         vps, notes = synthesize_views(
-            state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), world.joint_distance, 0.0, ViewConfig(), (0.2, 0.4)
+            state, [("t", u)], 1, 0.3, np.zeros((0, 3)), np.eye(4), world.joint_distance, 0.0, FREE, (0.2, 0.4)
         )
         assert vps, notes
         p = vps[0].c2w[:3, 3] - c
@@ -413,7 +428,7 @@ def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
         np.eye(4),
         joint_distance,
         -1.0,
-        ViewConfig(shortlist=4),
+        replace(FREE, shortlist=4),
         (0.2, 0.4),
     )
     assert len(vps) == 2 and not notes
@@ -431,7 +446,7 @@ def test_a_reachable_view_is_found_below_a_shortlist_of_unreachable_ones():
         np.eye(4),
         joint_distance,
         -1.0,
-        ViewConfig(shortlist=4, max_ik_checks=4),
+        replace(FREE, shortlist=4, max_ik_checks=4),
         (0.2, 0.4),
     )
     assert not vps and "no reachable viewpoint toward low" in notes[0]
@@ -444,7 +459,7 @@ def test_views_the_motion_planner_turned_down_from_here_are_not_picked_again():
     c = np.zeros(3)
     state = _map_state(c, lambda p: np.exp(3.0 * p[:, 0]))
     u = np.array([1.0, 0.0, 0.0])
-    cfg = ViewConfig(cone_wide_deg=())
+    cfg = replace(FREE, cone_wide_deg=())
 
     def pick(blocked):
         return synthesize_views(
@@ -481,7 +496,7 @@ def test_a_view_already_taken_is_no_option_and_the_cone_widens_instead():
     state = _map_state(c, lambda p: np.exp(3.0 * p[:, 0]))
     centers = state.map.centers()
     u = np.array([1.0, 0.0, 0.0])
-    cfg = ViewConfig(max_ik_checks=len(centers))  # every option is asked, however it ranks
+    cfg = replace(FREE, max_ik_checks=len(centers))  # every option is asked, however it ranks
     above = centers[:, 2] > -1.0 + cfg.min_camera_z
     narrow = option_set(centers, c, u, cfg.cone_deg, 0.2, 0.4) & above
     wide = option_set(centers, c, u, cfg.cone_wide_deg[0], 0.2, 0.4) & above & ~narrow
@@ -529,7 +544,7 @@ def test_sphere_options_lie_at_the_framing_distance_the_stated_angle_apart():
     assert np.abs(u.mean(0)).max() < 0.01  # spread over the whole sphere
     far = option_points(vox, c, 0.35, (0.2, 0.4), cfg)
     assert np.allclose(np.unique(np.linalg.norm(far - c, axis=1).round(9)), [0.35, 0.40])  # 0.45 clipped onto 0.40
-    assert option_points(vox, c, 0.27, (0.2, 0.4), ViewConfig()) is vox
+    assert option_points(vox, c, 0.27, (0.2, 0.4), FREE) is vox
     for bad, field in (
         (dict(options="grid"), "options"),
         (dict(sphere_deg=0.0), "sphere_deg"),
@@ -558,7 +573,7 @@ def test_on_sphere_options_a_view_goes_where_it_is_asked_not_to_the_nearest_voxe
         return math.degrees(math.acos(float(p @ u) / np.linalg.norm(p))), float(np.linalg.norm(p))
 
     ang_s, r_s = pick(ViewConfig(options="sphere"))
-    ang_v, _ = pick(ViewConfig())
+    ang_v, _ = pick(FREE)
     assert ang_s < 4.0 and abs(r_s - 0.27) < 1e-9
     assert ang_v > 2 * ang_s  # 9.5 deg off on the 5 cm voxels
 
@@ -687,8 +702,11 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert all(r["decision_s"] > 0 and r["map_s"] > 0 for r in decisions)  # timed, not asserted: a target for the bench
     assert any(r["event"] == "view_check" for r in log)
     assert (tmp_path / "air/agent/map_000.npz").exists()
-    # the exposed face is viewed after the knock-over
-    assert any("exposed" in r["understanding"]["reason"] for r in decisions)
+    # the first decision after the knock-over, if the re-perception left views for one, is
+    # the supplement view of the exposed face (the rule itself: the crafted test above)
+    at = next((i for i, r in enumerate(log) if r["event"] == "outcome"), len(log))  # taken in at the next pick
+    after = [r for r in log[at:] if r["event"] == "decision"]
+    assert not after or "exposed" in after[0]["understanding"]["reason"]
 
 
 @pytest.mark.slow
@@ -766,3 +784,10 @@ def test_travel_weight_takes_the_near_one_of_two_nearly_equal_regions_first():
     assert order(RuleReasoner(RuleConfig(travel_weight=0.0)).decide(s)) == ["-x", "+x"]
     assert order(RuleReasoner().decide(s)) == ["+x", "-x"]  # the default weighs the path
     assert order(RuleReasoner().decide(replace(s, camera_direction=None))) == ["-x", "+x"]
+
+
+def test_free_space_synthesis_refuses_the_candidate_option_set():
+    """``options="candidates"`` is ``pick_candidates``' work; the free-space synthesis says so."""
+    vox = np.zeros((4, 3))
+    with pytest.raises(ValueError, match="free-space synthesis takes ViewConfig.options 'voxels' or 'sphere'"):
+        option_points(vox, np.zeros(3), 0.27, (0.2, 0.4), ViewConfig(options="candidates"))

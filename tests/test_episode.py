@@ -190,11 +190,12 @@ def test_failed_views_cost_no_budget_and_the_attempts_are_capped(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("planner", ["uniform", "air"])  # candidate views; the agent's free-space views
+# candidate views (a baseline's, the agent's by default); free-space views (the paper's Stage II)
+@pytest.mark.parametrize("planner", ["uniform", "air", "air-no-manip-voxels"])
 def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner):
     """A pick with no motion from where the arm is (the motion planner's answer) is not
-    executed: no failed attempt, the planner picks again (a baseline's candidate or the
-    agent's free-space view), the budget is filled, and the count is reported. The real
+    executed: no failed attempt, the planner picks again (a candidate or a free-space
+    view), the budget is filled, and the count is reported. The real
     motion planner may turn down picks of its own (the agent's free-space views can be out
     of the arm's reach, and which ones it picks depends on the model, so on the machine's
     rounding): those count too, and only the test's three are asserted by name."""
@@ -233,9 +234,8 @@ def test_picks_the_motion_planner_turns_down_are_not_executed(tmp_path, planner)
     rejected = [r for s in steps for r in s.get("rejected", [])]
     assert m["rejected_picks"] == len(rejected) and all(r["failure"] == "collision" for r in rejected)
     assert sum(r["detail"].endswith("(test)") for r in rejected) == 3
-    # the agent's views are free-space ones
-    assert all((r["candidate"] is None) == (planner == "air") for r in rejected)
-    if planner == "air":  # a turned-down view changes nothing the map is built from: it is not built again
+    assert all((r["candidate"] is None) == (planner == "air-no-manip-voxels") for r in rejected)
+    if planner != "uniform":  # a turned-down view changes nothing the map is built from: it is not built again
         decisions = [json.loads(line) for line in (tmp_path / "agent" / "log.jsonl").read_text().splitlines()]
         built = [d["n_views"] for d in decisions if d["event"] == "decision" and not d["map_reused"]]
         assert len(set(built)) == len(built)  # one map per state of the model

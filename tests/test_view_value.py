@@ -3,13 +3,15 @@ viewpoint synthesis uses them."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from air_embodied.agent.config import GainConfig, ViewConfig
-from air_embodied.agent.mapping import MapState
+from air_embodied.agent.config import GainConfig, MapConfig, ViewConfig
+from air_embodied.agent.mapping import MapState, build_map, information_omega
 from air_embodied.agent.view_value import CoverageValue, FisherValue
-from air_embodied.agent.viewpoints import synthesize_views
+from air_embodied.agent.viewpoints import pick_candidates, synthesize_views
 from air_embodied.agent.voxelmap import VoxelMap
 from air_embodied.geometry import look_at
 from air_embodied.splat.gaussians import from_points
@@ -86,7 +88,7 @@ def test_a_measure_chooses_among_the_shortlist_and_sees_the_batch():
             low = low * (d > 0.06)
         return low
 
-    cfg = ViewConfig(measure="coverage", cone_wide_deg=(), sigma_kappa=1.0, kappa_m=0.0)
+    cfg = ViewConfig(options="voxels", measure="coverage", cone_wide_deg=(), sigma_kappa=1.0, kappa_m=0.0)
     vps, notes = synthesize_views(
         state,
         [("t", u), ("t", u)],
@@ -115,3 +117,81 @@ def test_a_measure_chooses_among_the_shortlist_and_sees_the_batch():
 def test_an_unknown_measure_is_refused_with_the_choices():
     with pytest.raises(ValueError, match="measure must be one of omega, fisher, coverage"):
         ViewConfig(measure="entropy")
+
+
+def test_the_fisher_map_reads_the_unseen_face_above_the_seen_one():
+    """``MapConfig.measure="fisher"``: trained from +x only, a sample from -x carries
+    hundreds of times the information of +x again; values are over the largest observable
+    sample's, so a sample the robot cannot take is clipped to 1 rather than flattening the
+    rest; ``build_map`` fills the map with exactly these values."""
+    g = _two_faces()
+    seen, unseen = (look_at([s * 0.3, 0.0, 0.0], [0.0, 0.0, 0.0]) for s in (1.0, -1.0))
+    both = np.stack([seen, unseen])
+    v = information_omega(g, both, seen[None], np.zeros(3), 0.05, 24, 1e-6, np.array([True, True]))
+    assert v[1] == 1.0 and 0 < v[0] < v[1] / 100
+    w = information_omega(g, both, seen[None], np.zeros(3), 0.05, 24, 1e-6, np.array([True, False]))
+    assert w[0] == 1.0 and w[1] == 1.0  # the -x view is no option: +x is the best the robot has, -x clipped
+    cfg = MapConfig(measure="fisher", n_samples=12, resolution=24)
+    args = (g, np.zeros(3), 0.05, np.eye(4), None, 0.0, cfg)
+    state = build_map(*args, taken=seen[None, :3, 3], taken_poses=seen[None])
+    assert (~state.sample_observable).any()  # below the table
+    expect = information_omega(g, state.sample_poses, seen[None], np.zeros(3), 0.05, 24, 1e-6, state.sample_observable)
+    np.testing.assert_allclose(state.sample_omega, expect)
+    assert state.sample_omega[state.sample_observable].max() == 1.0
+    with pytest.raises(ValueError, match="needs taken_poses"):
+        build_map(*args, taken=seen[None, :3, 3])
+    with pytest.raises(ValueError, match="MapConfig.measure must be one of entropy, fisher"):
+        MapConfig(measure="omega")
+
+
+def test_pick_candidates_values_every_available_candidate_and_sees_the_batch():
+    """``ViewConfig.options="candidates"``: of 12 candidates on a ring, the measure's best
+    that is available and reachable comes first (an unavailable better one and an
+    unreachable one are passed over), and the second pick moves away from the first
+    because the measure is told what was planned. Without a measure, the map's Omega at
+    the candidates decides, and W_varkappa passes over one where a view was taken."""
+    ang = np.radians(np.arange(12) * 30.0)
+    poses = np.stack([look_at([0.3 * np.cos(a), 0.3 * np.sin(a), 0.1], [0.0, 0.0, 0.0]) for a in ang])
+    available = np.ones(12, bool)
+    available[0] = False  # the best by the measure, already used
+    pref = np.array([9.0, 1, 2, 3, 8, 5, 6, 7, 4, 3, 2, 1])
+
+    def value(p, planned):
+        v = pref[[int(np.argmin(np.linalg.norm(poses[:, :3, 3] - q[:3, 3], axis=1))) for q in p]].astype(float)
+        if len(planned):  # near a planned view: worth little
+            d = np.linalg.norm(p[:, None, :3, 3] - planned[None, :, :3, 3], axis=2).min(1)
+            v = np.where(d < 0.2, 0.1, v)
+        return v
+
+    def zeta(world):  # candidate 4 has no motion
+        return np.array([np.inf if np.allclose(w[:3, 3], poses[4, :3, 3]) else 0.5 for w in world])
+
+    cfg = ViewConfig(options="candidates", measure="fisher")
+    picks = pick_candidates(poses, available, 2, np.zeros((0, 3)), np.eye(4), zeta, cfg, value)
+    # 4 (8) has no motion: 7; then 6 and 8 are beside it, 4 still has no motion: 5
+    assert [k for k, _ in picks] == [7, 5]
+    assert picks[0][1].terms["value_rel"] == 7 / 8 and picks[0][1].terms["zeta_rad"] == 0.5
+    assert picks[0][1].terms["score"] == pytest.approx(7 / 8 - cfg.candidate_lambda * 0.5)
+
+    # one candidate a chunk: the best (4) has no motion, so the next chunk is asked
+    assert (
+        pick_candidates(poses, available, 1, np.zeros((0, 3)), np.eye(4), zeta, replace(cfg, shortlist=1), value)[0][0]
+        == 7
+    )
+
+    # the arm's path (eq. 1): with 7 2 rad away and 6 (6/8 of the best) 0.1 rad, 6 at 0.1 / rad, 7 if motion is free
+    def far(world):  # 4 still has no motion, 7 is 2 rad away, the rest 0.1 rad
+        at = lambda k: np.array([np.allclose(w[:3, 3], poses[k, :3, 3]) for w in world])  # noqa: E731
+        return np.where(at(4), np.inf, np.where(at(7), 2.0, 0.1))
+
+    dear = replace(cfg, candidate_lambda=0.1)
+    assert pick_candidates(poses, available, 1, np.zeros((0, 3)), np.eye(4), far, dear, value)[0][0] == 6
+    free = replace(cfg, candidate_lambda=0.0)
+    assert pick_candidates(poses, available, 1, np.zeros((0, 3)), np.eye(4), far, free, value)[0][0] == 7
+    # the map's Omega instead of a measure: 2 and 3 lead, and a view was taken at 3
+    omega = np.full(12, 0.1)
+    omega[[2, 3, 9]] = [0.9, 0.85, 0.5]
+    picks = pick_candidates(poses, available, 2, poses[3:4, :3, 3], np.eye(4), None, cfg, phi_omega=omega)
+    assert [k for k, _ in picks] == [2, 9]
+    # nothing available: nothing picked
+    assert pick_candidates(poses, np.zeros(12, bool), 2, np.zeros((0, 3)), np.eye(4), None, cfg, phi_omega=omega) == []

@@ -6,7 +6,8 @@ import math
 from dataclasses import dataclass
 
 MEASURES = ("omega", "fisher", "coverage")  # ViewConfig.measure (view_value)
-OPTIONS = ("voxels", "sphere")  # ViewConfig.options (viewpoints.option_points)
+OPTIONS = ("voxels", "sphere", "candidates")  # ViewConfig.options (viewpoints)
+MAP_MEASURES = ("entropy", "fisher")  # MapConfig.measure (mapping.build_map)
 
 
 @dataclass(frozen=True)
@@ -21,6 +22,13 @@ class MapConfig:
     footprint (not the paper's all-pixels M): the map compares directions from different
     distances, and distance is W_kappa's job, not Omega's. The footprint is where rays meet
     the estimated oriented box, its sides scaled by ``box_margin``.
+
+    measure: what a sample's Omega is. ``entropy``: the paper's share of uncertain pixels
+    (depth-weight entropy). ``fisher``: FisherRF's expected information gain of the sample
+    view on the current model, sum(H_sample / (H_taken + fisher_lambda)), every view
+    rendered at ``resolution`` px framing the bounding sphere (the views taken too), over
+    the largest among the samples the robot can take and clipped to 1
+    (``mapping.information_omega``; an ablation: docs/agent.md, Stage I).
     """
 
     voxel: float = 0.05
@@ -30,6 +38,12 @@ class MapConfig:
     resolution: int = 32
     box_margin: float = 1.1
     cone_deg: float = 30.0  # a region's Omega: the samples within this of its direction
+    measure: str = "entropy"
+    fisher_lambda: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.measure not in MAP_MEASURES:
+            raise ValueError(f"MapConfig.measure must be one of {', '.join(MAP_MEASURES)}, got {self.measure!r}")
 
 
 @dataclass(frozen=True)
@@ -92,7 +106,13 @@ class ViewConfig:
     ``voxels``, the map's voxel centres in the shell (the paper's; 5 cm apart, so from one
     centre they fall in a few rings of elevation and distance), or ``sphere``, directions
     ``sphere_deg`` apart (a Fibonacci lattice) at the framing distance plus each of
-    ``sphere_radii`` (m), clipped to the shell.
+    ``sphere_radii`` (m), clipped to the shell, or ``candidates``, the episode's fixed
+    candidate poses that the baselines choose from, valued all at once by the measure
+    (``viewpoints.pick_candidates``: the reasoner's targets name no cone then).
+    candidate_lambda: eq. 1's lambda per rad of joint motion for the candidates, whose
+    value is relative to the best one's (1), where phi (``path_lambda``) is on Omega's
+    scale (0.1 against 0.01 on Table I's objects: robot time −0.9 s [−5.4, +4.0], PSNR
+    −0.13 dB [−0.31, +0.02] on 20 pairs of ``air``, stopped: docs/performance-notes.md).
     """
 
     fill: float = 0.95
@@ -105,9 +125,10 @@ class ViewConfig:
     shortlist: int = 12
     max_ik_checks: int = 96  # ~2-6 ms each on the simulated arm
     min_camera_z: float = 0.05  # m above the table
-    measure: str = "omega"
+    measure: str = "fisher"
     repeat_m: float = 0.025
-    options: str = "voxels"
+    options: str = "candidates"
+    candidate_lambda: float = 0.01
     sphere_deg: float = 5.0
     sphere_radii: tuple[float, ...] = (0.0, 0.05, 0.10)
 
@@ -121,6 +142,11 @@ class ViewConfig:
         if not self.sphere_radii or min(self.sphere_radii) < 0:
             raise ValueError(
                 f"ViewConfig.sphere_radii must be a non-empty tuple of offsets >= 0 (m), got {self.sphere_radii}"
+            )
+        if self.candidate_lambda < 0 or self.path_lambda < 0:
+            raise ValueError(
+                f"ViewConfig.path_lambda and candidate_lambda must be >= 0 (per rad), "
+                f"got {self.path_lambda} and {self.candidate_lambda}"
             )
         if self.repeat_m < 0:
             raise ValueError(f"ViewConfig.repeat_m must be >= 0 (m), got {self.repeat_m}")

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..geometry import farthest_point_order, look_at
+from ..planners.information import expected_information_gain, view_fisher
 from ..splat.gaussians import Gaussians
 from ..uncertainty import UncertaintyConfig, entropy_map
 from .config import MapConfig
@@ -115,6 +116,35 @@ def framing_intrinsics(distance: float, radius: float, resolution: int) -> np.nd
     return np.array([[f, 0.0, resolution / 2], [0.0, f, resolution / 2], [0.0, 0.0, 1.0]])
 
 
+def information_omega(
+    g: Gaussians,
+    poses: np.ndarray,
+    taken_poses: np.ndarray,
+    center: np.ndarray,
+    radius: float,
+    resolution: int,
+    lam: float,
+    observable: np.ndarray,
+) -> np.ndarray:
+    """[S] FisherRF's expected information gain of each sample view ``poses`` [S,4,4]
+    given the views taken ``taken_poses`` [T,4,4] (camera-to-world, object frame), over the
+    largest among the ``observable`` [S] bool samples and clipped to 1 (a view from below
+    the table, which no view has come near, would otherwise flatten every view the robot
+    can take to ~0). Every view is rendered at ``resolution`` px with the intrinsics that
+    frame the bounding sphere (``center``, ``radius``) from its own distance, so the views
+    taken and the samples count pixels alike (``MapConfig.measure="fisher"``)."""
+
+    def diagonal(c2w: np.ndarray):
+        d = float(np.linalg.norm(c2w[:3, 3] - center))
+        return view_fisher(g, c2w, framing_intrinsics(d, radius, resolution), resolution, resolution)
+
+    cands = [diagonal(P) for P in poses]
+    H = sum((diagonal(T) for T in taken_poses), 0.0 * cands[0])
+    eig = expected_information_gain(H, cands, lam)
+    top = float(eig[observable].max()) if observable.any() else float(eig.max())
+    return np.minimum(eig / max(top, 1e-30), 1.0)
+
+
 def build_map(
     g: Gaussians,
     center: np.ndarray,
@@ -127,6 +157,7 @@ def build_map(
     uncertainty: bool = True,
     box: tuple[np.ndarray, np.ndarray] | None = None,
     taken: np.ndarray | None = None,
+    taken_poses: np.ndarray | None = None,
 ) -> MapState:
     """Sample Omega and observability in the shell around the object and fill the map.
 
@@ -140,7 +171,8 @@ def build_map(
         box: the estimated oriented box (pose [4,4], extents [3], object frame): missing
             coverage counts as uncertain where rays meet it (``uncertainty.box_roi``);
             None: within the bounding sphere. taken [T,3]: camera positions of the views
-            taken (object frame), for each region's ``seen_deg``.
+            taken (object frame), for each region's ``seen_deg``. taken_poses [T,4,4]:
+            their camera-to-world poses, which ``cfg.measure="fisher"`` needs.
     """
     R_ow = T_world_object[:3, :3].T
     up = R_ow @ np.array([0.0, 0.0, 1.0])  # world up, object frame
@@ -148,31 +180,38 @@ def build_map(
     poses = np.stack([look_at(p, center, up=up) for p in pts])
     ucfg = UncertaintyConfig(normalise="footprint")
     res = cfg.resolution
-    omega = (
-        np.array(
-            [
-                entropy_map(
-                    g,
-                    P,
-                    framing_intrinsics(float(np.linalg.norm(p - center)), radius, res),
-                    res,
-                    res,
-                    center,
-                    radius,
-                    ucfg,
-                    box=box,
-                ).omega
-                for p, P in zip(pts, poses)
-            ]
-        )
-        if uncertainty
-        else np.ones(len(poses))
-    )
     world = np.einsum("ij,njk->nik", T_world_object, poses)
     above = world[:, 2, 3] > table_z + min_camera_z
     obs = above.copy()
     if reachable is not None and above.any():
         obs[above] = reachable(world[above])
+    if uncertainty and cfg.measure == "fisher":
+        if taken_poses is None:
+            raise ValueError("build_map: MapConfig.measure='fisher' needs taken_poses, the views' camera poses")
+        omega = information_omega(
+            g, poses, np.asarray(taken_poses, float).reshape(-1, 4, 4), center, radius, res, cfg.fisher_lambda, obs
+        )
+    else:
+        omega = (
+            np.array(
+                [
+                    entropy_map(
+                        g,
+                        P,
+                        framing_intrinsics(float(np.linalg.norm(p - center)), radius, res),
+                        res,
+                        res,
+                        center,
+                        radius,
+                        ucfg,
+                        box=box,
+                    ).omega
+                    for p, P in zip(pts, poses)
+                ]
+            )
+            if uncertainty
+            else np.ones(len(poses))
+        )
     vm.fill_nearest("omega", pts, omega)
     vm.fill_nearest("observable", pts, obs.astype(np.float32))
     vm.attrs["sampled"] = np.zeros(vm.shape, np.float32)

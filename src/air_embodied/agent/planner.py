@@ -28,7 +28,7 @@ from ..planners.knock import can_topple
 from ..planners.reorient import reorient_action
 from .backends import make_reasoner
 from .closed_loop import ModelSurface, check_view, training_offset
-from .config import AgentConfig, ViewConfig, kappa_r
+from .config import AgentConfig, MapConfig, ViewConfig, kappa_r
 from .gain import estimate_gain
 from .manipulation import synthesize_manipulation
 from .mapping import MapState, build_map
@@ -36,7 +36,7 @@ from .reasoner import Reasoner, Situation
 from .schema import Understanding
 from .tools import Toolbox
 from .view_value import CoverageValue, FisherValue, ViewValue
-from .viewpoints import synthesize_views
+from .viewpoints import pick_candidates, synthesize_views
 
 _STATE = (
     "queue",
@@ -136,7 +136,7 @@ class AirPlanner(Planner):
             return Decision(note=note)
         v = self.queue.pop(0)
         self.pending = (v["c2w"][:3, 3].copy(), n, ctx.manipulations_done)
-        return Decision([ViewAction(v["c2w"], None, v["terms"]["score"])], note)
+        return Decision([ViewAction(v["c2w"], v.get("candidate"), v["terms"]["score"])], note)
 
     def _manipulated(self, ctx: PlanContext) -> None:
         """Take in the outcome of the manipulation the episode executed (closed loop)."""
@@ -194,6 +194,9 @@ class AirPlanner(Planner):
                 uncertainty=self.cfg.use_map,
                 box=box,
                 taken=_view_positions(ctx),
+                taken_poses=np.stack([np.asarray(v.c2w, np.float64) for v in ctx.trainer.views])
+                if ctx.trainer.views
+                else np.zeros((0, 4, 4)),
             )
             self._map, reused = (key, state), False
         t_map = time.perf_counter() - t0
@@ -343,31 +346,44 @@ class AirPlanner(Planner):
         c = und.constraints
         vc = replace(self.cfg.views, kappa_m=c.min_spacing_m)
         n = min(c.n_views, ctx.budget_left)
-        targets = [(t.region, np.asarray(t.direction)) for t in und.targets]
-        since = self.failed[self.moved_at[1] :]
-        blocked = np.stack(since) if since else np.zeros((0, 3))
-        vps, notes = synthesize_views(
-            state,
-            targets,
-            n,
-            c.distance_m,
-            self._taken(ctx),
-            ctx.T_world_object,
-            ctx.joint_distance,
-            ctx.table_z,
-            vc,
-            (self.cfg.map.r_min, self.cfg.map.r_max),
-            blocked,
-            self._view_value(ctx, state),
-        )
-        self.queue = [{"c2w": v.c2w, "target": v.target, "terms": v.terms} for v in vps]
+        if vc.options == "candidates":  # every reachable candidate, valued by the measure
+            picks = pick_candidates(
+                ctx.candidates,
+                ctx.available,
+                n,
+                self._taken(ctx),
+                ctx.T_world_object,
+                ctx.joint_distance,
+                vc,
+                self._view_value(ctx, state),
+                state.map.read("omega", ctx.candidates[:, :3, 3]),
+            )
+            notes = [f"the views: {len(picks)} of {int(ctx.available.sum())} reachable candidates, by {vc.measure}"]
+        else:  # free space toward the reasoner's targets
+            since = self.failed[self.moved_at[1] :]
+            vps, notes = synthesize_views(
+                state,
+                [(t.region, np.asarray(t.direction)) for t in und.targets],
+                n,
+                c.distance_m,
+                self._taken(ctx),
+                ctx.T_world_object,
+                ctx.joint_distance,
+                ctx.table_z,
+                vc,
+                (self.cfg.map.r_min, self.cfg.map.r_max),
+                np.stack(since) if since else np.zeros((0, 3)),
+                self._view_value(ctx, state),
+            )
+            picks = [(None, v) for v in vps]
+        self.queue = [{"c2w": v.c2w, "target": v.target, "terms": v.terms, "candidate": k} for k, v in picks]
         if self.exposed is not None and any(t.region == self.exposed["name"] for t in und.targets):
-            self.supplement_left = max(0, self.supplement_left - len(vps))
-            if not vps:
+            self.supplement_left = max(0, self.supplement_left - len(picks))
+            if not picks:
                 self.supplement_left = 0
-        if not vps:  # nothing reachable toward the targets: the best reachable candidate by the map
+        if not picks and vc.options != "candidates":  # nothing reachable toward the targets
             avail = np.flatnonzero(ctx.available)
-            if len(avail):
+            if len(avail):  # the best reachable candidate by the map
                 phi = state.map.read("omega", ctx.candidates[avail, :3, 3])
                 i = int(avail[int(np.argmax(phi))])
                 self.queue = [
@@ -375,11 +391,12 @@ class AirPlanner(Planner):
                         "c2w": ctx.candidates[i],
                         "target": "fallback",
                         "terms": {"score": float(phi.max()), "candidate": i},
+                        "candidate": None,
                     }
                 ]
                 notes.append(f"fallback to candidate {i} (the map's highest Omega among reachable candidates)")
-            else:
-                self.stopped = "no reachable viewpoint is left"
+        if not self.queue:
+            self.stopped = "no reachable viewpoint is left"
         rec["viewpoints"] = [
             {"target": q["target"], "position": q["c2w"][:3, 3].tolist(), **q["terms"]} for q in self.queue
         ]
@@ -549,7 +566,7 @@ class LLMOnlyPlanner(AirPlanner):
     directions."""
 
     name = "llm-only"
-    variant = {"use_map": False, "manipulate": False}
+    variant = {"use_map": False, "manipulate": False, "views": ViewConfig(options="voxels", measure="omega")}
 
 
 class AirNoLoopPlanner(AirPlanner):
@@ -564,7 +581,7 @@ class AirNoManipFisherPlanner(AirPlanner):
     (``ViewConfig.measure="fisher"``): an ablation of the view measure."""
 
     name = "air-no-manip-fisher"
-    variant = {"manipulate": False, "views": ViewConfig(measure="fisher")}
+    variant = {"manipulate": False, "views": ViewConfig(options="voxels", measure="fisher")}
 
 
 class AirNoManipCoveragePlanner(AirPlanner):
@@ -572,7 +589,7 @@ class AirNoManipCoveragePlanner(AirPlanner):
     (``ViewConfig.measure="coverage"``): an ablation of the view measure."""
 
     name = "air-no-manip-coverage"
-    variant = {"manipulate": False, "views": ViewConfig(measure="coverage")}
+    variant = {"manipulate": False, "views": ViewConfig(options="voxels", measure="coverage")}
 
 
 class AirNoManipSpherePlanner(AirPlanner):
@@ -581,4 +598,27 @@ class AirNoManipSpherePlanner(AirPlanner):
     ablation of where Stage II's candidate positions come from."""
 
     name = "air-no-manip-sphere"
-    variant = {"manipulate": False, "views": ViewConfig(options="sphere")}
+    variant = {"manipulate": False, "views": ViewConfig(options="sphere", measure="omega")}
+
+
+class AirNoManipFisherMapPlanner(AirPlanner):
+    """``air-no-manip`` whose map reads FisherRF's information gain of each sample view
+    instead of the depth-weight entropy (``MapConfig.measure="fisher"``): an ablation of
+    the map's measure."""
+
+    name = "air-no-manip-fmap"
+    variant = {
+        "manipulate": False,
+        "map": MapConfig(measure="fisher", n_samples=72),
+        "views": ViewConfig(options="voxels", measure="omega"),
+    }
+
+
+class AirNoManipVoxelsPlanner(AirPlanner):
+    """``air-no-manip`` with the paper's Stage II: views synthesised in free space on the
+    map's voxel centres toward the reasoner's targets, picked by phi
+    (``ViewConfig(options="voxels", measure="omega")``, the default until the candidates
+    measured better: docs/agent.md, Stage II)."""
+
+    name = "air-no-manip-voxels"
+    variant = {"manipulate": False, "views": ViewConfig(options="voxels", measure="omega")}

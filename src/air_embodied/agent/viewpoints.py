@@ -71,6 +71,11 @@ def option_points(
     of ``cfg.sphere_radii``, clipped to ``r_band`` (the same radius once)."""
     if cfg.options == "voxels":
         return voxel_centers
+    if cfg.options != "sphere":
+        raise ValueError(
+            f"free-space synthesis takes ViewConfig.options 'voxels' or 'sphere', got {cfg.options!r} "
+            "(the candidates are picked by pick_candidates)"
+        )
     n = max(12, round(4 * math.pi / math.radians(cfg.sphere_deg) ** 2))
     dirs = fibonacci_sphere(n, 1.0, np.zeros(3))
     radii = np.unique(np.clip(distance + np.asarray(cfg.sphere_radii, float), *r_band))
@@ -202,3 +207,59 @@ def synthesize_views(
         out.append(picked)
         taken = np.concatenate([taken, picked.c2w[None, :3, 3]])
     return out, notes
+
+
+def pick_candidates(
+    poses: np.ndarray,
+    available: np.ndarray,
+    n_views: int,
+    taken: np.ndarray,
+    T_world_object: np.ndarray,
+    joint_distance: Callable[[np.ndarray], np.ndarray] | None,
+    cfg: ViewConfig,
+    value: ViewValue | None = None,
+    phi_omega: np.ndarray | None = None,
+) -> list[tuple[int, Viewpoint]]:
+    """Up to ``n_views`` of the candidate views ``poses`` [M,4,4] (camera-to-world, object
+    frame) whose ``available`` [M] is set, picked greedily (each pick counts as planned for
+    the next), as (candidate index, viewpoint).
+
+    Each pick: v = value(available poses, planned) (None: ``phi_omega`` [M], the map's
+    Omega at the candidates, times W_varkappa against ``taken`` [T,3] and the picks), over
+    its largest; zeta is asked ``cfg.shortlist`` candidates at a time, best v first, and
+    the pick is the best v - candidate_lambda zeta of the first chunk that holds a
+    reachable one (eq. 1).
+    """
+    avail = np.flatnonzero(available)
+    taken = np.asarray(taken, float).reshape(-1, 3)
+    out: list[tuple[int, Viewpoint]] = []
+    for _ in range(min(n_views, len(avail))):
+        planned = np.stack([v.c2w for _, v in out]) if out else np.zeros((0, 4, 4))
+        if value is not None:
+            v = np.asarray(value(poses[avail], planned), float)
+        else:
+            pos = poses[avail, :3, 3]
+            near = np.concatenate([taken, planned[:, :3, 3]])
+            d = np.linalg.norm(pos[:, None] - near[None], axis=2).min(1) if len(near) else np.full(len(pos), np.inf)
+            v = np.asarray(phi_omega, float)[avail] * w_density(d, cfg.kappa_m, cfg.lambda_m)
+        rel = v / max(float(v.max()), 1e-30)
+        order = np.argsort(-rel, kind="stable")
+        pick = None
+        for lo in range(0, len(order), cfg.shortlist):  # best first, until a chunk holds a reachable one
+            top = order[lo : lo + cfg.shortlist]
+            world = np.einsum("ij,njk->nik", T_world_object, poses[avail[top]])
+            zeta = np.asarray(joint_distance(world) if joint_distance is not None else np.zeros(len(top)), float)
+            ok = np.isfinite(zeta)  # inf: unreachable
+            if ok.any():
+                score = np.where(ok, rel[top] - cfg.candidate_lambda * np.where(ok, zeta, 0.0), -np.inf)
+                b = int(np.argmax(score))
+                pick = (int(top[b]), float(zeta[b]), float(score[b]))
+                break
+        if pick is None:
+            break
+        j, z, sc = pick
+        k = int(avail[j])
+        terms = {"value": float(v[j]), "value_rel": float(rel[j]), "zeta_rad": z, "score": sc, "candidate": k}
+        out.append((k, Viewpoint(poses[k], "candidates", terms)))
+        avail = avail[avail != k]
+    return out

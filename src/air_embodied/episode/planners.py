@@ -18,9 +18,11 @@ from __future__ import annotations
 from ..agent.planner import (
     AirNoLoopPlanner,
     AirNoManipCoveragePlanner,
+    AirNoManipFisherMapPlanner,
     AirNoManipFisherPlanner,
     AirNoManipPlanner,
     AirNoManipSpherePlanner,
+    AirNoManipVoxelsPlanner,
     AirPlanner,
     LLMOnlyPlanner,
 )
@@ -38,6 +40,8 @@ PLANNERS: dict[str, type[Planner]] = {
         AirNoManipFisherPlanner,
         AirNoManipCoveragePlanner,
         AirNoManipSpherePlanner,
+        AirNoManipFisherMapPlanner,
+        AirNoManipVoxelsPlanner,
         RandomPlanner,
         UniformPlanner,
         UniformKnockPlanner,

@@ -157,12 +157,13 @@ def test_an_air_episode_on_the_server_completes_and_replays_bit_for_bit(llm_serv
     dec = [r for r in log if r["event"] == "decision"]
     assert dec and all(r["llm"] and r["llm"][-1]["event"] == "validated" for r in dec)
     assert m["reasoner_decisions"] == m["reasoner_valid"] == len(dec) and m["reasoner_fallbacks"] == {}
-    # each valid answer was executed: views toward the regions it named, or the stop it gave
+    # each valid answer was executed: as many views as it asked for at most, among the
+    # candidates (its targets are logged and do not place them: docs/agent.md), or the stop
     for r in dec:
         u = Understanding.model_validate(r["understanding"])
         if u.decision == "views":
-            named = {t.region for t in u.targets}
-            assert r["viewpoints"] and all(v["target"] in named | {"fallback"} for v in r["viewpoints"])
+            assert 1 <= len(r["viewpoints"]) <= u.constraints.n_views
+            assert all(v["target"] == "candidates" and v["candidate"] >= 0 for v in r["viewpoints"])
     if dec[-1]["understanding"]["decision"] == "stop":
         assert dec[-1]["understanding"]["reason"] in str(m["stop_reason"])
     again = run_episode(

@@ -58,10 +58,15 @@ _STATE = (
 )
 
 
+def _view_poses(ctx: PlanContext) -> np.ndarray:
+    """Camera-to-world poses [T,4,4] of the views trained on so far (object frame)."""
+    poses = [np.asarray(v.c2w, np.float64) for v in ctx.trainer.views]
+    return np.stack(poses) if poses else np.zeros((0, 4, 4))
+
+
 def _view_positions(ctx: PlanContext) -> np.ndarray:
     """Camera positions [T,3] of the views trained on so far (object frame)."""
-    pos = [v.c2w[:3, 3].numpy() for v in ctx.trainer.views]
-    return np.stack(pos) if pos else np.zeros((0, 3))
+    return _view_poses(ctx)[:, :3, 3]
 
 
 def _camera_direction(ctx: PlanContext) -> list[float] | None:
@@ -194,9 +199,7 @@ class AirPlanner(Planner):
                 uncertainty=self.cfg.use_map,
                 box=box,
                 taken=_view_positions(ctx),
-                taken_poses=np.stack([np.asarray(v.c2w, np.float64) for v in ctx.trainer.views])
-                if ctx.trainer.views
-                else np.zeros((0, 4, 4)),
+                taken_poses=_view_poses(ctx),
             )
             self._map, reused = (key, state), False
         t_map = time.perf_counter() - t0
@@ -406,8 +409,9 @@ class AirPlanner(Planner):
         """The measure ``ViewConfig.measure`` names, on what the robot has now (None: phi)."""
         m = self.cfg.views.measure
         if m == "fisher":
-            taken = [np.asarray(v.c2w, np.float64) for v in ctx.trainer.views]
-            return FisherValue(ctx.trainer.gaussians, taken, ctx.K, ctx.width, ctx.height, seed=ctx.step)
+            return FisherValue(
+                ctx.trainer.gaussians, list(_view_poses(ctx)), ctx.K, ctx.width, ctx.height, seed=ctx.step
+            )
         if m == "coverage":
             return CoverageValue(ctx.estimate.obb_pose, ctx.estimate.obb_extents, state.taken, self.cfg.gain)
         return None

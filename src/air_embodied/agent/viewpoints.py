@@ -52,6 +52,38 @@ def w_density(d_near: np.ndarray, kappa_m: float, lam: float) -> np.ndarray:
     return np.exp(-lam * (np.minimum(np.asarray(d_near), kappa_m) - kappa_m) ** 2)
 
 
+def nearest_distance(points: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """[N] distance (m) from each of ``points`` [N,3] to the nearest of ``others`` [K,3]
+    (inf when there are none)."""
+    others = np.asarray(others, float).reshape(-1, 3)
+    if not len(others):
+        return np.full(len(points), np.inf)
+    return np.linalg.norm(points[:, None] - others[None], axis=2).min(1)
+
+
+class JointDistances:
+    """eq. 1's zeta of camera poses, each option asked once: the joints do not move within
+    one synthesis. ``joint_distance`` (world poses [N,4,4] -> [N] rad, inf: unreachable;
+    None: 0 everywhere) is asked in one batch for the options not asked before."""
+
+    def __init__(self, joint_distance: Callable[[np.ndarray], np.ndarray] | None, T_world_object: np.ndarray) -> None:
+        self.joint_distance, self.T = joint_distance, T_world_object
+        self.known: dict[int, float] = {}
+
+    def __call__(self, keys: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """zeta [n] of options ``keys`` [n] (ints naming them) with object-frame camera poses
+        ``poses`` [n,4,4]."""
+        new = [k for k, j in enumerate(keys) if int(j) not in self.known]
+        if new:
+            z = (
+                self.joint_distance(np.einsum("ij,njk->nik", self.T, poses[new]))
+                if self.joint_distance is not None
+                else np.zeros(len(new))
+            )
+            self.known.update((int(keys[k]), float(v)) for k, v in zip(new, z))
+        return np.array([self.known[int(j)] for j in keys])
+
+
 def option_set(
     points: np.ndarray, center: np.ndarray, direction: np.ndarray, cone_deg: float, r_lo: float, r_hi: float
 ) -> np.ndarray:
@@ -126,30 +158,15 @@ def synthesize_views(
     wk = w_kappa(kappa_p, distance, cfg.lambda_kappa)
     taken = np.asarray(taken, float).reshape(-1, 3)
     if blocked is not None and len(blocked):
-        above &= np.linalg.norm(points[:, None] - np.asarray(blocked, float).reshape(1, -1, 3), axis=2).min(1) > 1e-3
+        above &= nearest_distance(points, blocked) > 1e-3
     out: list[Viewpoint] = []
     notes: list[str] = []
-    zetas: dict[int, float] = {}  # option -> zeta: the joints do not move within one call
-
-    def zeta_of(order: np.ndarray, poses: np.ndarray) -> np.ndarray:
-        """zeta [n] of voxels ``order`` with camera poses [n,4,4]; one batched query for
-        the voxels not asked before."""
-        new = [k for k, j in enumerate(order) if int(j) not in zetas]
-        if new:
-            z = (
-                joint_distance(np.einsum("ij,njk->nik", T_world_object, poses[new]))
-                if joint_distance is not None
-                else np.zeros(len(new))
-            )
-            zetas.update((int(order[k]), float(v)) for k, v in zip(new, z))
-        return np.array([zetas[int(j)] for j in order])
+    zeta_of = JointDistances(joint_distance, T_world_object)
 
     for i in range(n_views):
         name, u = targets[i % len(targets)]
         picked = None
-        d_near = (
-            np.linalg.norm(points[:, None] - taken[None], axis=2).min(1) if len(taken) else np.full(len(points), np.inf)
-        )
+        d_near = nearest_distance(points, taken)
         fresh = d_near > cfg.repeat_m if cfg.repeat_m > 0 else np.ones(len(points), bool)
         for cone in (cfg.cone_deg, *cfg.cone_wide_deg):
             W_phi = option_set(points, state.center, u, cone, *r_band) & above & fresh
@@ -226,29 +243,27 @@ def pick_candidates(
 
     Each pick: v = value(available poses, planned) (None: ``phi_omega`` [M], the map's
     Omega at the candidates, times W_varkappa against ``taken`` [T,3] and the picks), over
-    its largest; zeta is asked ``cfg.shortlist`` candidates at a time, best v first, and
-    the pick is the best v - candidate_lambda zeta of the first chunk that holds a
-    reachable one (eq. 1).
+    its largest; zeta is asked ``cfg.shortlist`` candidates at a time, best v first (each
+    candidate once per call), and the pick is the best v - candidate_lambda zeta of the
+    first chunk that holds a reachable one (eq. 1).
     """
     avail = np.flatnonzero(available)
     taken = np.asarray(taken, float).reshape(-1, 3)
+    zeta_of = JointDistances(joint_distance, T_world_object)
     out: list[tuple[int, Viewpoint]] = []
     for _ in range(min(n_views, len(avail))):
         planned = np.stack([v.c2w for _, v in out]) if out else np.zeros((0, 4, 4))
         if value is not None:
             v = np.asarray(value(poses[avail], planned), float)
         else:
-            pos = poses[avail, :3, 3]
-            near = np.concatenate([taken, planned[:, :3, 3]])
-            d = np.linalg.norm(pos[:, None] - near[None], axis=2).min(1) if len(near) else np.full(len(pos), np.inf)
+            d = nearest_distance(poses[avail, :3, 3], np.concatenate([taken, planned[:, :3, 3]]))
             v = np.asarray(phi_omega, float)[avail] * w_density(d, cfg.kappa_m, cfg.lambda_m)
         rel = v / max(float(v.max()), 1e-30)
         order = np.argsort(-rel, kind="stable")
         pick = None
         for lo in range(0, len(order), cfg.shortlist):  # best first, until a chunk holds a reachable one
             top = order[lo : lo + cfg.shortlist]
-            world = np.einsum("ij,njk->nik", T_world_object, poses[avail[top]])
-            zeta = np.asarray(joint_distance(world) if joint_distance is not None else np.zeros(len(top)), float)
+            zeta = zeta_of(avail[top], poses[avail[top]])
             ok = np.isfinite(zeta)  # inf: unreachable
             if ok.any():
                 score = np.where(ok, rel[top] - cfg.candidate_lambda * np.where(ok, zeta, 0.0), -np.inf)

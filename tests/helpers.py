@@ -6,6 +6,7 @@ import importlib.util
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 
 
@@ -152,3 +153,18 @@ def assert_same_run(a: dict, b: dict, dir_a, dir_b) -> None:
     assert len(fa) == len(fb) and all(
         np.array_equal(x["transform_matrix"], y["transform_matrix"]) for x, y in zip(fa, fb)
     )
+
+
+def mug_points(n: int, seed: int = 0, r: float = 0.04, h: float = 0.07) -> tuple[np.ndarray, np.ndarray]:
+    """Points [N,3] of a round mug standing on z=0 with its axis along z and a handle on
+    +x (an arc of a 6 mm tube), and their colours [N,3]: one blue everywhere, so that
+    only the handle's place tells its roll."""
+    rng = np.random.default_rng(seed)
+    m = int(0.85 * n)
+    a, z = rng.uniform(0, 2 * math.pi, m), rng.uniform(0, h, m)
+    body = np.column_stack([r * np.cos(a), r * np.sin(a), z])
+    t, s = rng.uniform(-math.pi / 2, math.pi / 2, n - m), rng.uniform(0, 2 * math.pi, n - m)
+    ring = 0.022 + 0.006 * np.cos(s)
+    handle = np.column_stack([r + ring * np.cos(t), 0.006 * np.sin(s), h / 2 + ring * np.sin(t)])
+    pts = np.concatenate([body, handle])
+    return pts, np.tile([0.1, 0.2, 0.8], (len(pts), 1))

@@ -292,3 +292,45 @@ def test_a_can_that_rolled_after_it_was_put_down_is_registered_with_its_roll_fre
     # measured: 31.9 deg (the nearest fit the planned rotation allows) against 1.8 deg
     assert roll_error_deg(fixed) > 20.0, roll_error_deg(fixed)
     assert roll_error_deg(free) < 3.0, roll_error_deg(free)
+
+
+def test_a_second_look_offers_the_roll_of_a_mug_that_no_fit_started_from():
+    """A one-colour mug after a reorientation: its round body fits at any roll, and only
+    the handle tells. A registration whose fits all put the handle a third of a turn off
+    (as on a scanned mug in Table I, every fit 57-81 deg off) cannot be right whichever
+    it chooses; the second look turns its chosen fit about the axis of its tie and refits,
+    and the right roll is then among the alternatives."""
+    from helpers import mug_points
+
+    from air_embodied.episode.manipulation import SECOND_LOOK_TURNS_DEG
+    from air_embodied.perception import RegistrationResult
+
+    model, col = mug_points(8000, seed=1)
+    new, new_col = mug_points(8000, seed=2)
+    lay = make_pose(axis_angle((1, 0, 0), math.pi / 2), [0.45, 0.0, 0.04])
+    truth = lay @ make_pose(axis_angle((0, 0, 1), math.radians(70)), [0.0, 0.0, 0.0])  # model -> world
+    q = transform_points(truth, new)
+    seen = q[:, 1] < 0.02  # the side a camera at -y sees
+    off = make_pose(axis_angle((0, 0, 1), math.radians(-120)), [0.0, 0.0, 0.0]) @ inverse(truth)  # world -> model
+    wrong = register(
+        q[seen], new_col[seen], model, col, hypotheses=off[None, :3, :3], seed=0, cfg=ICPConfig(symmetry_partners=False)
+    )
+
+    def roll_error_deg(T):
+        return math.degrees(rotation_angle(T[:3, :3], inverse(truth)[:3, :3]))
+
+    assert min(roll_error_deg(a.T) for a in wrong.alternatives) > 30, [roll_error_deg(a.T) for a in wrong.alternatives]
+    second = register(
+        q[seen],
+        new_col[seen],
+        model,
+        col,
+        seed=0,
+        start=wrong,
+        cfg=ICPConfig(partner_turns_deg=SECOND_LOOK_TURNS_DEG, partner_axes=((0.0, 0.0, 1.0),)),
+    )
+    assert isinstance(second, RegistrationResult) and second.alternatives[0].T is not None
+    errors = sorted(roll_error_deg(a.T) for a in second.alternatives)
+    assert errors[0] < 3.0, errors
+    # the fits it went on from are kept, scored again
+    assert any(np.allclose(a.T, wrong.T) for a in second.alternatives)

@@ -12,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from helpers import mug_points
 from test_episode import QUIET
 
 from air_embodied.episode import Episode, EpisodeConfig
@@ -253,4 +254,164 @@ def test_a_run_killed_while_views_wait_for_a_registration_resumes_to_the_same_fi
         run_episode(cfg, tmp_path / "run", **QUIET)
     again = run_episode(cfg, tmp_path / "run", **QUIET)
     assert again["manipulations"][0]["registered_after_views"] == ref["manipulations"][0]["registered_after_views"]
+    assert_same_run(ref, again, tmp_path / "ref", tmp_path / "run")
+
+
+def _point_renderer(points, colours, K, res):
+    """A z-buffered point renderer of the model ``points`` (model frame): c2w (OpenCV) ->
+    (rgb, depth, alpha), independent of the splat engine."""
+
+    def render(c2w, R_world=None):
+        w2c = inverse(c2w)
+        p = points @ w2c[:3, :3].T + w2c[:3, 3]
+        uv = p @ K.T
+        u, v = (uv[:, 0] / uv[:, 2]).astype(int), (uv[:, 1] / uv[:, 2]).astype(int)
+        ok = (p[:, 2] > 0) & (u >= 0) & (u < res) & (v >= 0) & (v < res)
+        depth = np.full((res, res), np.inf)
+        rgb = np.zeros((res, res, 3))
+        order = np.argsort(-p[ok, 2])  # far first: the near ones overwrite
+        uu, vv, zz, cc = u[ok][order], v[ok][order], p[ok, 2][order], colours[ok][order]
+        depth[vv, uu], rgb[vv, uu] = zz, cc
+        alpha = np.isfinite(depth).astype(float)
+        return rgb, np.where(np.isfinite(depth), depth, 0.0), alpha
+
+    return render
+
+
+def _mug_scene(res=64):
+    pts, col = mug_points(40000)
+    K = np.array([[res * 0.9, 0, res / 2], [0, res * 0.9, res / 2], [0, 0, 1.0]])
+    render = _point_renderer(pts, col, K, res)
+    centre = np.array([0.0, 0.0, 0.035])
+    frames = []
+    for az in (0.0, 120.0, 240.0):  # the handle in view in two of them
+        a = math.radians(az)
+        c2w = look_at(centre + 0.25 * np.array([math.cos(a) * 0.85, math.sin(a) * 0.85, 0.5]), centre)
+        rgb, depth, alpha = render(c2w)
+        frames.append(RGBD(rgb, depth, alpha > 0, K, c2w))
+    roll = lambda deg: rotation_about((0, 0, 1), math.radians(deg), (0.0, 0.0, 0.0))  # noqa: E731
+    return frames, render, roll
+
+
+def test_where_two_rolls_of_a_mug_differ_only_the_right_one_explains_the_captures():
+    from air_embodied.perception.render_check import contrast, pose_maps
+
+    frames, render, roll = _mug_scene()
+    (right, at_right), (turned, at_turned), (far, at_far) = (pose_maps(frames, roll(d), render) for d in (0, 40, 90))
+    # the round body, seen alike at every roll, is most of the pixels: the scores are close
+    assert right.score - turned.score < 0.2 and right.score - far.score < 0.2, (right, turned, far)
+    c = contrast(at_right, at_turned, frames)
+    assert 0 < c.share < 0.3 and c.explained > 0.9 and c.lead > 0.8, c
+    assert contrast(at_turned, at_right, frames).lead == pytest.approx(-c.lead)
+    assert contrast(at_right, at_far, frames).lead > 0.8
+
+
+def test_a_near_tie_is_settled_where_the_poses_differ_whatever_the_order_of_the_fits():
+    from air_embodied.perception.render_check import contrast, pose_maps
+
+    frames, render, roll = _mug_scene()
+    policy = AcceptPolicy(min_score=0.5, min_margin=0.3, min_fitness=0.3)  # every roll within the margin
+    for offered in ([40, 0, 90], [90, 40, 0], [0, 90, 40]):
+        scored = [pose_maps(frames, roll(d), render) for d in offered]
+        ags, maps = [s[0] for s in scored], [s[1] for s in scored]
+        plausible, fitness = [True] * len(offered), [0.9] * len(offered)
+        by_score = judge(plausible, fitness, ags, policy)
+        assert not by_score.accepted and by_score.tie and "nearly as much" in by_score.reason
+        v = judge(plausible, fitness, ags, policy, lambda i, j: contrast(maps[i], maps[j], frames))
+        right = offered.index(0)
+        assert v.accepted and v.chosen == right and not v.tie, v.reason
+        assert {c["rival"] for c in v.contrasts} == set(range(3)) - {right}
+        assert min(c["lead"] for c in v.contrasts) > 0.8 and "told apart" in v.reason
+    # a contrast that tells nothing apart leaves the tie
+    flat = judge(plausible, fitness, ags, policy, lambda i, j: type(contrast(maps[0], maps[1], frames))(0.1, 0.5, 0.0))
+    assert not flat.accepted and flat.tie and "where they differ it leads by +0.00 < 0.20" in flat.reason
+
+
+def test_the_axis_of_a_tie_is_the_turn_between_the_chosen_fit_and_its_closest_rival():
+    from air_embodied.perception import Fit, RegistrationResult, tie_axis
+    from air_embodied.perception.render_check import Verdict
+
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    chosen = make_pose(axis_angle((1, 0, 0), 0.4), [0.1, 0.0, 0.0])  # world -> model
+    fits = [
+        chosen,
+        rotation_about(axis, math.radians(150), [0.01, 0.02, 0.03]) @ chosen,  # close in score
+        rotation_about((0, 0, 1), math.radians(90), [0.0, 0.0, 0.0]) @ chosen,  # far below
+        rotation_about((1, 0, 0), math.radians(60), [0.0, 0.0, 0.0]) @ chosen,  # ruled out by the prior
+    ]
+    alts = [Fit(T, 0.8, 0.8, 0.001, 0.05, 0, k != 3) for k, T in enumerate(fits)]
+    reg = RegistrationResult(
+        **{k: getattr(alts[0], k) for k in Fit.__dataclass_fields__},
+        n_hypotheses=1,
+        inlier_dist=0.002,
+        time_s=0.0,
+        runner_up_fitness=0.8,
+        alternatives=alts,
+    )
+    scores = [0.72, 0.70, 0.5, 0.71]
+    v = Verdict(False, "", 0, 0.72, 0.02, 0.8, [_agreement(s) for s in scores], tie=True)
+    found = tie_axis(reg, v, AcceptPolicy(min_margin=0.1))
+    assert found is not None and abs(found @ axis) > 0.999, found
+    v.agreements[1] = _agreement(0.55)  # no fit within the margin: no tie, no axis
+    assert tie_axis(reg, v, AcceptPolicy(min_margin=0.1)) is None
+
+
+@pytest.mark.slow
+def test_a_near_tie_takes_a_second_look_that_is_journalled_and_resumes_to_the_same_state(tmp_path, monkeypatch):
+    """The first check's verdict is rigged into a near-tie: the chain registers again from
+    its fits with the turns of the second look and judges them by contrast; a run killed
+    between the two replays the first from its journal and ends where the whole run ends."""
+    from test_episode import QUIET, _Killed, assert_same_run
+
+    import air_embodied.episode.manipulation as chain
+    from air_embodied.episode import run_episode
+
+    real_check, real_register = chain.check_registration, chain.register
+
+    def rig(kill: bool) -> list:
+        seen = []
+
+        def check(reg, frames, render, policy, by_contrast=False, **kw):
+            if by_contrast and kill and not getattr(check, "fired", False):
+                check.fired = True
+                raise _Killed("second look")
+            reg, v = real_check(reg, frames, render, policy, by_contrast=by_contrast, **kw)
+            seen.append(("check", by_contrast))
+            if not by_contrast and [k for k, *_ in seen].count("check") == 1:
+                v = replace(v, accepted=False, tie=True, reason="rigged: a near-tie")
+            return reg, v
+
+        def register(*a, start=None, cfg=None, **kw):
+            seen.append(("register", start is not None, None if cfg is None else cfg.partner_turns_deg))
+            return real_register(*a, start=start, cfg=cfg, **kw)
+
+        monkeypatch.setattr(chain, "check_registration", check)
+        monkeypatch.setattr(chain, "register", register)
+        return seen
+
+    cfg = EpisodeConfig(object="tall_box", planner="uniform-knock", views=12, profile="smoke", seed=0)
+    seen = rig(kill=False)
+    ref = run_episode(cfg, tmp_path / "ref", **QUIET)
+    assert seen[:4] == [
+        ("register", False, None),
+        ("check", False),
+        ("register", True, chain.SECOND_LOOK_TURNS_DEG),
+        ("check", True),
+    ], seen
+    [mv] = ref["manipulations"]
+    assert not mv["registration_refused"] and mv["outcome"] == "toppled", mv
+    assert mv["registration_error_mm"] < 5 and mv["registration_error_deg"] < 3  # ground truth
+    kinds = sorted(p.name.split("_", 1)[1] for p in (tmp_path / "ref" / "journal").glob("*_registration*.pkl"))
+    assert kinds == [
+        "registration.pkl",
+        "registration_check.pkl",
+        "registration_turns.pkl",
+        "registration_turns_check.pkl",
+    ], kinds
+    rig(kill=True)
+    with pytest.raises(_Killed):
+        run_episode(cfg, tmp_path / "run", **QUIET)
+    seen = rig(kill=False)
+    again = run_episode(cfg, tmp_path / "run", **QUIET)
+    assert ("register", False, None) not in seen  # the first look came from the journal
     assert_same_run(ref, again, tmp_path / "ref", tmp_path / "run")

@@ -19,6 +19,7 @@ import numpy as np
 from ..perception import (
     RGBD,
     AcceptPolicy,
+    ICPConfig,
     ObjectEstimate,
     RegistrationResult,
     Verdict,
@@ -27,6 +28,7 @@ from ..perception import (
     observed_cloud,
     oriented_normals,
     register,
+    tie_axis,
     voxel_downsample,
 )
 from ..planners import ManipulationAction
@@ -34,6 +36,10 @@ from ..splat.trainer import View
 from ..world.base import Observation
 from . import reperception as rp
 
+# a second look at a near-tie: the best fit turned by these about the axis of the tie
+# (``tie_axis``) joins the alternatives, which are then told apart where they differ
+# (docs/perception.md, "A second look at a near-tie")
+SECOND_LOOK_TURNS_DEG = (30.0, 60.0, 90.0, 120.0, 150.0, 180.0, 210.0, 240.0, 270.0, 300.0, 330.0)
 EXTRA_VIEWS = 2  # views taken beyond the re-perception views when a registration is not trusted, before it is refused
 REGISTRATION_VOXEL = 0.002  # m: the model's points are thinned to this before registration
 
@@ -151,22 +157,32 @@ class ManipulationChain:
         up = rp.expected_up(a)  # e.g. after a topple the up axis points along the push
         kind = "registration_again" if again else "registration"
         R = None if a.expected_rotation is None else np.asarray(a.expected_rotation).T  # world to model
-        reg = self.journaled(
-            kind,
-            lambda: register(
-                src,
-                src_col,
-                tgt,
-                tgt_col,
-                seed=self.seed,
-                expected_up=up,
-                expected_rotation=R,
-                roll_free=True,  # let go of on the table, it may roll about its up axis
-                **normals,
-            ),
+        fit = lambda cfg, start: register(  # noqa: E731
+            src,
+            src_col,
+            tgt,
+            tgt_col,
+            seed=self.seed,
+            expected_up=up,
+            expected_rotation=R,
+            roll_free=True,  # let go of on the table, it may roll about its up axis
+            cfg=cfg,
+            start=start,
+            **normals,
         )
+        reg = self.journaled(kind, lambda: fit(None, None))
         if self.accept is None:
             return reg, None
-        return self.journaled(
-            kind + "_check", lambda: check_registration(reg, frames, render, self.accept, model_points=tgt)
+        check = lambda r, by_contrast: check_registration(  # noqa: E731
+            r, frames, render, self.accept, model_points=tgt, by_contrast=by_contrast
         )
+        reg, verdict = self.journaled(kind + "_check", lambda: check(reg, False))
+        if not verdict.tie:
+            return reg, verdict
+        # a near-tie: a mug turned about its axis explains nearly as much as the right pose
+        # wherever its body is seen, and its handle may lie at a turn no fit started from
+        axis = tie_axis(reg, verdict, self.accept)  # None (a shift, not a turn): the principal axes
+        axes = None if axis is None else (tuple(float(x) for x in axis),)
+        second = ICPConfig(partner_turns_deg=SECOND_LOOK_TURNS_DEG, partner_axes=axes)
+        turned = self.journaled(kind + "_turns", lambda: fit(second, reg))
+        return self.journaled(kind + "_turns_check", lambda: check(turned, True))

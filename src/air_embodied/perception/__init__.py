@@ -32,6 +32,7 @@ from .render_check import (
     Verdict,
     check_registration,
     render_agreement,
+    tie_axis,
 )
 
 __all__ = [
@@ -42,6 +43,7 @@ __all__ = [
     "Verdict",
     "check_registration",
     "render_agreement",
+    "tie_axis",
     "ICPConfig",
     "ObjectEstimate",
     "RGBD",

@@ -40,8 +40,11 @@ class ICPConfig:
     criterion is the share of source points that match both ways (``fitness``): geometry
     alone cannot tell apart the symmetric poses of a box or a can, and parts the model has
     not yet seen match nothing in any pose. symmetry_partners: also refit the best fit
-    turned by half a turn about each of the model's principal axes (``half_turns``), so
-    that the pose a near-symmetric shape confuses with it is among the alternatives.
+    turned by each of ``partner_turns_deg`` about each of ``partner_axes`` (model frame,
+    through the model's centroid; None: its principal axes; ``axis_turns``), by default
+    half a turn about each principal axis, so that the pose a near-symmetric shape
+    confuses with it is among the alternatives (a finer set about one axis finds the roll
+    of a mug whose only asymmetry is its handle: ``episode.manipulation``'s second look).
     normal_deg: with oriented normals on both sides (``register``'s ``src_normals`` and
     ``tgt_normals``), a source point corresponds to a model point only if their normals are
     within this angle: the outside of a cup's bottom, never seen before it turned, would
@@ -61,6 +64,8 @@ class ICPConfig:
     shading_ratio: float = 2.0
     normal_k: int = 12
     symmetry_partners: bool = True
+    partner_turns_deg: tuple[float, ...] = (180.0,)
+    partner_axes: tuple[tuple[float, float, float], ...] | None = None
     normal_deg: float = 60.0
 
 
@@ -212,12 +217,15 @@ def topple_hypotheses(n_azimuth: int = 8, n_roll: int = 12) -> np.ndarray:
     return np.stack([R.T for R in out])
 
 
-def half_turns(points: np.ndarray) -> list[np.ndarray]:
-    """[4,4] half-turns (180 deg) about each principal axis of ``points`` [N,3] through
-    their centroid: the symmetries of a box, and of a cylinder or a flattened bottle up to
-    a spin about its axis."""
-    c, axes = principal_axes(points)
-    return [rotation_about(axes[:, k], math.pi, c) for k in range(3)]
+def axis_turns(points: np.ndarray, angles_deg=(180.0,), axes=None) -> list[np.ndarray]:
+    """[4,4] turns by each of ``angles_deg`` about each of ``axes`` (directions [3], the
+    frame of ``points``; None: the principal axes of ``points`` [N,3]) through the
+    points' centroid, axis by axis, each angle in turn. Half-turns about the principal
+    axes (the default) are the symmetries of a box, and of a cylinder or a flattened
+    bottle up to a spin about its axis."""
+    c, principal = principal_axes(points)
+    dirs = [principal[:, k] for k in range(3)] if axes is None else [np.asarray(a, np.float64) for a in axes]
+    return [rotation_about(d, math.radians(a), c) for d in dirs for a in angles_deg]
 
 
 def colour_match(a: np.ndarray, b: np.ndarray, cfg: ICPConfig) -> np.ndarray:
@@ -290,6 +298,35 @@ ICP = Callable[..., np.ndarray]
 [, source normals [n,3], oriented, given only when ``register`` has them]) -> T."""
 
 
+def _search(src, src_col, tgt, tgt_col, tree, hyps, fit, pairs, normals, inlier, cfg, seed, plausible) -> list[tuple]:
+    """``register``'s search: every hypothesis fitted coarsely on a subsample, the
+    ``cfg.refine`` best distinct ones refitted on all points; [(hypothesis, T, *score)]."""
+    rng = np.random.default_rng(seed)
+    pick = rng.permutation(len(src))[: cfg.coarse_points]
+    sub, sub_col = src[pick], src_col[pick]
+    sub_pairs = None if pairs is None else (pairs[0][pick], normals)
+    # the engine gets source normals only when they are oriented (other engines take none)
+    n_sub = {} if pairs is None else {"src_normals": pairs[0][pick]}
+    n_all = {} if pairs is None else {"src_normals": pairs[0]}
+    cs, ct = src.mean(0), tgt.mean(0)
+    coarse = []
+    for h, R in enumerate(hyps):
+        T = fit(sub, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2), **n_sub)
+        coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg, sub_pairs)[0], h, T))
+    coarse.sort(key=lambda x: (not plausible(x[2]), x[0], x[1]))
+    distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
+    for c in coarse:
+        if not any(_same_pose(c[2], d[2]) for d in distinct):
+            distinct.append(c)
+        if len(distinct) == cfg.refine:
+            break
+    best = []
+    for _, h, T in distinct:
+        T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), **n_all)
+        best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg, pairs)))
+    return best
+
+
 def register(
     src: np.ndarray,
     src_col: np.ndarray,
@@ -305,6 +342,7 @@ def register(
     src_normals: np.ndarray | None = None,
     tgt_normals: np.ndarray | None = None,
     roll_free: bool = False,
+    start: RegistrationResult | None = None,
 ) -> RegistrationResult:
     """Register source points [N,3] (new views, e.g. world frame) with colours [N,3] to the
     target model points [M,3] with colours [M,3].
@@ -336,6 +374,10 @@ def register(
     ``icp(tgt, tgt_normals, tree)`` builds the ICP engine for a model (default: our
     point-to-plane ``icp_point_to_plane``); ``benchmarks/registration.py`` swaps in
     Open3D's to compare engines under the same hypotheses and selection.
+
+    ``start``: a registration of the same points to go on from: its fits are kept (scored
+    again) instead of searching the hypotheses, and only the partners of its chosen fit
+    (the first) are fitted (a second look with other ``partner_turns_deg``).
     """
     cfg = cfg or ICPConfig()
     t0 = time.perf_counter()
@@ -358,35 +400,20 @@ def register(
         inlier = cfg.inlier_dist
     min_cos = math.cos(math.radians(cfg.normal_deg))
     fit = icp(tgt, normals, tree) if icp is not None else _scipy_icp(tgt, normals, tree, min_cos)
-    rng = np.random.default_rng(seed)
-    pick = rng.permutation(len(src))[: cfg.coarse_points]
-    sub, sub_col = src[pick], src_col[pick]
-    sub_pairs = None if pairs is None else (pairs[0][pick], normals)
-    # the engine gets source normals only when they are oriented (other engines take none)
-    n_sub = {} if pairs is None else {"src_normals": pairs[0][pick]}
     n_all = {} if pairs is None else {"src_normals": pairs[0]}
-    cs, ct = src.mean(0), tgt.mean(0)
-    coarse = []
-    for h, R in enumerate(hyps):
-        T = fit(sub, make_pose(R, ct - R @ cs), cfg.coarse_iters, (cfg.max_dist_start, cfg.max_dist_end * 2), **n_sub)
-        coarse.append((-_score(sub, sub_col, tgt_col, tree, T, inlier * 2, cfg, sub_pairs)[0], h, T))
-    coarse.sort(key=lambda x: (not plausible(x[2]), x[0], x[1]))
-    distinct: list[tuple[float, int, np.ndarray]] = []  # hypotheses that converged to the same pose count once
-    for c in coarse:
-        if not any(_same_pose(c[2], d[2]) for d in distinct):
-            distinct.append(c)
-        if len(distinct) == cfg.refine:
-            break
-    best = []
-    for _, h, T in distinct:
-        T = fit(src, T, cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), **n_all)
-        best.append((h, T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg, pairs)))
+    if start is None:
+        best = _search(src, src_col, tgt, tgt_col, tree, hyps, fit, pairs, normals, inlier, cfg, seed, plausible)
+    else:
+        best = [
+            (f.hypothesis, f.T, *_score(src, src_col, tgt_col, tree, f.T, inlier, cfg, pairs))
+            for f in start.alternatives
+        ]
     rank = lambda x: (not plausible(x[1]), -x[2], x[0])  # prior first, then fitness
     if cfg.symmetry_partners and best:
-        # the half-turns about the model's principal axes: the poses a near-symmetric shape
-        # cannot tell from the best one, which only appearance can (``render_check``)
-        top = min(best, key=rank)
-        for F in half_turns(tgt):
+        # turns of the best fit (the one ``start`` chose, if given): the poses a
+        # near-symmetric shape cannot tell from it, which only appearance can (``render_check``)
+        top = min(best, key=rank) if start is None else best[0]
+        for F in axis_turns(tgt, cfg.partner_turns_deg, cfg.partner_axes):
             T = fit(src, F @ top[1], cfg.iters, (cfg.max_dist_start / 3, cfg.max_dist_end), **n_all)
             best.append((top[0], T, *_score(src, src_col, tgt_col, tree, T, inlier, cfg, pairs)))
     best.sort(key=rank)
@@ -397,7 +424,7 @@ def register(
     a = alternatives[0]
     return RegistrationResult(
         **{k: getattr(a, k) for k in Fit.__dataclass_fields__},
-        n_hypotheses=len(hyps),
+        n_hypotheses=len(hyps) if start is None else start.n_hypotheses,
         inlier_dist=inlier,
         time_s=time.perf_counter() - t0,
         runner_up_fitness=float(alternatives[1].fitness) if len(alternatives) > 1 else 0.0,

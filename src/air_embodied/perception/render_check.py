@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy.ndimage import uniform_filter
+from scipy.spatial.transform import Rotation
 
 from ..geometry import principal_axes, rotation_about
 from .object import RGBD
@@ -103,6 +104,78 @@ def local_ncc(
     return ncc, np.where(ok, np.sqrt(va), 0.0), np.where(ok, np.sqrt(vb), 0.0)
 
 
+@dataclass
+class PoseMaps:
+    """One frame as the model rendered at one pose predicts it, pixel by pixel (all
+    [H,W]): ``silhouette`` (rendered opacity above ``alpha_min``), ``depth`` (m, rendered),
+    ``rgb`` ([H,W,3], rendered) and ``explained`` (the prediction agrees with the capture:
+    the object is rendered and seen with depth, colour and pattern agreeing, or it is
+    neither rendered nor seen)."""
+
+    silhouette: np.ndarray
+    depth: np.ndarray
+    rgb: np.ndarray
+    explained: np.ndarray
+
+
+def _frame(
+    f: RGBD, T: np.ndarray, R_world: np.ndarray, render: Renderer, cfg: RenderCheckConfig
+) -> tuple[PoseMaps, dict[str, float]]:
+    """``PoseMaps`` of frame ``f`` at the pose T [4,4] (frames -> model) and its counts
+    toward ``RenderAgreement`` (union, inter, depth_ok, colour, agree, ncc_sum, ncc_n)."""
+    rgb, depth, alpha = render(T @ f.c2w, R_world)
+    obs = np.asarray(f.mask, bool) & (f.depth > 0)
+    ren = (alpha > cfg.alpha_min) & (depth > 0)
+    both = obs & ren
+    tol = np.maximum(cfg.depth_tol, cfg.depth_rel * f.depth)
+    dok = both & (np.abs(depth - f.depth) < tol)
+    seen, model = np.asarray(f.rgb, np.float64), np.asarray(rgb, np.float64)
+    col = np.zeros_like(dok)
+    col[dok] = _colour_match(seen[dok], model[dok], cfg)
+    ncc, sa, sb = local_ncc(seen.mean(-1), model.mean(-1), dok, cfg.ncc_window)
+    textured = dok & (sa > cfg.texture_std) & (sb > cfg.texture_std)
+    good = col & (~textured | (ncc > cfg.ncc_min))
+    counts = {
+        "union": int((obs | ren).sum()),
+        "inter": int(both.sum()),
+        "depth_ok": int(dok.sum()),
+        "colour": int(col.sum()),
+        "agree": int(good.sum()),
+        "ncc_sum": float(ncc[textured].sum()),
+        "ncc_n": int(textured.sum()),
+    }
+    return PoseMaps(ren, depth, model, good | (~obs & ~ren & (f.depth > 0))), counts
+
+
+def pose_maps(
+    frames: list[RGBD], T: np.ndarray, render: Renderer, cfg: RenderCheckConfig | None = None
+) -> tuple[RenderAgreement, list[PoseMaps]]:
+    """``render_agreement`` and, for each frame, its ``PoseMaps`` (for ``contrast``)."""
+    cfg = cfg or RenderCheckConfig()
+    T = np.asarray(T, np.float64)
+    R_world = T[:3, :3].T
+    total: dict[str, float] = {}
+    maps = []
+    for f in frames:
+        m, counts = _frame(f, T, R_world, render, cfg)
+        maps.append(m)
+        if counts["union"]:
+            for k, v in counts.items():
+                total[k] = total.get(k, 0) + v
+    union = int(total.get("union", 0))
+    if union == 0:
+        return RenderAgreement(0.0, 0.0, 0.0, 0.0, None, 0), maps
+    agreement = RenderAgreement(
+        score=total["agree"] / union,
+        depth_share=total["depth_ok"] / union,
+        silhouette_iou=total["inter"] / union,
+        colour_share=total["colour"] / max(total["depth_ok"], 1),
+        ncc=total["ncc_sum"] / total["ncc_n"] if total["ncc_n"] else None,
+        pixels=union,
+    )
+    return agreement, maps
+
+
 def render_agreement(
     frames: list[RGBD], T: np.ndarray, render: Renderer, cfg: RenderCheckConfig | None = None
 ) -> RenderAgreement:
@@ -111,56 +184,65 @@ def render_agreement(
     and compare with the capture over the object's pixels (``RenderAgreement``). The model
     is shaded as the world's lights would light it at that pose (object-to-world rotation
     T's inverse, the frames being world ones)."""
+    return pose_maps(frames, T, render, cfg)[0]
+
+
+@dataclass(frozen=True)
+class Contrast:
+    """Two poses compared where they predict differently: ``share`` (of the pixels either
+    pose renders as the object, over all frames, where the two predictions differ) and
+    ``explained`` (the share of those pixels the first pose explains; 0 when there are
+    none) and ``lead`` (that share minus the second pose's, in [-1, 1])."""
+
+    share: float
+    explained: float
+    lead: float
+
+
+def contrast(
+    a: list[PoseMaps], b: list[PoseMaps], frames: list[RGBD], cfg: RenderCheckConfig | None = None
+) -> Contrast:
+    """Where the model at pose a and at pose b (``PoseMaps`` of the same ``frames``) predict
+    differently: one renders the object and the other not, or both do and their depths
+    are apart by more than the depth tolerance or their colours do not match up to
+    shading; pixels without a measured depth are left out. The whole-image score of a
+    pose is dominated by the pixels every nearby pose explains alike (the round body of a
+    mug turned about its axis); only the pixels where the poses differ (its handle) can
+    tell them apart."""
     cfg = cfg or RenderCheckConfig()
-    T = np.asarray(T, np.float64)
-    R_world = T[:3, :3].T
-    union = agree = depth_ok_n = inter = colour_n = 0
-    ncc_sum, ncc_n = 0.0, 0
-    for f in frames:
-        rgb, depth, alpha = render(T @ f.c2w, R_world)
-        obs = np.asarray(f.mask, bool) & (f.depth > 0)
-        ren = (alpha > cfg.alpha_min) & (depth > 0)
-        both = obs & ren
-        u = int((obs | ren).sum())
-        if u == 0:
-            continue
-        union += u
-        inter += int(both.sum())
-        tol = np.maximum(cfg.depth_tol, cfg.depth_rel * f.depth)
-        dok = both & (np.abs(depth - f.depth) < tol)
-        depth_ok_n += int(dok.sum())
-        seen, model = np.asarray(f.rgb, np.float64), np.asarray(rgb, np.float64)
-        col = np.zeros_like(dok)
-        col[dok] = _colour_match(seen[dok], model[dok], cfg)
-        colour_n += int(col.sum())
-        ncc, sa, sb = local_ncc(seen.mean(-1), model.mean(-1), dok, cfg.ncc_window)
-        textured = dok & (sa > cfg.texture_std) & (sb > cfg.texture_std)
-        pattern = ~textured | (ncc > cfg.ncc_min)
-        agree += int((col & pattern).sum())
-        ncc_sum += float(ncc[textured].sum())
-        ncc_n += int(textured.sum())
-    if union == 0:
-        return RenderAgreement(0.0, 0.0, 0.0, 0.0, None, 0)
-    return RenderAgreement(
-        score=agree / union,
-        depth_share=depth_ok_n / union,
-        silhouette_iou=inter / union,
-        colour_share=colour_n / max(depth_ok_n, 1),
-        ncc=ncc_sum / ncc_n if ncc_n else None,
-        pixels=union,
-    )
+    differ_n = either_n = first = second = 0
+    for f, pa, pb in zip(frames, a, b):
+        either = pa.silhouette | pb.silhouette
+        both = pa.silhouette & pb.silhouette
+        tol = np.maximum(cfg.depth_tol, cfg.depth_rel * np.maximum(pa.depth, pb.depth))
+        differ = pa.silhouette != pb.silhouette
+        differ |= both & (np.abs(pa.depth - pb.depth) > tol)
+        alike = both & ~differ
+        alike[alike] = _colour_match(pa.rgb[alike], pb.rgb[alike], cfg)
+        differ |= both & ~alike
+        differ &= f.depth > 0
+        either_n += int(either.sum())
+        differ_n += int(differ.sum())
+        first += int(pa.explained[differ].sum())
+        second += int(pb.explained[differ].sum())
+    if differ_n == 0:
+        return Contrast(0.0, 0.0, 0.0)
+    return Contrast(differ_n / max(either_n, 1), first / differ_n, (first - second) / differ_n)
 
 
 @dataclass(frozen=True)
 class AcceptPolicy:
     """When a registration is trusted enough to merge the new views into the model:
     ``min_score`` (the chosen fit's ``RenderAgreement.score``), ``min_margin`` (its lead
-    over the best fit at another pose: a near-tie between two poses is a guess) and
-    ``min_fitness`` (ICP's fitness of the chosen fit). Values measured:
-    docs/perception.md."""
+    over the best fit at another pose: a near-tie between two poses is a guess),
+    ``min_contrast`` (when the fits are judged by ``contrast`` too: a fit within
+    ``min_margin`` of the best is told apart from it where the two predict differently,
+    by at least this lead) and ``min_fitness`` (ICP's fitness of the chosen fit). Values
+    measured: docs/perception.md."""
 
     min_score: float = 0.55
     min_margin: float = 0.1
+    min_contrast: float = 0.2
     min_fitness: float = 0.3
 
 
@@ -168,8 +250,10 @@ class AcceptPolicy:
 class Verdict:
     """The render check of a registration: accepted or not and why, the chosen
     alternative (an index into the alternatives judged; 0 once ``check_registration`` has
-    put the chosen first), its score and lead, and every alternative's
-    ``RenderAgreement`` in that order."""
+    put the chosen first), its score and lead, every alternative's ``RenderAgreement`` in
+    that order, ``tie`` (refused only because another pose explains nearly as much) and,
+    when the fits were judged by ``contrast``, the chosen one's with each fit within the
+    margin (``{"rival": index, "share", "explained", "lead"}``)."""
 
     accepted: bool
     reason: str
@@ -179,27 +263,73 @@ class Verdict:
     fitness: float
     agreements: list[RenderAgreement]
     time_s: float = 0.0  # the check's own time (renders and refinement)
+    # class defaults, so that verdicts journalled before these fields load
+    tie: bool = False
+    contrasts: tuple[dict, ...] = ()
 
     def summary(self) -> dict:
         return {
-            **{k: v for k, v in asdict(self).items() if k != "agreements"},
+            **{k: v for k, v in asdict(self).items() if k not in ("agreements", "contrasts")},
+            "contrasts": [dict(c) for c in self.contrasts],
             "agreements": [a.summary() for a in self.agreements],
         }
 
 
+def _told_apart(
+    group: list[int], contrasts: Callable[[int, int], Contrast], min_contrast: float
+) -> tuple[int | None, list[dict]]:
+    """The fit of ``group`` (indices, best score first) that every other one loses to by
+    at least ``min_contrast`` where the two predict differently (at most one can: the
+    lead is antisymmetric), or None; and the contrasts of the fit returned (else of the
+    first) with the others."""
+    first: list[dict] = []
+    for i in group:
+        looked = []
+        for j in group:
+            if j == i:
+                continue
+            c = contrasts(i, j)
+            looked.append({"rival": j, "share": c.share, "explained": c.explained, "lead": c.lead})
+            if c.lead < min_contrast:
+                break
+        else:
+            return i, looked
+        first = first or looked
+    return None, first
+
+
 def judge(
-    plausible: list[bool], fitness: list[float], agreements: list[RenderAgreement], policy: AcceptPolicy | None = None
+    plausible: list[bool],
+    fitness: list[float],
+    agreements: list[RenderAgreement],
+    policy: AcceptPolicy | None = None,
+    contrasts: Callable[[int, int], Contrast] | None = None,
 ) -> Verdict:
     """The verdict on a registration's alternatives (as many of each argument): the best is
     the highest ``score`` among those that agree with the motion's prior (all, if none
     does); its lead is over the best other alternative *of the same standing* (a pose the
-    prior rules out, a box stood on its head after a fall along the push, is no rival)."""
+    prior rules out, a box stood on its head after a fall along the push, is no rival).
+
+    ``contrasts(i, j)`` (the ``contrast`` of alternatives i and j; None: the scores alone
+    decide) settles a near-tie: of the fits within ``min_margin`` of the best (same
+    standing), the one that leads every other by ``min_contrast`` where the two predict
+    differently is chosen; if none does, the fit is still a guess. Only ask it when the
+    alternatives include the poses the shape confuses (``ICPConfig.partner_turns_deg``):
+    a fit that beats every pose offered can still be wrong if the right one was not."""
     policy = policy or AcceptPolicy()
     order = sorted(range(len(agreements)), key=lambda i: (not plausible[i], -agreements[i].score, i))
     best = order[0]
+    same = [i for i in order[1:] if plausible[i] == plausible[best]]
+    close = [i for i in same if agreements[best].score - agreements[i].score < policy.min_margin]
+    looked: list[dict] = []
+    settled = False
+    if close and contrasts is not None:
+        winner, looked = _told_apart([best, *close], contrasts, policy.min_contrast)
+        if winner is not None:
+            best, settled = winner, True
+            same = [i for i in order if i != best and plausible[i] == plausible[best]]
     score = agreements[best].score
-    rivals = [agreements[i].score for i in order[1:] if plausible[i] == plausible[best]]
-    runner = max(rivals, default=0.0)
+    runner = max((agreements[i].score for i in same), default=0.0)
     margin = score - runner
     why = []
     if fitness[best] < policy.min_fitness:
@@ -208,14 +338,50 @@ def judge(
         why.append(
             f"the model rendered at the fit explains {score:.0%} of the object's pixels < {policy.min_score:.0%}"
         )
-    if rivals and margin < policy.min_margin:
+    tie = bool(close) and not settled
+    if tie:
+        told = (
+            ""
+            if contrasts is None
+            else f"; where they differ it leads by {min(c['lead'] for c in looked):+.2f} < {policy.min_contrast:.2f}"
+        )
         why.append(
             f"another pose explains nearly as much ({runner:.0%} against {score:.0%}; lead {margin:.2f} < "
-            f"{policy.min_margin:.2f})"
+            f"{policy.min_margin:.2f}{told})"
         )
     ok = not why
     reason = f"render check {score:.0%} (lead {margin:.2f}), fitness {fitness[best]:.2f}" if ok else "; ".join(why)
-    return Verdict(ok, reason, best, score, margin, fitness[best], agreements)
+    if ok and settled:
+        reason += (
+            f"; the {len(looked)} pose(s) within {policy.min_margin:.2f} told apart where they differ "
+            f"(lead >= {min(c['lead'] for c in looked):+.2f})"
+        )
+    return Verdict(
+        ok, reason, best, score, margin, fitness[best], agreements, tie=tie and len(why) == 1, contrasts=tuple(looked)
+    )
+
+
+def tie_axis(reg: RegistrationResult, verdict: Verdict, policy: AcceptPolicy | None = None) -> np.ndarray | None:
+    """The axis [3] (unit, the model's frame) of the turn from ``reg``'s chosen fit to the
+    best other fit of the same standing within ``min_margin`` of it (``verdict`` from
+    ``check_registration``, so in ``reg``'s order, chosen first): the axis about which the
+    shape confuses its poses, e.g. a mug's own. None without such a fit."""
+    policy = policy or AcceptPolicy()
+    alts, ags = reg.alternatives, verdict.agreements
+    if len(alts) < 2 or len(ags) != len(alts):
+        return None
+    close = [
+        j
+        for j in range(1, len(alts))
+        if alts[j].plausible == alts[0].plausible and ags[0].score - ags[j].score < policy.min_margin
+    ]
+    if not close:
+        return None
+    j = max(close, key=lambda k: ags[k].score)
+    # model -> model: where fit j places the model, as the chosen fit sees it
+    rotvec = Rotation.from_matrix(alts[0].T[:3, :3] @ alts[j].T[:3, :3].T).as_rotvec()
+    n = float(np.linalg.norm(rotvec))
+    return rotvec / n if n > 1e-9 else None
 
 
 def _circle(xy: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -305,22 +471,34 @@ def check_registration(
     policy: AcceptPolicy | None = None,
     cfg: RenderCheckConfig | None = None,
     model_points: np.ndarray | None = None,
+    by_contrast: bool = False,
 ) -> tuple[RegistrationResult, Verdict]:
     """Render the model at each of ``reg``'s alternatives into ``frames``, rank them, refine
     the best by rendering (``refine_by_render``, given the model's points) and decide
-    whether it is trusted (``judge``). Returns the registration with the chosen fit
-    (``RegistrationResult.choose``) and the ``Verdict``."""
+    whether it is trusted (``judge``; ``by_contrast``: a near-tie is settled by
+    ``contrast``, for alternatives that include the shape's confusable turns). Returns the
+    registration with the chosen fit (``RegistrationResult.choose``) and the ``Verdict``."""
     t0 = time.perf_counter()
     alts = list(reg.alternatives) or [Fit(**{k: getattr(reg, k) for k in Fit.__dataclass_fields__})]
-    agreements = [render_agreement(frames, a.T, render, cfg) for a in alts]
-    v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
+    scored = [pose_maps(frames, a.T, render, cfg) for a in alts]
+    agreements = [a for a, _ in scored]
+    maps = [m for _, m in scored]
+    compare = (lambda i, j: contrast(maps[i], maps[j], frames, cfg)) if by_contrast else None
+    v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy, compare)
     if model_points is not None and len(model_points) >= 3:
-        T, agreements[v.chosen] = refine_by_render(
-            frames, alts[v.chosen].T, agreements[v.chosen], render, model_points, cfg=cfg
-        )
+        T, _ = refine_by_render(frames, alts[v.chosen].T, agreements[v.chosen], render, model_points, cfg=cfg)
+        if not np.array_equal(T, alts[v.chosen].T):
+            agreements[v.chosen], maps[v.chosen] = pose_maps(frames, T, render, cfg)
         alts[v.chosen] = replace(alts[v.chosen], T=T)
-        v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy)
+        v = judge([a.plausible for a in alts], [a.fitness for a in alts], agreements, policy, compare)
     reg = replace(reg, alternatives=alts).choose(v.chosen)
     # the verdict in the order of the returned registration's alternatives (chosen first)
     order = [v.chosen] + [i for i in range(len(alts)) if i != v.chosen]
-    return reg, replace(v, chosen=0, agreements=[agreements[i] for i in order], time_s=time.perf_counter() - t0)
+    where = {i: k for k, i in enumerate(order)}
+    return reg, replace(
+        v,
+        chosen=0,
+        agreements=[agreements[i] for i in order],
+        contrasts=tuple({**c, "rival": where[c["rival"]]} for c in v.contrasts),
+        time_s=time.perf_counter() - t0,
+    )

@@ -702,6 +702,10 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
     assert all(r["decision_s"] > 0 and r["map_s"] > 0 for r in decisions)  # timed, not asserted: a target for the bench
     assert any(r["event"] == "view_check" for r in log)
     assert (tmp_path / "air/agent/map_000.npz").exists()
+    # its views are candidates: the log says the reasoner's distance did not place them
+    views = [json.loads(line) for line in (tmp_path / "air/steps.jsonl").read_text().splitlines()]
+    notes = [s["note"] for s in views if s["kind"] == "view" and s.get("note")]
+    assert notes and all("reachable candidates" in n and "keep their own" in n for n in notes), notes[:2]
     # the first decision after the knock-over, if the re-perception left views for one, is
     # the supplement view of the exposed face (the rule itself: the crafted test above)
     at = next((i for i, r in enumerate(log) if r["event"] == "outcome"), len(log))  # taken in at the next pick

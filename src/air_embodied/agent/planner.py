@@ -361,7 +361,10 @@ class AirPlanner(Planner):
                 self._view_value(ctx, state),
                 state.map.read("omega", ctx.candidates[:, :3, 3]),
             )
-            notes = [f"the views: {len(picks)} of {int(ctx.available.sum())} reachable candidates, by {vc.measure}"]
+            notes = [
+                f"the views: {len(picks)} of {int(ctx.available.sum())} reachable candidates, by {vc.measure}"
+                " (the targets and the distance above are the reasoner's, logged; the candidates keep their own)"
+            ]
         else:  # free space toward the reasoner's targets
             since = self.failed[self.moved_at[1] :]
             vps, notes = synthesize_views(

@@ -13,6 +13,7 @@ from air_embodied.primitives import knock_over_waypoints, push_waypoints
 from air_embodied.world import CameraConfig, Failure, ObjectError, SimWorld, WorldConfig, get_object, load_mesh, look_at
 from air_embodied.world.camera import backproject
 from air_embodied.world.objects import PROCEDURAL_OBJECTS, procedural_object, save_obj
+from air_embodied.world.scene import SceneConfig
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "objects"
 REAL = SHARED / "glue_2"
@@ -187,6 +188,46 @@ def test_squat_object_slides_when_pushed_and_rests_otherwise():
     res = w.execute_trajectory(push_waypoints(w.object_pose(), w.obj.extents, (0, 1, 0), height=0.025))
     assert res.success, res.detail
     assert res.displacement > 0.02 and res.tilt_deg < 20, (res.displacement, res.tilt_deg)
+
+
+def _long_random_hull(seed: int):
+    """A long convex pebble (the hull of 40 points, 12 by 2.4 cm at 1 sigma), lying flat."""
+    import trimesh
+
+    from air_embodied.world.objects import _finish
+
+    p = np.random.default_rng(seed).normal(size=(40, 3)) * [0.06, 0.012, 0.012]
+    return _finish("pebble", trimesh.convex.convex_hull(p), seed, 0.15)
+
+
+def _rest_drift(obj, scene: SceneConfig, seconds: float = 20.0) -> tuple[float, float]:
+    """How far (mm) and how much (deg) ``obj`` moves in ``seconds`` at rest after a reset."""
+    from scipy.spatial.transform import Rotation
+
+    w = SimWorld(WorldConfig(camera=CameraConfig(64, 64), scene=scene))
+    w.reset(obj)
+    p0 = w.object_pose()
+    w.step_physics(seconds)
+    p1 = w.object_pose()
+    w.close()
+    turn = Rotation.from_matrix(p1[:3, :3] @ p0[:3, :3].T).magnitude()
+    return float(np.linalg.norm(p1[:3, 3] - p0[:3, 3]) * 1000), float(np.degrees(turn))
+
+
+def test_an_object_at_rest_does_not_creep():
+    # This pebble rests on a narrow patch of its hull. Under MuJoCo's default contact time
+    # constant (0.02 s) it creeps with nothing touching it, as the scanned screwdriver did
+    # (BENCHMARKS.md); the world's stiffer table contact holds it.
+    obj = _long_random_hull(11)
+    moved, turned = _rest_drift(obj, SceneConfig(table_timeconst=0.02))
+    assert moved > 0.2 or turned > 0.5, ("the fixture no longer creeps under the soft contact", moved, turned)
+    moved, turned = _rest_drift(obj, SceneConfig())
+    assert moved < 0.02 and turned < 0.02, (moved, turned)
+
+
+def test_a_table_contact_stiffer_than_the_timestep_allows_is_refused():
+    with pytest.raises(ValueError, match="table_timeconst"):
+        SceneConfig(table_timeconst=0.003)
 
 
 @pytest.mark.slow

@@ -31,6 +31,11 @@ class SceneConfig:
     gravity_compensation: bool = False  # True: servos hold the commanded pose exactly
     timestep: float = 0.002  # s
     friction: float = 0.8
+    # the time constant of every contact with the table, s (MuJoCo's solref; the table has
+    # priority, so its value is used whole). MuJoCo's default, 0.02, is soft enough that an
+    # object resting on a narrow patch of its hull creeps: at rest, with nothing touching it,
+    # the scanned screwdriver turned 2.9 deg and moved 1.6 mm a minute (0.005: 0.01 deg)
+    table_timeconst: float = 0.005
     # "world": the room's two directional lights besides the camera's headlight; "headlight":
     # the headlight alone (lighting that turns with the camera, not the world: a probe of how
     # much a manipulation's loss is shading, or a camera-mounted ring light)
@@ -39,6 +44,11 @@ class SceneConfig:
     def __post_init__(self) -> None:
         if self.lights not in ("world", "headlight"):
             raise ValueError(f"SceneConfig.lights must be 'world' or 'headlight', got {self.lights!r}")
+        if not self.table_timeconst >= 2 * self.timestep:
+            raise ValueError(
+                f"SceneConfig.table_timeconst must be at least twice the timestep ({2 * self.timestep} s), "
+                f"got {self.table_timeconst}: MuJoCo would clamp a stiffer contact"
+            )
 
 
 class MenagerieError(RuntimeError):
@@ -193,6 +203,9 @@ def build_scene(obj: TexturedMesh, cam: CameraConfig, cfg: SceneConfig) -> mujoc
         size=[tx / 2, ty / 2, 0.025],
         rgba=[0.55, 0.45, 0.35, 1],
         friction=[cfg.friction, 0.005, 0.0001],
+        condim=4,  # as the object's: with priority the table's settings are the contact's
+        priority=1,
+        solref=[cfg.table_timeconst, 1.0],
     )
     _add_lights(spec, cfg.lights)
     add_object(spec, obj, friction=cfg.friction)

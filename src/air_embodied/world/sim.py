@@ -192,7 +192,8 @@ class SimWorld:
         self.T_site_cam = self.T_site_cam_true
         if any(c.hand_eye_error):
             self.T_site_cam = self.T_site_cam_true @ hand_eye_offset(c.hand_eye_error, c.hand_eye_seed)
-        self._step(0.5)  # object settles on the table, arm holds home
+        self._step(0.5)  # the object drops onto the table, the arm holds home
+        self._settle()  # and rests (a long object can rock for a second)
         self._renderer = _renderer(m, c.camera)
         self._obj_scene = None
         self._via = None

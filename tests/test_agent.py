@@ -714,6 +714,30 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
 
 
 @pytest.mark.slow
+def test_air_time_pays_for_the_motion_the_robot_then_makes(tmp_path):
+    """``air-no-manip-time``: each decision's first view is priced at the time its move then
+    took (the motion planner's estimate from the arm's joints is exact in the simulator);
+    a batch's next view, priced from the first before the arm moved, is near it."""
+    from air_embodied.episode import EpisodeConfig, run_episode
+
+    run_episode(
+        EpisodeConfig(object="tall_box", planner="air-no-manip-time", views=9, profile="smoke"), tmp_path, **QUIET
+    )
+    log = [json.loads(line) for line in (tmp_path / "agent/log.jsonl").read_text().splitlines()]
+    steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
+    taken = iter(s for s in steps if s["kind"] == "view")
+    decisions = [r for r in log if r["event"] == "decision" and r["viewpoints"]]
+    assert len(decisions) >= 2
+    for r in decisions:
+        for i, vp in enumerate(r["viewpoints"]):
+            step = next(taken)
+            assert step["candidate"] == vp["candidate"] and "zeta_rad" not in vp
+            assert vp["motion_s"] == pytest.approx(step["cost"]["time_s"], abs=1e-6 if i == 0 else 0.15), (i, vp, step)
+    notes = [s["note"] for s in steps if s["kind"] == "view" and s.get("note")]
+    assert notes and all("paying for the arm's motion time" in n for n in notes), notes[:2]
+
+
+@pytest.mark.slow
 def test_a_killed_air_run_resumes_without_asking_the_reasoner_again(tmp_path, monkeypatch):
     from test_episode import _kill_once, _Killed, assert_same_run, count_calls
 

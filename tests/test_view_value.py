@@ -188,6 +188,24 @@ def test_pick_candidates_values_every_available_candidate_and_sees_the_batch():
     assert pick_candidates(poses, available, 1, np.zeros((0, 3)), np.eye(4), far, dear, value)[0][0] == 6
     free = replace(cfg, candidate_lambda=0.0)
     assert pick_candidates(poses, available, 1, np.zeros((0, 3)), np.eye(4), far, free, value)[0][0] == 7
+    # the robot's motion time instead (path_cost "time"): 7 needs a detour (5 s from the arm),
+    # 6 is 1 s away; the second pick is timed from the first
+    starts = []
+
+    def motion_time(world, start):
+        starts.append(None if start is None else int(np.argmin(np.linalg.norm(poses[:, :3, 3] - start[:3, 3], axis=1))))
+        at = lambda k: np.array([np.allclose(w[:3, 3], poses[k, :3, 3]) for w in world])  # noqa: E731
+        return np.where(at(4), np.inf, np.where(at(7), 5.0, 1.0))
+
+    none = np.zeros((0, 3))
+    timed = replace(cfg, path_cost="time", time_lambda=0.05)
+    picks = pick_candidates(poses, available, 2, none, np.eye(4), far, timed, value, motion_time=motion_time)
+    assert picks[0][0] == 6 and picks[0][1].terms["motion_s"] == 1.0 and "zeta_rad" not in picks[0][1].terms
+    assert picks[0][1].terms["score"] == pytest.approx(6 / 8 - 0.05 * 1.0)
+    assert starts[0] is None and set(starts[1:]) == {6}  # the batch's next view is timed from the first
+    cheap = replace(timed, time_lambda=0.01)  # 7 leads by 1/8: worth a 4 s detour at 0.01 / s
+    picks = pick_candidates(poses, available, 1, none, np.eye(4), far, cheap, value, motion_time=motion_time)
+    assert picks[0][0] == 7
     # the map's Omega instead of a measure: 2 and 3 lead, and a view was taken at 3
     omega = np.full(12, 0.1)
     omega[[2, 3, 9]] = [0.9, 0.85, 0.5]

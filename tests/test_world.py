@@ -372,6 +372,33 @@ def test_an_unreachable_trajectory_fails_cleanly_and_moves_nothing(world):
 
 
 @pytest.mark.slow
+def test_motion_time_is_what_the_move_takes(world):
+    """The motion planner's estimate (``motion_time``) against the moves themselves, direct
+    ones and one across the back that needs a detour: from where the arm is (exactly), and
+    one move ahead, from a view not yet reached (within the servos' sag)."""
+    c = world.object_pose()[:3, 3] + [0, 0, 0.05]
+    at = lambda deg: look_at(c + 0.3 * np.array([0.8 * np.cos(np.radians(deg)), 0.8 * np.sin(np.radians(deg)), 0.6]), c)  # noqa: E731
+    ring = np.stack([at(d) for d in (-120, -60, 0, 120, -120, 0)])
+    assert world.move_camera(ring[0]).success
+    detours, ahead = 0, None
+    for i in range(1, len(ring)):
+        predicted = world.motion_time(ring[i : i + 1])[0]
+        next_ahead = world.motion_time(ring[i + 1 : i + 2], start=ring[i])[0] if i + 1 < len(ring) else None
+        path, fail, _ = world._plan_path(ring[i])
+        assert fail is None
+        detours += len(path) > 1
+        obs = world.move_camera(ring[i])
+        assert obs.success, obs.detail
+        assert predicted == pytest.approx(obs.cost.time_s, abs=1e-9)
+        if ahead is not None:
+            assert ahead == pytest.approx(obs.cost.time_s, abs=0.05)
+        ahead = next_ahead
+    assert detours > 0, "no move needed a detour: the test checks only direct paths"
+    below = ring[0].copy()
+    below[2, 3] = -0.1
+    assert np.isinf(world.motion_time(below[None])[0])
+
+
 def test_plan_camera_answers_what_move_camera_does(world):
     """The motion planner's query moves nothing and says what execution then does, from
     more than one arm configuration."""

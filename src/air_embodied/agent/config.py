@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 MEASURES = ("omega", "fisher", "coverage")  # ViewConfig.measure (view_value)
 OPTIONS = ("voxels", "sphere", "candidates")  # ViewConfig.options (viewpoints)
+PATH_COSTS = ("joints", "time")  # ViewConfig.path_cost (viewpoints.pick_candidates)
 MAP_MEASURES = ("entropy", "fisher")  # MapConfig.measure (mapping.build_map)
 
 
@@ -113,6 +114,12 @@ class ViewConfig:
     value is relative to the best one's (1), where phi (``path_lambda``) is on Omega's
     scale (0.1 against 0.01 on Table I's objects: robot time −0.9 s [−5.4, +4.0], PSNR
     −0.13 dB [−0.31, +0.02] on 20 pairs of ``air``, stopped: docs/performance-notes.md).
+    path_cost: what eq. 1's path cost counts among the candidates: ``joints``, the joint
+    distance (rad, L2) from where the arm is, times ``candidate_lambda``; or ``time``, the
+    seconds the robot's own motion planner says the move takes (``World.motion_time``: a
+    detour through home when the straight joint path collides included), from the
+    previous pick of the batch for the later ones, times ``time_lambda`` (per s). The
+    free-space option sets use the joint distance either way.
     """
 
     fill: float = 0.95
@@ -129,6 +136,8 @@ class ViewConfig:
     repeat_m: float = 0.025
     options: str = "candidates"
     candidate_lambda: float = 0.01
+    path_cost: str = "joints"
+    time_lambda: float = 0.02
     sphere_deg: float = 5.0
     sphere_radii: tuple[float, ...] = (0.0, 0.05, 0.10)
 
@@ -148,6 +157,10 @@ class ViewConfig:
                 f"ViewConfig.path_lambda and candidate_lambda must be >= 0 (per rad), "
                 f"got {self.path_lambda} and {self.candidate_lambda}"
             )
+        if self.path_cost not in PATH_COSTS:
+            raise ValueError(f"ViewConfig.path_cost must be one of {', '.join(PATH_COSTS)}, got {self.path_cost!r}")
+        if self.time_lambda < 0:
+            raise ValueError(f"ViewConfig.time_lambda must be >= 0 (per s of motion), got {self.time_lambda}")
         if self.repeat_m < 0:
             raise ValueError(f"ViewConfig.repeat_m must be >= 0 (m), got {self.repeat_m}")
         if self.measure not in MEASURES:

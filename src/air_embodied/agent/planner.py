@@ -360,10 +360,14 @@ class AirPlanner(Planner):
                 vc,
                 self._view_value(ctx, state),
                 state.map.read("omega", ctx.candidates[:, :3, 3]),
+                motion_time=ctx.motion_time if vc.path_cost == "time" else None,
             )
+            by_time = vc.path_cost == "time" and ctx.motion_time is not None
             notes = [
                 f"the views: {len(picks)} of {int(ctx.available.sum())} reachable candidates, by {vc.measure}"
-                " (the targets and the distance above are the reasoner's, logged; the candidates keep their own)"
+                + (", paying for the arm's motion time" if by_time else "")
+                + (" (no motion planner: by joint distance)" if vc.path_cost == "time" and not by_time else "")
+                + " (the targets and the distance above are the reasoner's, logged; the candidates keep their own)"
             ]
         else:  # free space toward the reasoner's targets
             since = self.failed[self.moved_at[1] :]
@@ -619,6 +623,22 @@ class AirNoManipFisherMapPlanner(AirPlanner):
         "map": MapConfig(measure="fisher", n_samples=72),
         "views": ViewConfig(options="voxels", measure="omega"),
     }
+
+
+class AirTimePlanner(AirPlanner):
+    """The agent paying for its views in the robot's motion time, detours included
+    (``ViewConfig(path_cost="time")``), instead of the joint distance: a probe of eq. 1's
+    path cost (docs/agent.md, Stage II)."""
+
+    name = "air-time"
+    variant = {"views": ViewConfig(path_cost="time")}
+
+
+class AirNoManipTimePlanner(AirPlanner):
+    """``air-no-manip`` with ``air-time``'s path cost."""
+
+    name = "air-no-manip-time"
+    variant = {"manipulate": False, "views": ViewConfig(path_cost="time")}
 
 
 class AirNoManipVoxelsPlanner(AirPlanner):

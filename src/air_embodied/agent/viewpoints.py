@@ -84,6 +84,28 @@ class JointDistances:
         return np.array([self.known[int(j)] for j in keys])
 
 
+class MotionTimes:
+    """The robot's motion time (s) to candidate poses, from where the arm is or from a
+    planned view, each (start, candidate) asked once. ``motion_time`` (world poses [N,4,4],
+    start world pose [4,4] or None -> [N] s, inf: no path) is ``World.motion_time``."""
+
+    def __init__(self, motion_time: Callable[[np.ndarray, np.ndarray | None], np.ndarray], T_world_object: np.ndarray):
+        self.motion_time, self.T = motion_time, T_world_object
+        self.known: dict[tuple[int, int], float] = {}
+
+    def __call__(self, keys: np.ndarray, poses: np.ndarray, start: tuple[int, np.ndarray] | None) -> np.ndarray:
+        """seconds [n] to the candidates ``keys`` [n] with object-frame poses ``poses``
+        [n,4,4], from ``start`` = (its key, its object-frame pose [4,4]) or from the arm."""
+        s = -1 if start is None else int(start[0])
+        new = [k for k, j in enumerate(keys) if (s, int(j)) not in self.known]
+        if new:
+            t = self.motion_time(
+                np.einsum("ij,njk->nik", self.T, poses[new]), None if start is None else self.T @ start[1]
+            )
+            self.known.update(((s, int(keys[k])), float(v)) for k, v in zip(new, t))
+        return np.array([self.known[(s, int(j))] for j in keys])
+
+
 def option_set(
     points: np.ndarray, center: np.ndarray, direction: np.ndarray, cone_deg: float, r_lo: float, r_hi: float
 ) -> np.ndarray:
@@ -236,6 +258,7 @@ def pick_candidates(
     cfg: ViewConfig,
     value: ViewValue | None = None,
     phi_omega: np.ndarray | None = None,
+    motion_time: Callable[[np.ndarray, np.ndarray | None], np.ndarray] | None = None,
 ) -> list[tuple[int, Viewpoint]]:
     """Up to ``n_views`` of the candidate views ``poses`` [M,4,4] (camera-to-world, object
     frame) whose ``available`` [M] is set, picked greedily (each pick counts as planned for
@@ -243,13 +266,17 @@ def pick_candidates(
 
     Each pick: v = value(available poses, planned) (None: ``phi_omega`` [M], the map's
     Omega at the candidates, times W_varkappa against ``taken`` [T,3] and the picks), over
-    its largest; zeta is asked ``cfg.shortlist`` candidates at a time, best v first (each
-    candidate once per call), and the pick is the best v - candidate_lambda zeta of the
-    first chunk that holds a reachable one (eq. 1).
+    its largest; the path cost is asked ``cfg.shortlist`` candidates at a time, best v
+    first (each candidate once per start), and the pick is the best v minus the path cost
+    of the first chunk that holds a reachable one (eq. 1). The path cost: with
+    ``motion_time`` (``MotionTimes``), ``cfg.time_lambda`` per second of the robot's
+    planned motion, from the previous pick for the later picks; otherwise
+    ``cfg.candidate_lambda`` per rad of ``joint_distance`` from where the arm is.
     """
     avail = np.flatnonzero(available)
     taken = np.asarray(taken, float).reshape(-1, 3)
     zeta_of = JointDistances(joint_distance, T_world_object)
+    time_of = MotionTimes(motion_time, T_world_object) if motion_time is not None else None
     out: list[tuple[int, Viewpoint]] = []
     for _ in range(min(n_views, len(avail))):
         planned = np.stack([v.c2w for _, v in out]) if out else np.zeros((0, 4, 4))
@@ -263,10 +290,14 @@ def pick_candidates(
         pick = None
         for lo in range(0, len(order), cfg.shortlist):  # best first, until a chunk holds a reachable one
             top = order[lo : lo + cfg.shortlist]
-            zeta = zeta_of(avail[top], poses[avail[top]])
+            if time_of is not None:
+                start = (out[-1][0], out[-1][1].c2w) if out else None
+                zeta, lam = time_of(avail[top], poses[avail[top]], start), cfg.time_lambda
+            else:
+                zeta, lam = zeta_of(avail[top], poses[avail[top]]), cfg.candidate_lambda
             ok = np.isfinite(zeta)  # inf: unreachable
             if ok.any():
-                score = np.where(ok, rel[top] - cfg.candidate_lambda * np.where(ok, zeta, 0.0), -np.inf)
+                score = np.where(ok, rel[top] - lam * np.where(ok, zeta, 0.0), -np.inf)
                 b = int(np.argmax(score))
                 pick = (int(top[b]), float(zeta[b]), float(score[b]))
                 break
@@ -274,7 +305,8 @@ def pick_candidates(
             break
         j, z, sc = pick
         k = int(avail[j])
-        terms = {"value": float(v[j]), "value_rel": float(rel[j]), "zeta_rad": z, "score": sc, "candidate": k}
+        cost = {"motion_s": z} if time_of is not None else {"zeta_rad": z}
+        terms = {"value": float(v[j]), "value_rel": float(rel[j]), **cost, "score": sc, "candidate": k}
         out.append((k, Viewpoint(poses[k], "candidates", terms)))
         avail = avail[avail != k]
     return out

@@ -306,6 +306,7 @@ class Episode:
             manipulations_done=len(self.manipulations),
             reachable=self.world.reachable,
             joint_distance=self.world.joint_distance,
+            motion_time=getattr(self.world, "motion_time", None),
             last_manipulation={k: v for k, v in self.manipulations[-1].items() if k in OBSERVED_OUTCOME}
             if self.manipulations
             else None,

@@ -22,8 +22,10 @@ from ..agent.planner import (
     AirNoManipFisherPlanner,
     AirNoManipPlanner,
     AirNoManipSpherePlanner,
+    AirNoManipTimePlanner,
     AirNoManipVoxelsPlanner,
     AirPlanner,
+    AirTimePlanner,
     LLMOnlyPlanner,
 )
 from ..planners.base import Planner, PlannerSetup
@@ -42,6 +44,8 @@ PLANNERS: dict[str, type[Planner]] = {
         AirNoManipSpherePlanner,
         AirNoManipFisherMapPlanner,
         AirNoManipVoxelsPlanner,
+        AirTimePlanner,
+        AirNoManipTimePlanner,
         RandomPlanner,
         UniformPlanner,
         UniformKnockPlanner,

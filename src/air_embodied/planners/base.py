@@ -74,7 +74,9 @@ class PlanContext:
     (fingers closed, for a push); can_grasp(waypoints_world): the same with the fingers open;
     table_z: the support height in the world; manipulations_done: how many were executed.
     reachable(world_poses [N,4,4]) -> [N] bool and joint_distance(world_poses) -> [N] rad
-    (inf: unreachable): the robot's own IK from its current joints. last_manipulation: the
+    (inf: unreachable): the robot's own IK from its current joints; motion_time(world_poses,
+    start world pose or None) -> [N] s (inf: no path): its motion planner's estimate of the
+    move (``World.motion_time``). last_manipulation: the
     observed outcome of the last manipulation (kind, outcome, tilt_deg, displacement_m,
     registration_fitness; estimates, no ground truth) or None. reperception_views: the
     captures the episode makes after each manipulation (they count as views).
@@ -101,6 +103,7 @@ class PlanContext:
     manipulations_done: int = 0
     reachable: Callable[[np.ndarray], np.ndarray] | None = None
     joint_distance: Callable[[np.ndarray], np.ndarray] | None = None
+    motion_time: Callable[[np.ndarray, np.ndarray | None], np.ndarray] | None = None
     last_manipulation: dict | None = None
     reperception_views: int = 3
 

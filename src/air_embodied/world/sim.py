@@ -26,7 +26,7 @@ from .camera import CameraConfig
 from .ik import IKConfig, SiteIK
 from .objects import TexturedMesh, get_object
 from .scene import ARM_JOINTS, GRIPPER_PREFIX, HOME_Q, SceneConfig, build_object_scene, build_scene, compile_spec
-from .trajectory import JointLimits, linear_profile, smooth_profile
+from .trajectory import JointLimits, linear_profile, linear_steps, smooth_profile
 
 TCP_OFFSET = 0.16  # m from the flange to between the closed fingertips, along tool z
 GRIP_OPEN, GRIP_CLOSED = 0.0, 255.0  # the 2F-85 actuator's command range
@@ -514,13 +514,17 @@ class SimWorld:
         self._last_plan = (key, ans)
         return ans
 
-    def _plan_path(self, c2w: np.ndarray) -> tuple[list[np.ndarray] | None, Failure | None, str]:
+    def _plan_path(
+        self, c2w: np.ndarray, q_now: np.ndarray | None = None
+    ) -> tuple[list[np.ndarray] | None, Failure | None, str]:
+        """The configurations to drive through from ``q_now`` (default: the joints) to
+        reach ``c2w``, or (None, why not, detail)."""
         err = check_rigid(c2w, "camera pose")
         if err:
             return None, Failure.INVALID, err
         if c2w[2, 3] < 0.02:
             return None, Failure.UNREACHABLE, f"camera height {c2w[2, 3]:.3f} m is at or below the table"
-        q_now = self.joints()
+        q_now = self.joints() if q_now is None else q_now
         sols, fail, detail = self._solutions(c2w @ np.linalg.inv(self.T_site_cam), q_now)
         if not sols:
             return None, fail, detail
@@ -528,6 +532,37 @@ class SimWorld:
         if path is None:
             return None, Failure.COLLISION, f"every path collides ({hit})"
         return path, None, ""
+
+    def motion_time(self, poses: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """[N] s: how long ``move_camera`` would take to reach each camera pose [N,4,4]
+        (world, OpenCV): its IK and collision-free path, a detour through home or above
+        the object included, each segment at ``joint_speed`` and followed by the
+        ``settle_time`` wait. From the current joints, or with ``start`` [4,4] from where a
+        move to that pose would leave the arm (the next view of a planned batch). inf
+        where no path is found. Moves nothing: the motion planner's own estimate, as a
+        real robot's planner would give it."""
+        self._require()
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        out = np.full(len(poses), np.inf)
+        q0, q_held = self.joints(), self.d.ctrl[self.arm_act].copy()  # the servos' profile starts where they hold
+        if start is not None:
+            path, _, _ = self._plan_path(np.asarray(start, dtype=np.float64))
+            if path is None:
+                return out
+            q0 = q_held = path[-1]
+        for i, c2w in enumerate(poses):
+            path, _, _ = self._plan_path(c2w, q0)
+            if path is not None:
+                out[i] = self._path_time(q_held, path)
+        return out
+
+    def _path_time(self, q0: np.ndarray, path: list[np.ndarray]) -> float:
+        """Seconds ``_drive`` takes along ``path`` from ``q0`` (the linear profile, as camera moves use)."""
+        dt, t = self.m.opt.timestep, 0.0
+        for q in path:
+            t += linear_steps(q0, q, self.cfg.joint_speed, dt) * dt + self.cfg.settle_time
+            q0 = q
+        return t
 
     def plan_camera(self, c2w: np.ndarray) -> tuple[Failure | None, str]:
         """Would ``move_camera(c2w)`` find a collision-free motion from where the arm is

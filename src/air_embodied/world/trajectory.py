@@ -33,12 +33,17 @@ class JointLimits:
     jerk: float = 40.0
 
 
+def linear_steps(q0: np.ndarray, q1: np.ndarray, speed: float, dt: float) -> int:
+    """How many ``dt`` steps ``linear_profile`` takes from q0 to q1."""
+    dur = max(float(np.abs(np.asarray(q1, float) - np.asarray(q0, float)).max()) / speed, 0.05)
+    return max(1, int(dur / dt))
+
+
 def linear_profile(q0: np.ndarray, q1: np.ndarray, speed: float, dt: float) -> np.ndarray:
     """[n,dof] servo targets from q0 (excluded) to q1 (included), every ``dt`` s, the
     fastest joint at ``speed`` rad/s (at least 0.05 s)."""
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-    dur = max(float(np.abs(q1 - q0).max()) / speed, 0.05)
-    n = max(1, int(dur / dt))
+    n = linear_steps(q0, q1, speed, dt)
     return q0 + (np.arange(1, n + 1) / n)[:, None] * (q1 - q0)
 
 

@@ -61,49 +61,39 @@ def nearest_distance(points: np.ndarray, others: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points[:, None] - others[None], axis=2).min(1)
 
 
-class JointDistances:
-    """eq. 1's zeta of camera poses, each option asked once: the joints do not move within
-    one synthesis. ``joint_distance`` (world poses [N,4,4] -> [N] rad, inf: unreachable;
-    None: 0 everywhere) is asked in one batch for the options not asked before."""
+class PathCosts:
+    """eq. 1's zeta of camera poses, each (start, option) asked once. ``cost`` (world poses
+    [N,4,4], start world pose [4,4] or None: from where the arm is -> [N], inf: no way
+    there; None: 0 everywhere) is asked in one batch for the options not asked before from
+    that start: ``World.motion_time`` (s), or ``joint_distances``' joint distance (rad)."""
 
-    def __init__(self, joint_distance: Callable[[np.ndarray], np.ndarray] | None, T_world_object: np.ndarray) -> None:
-        self.joint_distance, self.T = joint_distance, T_world_object
-        self.known: dict[int, float] = {}
-
-    def __call__(self, keys: np.ndarray, poses: np.ndarray) -> np.ndarray:
-        """zeta [n] of options ``keys`` [n] (ints naming them) with object-frame camera poses
-        ``poses`` [n,4,4]."""
-        new = [k for k, j in enumerate(keys) if int(j) not in self.known]
-        if new:
-            z = (
-                self.joint_distance(np.einsum("ij,njk->nik", self.T, poses[new]))
-                if self.joint_distance is not None
-                else np.zeros(len(new))
-            )
-            self.known.update((int(keys[k]), float(v)) for k, v in zip(new, z))
-        return np.array([self.known[int(j)] for j in keys])
-
-
-class MotionTimes:
-    """The robot's motion time (s) to candidate poses, from where the arm is or from a
-    planned view, each (start, candidate) asked once. ``motion_time`` (world poses [N,4,4],
-    start world pose [4,4] or None -> [N] s, inf: no path) is ``World.motion_time``."""
-
-    def __init__(self, motion_time: Callable[[np.ndarray, np.ndarray | None], np.ndarray], T_world_object: np.ndarray):
-        self.motion_time, self.T = motion_time, T_world_object
+    def __init__(
+        self, cost: Callable[[np.ndarray, np.ndarray | None], np.ndarray] | None, T_world_object: np.ndarray
+    ) -> None:
+        self.cost, self.T = cost, T_world_object
         self.known: dict[tuple[int, int], float] = {}
 
-    def __call__(self, keys: np.ndarray, poses: np.ndarray, start: tuple[int, np.ndarray] | None) -> np.ndarray:
-        """seconds [n] to the candidates ``keys`` [n] with object-frame poses ``poses``
-        [n,4,4], from ``start`` = (its key, its object-frame pose [4,4]) or from the arm."""
+    def __call__(self, keys: np.ndarray, poses: np.ndarray, start: tuple[int, np.ndarray] | None = None) -> np.ndarray:
+        """zeta [n] of options ``keys`` [n] (ints naming them) with object-frame camera poses
+        ``poses`` [n,4,4], from ``start`` = (its key, its object-frame pose [4,4]) or from
+        where the arm is."""
         s = -1 if start is None else int(start[0])
         new = [k for k, j in enumerate(keys) if (s, int(j)) not in self.known]
         if new:
-            t = self.motion_time(
-                np.einsum("ij,njk->nik", self.T, poses[new]), None if start is None else self.T @ start[1]
+            z = (
+                self.cost(np.einsum("ij,njk->nik", self.T, poses[new]), None if start is None else self.T @ start[1])
+                if self.cost is not None
+                else np.zeros(len(new))
             )
-            self.known.update(((s, int(keys[k])), float(v)) for k, v in zip(new, t))
+            self.known.update(((s, int(keys[k])), float(v)) for k, v in zip(new, z))
         return np.array([self.known[(s, int(j))] for j in keys])
+
+
+def joint_distances(joint_distance: Callable[[np.ndarray], np.ndarray] | None, T_world_object: np.ndarray) -> PathCosts:
+    """``PathCosts`` of the joint distance (world poses [N,4,4] -> [N] rad from the arm's
+    joints, inf: unreachable; None: 0 everywhere): the joints do not move within one
+    synthesis, so it is asked from where the arm is only."""
+    return PathCosts(None if joint_distance is None else lambda poses, _start: joint_distance(poses), T_world_object)
 
 
 def option_set(
@@ -183,7 +173,7 @@ def synthesize_views(
         above &= nearest_distance(points, blocked) > 1e-3
     out: list[Viewpoint] = []
     notes: list[str] = []
-    zeta_of = JointDistances(joint_distance, T_world_object)
+    zeta_of = joint_distances(joint_distance, T_world_object)
 
     for i in range(n_views):
         name, u = targets[i % len(targets)]
@@ -269,14 +259,15 @@ def pick_candidates(
     its largest; the path cost is asked ``cfg.shortlist`` candidates at a time, best v
     first (each candidate once per start), and the pick is the best v minus the path cost
     of the first chunk that holds a reachable one (eq. 1). The path cost: with
-    ``motion_time`` (``MotionTimes``), ``cfg.time_lambda`` per second of the robot's
+    ``motion_time`` (``World.motion_time``), ``cfg.time_lambda`` per second of the robot's
     planned motion, from the previous pick for the later picks; otherwise
     ``cfg.candidate_lambda`` per rad of ``joint_distance`` from where the arm is.
     """
     avail = np.flatnonzero(available)
     taken = np.asarray(taken, float).reshape(-1, 3)
-    zeta_of = JointDistances(joint_distance, T_world_object)
-    time_of = MotionTimes(motion_time, T_world_object) if motion_time is not None else None
+    by_time = motion_time is not None
+    zeta_of = PathCosts(motion_time, T_world_object) if by_time else joint_distances(joint_distance, T_world_object)
+    lam = cfg.time_lambda if by_time else cfg.candidate_lambda
     out: list[tuple[int, Viewpoint]] = []
     for _ in range(min(n_views, len(avail))):
         planned = np.stack([v.c2w for _, v in out]) if out else np.zeros((0, 4, 4))
@@ -288,13 +279,10 @@ def pick_candidates(
         rel = v / max(float(v.max()), 1e-30)
         order = np.argsort(-rel, kind="stable")
         pick = None
+        start = (out[-1][0], out[-1][1].c2w) if by_time and out else None  # the motion from the previous pick
         for lo in range(0, len(order), cfg.shortlist):  # best first, until a chunk holds a reachable one
             top = order[lo : lo + cfg.shortlist]
-            if time_of is not None:
-                start = (out[-1][0], out[-1][1].c2w) if out else None
-                zeta, lam = time_of(avail[top], poses[avail[top]], start), cfg.time_lambda
-            else:
-                zeta, lam = zeta_of(avail[top], poses[avail[top]]), cfg.candidate_lambda
+            zeta = zeta_of(avail[top], poses[avail[top]], start)
             ok = np.isfinite(zeta)  # inf: unreachable
             if ok.any():
                 score = np.where(ok, rel[top] - lam * np.where(ok, zeta, 0.0), -np.inf)
@@ -305,7 +293,7 @@ def pick_candidates(
             break
         j, z, sc = pick
         k = int(avail[j])
-        cost = {"motion_s": z} if time_of is not None else {"zeta_rad": z}
+        cost = {"motion_s": z} if by_time else {"zeta_rad": z}
         terms = {"value": float(v[j]), "value_rel": float(rel[j]), **cost, "score": sc, "candidate": k}
         out.append((k, Viewpoint(poses[k], "candidates", terms)))
         avail = avail[avail != k]

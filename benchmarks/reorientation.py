@@ -3,6 +3,7 @@ how it fails, what it costs, and how the registration after it fares.
 
     python benchmarks/reorientation.py [--objects block cup can PATH ...] [--seeds 0 1 2]
         [--profile smoke] [--views 10] [--knock-objects tall_box] [--workers 2] [--json FILE]
+        [--keep DIR]
 
 Each episode runs ``uniform-reorient`` (Uniform's views, one scripted reorientation once half
 the views are spent, a failed grasp tried once more) until its manipulations are done,
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import os
 import sys
 import tempfile
@@ -38,7 +40,7 @@ class _Done(Exception):
 
 def run_one(job: tuple) -> dict:
     """One episode up to the end of its manipulations; its row."""
-    obj, planner, seed, profile, views = job
+    obj, planner, seed, profile, views, keep = job
     from air_embodied.episode import Episode, EpisodeConfig, EpisodeError
     from air_embodied.parallel import set_threads
 
@@ -46,7 +48,12 @@ def run_one(job: tuple) -> dict:
     lines: list[str] = []
     name = os.path.basename(str(obj).rstrip("/"))
     row = {"object": name, "planner": planner, "seed": seed, "manipulations": []}
-    with tempfile.TemporaryDirectory() as d:
+    where = (
+        contextlib.nullcontext(os.path.join(keep, name, planner, f"seed{seed}"))
+        if keep
+        else tempfile.TemporaryDirectory()
+    )
+    with where as d:
         ep = Episode(
             EpisodeConfig(object=obj, planner=planner, views=views, profile=profile, seed=seed),
             d,
@@ -167,6 +174,7 @@ def main(argv=None) -> int:
     ap.add_argument("--knock-objects", nargs="*", default=[], help="objects to knock over for comparison")
     ap.add_argument("--workers", type=int, default=2, help="episodes run at once (default: 2)")
     ap.add_argument("--json", help="write the rows and the summary here")
+    ap.add_argument("--keep", help="keep each episode's folder under DIR/OBJECT/PLANNER/seedN (default: discarded)")
     args = ap.parse_args(argv)
     if any(s < 0 for s in args.seeds):
         ap.error("--seeds must be >= 0")
@@ -185,8 +193,10 @@ def main(argv=None) -> int:
             get_object(o)
         except ObjectError as e:
             ap.error(f"--objects: {e}")
-    jobs = [(o, "uniform-reorient", s, args.profile, args.views) for o in args.objects for s in args.seeds]
-    jobs += [(o, "uniform-knock", s, args.profile, args.views) for o in args.knock_objects for s in args.seeds]
+    jobs = [(o, "uniform-reorient", s, args.profile, args.views, args.keep) for o in args.objects for s in args.seeds]
+    jobs += [
+        (o, "uniform-knock", s, args.profile, args.views, args.keep) for o in args.knock_objects for s in args.seeds
+    ]
     rows = []
     if args.workers == 1:
         for j in jobs:

@@ -680,22 +680,29 @@ def test_the_hand_eye_error_is_hidden_from_the_robot(world):
 
 # ------------------------------------------------------------------ episodes
 @pytest.mark.slow
-def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
+def test_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
+    """Table I's `tall_box` episode (seed 0, 20 views, the default profile). At the smoke
+    profile (64 px, a 4 mm TSDF) the face it stood on is at the resolution of the metrics:
+    over seeds 0-4 at 16 views, the agent's bottom Completeness ranged from 1.3 mm better
+    than Uniform's to 0.3 mm worse, and its PSNR from under the object was behind on two
+    of the five, under either path cost."""
     from air_embodied.episode import EpisodeConfig, run_episode
 
-    cfg = dict(object="tall_box", views=16, profile="smoke", seed=0)
+    cfg = dict(object="tall_box", views=20, profile="default", seed=0)
     m = run_episode(EpisodeConfig(planner="air", **cfg), tmp_path / "air", **QUIET)
     u = run_episode(EpisodeConfig(planner="uniform", **cfg), tmp_path / "uniform", **QUIET)
     assert [mv["outcome"] for mv in m["manipulations"]] == ["toppled"]
-    assert m["registration_error_mm"] < 3 and m["n_views"] == 16
-    assert m["completeness_bottom"] < u["completeness_bottom"], (m["completeness_bottom"], u["completeness_bottom"])
-    # from under it, the only views that see the face it stood on, the agent is ahead (seeds
-    # 0-4 at this profile and budget: +0.37 dB on average); over all the views below the
-    # object's centre it is behind Uniform, which spends its views on the lower rings
-    # (seeds 0-4: -0.41 dB, -1.22 to +0.34; -0.45 before its views weighed the arm's
-    # path): not far behind on this seed
-    assert m["psnr_bottom"] > u["psnr_bottom"], (m["psnr_bottom"], u["psnr_bottom"])
-    assert m["psnr_below"] > u["psnr_below"] - 0.5, (m["psnr_below"], u["psnr_below"])
+    assert m["registration_error_mm"] < 3 and m["n_views"] == 20
+    # the face it stood on, seen after the knock-over (Table I, seeds 0-2: 0.7-1.0 mm against 4.5-4.9)
+    assert m["completeness_bottom"] < 0.5 * u["completeness_bottom"], (
+        m["completeness_bottom"],
+        u["completeness_bottom"],
+    )
+    # from under it, the only views that see that face, and over all the views below the
+    # object's centre, the agent is ahead (Table I, seeds 0-2: +2.5 to +3.1 dB and +1.9 to
+    # +2.1 dB)
+    assert m["psnr_bottom"] > u["psnr_bottom"] + 1.0, (m["psnr_bottom"], u["psnr_bottom"])
+    assert m["psnr_below"] > u["psnr_below"], (m["psnr_below"], u["psnr_below"])
     log = [json.loads(line) for line in (tmp_path / "air/agent/log.jsonl").read_text().splitlines()]
     decisions = [r for r in log if r["event"] == "decision"]
     assert any(r["understanding"]["decision"] == "manipulation" for r in decisions)
@@ -714,15 +721,14 @@ def test_smoke_air_episode_knocks_tall_box_over_and_sees_its_bottom(tmp_path):
 
 
 @pytest.mark.slow
-def test_air_time_pays_for_the_motion_the_robot_then_makes(tmp_path):
-    """``air-no-manip-time``: each decision's first view is priced at the time its move then
-    took (the motion planner's estimate from the arm's joints is exact in the simulator);
-    a batch's next view, priced from the first before the arm moved, is near it."""
+def test_the_agent_pays_for_the_motion_the_robot_then_makes(tmp_path):
+    """``air-no-manip`` (the default path cost, the robot's motion time): each decision's
+    first view is priced at the time its move then took (the motion planner's estimate
+    from the arm's joints is exact in the simulator); a batch's next view, priced from the
+    first before the arm moved, is near it."""
     from air_embodied.episode import EpisodeConfig, run_episode
 
-    run_episode(
-        EpisodeConfig(object="tall_box", planner="air-no-manip-time", views=9, profile="smoke"), tmp_path, **QUIET
-    )
+    run_episode(EpisodeConfig(object="tall_box", planner="air-no-manip", views=9, profile="smoke"), tmp_path, **QUIET)
     log = [json.loads(line) for line in (tmp_path / "agent/log.jsonl").read_text().splitlines()]
     steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
     taken = iter(s for s in steps if s["kind"] == "view")

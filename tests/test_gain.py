@@ -108,4 +108,24 @@ def test_the_face_on_the_table_is_what_a_manipulation_adds():
     # a manipulation that never succeeds is never worth it
     never = GainConfig(success=(("knock_over", 0.0), ("reorient", 0.0)))
     g0 = estimate_gain(pose, e, taken, cands, UP, 4, 3, 2, ["reorient"], never)
-    assert g0.act is None and g0.now["reorient"] == pytest.approx(g0.seen)
+    assert g0.act is None and g0.now["reorient"] < g0.views
+
+
+def test_a_failure_is_worth_what_it_leaves_of_the_views():
+    e = np.array([0.09, 0.07, 0.05])
+    pose = _box(e)
+    c = pose[:3, 3]
+    cands = np.concatenate([_ring(8, c, el) for el in (10.0, 35.0, 60.0, 85.0)])
+    taken = np.concatenate([_ring(4, c, 30.0), _ring(2, c, 50.0)])
+    fails = lambda kept: GainConfig(  # noqa: E731
+        success=(("knock_over", 0.0), ("reorient", 0.0)), kept=(("knock_over", kept), ("reorient", kept))
+    )
+    lost, kept, half = (estimate_gain(pose, e, taken, cands, UP, 8, 3, 2, ["reorient"], fails(q)) for q in (0, 1, 0.5))
+    # a failure whose views are lost leaves what was seen
+    assert lost.now["reorient"] == pytest.approx(lost.seen)
+    # one that keeps them leaves the re-perception views (taken where the object stands)
+    # and the views left after them: more than nothing, less than every view left chosen
+    assert lost.seen < kept.now["reorient"] < kept.views
+    # in between, the mixture of the two
+    assert half.now["reorient"] == pytest.approx((lost.now["reorient"] + kept.now["reorient"]) / 2)
+    assert lost.later["reorient"] > lost.now["reorient"]  # waiting keeps the batch's views

@@ -54,6 +54,35 @@ def test_a_block_picked_turned_and_put_down_lands_on_the_planned_face():
     w.close()
 
 
+def test_a_grasp_the_nearest_stand_off_cannot_finish_is_reached_from_another(monkeypatch):
+    """After a low view from the far side the arm's joints are such that the stand-off
+    configuration nearest them reaches the grasp but not the whole sequence (a joint would
+    swing the wrist the other way round at its limit); another of the stand-off's
+    configurations finishes it, and it is executed as planned."""
+    import air_embodied.world.sim as sim
+
+    w = SimWorld()
+    w.reset("block")
+    cands, why = grasps.reorientations(_perceived(w), w.table_z)
+    assert cands, why
+    c = np.array([0.45, 0.0, 0.03])
+    a, e = math.radians(30), math.radians(30)
+    assert w.move_camera(
+        look_at(c + 0.3 * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)]), c)
+    ).success
+    plan = cands[0]
+    monkeypatch.setattr(sim, "STANDOFF_BRANCHES", 1)
+    assert not w.tcp_reachable(plan.waypoints, gripper_closed=False)
+    monkeypatch.undo()
+    assert w.tcp_reachable(plan.waypoints, gripper_closed=False)
+    res = w.execute_reorientation(plan.waypoints, plan.phases)
+    assert res.success and res.grip == "held", res.detail
+    up = res.object_after[:3, :3] @ res.object_before[:3, :3].T @ [0, 0, 1.0]
+    assert math.degrees(math.acos(np.clip(up @ plan.expected_up, -1, 1))) < 15.0
+    assert res.max_penetration_m < 0.003, res.max_penetration_m
+    w.close()
+
+
 @pytest.fixture(scope="module")
 def reorient_runs(tmp_path_factory):
     return runs_against_uniform(tmp_path_factory, REORIENT, "reorient")

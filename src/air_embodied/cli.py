@@ -359,8 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="air",
         help="air (the agent) | air-no-manip | air-no-loop | llm-only | random | uniform | uniform-knock | "
         "uniform-reorient | uncertainty | uncertainty-footprint | fisherrf; ablations: air-no-manip-voxels, "
-        "air-no-manip-fisher, air-no-manip-coverage, air-no-manip-sphere, air-no-manip-fmap, air-time, "
-        "air-no-manip-time (docs/episode.md)",
+        "air-no-manip-fisher, air-no-manip-coverage, air-no-manip-sphere, air-no-manip-fmap, air-joints, "
+        "air-no-manip-joints (docs/episode.md)",
     )
     r.add_argument(
         "--views", type=int, default=12, help="total view budget including the 4 initial views and re-perception views"

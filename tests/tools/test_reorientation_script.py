@@ -49,9 +49,13 @@ def test_the_share_reoriented_counts_only_objects_a_grasp_fitted(capsys):
 
 
 @pytest.mark.slow
-def test_one_episode_row_reads_the_outcome_and_the_truth():
+def test_one_episode_row_reads_the_outcome_and_the_truth(tmp_path):
     bench = benchmark_script("reorientation")
-    row = bench.run_one(("block", "uniform-reorient", 0, "smoke", 10))
+    row = bench.run_one(("block", "uniform-reorient", 0, "smoke", 10, str(tmp_path)))
     [mv] = row["manipulations"]
     assert mv["kind"] == "reorient" and mv["outcome"] == "reoriented" and mv["true_tilt_deg"] > 60
     assert mv["robot_time_s"] > 3 and mv["max_penetration_mm"] < 3.0
+    # --keep: the episode's folder stays, its journal with the manipulation in it
+    kept = tmp_path / "block" / "uniform-reorient" / "seed0"
+    assert any(p.name.endswith("_manipulation.pkl") for p in (kept / "journal").iterdir())
+    assert (kept / "steps.jsonl").exists()

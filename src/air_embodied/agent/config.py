@@ -114,12 +114,15 @@ class ViewConfig:
     value is relative to the best one's (1), where phi (``path_lambda``) is on Omega's
     scale (0.1 against 0.01 on Table I's objects: robot time −0.9 s [−5.4, +4.0], PSNR
     −0.13 dB [−0.31, +0.02] on 20 pairs of ``air``, stopped: docs/performance-notes.md).
-    path_cost: what eq. 1's path cost counts among the candidates: ``joints``, the joint
-    distance (rad, L2) from where the arm is, times ``candidate_lambda``; or ``time``, the
-    seconds the robot's own motion planner says the move takes (``World.motion_time``: a
-    detour through home when the straight joint path collides included), from the
-    previous pick of the batch for the later ones, times ``time_lambda`` (per s). The
-    free-space option sets use the joint distance either way.
+    path_cost: what eq. 1's path cost counts among the candidates: ``time`` (the default),
+    the seconds the robot's own motion planner says the move takes (``World.motion_time``:
+    a detour through home when the straight joint path collides included), from the
+    previous pick of the batch for the later ones, times ``time_lambda`` (per s); or
+    ``joints``, the joint distance (rad, L2) from where the arm is, times
+    ``candidate_lambda``, which cannot see a detour (on Table I's objects the time at 0.1
+    per s took 17 s less robot time an episode than the joint distance, PSNR level:
+    docs/agent.md, Stage II). A world without ``motion_time`` falls back to the joint
+    distance. The free-space option sets use the joint distance either way.
     """
 
     fill: float = 0.95
@@ -136,8 +139,8 @@ class ViewConfig:
     repeat_m: float = 0.025
     options: str = "candidates"
     candidate_lambda: float = 0.01
-    path_cost: str = "joints"
-    time_lambda: float = 0.02
+    path_cost: str = "time"
+    time_lambda: float = 0.1
     sphere_deg: float = 5.0
     sphere_radii: tuple[float, ...] = (0.0, 0.05, 0.10)
 
@@ -223,7 +226,12 @@ class GainConfig:
     unseen_weight: a point no view has seen yet weighs this many times its area: the model
     fills an unseen face with whatever the other views leave there, which costs more than
     the face's area (Table I: `tall_box` kept F-score 0.80 without its bottom, 7% of its
-    area)."""
+    area). kept: the chance that a manipulation of each kind that does not turn the object
+    as planned still leaves the episode its views (a failed grasp, or a fall that was
+    registered); otherwise its registration is never trusted and the views after it are
+    lost. In Table I at 09bd592, 8 of the 22 reorientations of `air` and
+    `uniform-reorient` that did not end reoriented and registered kept their views; no
+    knock-over failed there, and the same share is assumed."""
 
     n_points: int = 384
     grazing_deg: float = 70.0
@@ -234,9 +242,13 @@ class GainConfig:
     ring_elev_deg: float = 40.0
     camera_distance: float = 0.3  # m, where the modelled re-perception cameras stand
     unseen_weight: float = 3.0
+    kept: tuple[tuple[str, float], ...] = (("knock_over", 0.35), ("reorient", 0.35))
 
     def p_success(self, kind: str) -> float:
         return dict(self.success)[kind]
+
+    def p_kept(self, kind: str) -> float:
+        return dict(self.kept)[kind]
 
 
 @dataclass(frozen=True)

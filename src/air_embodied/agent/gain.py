@@ -18,10 +18,13 @@ The options, each the coverage expected once the views left are spent:
   tips it 90 deg toward a footprint axis; a reorientation turns it 90 deg either way or
   180 deg), the re-perception views (one from above, the rest on a 40 deg ring) and the
   views left after them greedy, all in the turned pose; with probability ``1 - p`` it
-  fails and the episode keeps what it has (a refused registration ends it), where
-  ``p = success[kind] x readiness`` and readiness is the coverage (at ``ready_saturation``)
-  of the faces the re-perception views will see that were in view before: what the
-  registration has to go on;
+  fails, where ``p = success[kind] x readiness`` and readiness is the coverage (at
+  ``ready_saturation``) of the faces the re-perception views will see that were in view
+  before: what the registration has to go on. A failure keeps its views with chance
+  ``kept[kind]`` (the grasp slipped and the object stayed, or it moved and was
+  registered: the re-perception views are then taken where it stands, and the views left
+  after them greedy) and otherwise loses them (a registration never trusted: nothing
+  after the manipulation is merged);
 - a manipulation ``later``: one more batch of views first, then the same.
 
 A manipulation is chosen when its ``now`` beats ``views`` by ``margin`` and is not beaten
@@ -231,9 +234,21 @@ def estimate_gain(
             seen_after[(name, n_rep)] = (vis_rep, vis_new, vis_rep.any(0) & ~contact)
         return seen_after[(name, n_rep)]
 
+    def failed(counts: np.ndarray, left: int, kind: str) -> float:
+        """The coverage expected when a manipulation with ``left`` views left does not turn
+        the object as planned: with chance ``kept`` the model keeps its views (the object
+        stayed, or moved and was registered) and the views left after the re-perception are
+        spent as they would be without a turn; otherwise none of them is merged."""
+        q = cfg.p_kept(kind)
+        n_rep = min(reperception, left)
+        rep = visibility(s, center + reperception_cameras(np.zeros(3), up, n_rep, cfg), cfg.grazing_deg).sum(0)
+        kept = coverage(s, greedy(s, counts + rep, vis_here, max(left - reperception, 0), sat), sat)
+        return q * kept + (1 - q) * coverage(s, counts, sat)
+
     def manipulate(counts: np.ndarray, left: int, kind: str) -> tuple[float, str, float]:
         """(expected coverage, turn, p) of the best turn of ``kind`` with ``left`` views left."""
         best = (-1.0, "", 0.0)
+        fail = failed(counts, left, kind)
         for name, M in turns(kind, box_pose, up):
             vis_rep, vis_new, ready_pts = after_turn(name, M, min(reperception, left))
             ready = (
@@ -244,7 +259,7 @@ def estimate_gain(
             )
             p = cfg.p_success(kind) * ready
             after = greedy(s, counts + vis_rep.sum(0), vis_new, max(left - reperception, 0), sat)
-            v = p * coverage(s, after, sat) + (1 - p) * coverage(s, counts, sat)
+            v = p * coverage(s, after, sat) + (1 - p) * fail
             if v > best[0]:
                 best = (v, name, p)
         return best

@@ -625,20 +625,21 @@ class AirNoManipFisherMapPlanner(AirPlanner):
     }
 
 
-class AirTimePlanner(AirPlanner):
-    """The agent paying for its views in the robot's motion time, detours included
-    (``ViewConfig(path_cost="time")``), instead of the joint distance: a probe of eq. 1's
-    path cost (docs/agent.md, Stage II)."""
+class AirJointsPlanner(AirPlanner):
+    """The agent paying for its views in the joint distance from where the arm is
+    (``ViewConfig(path_cost="joints")``, eq. 1's own path cost and the default until the
+    robot's motion time measured better), instead of the motion time: an ablation of eq.
+    1's path cost (docs/agent.md, Stage II)."""
 
-    name = "air-time"
-    variant = {"views": ViewConfig(path_cost="time")}
+    name = "air-joints"
+    variant = {"views": ViewConfig(path_cost="joints")}
 
 
-class AirNoManipTimePlanner(AirPlanner):
-    """``air-no-manip`` with ``air-time``'s path cost."""
+class AirNoManipJointsPlanner(AirPlanner):
+    """``air-no-manip`` with ``air-joints``'s path cost."""
 
-    name = "air-no-manip-time"
-    variant = {"manipulate": False, "views": ViewConfig(path_cost="time")}
+    name = "air-no-manip-joints"
+    variant = {"manipulate": False, "views": ViewConfig(path_cost="joints")}
 
 
 class AirNoManipVoxelsPlanner(AirPlanner):

@@ -16,16 +16,16 @@ import your module too).
 from __future__ import annotations
 
 from ..agent.planner import (
+    AirJointsPlanner,
     AirNoLoopPlanner,
     AirNoManipCoveragePlanner,
     AirNoManipFisherMapPlanner,
     AirNoManipFisherPlanner,
+    AirNoManipJointsPlanner,
     AirNoManipPlanner,
     AirNoManipSpherePlanner,
-    AirNoManipTimePlanner,
     AirNoManipVoxelsPlanner,
     AirPlanner,
-    AirTimePlanner,
     LLMOnlyPlanner,
 )
 from ..planners.base import Planner, PlannerSetup
@@ -44,8 +44,8 @@ PLANNERS: dict[str, type[Planner]] = {
         AirNoManipSpherePlanner,
         AirNoManipFisherMapPlanner,
         AirNoManipVoxelsPlanner,
-        AirTimePlanner,
-        AirNoManipTimePlanner,
+        AirJointsPlanner,
+        AirNoManipJointsPlanner,
         RandomPlanner,
         UniformPlanner,
         UniformKnockPlanner,

@@ -34,6 +34,8 @@ GRIP_EMPTY = 0.75  # rad: a driver angle beyond this means the fingers closed on
 GRASP_TIMEOUT = 1.5  # s the fingers may take to close on the object
 DESCENT_SPEED = 0.1  # rad/s (fastest joint) of the slow descent that puts an object down
 REACH = 0.95  # m from the shoulder: beyond it no pose is reachable
+STANDOFF_BRANCHES = 4  # a manipulation's stand-off configurations tried, nearest the arm first
+MAX_WAYPOINT_STEP = 2.0  # rad a joint may turn between a manipulation's waypoints (a few cm, 30 deg apart)
 
 
 def tcp_position(d: mujoco.MjData, site: int) -> np.ndarray:
@@ -606,35 +608,72 @@ class SimWorld:
 
         The arm reaches the first waypoint (the stand-off) keeping clear of the object, by
         a detour if need be, as when moving the camera; from there on contact with the
-        object is allowed (that is the manipulation) but not with the table or itself.
-        Returns (configurations to drive through, how many of them are a detour, failure, detail)."""
+        object is allowed (that is the manipulation) but not with the table or itself, and
+        each waypoint takes the configuration nearest the previous one. The stand-off's
+        configurations are tried nearest the arm's first, at most ``STANDOFF_BRANCHES`` of
+        them, until the whole sequence works from one: from an arm left with its wrist
+        turned by the views before, the nearest one can reach the grasp and not the turn.
+        A waypoint whose configuration is more than ``MAX_WAYPOINT_STEP`` from the previous
+        one fails the sequence: at a joint's limit the nearest solution turns the wrist
+        the other way round, and the object with it. Returns (configurations to drive
+        through, how many of them are a detour, failure, detail); the first
+        configuration's failure when none works."""
         tcp = np.eye(4)
         tcp[2, 3] = TCP_OFFSET
         inv_tcp = np.linalg.inv(tcp)
-        q_prev = self.joints()
+        q_now = self.joints()
         wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 4, 4)
-        rng = _request_rng(wps, q_prev)  # the check and the execution agree
-        qs: list[np.ndarray] = []
-        detour = 0
-        for i, T in enumerate(wps):
+        rng = _request_rng(wps, q_now)  # the check and the execution agree
+        err = check_rigid(wps[0], "waypoint 0")
+        if err:
+            return [], 0, Failure.INVALID, err
+        sols, fail, detail = self._solutions(wps[0] @ inv_tcp, q_now, ignore_object=False, rng=rng)
+        if not sols:
+            return [], 0, fail, f"waypoint 0: {detail}"
+        first = None
+        for q0 in sols[:STANDOFF_BRANCHES]:
+            path, hit = self._free_path(q_now, [q0])
+            if path is None:
+                out = [], 0, Failure.COLLISION, f"waypoint 0: {hit}"
+            else:
+                out = self._tcp_chain(list(path), len(path) - 1, q0, wps, inv_tcp, rng)
+            if out[2] is None:
+                return out
+            first = first or out
+        return first
+
+    def _tcp_chain(
+        self,
+        qs: list[np.ndarray],
+        detour: int,
+        q_prev: np.ndarray,
+        wps: np.ndarray,
+        inv_tcp: np.ndarray,
+        rng: np.random.Generator,
+    ) -> tuple[list[np.ndarray], int, Failure | None, str]:
+        """``_tcp_configs`` after the stand-off (``qs``: the path to it, ending at ``q_prev``):
+        the configurations of waypoints 1.. of ``wps``, each nearest the previous one and
+        joined to it by a path free of the table and the robot."""
+        for i, T in enumerate(wps[1:], 1):
             err = check_rigid(T, f"waypoint {i}")
             if err:
                 return qs, detour, Failure.INVALID, err
-            free = i == 0
-            q, fail, detail = self._solve(T @ inv_tcp, q_prev, ignore_object=not free, rng=rng)
+            q, fail, detail = self._solve(T @ inv_tcp, q_prev, ignore_object=True, rng=rng)
             if q is None:
                 return qs, detour, fail, f"waypoint {i}: {detail}"
-            if free:  # to the stand-off as the camera moves: directly or by a detour
-                path, hit = self._free_path(q_prev, [q])
-                if path is None:
-                    return qs, detour, Failure.COLLISION, f"waypoint {i}: {hit}"
-                qs += path
-                detour = len(path) - 1
-            else:
-                hit = self._path_collision(q_prev, q, ignore_object=True)
-                if hit:
-                    return qs, detour, Failure.COLLISION, f"waypoint {i}: {hit}"
-                qs.append(q)
+            k = int(np.argmax(np.abs(q - q_prev)))
+            if abs(q[k] - q_prev[k]) > MAX_WAYPOINT_STEP:
+                return (
+                    qs,
+                    detour,
+                    Failure.IK_FAILED,
+                    f"waypoint {i}: joint {k + 1} would swing {abs(q[k] - q_prev[k]):.1f} rad from the previous "
+                    "waypoint (at its limit the nearest solution is a turn the other way round)",
+                )
+            hit = self._path_collision(q_prev, q, ignore_object=True)
+            if hit:
+                return qs, detour, Failure.COLLISION, f"waypoint {i}: {hit}"
+            qs.append(q)
             q_prev = q
         return qs, detour, None, ""
 

@@ -234,16 +234,20 @@ def estimate_gain(
             seen_after[(name, n_rep)] = (vis_rep, vis_new, vis_rep.any(0) & ~contact)
         return seen_after[(name, n_rep)]
 
+    kept_after: dict[tuple[int, bytes], float] = {}  # (left, counts) -> coverage, the same for every kind
+
     def failed(counts: np.ndarray, left: int, kind: str) -> float:
         """The coverage expected when a manipulation with ``left`` views left does not turn
         the object as planned: with chance ``kept`` the model keeps its views (the object
         stayed, or moved and was registered) and the views left after the re-perception are
         spent as they would be without a turn; otherwise none of them is merged."""
+        key = (left, counts.tobytes())
+        if key not in kept_after:
+            n_rep = min(reperception, left)
+            rep = visibility(s, center + reperception_cameras(np.zeros(3), up, n_rep, cfg), cfg.grazing_deg).sum(0)
+            kept_after[key] = coverage(s, greedy(s, counts + rep, vis_here, max(left - reperception, 0), sat), sat)
         q = cfg.p_kept(kind)
-        n_rep = min(reperception, left)
-        rep = visibility(s, center + reperception_cameras(np.zeros(3), up, n_rep, cfg), cfg.grazing_deg).sum(0)
-        kept = coverage(s, greedy(s, counts + rep, vis_here, max(left - reperception, 0), sat), sat)
-        return q * kept + (1 - q) * coverage(s, counts, sat)
+        return q * kept_after[key] + (1 - q) * coverage(s, counts, sat)
 
     def manipulate(counts: np.ndarray, left: int, kind: str) -> tuple[float, str, float]:
         """(expected coverage, turn, p) of the best turn of ``kind`` with ``left`` views left."""

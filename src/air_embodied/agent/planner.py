@@ -350,6 +350,7 @@ class AirPlanner(Planner):
         vc = replace(self.cfg.views, kappa_m=c.min_spacing_m)
         n = min(c.n_views, ctx.budget_left)
         if vc.options == "candidates":  # every reachable candidate, valued by the measure
+            motion_time = ctx.motion_time if vc.path_cost == "time" else None
             picks = pick_candidates(
                 ctx.candidates,
                 ctx.available,
@@ -360,9 +361,9 @@ class AirPlanner(Planner):
                 vc,
                 self._view_value(ctx, state),
                 state.map.read("omega", ctx.candidates[:, :3, 3]),
-                motion_time=ctx.motion_time if vc.path_cost == "time" else None,
+                motion_time=motion_time,
             )
-            by_time = vc.path_cost == "time" and ctx.motion_time is not None
+            by_time = motion_time is not None
             notes = [
                 f"the views: {len(picks)} of {int(ctx.available.sum())} reachable candidates, by {vc.measure}"
                 + (", paying for the arm's motion time" if by_time else "")
